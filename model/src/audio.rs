@@ -1,0 +1,198 @@
+//! Audio encoders and feature channels of the official model.
+//!
+//! * [`WavEncoder`]: MambaTalk's strided 1-D ResNet over 16 kHz audio features
+//!   (`models/layers.py`), `[batch, samples, channels] -> [batch, frames, out_dim]` with a hop
+//!   of 540 samples. BatchNorm (eval) is folded into the convolutions at load time, and each
+//!   block's first conv and its conv shortcut (same input, kernel, stride, padding) run as one
+//!   convolution with twice the output channels.
+//! * [`amplitude_envelope`], [`normalize_waveform`], [`official_features`]: the channels of
+//!   REFERENCE §2. The CTC channel needs wav2vec2, which this crate does not run: the caller
+//!   supplies it (per-sample ids as floats) or passes zeros.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::nn::{BatchNorm, Conv1d, Linear, leaky_relu};
+
+/// BatchNorm epsilon of the audio encoders.
+const BN_EPS: f64 = 1e-5;
+/// LeakyReLU slope of `BasicBlock` (PyTorch's default).
+const BLOCK_SLOPE: f64 = 0.01;
+/// Kernel size of every `BasicBlock` conv.
+const KERNEL: usize = 15;
+
+/// `BasicBlock(inp, out, 15, stride, first_dilation=pad, downsample)` in eval mode.
+#[derive(Clone, Debug)]
+pub struct BasicBlock {
+    /// conv1 (+ bn1), and when the block has a conv shortcut, downsample (+ its BN) stacked
+    /// after it along output channels.
+    conv1: Conv1d,
+    conv2: Conv1d,
+    out_c: usize,
+    has_downsample: bool,
+}
+
+impl BasicBlock {
+    /// Loads `conv1`, `bn1`, `conv2`, `bn2` and optionally `downsample.{0,1}` under `vb`.
+    pub fn new(in_c: usize, out_c: usize, stride: usize, pad: usize, downsample: bool, vb: VarBuilder) -> Result<Self> {
+        let conv1 = Conv1d::new(in_c, out_c, KERNEL, stride, pad, vb.pp("conv1"))?.fold_batch_norm(&BatchNorm::new(out_c, BN_EPS, vb.pp("bn1"))?)?;
+        let conv2 = Conv1d::new(out_c, out_c, KERNEL, 1, KERNEL / 2, vb.pp("conv2"))?.fold_batch_norm(&BatchNorm::new(out_c, BN_EPS, vb.pp("bn2"))?)?;
+        let conv1 = if downsample {
+            let ds = Conv1d::new(in_c, out_c, KERNEL, stride, pad, vb.pp("downsample.0"))?
+                .fold_batch_norm(&BatchNorm::new(out_c, BN_EPS, vb.pp("downsample.1"))?)?;
+            stack_out_channels(&conv1, &ds)?
+        } else {
+            conv1
+        };
+        Ok(Self { conv1, conv2, out_c, has_downsample: downsample })
+    }
+}
+
+/// One conv computing both `a` and `b` (same input geometry), outputs `[a | b]` on channels.
+fn stack_out_channels(a: &Conv1d, b: &Conv1d) -> Result<Conv1d> {
+    let w = Tensor::cat(&[a.weight(), b.weight()], 0)?;
+    let bias = Tensor::cat(&[a.bias(), b.bias()], 0)?;
+    Ok(Conv1d::from_parts(w, bias, a.stride(), a.padding()))
+}
+
+impl Module for BasicBlock {
+    /// `x [batch, in, samples]` -> `[batch, out, samples']`.
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = self.conv1.forward(x)?;
+        let (main, shortcut) = if self.has_downsample {
+            (y.narrow(1, 0, self.out_c)?, y.narrow(1, self.out_c, self.out_c)?)
+        } else {
+            (y, x.clone())
+        };
+        let main = self.conv2.forward(&leaky_relu(&main, BLOCK_SLOPE)?)?;
+        leaky_relu(&(main + shortcut)?, BLOCK_SLOPE)
+    }
+}
+
+/// MambaTalk's `WavEncoder(out_dim, audio_in)`.
+#[derive(Clone, Debug)]
+pub struct WavEncoder {
+    feat_extractor: Vec<BasicBlock>,
+    multi_scale0: Vec<BasicBlock>,
+    multi_scale1: BasicBlock,
+    out: Linear,
+}
+
+impl WavEncoder {
+    /// Loads `feat_extractor.{0..5}`, `multi_scale.0.{0,1}`, `multi_scale.1.0`, `out` under `vb`.
+    /// Channel widths are `out_dim/4, out_dim/4, out_dim/2, out_dim`.
+    pub fn new(out_dim: usize, audio_in: usize, vb: VarBuilder) -> Result<Self> {
+        let (q, h, o) = (out_dim / 4, out_dim / 2, out_dim);
+        let fe = vb.pp("feat_extractor");
+        let feat_extractor = vec![
+            BasicBlock::new(audio_in, q, 5, 1600, true, fe.pp("0"))?,
+            BasicBlock::new(q, q, 6, 0, true, fe.pp("1"))?,
+            BasicBlock::new(q, q, 1, 7, false, fe.pp("2"))?,
+            BasicBlock::new(q, h, 6, 0, true, fe.pp("3"))?,
+            BasicBlock::new(h, h, 1, 7, false, fe.pp("4"))?,
+            BasicBlock::new(h, o, 3, 0, true, fe.pp("5"))?,
+        ];
+        let ms = vb.pp("multi_scale");
+        let multi_scale0 = vec![BasicBlock::new(q, h, 6, 0, true, ms.pp("0.0"))?, BasicBlock::new(h, o, 3, 0, true, ms.pp("0.1"))?];
+        let multi_scale1 = BasicBlock::new(h, o, 3, 0, true, ms.pp("1.0"))?;
+        let out = Linear::new(3 * out_dim, out_dim, true, vb.pp("out"))?;
+        Ok(Self { feat_extractor, multi_scale0, multi_scale1, out })
+    }
+
+    /// Number of feature frames for `samples` input samples:
+    /// `L1 = (L+3185)/5+1, L2 = (L1-15)/6+1, L3 = (L2-15)/6+1, T = (L3-15)/3+1` (floors).
+    pub fn output_len(samples: usize) -> usize {
+        let step = |l: usize, s: usize| if l >= KERNEL { (l - KERNEL) / s + 1 } else { 0 };
+        let l1 = (samples + 3200 - KERNEL) / 5 + 1;
+        step(step(step(l1, 6), 6), 3)
+    }
+
+    /// `audio [batch, samples, audio_in]` -> `[batch, frames, out_dim]`.
+    pub fn forward(&self, audio: &Tensor) -> Result<Tensor> {
+        let mut x = audio.transpose(1, 2)?.contiguous()?;
+        let mut scales = Vec::with_capacity(3);
+        for (i, block) in self.feat_extractor.iter().enumerate() {
+            x = block.forward(&x)?;
+            if i == 2 {
+                let mut m = x.clone();
+                for b in &self.multi_scale0 {
+                    m = b.forward(&m)?;
+                }
+                scales.push(m);
+            } else if i == 4 {
+                scales.push(self.multi_scale1.forward(&x)?);
+            }
+        }
+        scales.push(x);
+        let cat = Tensor::cat(&scales, 1)?.transpose(1, 2)?;
+        self.out.forward(&cat)
+    }
+}
+
+/// Amplitude envelope (channel 0): `env[i] = max_{0<=k<1024} |x[i+k]|` for `i <= L-1024`,
+/// the last 1023 samples repeat `env[L-1024]`. A clip shorter than 1024 samples gets its
+/// overall peak everywhere.
+pub fn amplitude_envelope(x: &[f32]) -> Vec<f32> {
+    const WIN: usize = 1024;
+    let n = x.len();
+    if n == 0 {
+        return vec![];
+    }
+    if n < WIN {
+        let peak = x.iter().fold(0f32, |m, v| m.max(v.abs()));
+        return vec![peak; n];
+    }
+    // Sliding-window maximum with a monotone deque: O(n).
+    let mut env = vec![0f32; n];
+    let mut dq: std::collections::VecDeque<usize> = std::collections::VecDeque::new();
+    for j in 0..n {
+        let v = x[j].abs();
+        while dq.back().is_some_and(|&b| x[b].abs() <= v) {
+            dq.pop_back();
+        }
+        dq.push_back(j);
+        if j + 1 >= WIN {
+            let i = j + 1 - WIN;
+            while dq.front().is_some_and(|&f| f < i) {
+                dq.pop_front();
+            }
+            env[i] = dq.front().map(|&f| x[f].abs()).unwrap_or(0.0);
+        }
+    }
+    let last = env[n - WIN];
+    for v in env.iter_mut().skip(n - WIN + 1) {
+        *v = last;
+    }
+    env
+}
+
+/// Whole-file waveform normalisation of the wav2vec2 processor (channel 2):
+/// `(x - mean) / sqrt(var + 1e-7)` (population variance).
+pub fn normalize_waveform(x: &[f32]) -> Vec<f32> {
+    if x.is_empty() {
+        return vec![];
+    }
+    let n = x.len() as f64;
+    let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
+    let var = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
+    let inv = 1.0 / (var + 1e-7).sqrt();
+    x.iter().map(|&v| ((v as f64 - mean) * inv) as f32).collect()
+}
+
+/// The official audio features `[samples, 3] = [envelope, ctc_id, normalised wave]` of 16 kHz
+/// mono audio, row-major. `ctc_ids` are per-sample wav2vec2-CTC argmax ids as floats (0..31),
+/// the same length as `x`; `None` fills the channel with zeros (the CTC blank id).
+pub fn official_features(x: &[f32], ctc_ids: Option<&[f32]>) -> crate::Result<Vec<f32>> {
+    if let Some(c) = ctc_ids {
+        if c.len() != x.len() {
+            return Err(crate::ModelError::Input(format!("CTC channel has {} samples, audio has {}", c.len(), x.len())));
+        }
+    }
+    let env = amplitude_envelope(x);
+    let wave = normalize_waveform(x);
+    let mut out = Vec::with_capacity(3 * x.len());
+    for i in 0..x.len() {
+        out.extend_from_slice(&[env[i], ctc_ids.map_or(0.0, |c| c[i]), wave[i]]);
+    }
+    Ok(out)
+}

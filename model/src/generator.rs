@@ -1,0 +1,413 @@
+//! The stage-2 MambaTalk generator (`models/mambatalk.py`): text and audio encoders, their
+//! gated fusion, speaker embeddings, [`GlobalScan`] and [`LocalScan`], producing per-frame
+//! latents and code logits for the four body parts.
+//!
+//! Weight names are the official `state_dict` keys, so official checkpoints load unchanged.
+//! Layer counts are fixed by the architecture (1-layer global scans, 4-layer face scan,
+//! 1-layer MambaModels, 8-layer cross-attention decoder); the widths come from [`GeneratorConfig`].
+
+use std::collections::BTreeMap;
+
+use candle_core::{DType, Module, Result, Tensor};
+use candle_nn::{Init, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use crate::audio::WavEncoder;
+use crate::mamba::{MambaModel, MambaScan};
+use crate::nn::{Embedding, Linear, softmax_last};
+use crate::skeleton::MOTION_DIMS;
+use crate::transformer::{Mlp, PeriodicPositionalEncoding, TransformerDecoderLayer, TransformerEncoderLayer};
+use crate::vq::VqEncoder;
+
+/// Number of speaker ids of BEAT2 (after the reference's id mapping).
+pub const NUM_SPEAKERS: usize = 25;
+
+/// Widths of the generator (`configs/mambatalk.yaml` names).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GeneratorConfig {
+    /// Transformer / scan width (768).
+    pub hidden_size: usize,
+    /// Audio and text feature width (512).
+    pub audio_f: usize,
+    /// Motion feature width (256).
+    pub motion_f: usize,
+    /// Codebook size of the part VQ-VAEs, also the latent width they predict (256).
+    pub vae_codebook_size: usize,
+    /// Frames per window (64); also the period of the positional encoding.
+    pub pose_length: usize,
+    /// Seed frames at the start of each window (4).
+    pub pre_frames: usize,
+    /// 6D pose width (330).
+    pub pose_dims: usize,
+    /// Vocabulary size of the word embeddings (11195).
+    pub word_index_num: usize,
+    /// Word embedding width (300, fastText).
+    pub word_dims: usize,
+}
+
+impl GeneratorConfig {
+    /// The official configuration (199,366,553 parameters).
+    pub fn official() -> Self {
+        Self {
+            hidden_size: 768,
+            audio_f: 512,
+            motion_f: 256,
+            vae_codebook_size: 256,
+            pose_length: 64,
+            pre_frames: 4,
+            pose_dims: 330,
+            word_index_num: 11195,
+            word_dims: 300,
+        }
+    }
+
+    /// Width of the motion input (`pose_dims + 3 + 4`).
+    pub fn motion_dims(&self) -> usize {
+        self.pose_dims + 7
+    }
+
+    /// Checks the widths the architecture needs (divisibility by the head counts, ...).
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if self.hidden_size == 0 || self.hidden_size % 8 != 0 {
+            return Err(format!("hidden_size {} must be a positive multiple of 8", self.hidden_size));
+        }
+        if self.audio_f == 0 || self.audio_f % 4 != 0 {
+            return Err(format!("audio_f {} must be a positive multiple of 4", self.audio_f));
+        }
+        if self.motion_f == 0 || self.vae_codebook_size == 0 || self.word_index_num == 0 || self.word_dims == 0 {
+            return Err("motion_f, vae_codebook_size, word_index_num and word_dims must be positive".into());
+        }
+        if self.pose_length == 0 || self.pre_frames >= self.pose_length {
+            return Err(format!("pre_frames {} must be smaller than pose_length {}", self.pre_frames, self.pose_length));
+        }
+        if self.motion_dims() != MOTION_DIMS {
+            return Err(format!("pose_dims {} gives a motion input of {} channels, the skeleton has {MOTION_DIMS}", self.pose_dims, self.motion_dims()));
+        }
+        Ok(())
+    }
+}
+
+/// Inputs of one generator call (a batch of windows).
+#[derive(Clone, Debug)]
+pub struct GeneratorInput<'a> {
+    /// `[batch, samples, 3]` audio features (envelope, CTC id, normalised wave).
+    pub audio: &'a Tensor,
+    /// `[batch, frames]` word ids (u32 or i64), `< word_index_num`.
+    pub words: &'a Tensor,
+    /// `[batch, frames]` (or `[batch, frames, 1]`) speaker ids, `< 25`.
+    pub speakers: &'a Tensor,
+    /// `[batch, frames, 337]` motion: 6D pose, translation, contacts.
+    pub motion: &'a Tensor,
+    /// `[batch, frames, 337]`: 1 where the learnable query replaces the motion.
+    pub mask: &'a Tensor,
+}
+
+/// Per-part outputs, each `[batch, frames, vae_codebook_size]`.
+#[derive(Clone, Debug)]
+pub struct GeneratorOutput {
+    pub rec_face: Tensor,
+    pub rec_upper: Tensor,
+    pub rec_lower: Tensor,
+    pub rec_hands: Tensor,
+    pub cls_face: Tensor,
+    pub cls_upper: Tensor,
+    pub cls_lower: Tensor,
+    pub cls_hands: Tensor,
+}
+
+/// Optional record of intermediate tensors, keyed by the reference module path.
+type Trace<'a> = Option<&'a mut BTreeMap<String, Tensor>>;
+
+fn record(trace: &mut Trace, name: &str, t: &Tensor) {
+    if let Some(map) = trace.as_deref_mut() {
+        map.insert(name.to_owned(), t.clone());
+    }
+}
+
+/// Gated audio/text fusion: `g = softmax over pairs (2k, 2k+1) of at_attn([w | a])`,
+/// `fusion = w * g[.., 1] + a * g[.., 0]`. `w, a [b, t, c]` -> `[b, t, c]`.
+fn fuse(at_attn: &Linear, w: &Tensor, a: &Tensor, trace: &mut Trace, name: &str) -> Result<Tensor> {
+    let (b, t, c) = w.dims3()?;
+    let logits = at_attn.forward(&Tensor::cat(&[w, a], 2)?)?;
+    record(trace, name, &logits);
+    let g = softmax_last(&logits.reshape((b, t, c, 2))?)?;
+    let g_audio = g.narrow(3, 0, 1)?.squeeze(3)?;
+    let g_word = g.narrow(3, 1, 1)?.squeeze(3)?;
+    (w * g_word)? + (a * g_audio)?
+}
+
+/// MambaTalk's `GlobalScan`.
+#[derive(Clone, Debug)]
+pub struct GlobalScan {
+    learnable_query: Tensor,
+    motion_encoder: VqEncoder,
+    motion_proj1: Mlp,
+    motion_proj2: Linear,
+    position_embeddings: PeriodicPositionalEncoding,
+    /// Loaded for checkpoint compatibility; its output is unused by the reference.
+    face_q_self_attn: TransformerEncoderLayer,
+    body_q_self_attn: TransformerEncoderLayer,
+    motion_self_encoder: TransformerEncoderLayer,
+    face_scan: MambaScan,
+    body_scan: MambaScan,
+    out: Linear,
+}
+
+impl GlobalScan {
+    /// Loads every submodule under `vb` (`global_scan.*`).
+    pub fn new(cfg: &GeneratorConfig, vb: VarBuilder) -> Result<Self> {
+        let (h, af, mf) = (cfg.hidden_size, cfg.audio_f, cfg.motion_f);
+        Ok(Self {
+            learnable_query: vb.get_with_hints((1, 1, cfg.motion_dims()), "learnable_query", Init::Const(0.0))?,
+            motion_encoder: VqEncoder::new(3, cfg.motion_dims(), mf, vb.pp("motion_encoder"))?,
+            motion_proj1: Mlp::new(mf, h, mf, vb.pp("motion_proj1"))?,
+            motion_proj2: Linear::new(mf, h, true, vb.pp("motion_proj2"))?,
+            position_embeddings: PeriodicPositionalEncoding::new(h, cfg.pose_length, cfg.pose_length, vb.pp("position_embeddings"))?,
+            face_q_self_attn: TransformerEncoderLayer::new(h, 4, h, vb.pp("face_q_self_attn.layers.0"))?,
+            body_q_self_attn: TransformerEncoderLayer::new(h, 4, h, vb.pp("body_q_self_attn.layers.0"))?,
+            motion_self_encoder: TransformerEncoderLayer::new(h, 4, h, vb.pp("motion_self_encoder.layers.0"))?,
+            face_scan: MambaScan::new(af, af, 1, 2 * af, vb.pp("face_scan"))?,
+            body_scan: MambaScan::new(mf, mf, 1, h, vb.pp("body_scan"))?,
+            out: Linear::new(af + mf, h, true, vb.pp("out"))?,
+        })
+    }
+
+    /// Returns `(global_motion, global_features)`, both `[b, t, hidden]`, from `motion, mask
+    /// [b, t, 337]`, `speaker_body [b, t, hidden]` and `fusion_face [b, t, audio_f]`.
+    fn forward(&self, motion: &Tensor, mask: &Tensor, speaker_face: &Tensor, speaker_body: &Tensor, fusion_face: &Tensor, trace: &mut Trace) -> Result<(Tensor, Tensor)> {
+        let query = self.learnable_query.broadcast_as(motion.shape())?;
+        let masked = mask.eq(1.0)?.where_cond(&query, motion)?;
+        let body_features = self.motion_encoder.forward(&masked)?;
+        record(trace, "global_scan.motion_encoder.output", &body_features);
+        let motion_features = self.motion_proj2.forward(&self.motion_proj1.forward(&body_features)?)?;
+        record(trace, "global_scan.motion_proj2.output", &motion_features);
+        if trace.is_some() {
+            let dead = self.face_q_self_attn.forward(speaker_face)?;
+            record(trace, "global_scan.face_q_self_attn.output", &dead);
+        }
+        let speaker_body = self.body_q_self_attn.forward(speaker_body)?;
+        record(trace, "global_scan.body_q_self_attn.output", &speaker_body);
+        let motion_features = self.position_embeddings.forward(&(speaker_body + motion_features)?)?;
+        let global_motion = self.motion_self_encoder.forward(&motion_features)?;
+        record(trace, "global_scan.motion_self_encoder.output", &global_motion);
+        let face = self.face_scan.forward(fusion_face)?;
+        record(trace, "global_scan.face_scan.output", &face);
+        let body = self.body_scan.forward(&body_features)?;
+        record(trace, "global_scan.body_scan.output", &body);
+        let global_features = self.out.forward(&Tensor::cat(&[face, body], 2)?)?;
+        record(trace, "global_scan.output0", &global_motion);
+        record(trace, "global_scan.output1", &global_features);
+        Ok((global_motion, global_features))
+    }
+}
+
+/// One body part's head of [`LocalScan`]: down-projection to the latent and code classifier.
+#[derive(Clone, Debug)]
+struct PartHead {
+    down: Linear,
+    classifier: Mlp,
+}
+
+impl PartHead {
+    fn new(cfg: &GeneratorConfig, vb: &VarBuilder, part: &str) -> Result<Self> {
+        let (h, k) = (cfg.hidden_size, cfg.vae_codebook_size);
+        Ok(Self { down: Linear::new(h, k, true, vb.pp(format!("motion_down_{part}")))?, classifier: Mlp::new(k, h, k, vb.pp(format!("{part}_classifier")))? })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        let rec = self.down.forward(x)?;
+        let cls = self.classifier.forward(&rec)?;
+        Ok((rec, cls))
+    }
+}
+
+/// MambaTalk's `LocalScan`.
+#[derive(Clone, Debug)]
+pub struct LocalScan {
+    position_embeddings: PeriodicPositionalEncoding,
+    motion_cross_attn: Vec<TransformerDecoderLayer>,
+    motion2latent_upper: Mlp,
+    motion2latent_hands: Mlp,
+    motion2latent_lower: Mlp,
+    face_proj: Linear,
+    upper_proj: Linear,
+    hands_proj: Linear,
+    lower_proj: Linear,
+    body_proj: Linear,
+    face_scan: MambaScan,
+    upper_scan: MambaModel,
+    hands_scan: MambaModel,
+    lower_scan: MambaModel,
+    face: PartHead,
+    upper: PartHead,
+    hands: PartHead,
+    lower: PartHead,
+}
+
+impl LocalScan {
+    /// Loads every submodule under `vb` (`local_scan.*`).
+    pub fn new(cfg: &GeneratorConfig, vb: VarBuilder) -> Result<Self> {
+        let h = cfg.hidden_size;
+        let motion_cross_attn = (0..8).map(|i| TransformerDecoderLayer::new(h, 4, h, vb.pp(format!("motion_cross_attn.layers.{i}")))).collect::<Result<_>>()?;
+        Ok(Self {
+            position_embeddings: PeriodicPositionalEncoding::new(h, cfg.pose_length, cfg.pose_length, vb.pp("position_embeddings"))?,
+            motion_cross_attn,
+            motion2latent_upper: Mlp::new(h, h, h, vb.pp("motion2latent_upper"))?,
+            motion2latent_hands: Mlp::new(h, h, h, vb.pp("motion2latent_hands"))?,
+            motion2latent_lower: Mlp::new(h, h, h, vb.pp("motion2latent_lower"))?,
+            face_proj: Linear::new(2 * h, h, true, vb.pp("face_proj"))?,
+            upper_proj: Linear::new(2 * h, h, true, vb.pp("upper_proj"))?,
+            hands_proj: Linear::new(2 * h, h, true, vb.pp("hands_proj"))?,
+            lower_proj: Linear::new(2 * h, h, true, vb.pp("lower_proj"))?,
+            body_proj: Linear::new(cfg.audio_f, h, true, vb.pp("body_proj"))?,
+            face_scan: MambaScan::new(h, h, 4, h, vb.pp("face_scan"))?,
+            upper_scan: MambaModel::new(h, 1, h, vb.pp("upper_scan"))?,
+            hands_scan: MambaModel::new(h, 1, h, vb.pp("hands_scan"))?,
+            lower_scan: MambaModel::new(h, 1, h, vb.pp("lower_scan"))?,
+            face: PartHead::new(cfg, &vb, "face")?,
+            upper: PartHead::new(cfg, &vb, "upper")?,
+            hands: PartHead::new(cfg, &vb, "hands")?,
+            lower: PartHead::new(cfg, &vb, "lower")?,
+        })
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn forward(&self, global_motion: &Tensor, global_features: &Tensor, speaker_face: &Tensor, speaker_body: &Tensor, fusion_body: &Tensor, trace: &mut Trace) -> Result<GeneratorOutput> {
+        let pe = &self.position_embeddings;
+        let memory = self.body_proj.forward(fusion_body)?;
+        record(trace, "local_scan.body_proj.output", &memory);
+        let mut q = pe.forward(global_motion)?;
+        for layer in &self.motion_cross_attn {
+            q = layer.forward(&q, &memory)?;
+        }
+        record(trace, "local_scan.motion_cross_attn.output", &q);
+        let gm = (global_motion + q)?;
+        let upper = self.motion2latent_upper.forward(&gm)?;
+        let hands = self.motion2latent_hands.forward(&gm)?;
+        let lower = self.motion2latent_lower.forward(&gm)?;
+        record(trace, "local_scan.motion2latent_upper.output", &upper);
+        record(trace, "local_scan.motion2latent_hands.output", &hands);
+        record(trace, "local_scan.motion2latent_lower.output", &lower);
+        let upper_in = pe.forward(&upper.broadcast_add(speaker_body)?)?;
+        let hands_in = pe.forward(&hands.broadcast_add(speaker_body)?)?;
+        let lower_in = pe.forward(&lower.broadcast_add(speaker_body)?)?;
+        let face_in = pe.forward(speaker_face)?;
+
+        let face = self.face_scan.forward(&self.face_proj.forward(&Tensor::cat(&[&face_in, global_features], 2)?)?)?;
+        record(trace, "local_scan.face_scan.output", &face);
+        let mu = self.upper_scan.forward(&self.upper_proj.forward(&Tensor::cat(&[&upper_in, &(&hands + &lower)?], 2)?)?)?;
+        record(trace, "local_scan.upper_scan.output", &mu);
+        let mh = self.hands_scan.forward(&self.hands_proj.forward(&Tensor::cat(&[&hands_in, &(&upper + &lower)?], 2)?)?)?;
+        record(trace, "local_scan.hands_scan.output", &mh);
+        let ml = self.lower_scan.forward(&self.lower_proj.forward(&Tensor::cat(&[&lower_in, &(&upper + &hands)?], 2)?)?)?;
+        record(trace, "local_scan.lower_scan.output", &ml);
+
+        let (rec_face, cls_face) = self.face.forward(&face)?;
+        let (rec_upper, cls_upper) = self.upper.forward(&(mu + upper)?)?;
+        let (rec_hands, cls_hands) = self.hands.forward(&(mh + hands)?)?;
+        let (rec_lower, cls_lower) = self.lower.forward(&(ml + lower)?)?;
+        Ok(GeneratorOutput { rec_face, rec_upper, rec_lower, rec_hands, cls_face, cls_upper, cls_lower, cls_hands })
+    }
+}
+
+/// The MambaTalk generator.
+#[derive(Clone, Debug)]
+pub struct Generator {
+    cfg: GeneratorConfig,
+    text_pre_encoder_face: Embedding,
+    text_encoder_face: Linear,
+    text_pre_encoder_body: Embedding,
+    text_encoder_body: Linear,
+    audio_pre_encoder_face: WavEncoder,
+    audio_pre_encoder_body: WavEncoder,
+    at_attn_face: Linear,
+    at_attn_body: Linear,
+    global_scan: GlobalScan,
+    local_scan: LocalScan,
+    speaker_encoder_face: Embedding,
+    speaker_encoder_body: Embedding,
+}
+
+impl Generator {
+    /// Loads the generator (official `state_dict` names at the root of `vb`).
+    pub fn new(cfg: GeneratorConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.validate().map_err(candle_core::Error::Msg)?;
+        let (h, af) = (cfg.hidden_size, cfg.audio_f);
+        Ok(Self {
+            text_pre_encoder_face: Embedding::new(cfg.word_index_num, cfg.word_dims, vb.pp("text_pre_encoder_face"))?,
+            text_encoder_face: Linear::new(cfg.word_dims, af, true, vb.pp("text_encoder_face"))?,
+            text_pre_encoder_body: Embedding::new(cfg.word_index_num, cfg.word_dims, vb.pp("text_pre_encoder_body"))?,
+            text_encoder_body: Linear::new(cfg.word_dims, af, true, vb.pp("text_encoder_body"))?,
+            audio_pre_encoder_face: WavEncoder::new(af, 3, vb.pp("audio_pre_encoder_face"))?,
+            audio_pre_encoder_body: WavEncoder::new(af, 2, vb.pp("audio_pre_encoder_body"))?,
+            at_attn_face: Linear::new(2 * af, 2 * af, true, vb.pp("at_attn_face"))?,
+            at_attn_body: Linear::new(2 * af, 2 * af, true, vb.pp("at_attn_body"))?,
+            global_scan: GlobalScan::new(&cfg, vb.pp("global_scan"))?,
+            local_scan: LocalScan::new(&cfg, vb.pp("local_scan"))?,
+            speaker_encoder_face: Embedding::new(NUM_SPEAKERS, h, vb.pp("speaker_encoder_face"))?,
+            speaker_encoder_body: Embedding::new(NUM_SPEAKERS, h, vb.pp("speaker_encoder_body"))?,
+            cfg,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &GeneratorConfig {
+        &self.cfg
+    }
+
+    /// One forward pass (eval mode). See [`GeneratorInput`] for shapes.
+    pub fn forward(&self, input: &GeneratorInput) -> Result<GeneratorOutput> {
+        self.forward_traced(input, None)
+    }
+
+    /// [`Self::forward`] that also records intermediate tensors under the reference's module
+    /// paths (`"global_scan.face_scan.output"`, ...) when `trace` is given.
+    pub fn forward_traced(&self, input: &GeneratorInput, mut trace: Trace) -> Result<GeneratorOutput> {
+        let (b, t, _) = input.motion.dims3()?;
+        let words = input.words.reshape((b, t))?;
+        let speakers = input.speakers.reshape((b, t))?;
+
+        let word_face = self.text_encoder_face.forward(&self.text_pre_encoder_face.forward(&words)?)?;
+        let word_body = self.text_encoder_body.forward(&self.text_pre_encoder_body.forward(&words)?)?;
+        record(&mut trace, "text_encoder_face.output", &word_face);
+        record(&mut trace, "text_encoder_body.output", &word_body);
+
+        let audio = input.audio.to_dtype(DType::F32)?;
+        let audio_face = self.audio_pre_encoder_face.forward(&audio)?;
+        let audio_body = self.audio_pre_encoder_body.forward(&audio.narrow(2, 0, 2)?)?;
+        record(&mut trace, "audio_pre_encoder_face.output", &audio_face);
+        record(&mut trace, "audio_pre_encoder_body.output", &audio_body);
+        let audio_face = match_length(&audio_face, t)?;
+        let audio_body = match_length(&audio_body, t)?;
+
+        let fusion_face = fuse(&self.at_attn_face, &word_face, &audio_face, &mut trace, "at_attn_face.output")?;
+        let fusion_body = fuse(&self.at_attn_body, &word_body, &audio_body, &mut trace, "at_attn_body.output")?;
+
+        let speaker_face = self.speaker_encoder_face.forward(&speakers)?;
+        let speaker_body = self.speaker_encoder_body.forward(&speakers)?;
+        record(&mut trace, "speaker_encoder_face.output", &speaker_face.unsqueeze(2)?);
+        record(&mut trace, "speaker_encoder_body.output", &speaker_body.unsqueeze(2)?);
+
+        let (global_motion, global_features) = self.global_scan.forward(input.motion, input.mask, &speaker_face, &speaker_body, &fusion_face, &mut trace)?;
+        self.local_scan.forward(&global_motion, &global_features, &speaker_face, &speaker_body, &fusion_body, &mut trace)
+    }
+}
+
+/// The reference's audio/motion length matching: crop `a [b, t', c]` to `t` frames, or
+/// append its last `t - t'` frames.
+fn match_length(a: &Tensor, t: usize) -> Result<Tensor> {
+    let ta = a.dim(1)?;
+    if ta == t {
+        return Ok(a.clone());
+    }
+    if ta > t {
+        return a.narrow(1, 0, t);
+    }
+    let diff = t - ta;
+    let tail = a.narrow(1, ta.saturating_sub(diff), diff.min(ta))?;
+    let out = Tensor::cat(&[a, &tail], 1)?;
+    if out.dim(1)? != t {
+        candle_core::bail!("audio features have {ta} frames, too few to pad to {t} motion frames");
+    }
+    Ok(out)
+}

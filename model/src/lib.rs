@@ -1,0 +1,28 @@
+//! # mambatalk-model
+//!
+//! MambaTalk (speech -> holistic gesture) in candle, pure and synchronous.
+//!
+//! Layout, from the leaves up:
+//! * [`nn`]: Linear, LayerNorm, Conv1d (+ folded BatchNorm), activations.
+//! * [`mamba`]: the Mamba1 mixer with carried [`mamba::MambaState`], blocks, `MambaScan`, `MambaModel`.
+//! * [`transformer`]: PyTorch-equivalent attention layers, positional encoding, `MLP`.
+//! * [`audio`]: `BasicBlock` / `WavEncoder` and the audio feature channels.
+//! * [`vq`]: the per-part VQ-VAEs and the global-motion VAE.
+//! * [`generator`]: the MambaTalk generator (fusion, speakers, GlobalScan, LocalScan).
+//! * [`rotation`], [`skeleton`]: rotation conversions, SMPL-X joints, part masks, vector layouts.
+//! * [`pipeline`]: official windowed inference from audio features to SMPL-X motion.
+//! * [`weights`]: safetensors / PyTorch checkpoint loading with strict name and shape checks.
+
+pub mod audio;
+pub mod error;
+pub mod fixture;
+pub mod generator;
+pub mod mamba;
+pub mod nn;
+pub mod rotation;
+pub mod skeleton;
+pub mod transformer;
+pub mod vq;
+pub mod weights;
+
+pub use error::{ModelError, Result};

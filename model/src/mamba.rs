@@ -1,0 +1,513 @@
+//! Mamba (v1) selective state space blocks, as in `mamba_ssm` 2.2.4 and MambaTalk's wrappers.
+//!
+//! * [`MambaMixer`]: `in_proj` -> causal depthwise conv -> SiLU -> `x_proj` -> `dt_proj` ->
+//!   selective scan (+ `D` skip) -> gate with `silu(z)` -> `out_proj`.
+//! * [`MambaBlock`]: mamba_ssm's `Block` with LayerNorm and a [`GatedMlp`]
+//!   (`(h, r) -> (mlp(ln2(m + r1)), m + r1)` with `r1 = h + r`, `m = mixer(ln(r1))`).
+//! * [`MambaScan`] (blocks, `norm_f`, output Linear) and [`MambaModel`] (one self-attention
+//!   encoder layer, blocks, `norm_f`).
+//!
+//! Every mixer runs over a whole sequence or over a chunk continuing a [`MambaState`]; one
+//! step is a chunk of one frame. The depthwise conv and the scan are written as plain loops
+//! over the tensors' memory (candle's grouped conv1d runs one conv per channel, and a scan in
+//! tensor ops would be one op per time step); all projections are single GEMMs.
+//!
+//! Shapes: `[batch, frames, channels]` throughout; states follow `mamba_ssm`:
+//! `conv [batch, d_inner, d_conv]` (the last `d_conv` pre-conv inputs, oldest first) and
+//! `ssm [batch, d_inner, d_state]`.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Init, VarBuilder};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::nn::{LayerNorm, Linear, with_f32};
+use crate::transformer::TransformerEncoderLayer;
+
+/// LayerNorm epsilon of every Mamba block.
+pub const NORM_EPS: f64 = 1e-5;
+
+/// Dimensions of one Mamba1 mixer (defaults of `mamba_simple.Mamba`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct MambaConfig {
+    pub d_model: usize,
+    pub d_state: usize,
+    pub d_conv: usize,
+    pub expand: usize,
+    pub dt_rank: usize,
+}
+
+impl MambaConfig {
+    /// The defaults MambaTalk uses: `d_state 16, d_conv 4, expand 2, dt_rank ceil(d/16)`.
+    pub fn new(d_model: usize) -> Self {
+        Self { d_model, d_state: 16, d_conv: 4, expand: 2, dt_rank: d_model.div_ceil(16) }
+    }
+
+    /// `expand * d_model`.
+    pub fn d_inner(&self) -> usize {
+        self.expand * self.d_model
+    }
+}
+
+/// Recurrent state of one mixer for a batch of sequences.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MambaState {
+    batch: usize,
+    d_inner: usize,
+    d_conv: usize,
+    d_state: usize,
+    /// `[batch, d_inner, d_conv]`, oldest input first.
+    conv: Vec<f32>,
+    /// `[batch, d_inner, d_state]`.
+    ssm: Vec<f32>,
+}
+
+impl MambaState {
+    /// The zero state (start of a sequence) for `batch` sequences.
+    pub fn zeros(cfg: &MambaConfig, batch: usize) -> Self {
+        let d_inner = cfg.d_inner();
+        Self {
+            batch,
+            d_inner,
+            d_conv: cfg.d_conv,
+            d_state: cfg.d_state,
+            conv: vec![0.0; batch * d_inner * cfg.d_conv],
+            ssm: vec![0.0; batch * d_inner * cfg.d_state],
+        }
+    }
+
+    /// Number of sequences.
+    pub fn batch(&self) -> usize {
+        self.batch
+    }
+
+    /// Conv state as a tensor `[batch, d_inner, d_conv]`.
+    pub fn conv_tensor(&self, device: &candle_core::Device) -> Result<Tensor> {
+        Tensor::from_slice(&self.conv, (self.batch, self.d_inner, self.d_conv), device)
+    }
+
+    /// SSM state as a tensor `[batch, d_inner, d_state]`.
+    pub fn ssm_tensor(&self, device: &candle_core::Device) -> Result<Tensor> {
+        Tensor::from_slice(&self.ssm, (self.batch, self.d_inner, self.d_state), device)
+    }
+
+    /// Bytes held.
+    pub fn size_bytes(&self) -> usize {
+        (self.conv.len() + self.ssm.len()) * std::mem::size_of::<f32>()
+    }
+
+    /// Stacks the states of several batches into one (batch sizes add up).
+    pub fn concat(states: &[&MambaState]) -> Result<Self> {
+        let Some(first) = states.first() else { candle_core::bail!("cannot concatenate zero Mamba states") };
+        let mut out = Self { batch: 0, ..first.clone_dims() };
+        for s in states {
+            if (s.d_inner, s.d_conv, s.d_state) != (first.d_inner, first.d_conv, first.d_state) {
+                candle_core::bail!("Mamba states of different dimensions cannot be concatenated");
+            }
+            out.batch += s.batch;
+            out.conv.extend_from_slice(&s.conv);
+            out.ssm.extend_from_slice(&s.ssm);
+        }
+        Ok(out)
+    }
+
+    /// Splits a batched state back into per-sequence batches of the given sizes.
+    pub fn split(&self, sizes: &[usize]) -> Result<Vec<Self>> {
+        if sizes.iter().sum::<usize>() != self.batch {
+            candle_core::bail!("split sizes {sizes:?} do not add up to batch {}", self.batch);
+        }
+        let (cs, ss) = (self.d_inner * self.d_conv, self.d_inner * self.d_state);
+        let mut at = 0;
+        Ok(sizes
+            .iter()
+            .map(|&n| {
+                let s = Self {
+                    batch: n,
+                    conv: self.conv[at * cs..(at + n) * cs].to_vec(),
+                    ssm: self.ssm[at * ss..(at + n) * ss].to_vec(),
+                    ..self.clone_dims()
+                };
+                at += n;
+                s
+            })
+            .collect())
+    }
+
+    fn clone_dims(&self) -> Self {
+        Self { batch: self.batch, d_inner: self.d_inner, d_conv: self.d_conv, d_state: self.d_state, conv: vec![], ssm: vec![] }
+    }
+}
+
+/// One Mamba1 mixer (`mamba_simple.Mamba`, `bias=False`, `conv_bias=True`).
+#[derive(Clone, Debug)]
+pub struct MambaMixer {
+    cfg: MambaConfig,
+    in_proj: Linear,
+    x_proj: Linear,
+    dt_proj: Linear,
+    out_proj: Linear,
+    /// `[d_inner, d_conv]`
+    conv_w: Vec<f32>,
+    /// `[d_inner]`
+    conv_b: Vec<f32>,
+    /// `A = -exp(A_log)`, `[d_inner, d_state]`
+    a: Vec<f32>,
+    /// `[d_inner]`
+    d: Vec<f32>,
+}
+
+impl MambaMixer {
+    /// Loads `in_proj`, `conv1d`, `x_proj`, `dt_proj`, `A_log`, `D`, `out_proj` under `vb`.
+    pub fn new(cfg: MambaConfig, vb: VarBuilder) -> Result<Self> {
+        let (d, di, n, r, k) = (cfg.d_model, cfg.d_inner(), cfg.d_state, cfg.dt_rank, cfg.d_conv);
+        let in_proj = Linear::new(d, 2 * di, false, vb.pp("in_proj"))?;
+        let cb = 1.0 / (k as f64).sqrt();
+        let conv_w = vb.pp("conv1d").get_with_hints((di, 1, k), "weight", Init::Uniform { lo: -cb, up: cb })?;
+        let conv_b = vb.pp("conv1d").get_with_hints(di, "bias", Init::Uniform { lo: -cb, up: cb })?;
+        let x_proj = Linear::new(di, r + 2 * n, false, vb.pp("x_proj"))?;
+        let dt_proj = Linear::new(r, di, true, vb.pp("dt_proj"))?;
+        let a_log = vb.get_with_hints((di, n), "A_log", Init::Const(0.0))?;
+        let d_skip = vb.get_with_hints(di, "D", Init::Const(1.0))?;
+        let out_proj = Linear::new(di, d, false, vb.pp("out_proj"))?;
+        let a = a_log.exp()?.neg()?.flatten_all()?.to_vec1::<f32>()?;
+        Ok(Self {
+            cfg,
+            in_proj,
+            x_proj,
+            dt_proj,
+            out_proj,
+            conv_w: conv_w.flatten_all()?.to_vec1()?,
+            conv_b: conv_b.to_vec1()?,
+            a,
+            d: d_skip.to_vec1()?,
+        })
+    }
+
+    /// The mixer's dimensions.
+    pub fn config(&self) -> &MambaConfig {
+        &self.cfg
+    }
+
+    /// Full-sequence forward from the zero state: `x [batch, frames, d_model]` -> same shape.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut state = MambaState::zeros(&self.cfg, x.dim(0)?);
+        self.forward_with_state(x, &mut state)
+    }
+
+    /// Continues the sequences in `state` with the chunk `x [batch, frames, d_model]`
+    /// (frames >= 1) and returns `[batch, frames, d_model]`; `state` is advanced past the chunk.
+    /// A chunk of one frame is `Mamba.step`.
+    pub fn forward_with_state(&self, x: &Tensor, state: &mut MambaState) -> Result<Tensor> {
+        let (b, t, d) = x.dims3()?;
+        let cfg = &self.cfg;
+        let (di, n, r) = (cfg.d_inner(), cfg.d_state, cfg.dt_rank);
+        if d != cfg.d_model || state.batch != b || state.d_inner != di {
+            candle_core::bail!("Mamba mixer input [{b},{t},{d}] does not match d_model {} / state batch {}", cfg.d_model, state.batch);
+        }
+        if x.track_op() {
+            candle_core::bail!("the Mamba mixer has no differentiable (training) path yet");
+        }
+        let device = x.device().clone();
+        let xz = self.in_proj.forward(x)?.contiguous()?; // [b, t, 2 di]
+        let u = with_f32(&xz, |xz| causal_conv_silu(xz, b, t, di, &self.conv_w, &self.conv_b, cfg.d_conv, &mut state.conv))?;
+        let u = Tensor::from_vec(u, (b * t, di), &device)?;
+        let xd = self.x_proj.forward(&u)?.contiguous()?; // [b t, r + 2n]
+        let dt = self.dt_proj.forward(&xd.narrow(1, 0, r)?.contiguous()?)?.contiguous()?; // [b t, di]
+        let y = with_f32(&u, |u| {
+            with_f32(&dt, |dt| {
+                with_f32(&xd, |xd| {
+                    with_f32(&xz, |xz| {
+                        let io = ScanIo { u, dt, xd, xz, batch: b, frames: t, d_inner: di, d_state: n, dt_rank: r };
+                        selective_scan(&io, &self.a, &self.d, &mut state.ssm)
+                    })
+                })
+            })
+        })????;
+        let y = Tensor::from_vec(y, (b, t, di), &device)?;
+        self.out_proj.forward(&y)
+    }
+}
+
+/// Causal depthwise conv + SiLU over the x-half of `xz [b, t, 2 di]`, continuing `conv_state`
+/// `[b, di, k]`; returns `u [b, t, di]` and leaves the last `k` inputs in `conv_state`.
+#[allow(clippy::too_many_arguments)]
+fn causal_conv_silu(xz: &[f32], b: usize, t: usize, di: usize, w: &[f32], bias: &[f32], k: usize, conv_state: &mut [f32]) -> Vec<f32> {
+    let mut u = vec![0f32; b * t * di];
+    let row = 2 * di;
+    for bi in 0..b {
+        let xs = &xz[bi * t * row..(bi + 1) * t * row];
+        let state = &mut conv_state[bi * di * k..(bi + 1) * di * k];
+        let out = &mut u[bi * t * di..(bi + 1) * t * di];
+        // x at time tau (tau may be negative: then it comes from the state, state[k + tau]).
+        for ti in 0..t {
+            let o = &mut out[ti * di..(ti + 1) * di];
+            o.copy_from_slice(bias);
+            for j in 0..k {
+                let tau = ti as isize - (k as isize - 1) + j as isize;
+                if tau >= 0 {
+                    let xrow = &xs[tau as usize * row..tau as usize * row + di];
+                    for c in 0..di {
+                        o[c] += w[c * k + j] * xrow[c];
+                    }
+                } else {
+                    let si = (k as isize + tau) as usize;
+                    for c in 0..di {
+                        o[c] += w[c * k + j] * state[c * k + si];
+                    }
+                }
+            }
+            for v in o.iter_mut() {
+                *v = silu(*v);
+            }
+        }
+        // New state: the last k inputs of [old state, x].
+        let mut new_state = vec![0f32; di * k];
+        for j in 0..k {
+            let pos = t as isize - k as isize + j as isize; // index into x, negative -> old state
+            for c in 0..di {
+                new_state[c * k + j] = if pos >= 0 { xs[pos as usize * row + c] } else { state[c * k + (k as isize + pos) as usize] };
+            }
+        }
+        state.copy_from_slice(&new_state);
+    }
+    u
+}
+
+struct ScanIo<'a> {
+    /// `[b, t, di]` conv output after SiLU
+    u: &'a [f32],
+    /// `[b, t, di]` dt_proj output (bias included), before softplus
+    dt: &'a [f32],
+    /// `[b, t, r + 2n]` x_proj output: `[dt_low | B | C]`
+    xd: &'a [f32],
+    /// `[b, t, 2 di]` in_proj output; the gate z is the second half
+    xz: &'a [f32],
+    batch: usize,
+    frames: usize,
+    d_inner: usize,
+    d_state: usize,
+    dt_rank: usize,
+}
+
+/// Channels per parallel task of the scan.
+const SCAN_BLOCK: usize = 64;
+
+/// Selective scan with softplus on dt, `D` skip and `silu(z)` gating; `ssm [b, di, n]` is
+/// the state before the chunk on entry and after it on return. Returns `y [b, t, di]`.
+fn selective_scan(io: &ScanIo, a: &[f32], d_skip: &[f32], ssm: &mut [f32]) -> Vec<f32> {
+    let (b, t, di, n) = (io.batch, io.frames, io.d_inner, io.d_state);
+    let blocks = di.div_ceil(SCAN_BLOCK);
+    // Each task owns a contiguous slice of the state: batch bi, channels [c0, c1).
+    let mut tasks: Vec<(usize, usize, &mut [f32])> = Vec::with_capacity(b * blocks);
+    for (bi, state_b) in ssm.chunks_mut(di * n).enumerate() {
+        for (blk, chunk) in state_b.chunks_mut(SCAN_BLOCK * n).enumerate() {
+            tasks.push((bi, blk * SCAN_BLOCK, chunk));
+        }
+    }
+    let run = |(bi, c0, state): &mut (usize, usize, &mut [f32])| -> (usize, usize, Vec<f32>) {
+        let width = state.len() / n;
+        let mut y = vec![0f32; t * width];
+        let xd_row = io.dt_rank + 2 * n;
+        for ti in 0..t {
+            let base = *bi * t + ti;
+            let bm = &io.xd[base * xd_row + io.dt_rank..base * xd_row + io.dt_rank + n];
+            let cm = &io.xd[base * xd_row + io.dt_rank + n..base * xd_row + io.dt_rank + 2 * n];
+            for j in 0..width {
+                let c = *c0 + j;
+                let uu = io.u[base * di + c];
+                let delta = softplus(io.dt[base * di + c]);
+                let du = delta * uu;
+                let s = &mut state[j * n..(j + 1) * n];
+                let ac = &a[c * n..(c + 1) * n];
+                let mut acc = 0f32;
+                for k in 0..n {
+                    let v = (delta * ac[k]).exp() * s[k] + du * bm[k];
+                    s[k] = v;
+                    acc += v * cm[k];
+                }
+                let z = io.xz[base * 2 * di + di + c];
+                y[ti * width + j] = (acc + d_skip[c] * uu) * silu(z);
+            }
+        }
+        (*bi, *c0, y)
+    };
+    let work = b * t * di * n;
+    let parts: Vec<(usize, usize, Vec<f32>)> = if work >= 1 << 16 && tasks.len() > 1 {
+        tasks.par_iter_mut().map(run).collect()
+    } else {
+        tasks.iter_mut().map(run).collect()
+    };
+    let mut y = vec![0f32; b * t * di];
+    for (bi, c0, part) in parts {
+        let width = part.len() / t.max(1);
+        for ti in 0..t {
+            let dst = (bi * t + ti) * di + c0;
+            y[dst..dst + width].copy_from_slice(&part[ti * width..(ti + 1) * width]);
+        }
+    }
+    y
+}
+
+#[inline]
+fn silu(x: f32) -> f32 {
+    x / (1.0 + (-x).exp())
+}
+
+/// PyTorch's softplus (beta 1, threshold 20).
+#[inline]
+fn softplus(x: f32) -> f32 {
+    if x > 20.0 { x } else { x.exp().ln_1p() }
+}
+
+/// mamba_ssm `GatedMLP` without biases: `fc2(a[:h] * silu(a[h:]))`, `a = fc1(x)`, hidden
+/// rounded up to a multiple of 128.
+#[derive(Clone, Debug)]
+pub struct GatedMlp {
+    fc1: Linear,
+    fc2: Linear,
+    hidden: usize,
+}
+
+impl GatedMlp {
+    /// Hidden width actually used for a requested `d_intermediate`.
+    pub fn hidden_for(d_intermediate: usize) -> usize {
+        d_intermediate.div_ceil(128) * 128
+    }
+
+    /// Loads `fc1 [2h, d]` and `fc2 [d, h]` under `vb`.
+    pub fn new(d: usize, d_intermediate: usize, vb: VarBuilder) -> Result<Self> {
+        let hidden = Self::hidden_for(d_intermediate);
+        Ok(Self { fc1: Linear::new(d, 2 * hidden, false, vb.pp("fc1"))?, fc2: Linear::new(hidden, d, false, vb.pp("fc2"))?, hidden })
+    }
+}
+
+impl Module for GatedMlp {
+    /// `[..., d]` -> `[..., d]`.
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let a = self.fc1.forward(x)?;
+        let last = a.rank() - 1;
+        let y = a.narrow(last, 0, self.hidden)?;
+        let g = a.narrow(last, self.hidden, self.hidden)?;
+        self.fc2.forward(&(y * candle_nn::ops::silu(&g)?)?)
+    }
+}
+
+/// mamba_ssm `Block` (LayerNorm, Mamba1 mixer, LayerNorm, GatedMLP; no fused add-norm).
+#[derive(Clone, Debug)]
+pub struct MambaBlock {
+    norm: LayerNorm,
+    mixer: MambaMixer,
+    norm2: LayerNorm,
+    mlp: GatedMlp,
+}
+
+impl MambaBlock {
+    /// Loads `norm`, `mixer`, `norm2`, `mlp` under `vb`.
+    pub fn new(d: usize, d_intermediate: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            norm: LayerNorm::new(d, NORM_EPS, vb.pp("norm"))?,
+            mixer: MambaMixer::new(MambaConfig::new(d), vb.pp("mixer"))?,
+            norm2: LayerNorm::new(d, NORM_EPS, vb.pp("norm2"))?,
+            mlp: GatedMlp::new(d, d_intermediate, vb.pp("mlp"))?,
+        })
+    }
+
+    /// The mixer's dimensions.
+    pub fn mixer_config(&self) -> &MambaConfig {
+        self.mixer.config()
+    }
+
+    /// `(hidden, residual)` -> `(hidden', residual')`, all `[batch, frames, d]`; `residual`
+    /// None at the first block. Continues `state`.
+    pub fn forward(&self, hidden: &Tensor, residual: Option<&Tensor>, state: &mut MambaState) -> Result<(Tensor, Tensor)> {
+        let r1 = match residual {
+            Some(r) => (hidden + r)?,
+            None => hidden.clone(),
+        };
+        let m = self.mixer.forward_with_state(&self.norm.forward(&r1)?, state)?;
+        let r2 = (m + r1)?;
+        let h = self.mlp.forward(&self.norm2.forward(&r2)?)?;
+        Ok((h, r2))
+    }
+}
+
+/// Runs blocks over `x` from `residual = None` and returns `hidden + residual`.
+fn run_blocks(layers: &[MambaBlock], x: &Tensor, states: &mut [MambaState]) -> Result<Tensor> {
+    if states.len() != layers.len() {
+        candle_core::bail!("expected {} Mamba layer states, got {}", layers.len(), states.len());
+    }
+    let mut hidden = x.clone();
+    let mut residual: Option<Tensor> = None;
+    for (layer, state) in layers.iter().zip(states.iter_mut()) {
+        let (h, r) = layer.forward(&hidden, residual.as_ref(), state)?;
+        hidden = h;
+        residual = Some(r);
+    }
+    match residual {
+        Some(r) => hidden + r,
+        None => Ok(hidden),
+    }
+}
+
+fn zero_states(layers: &[MambaBlock], batch: usize) -> Vec<MambaState> {
+    layers.iter().map(|l| MambaState::zeros(l.mixer_config(), batch)).collect()
+}
+
+/// MambaTalk's `MambaScan`: blocks of width `in_dim`, `norm_f`, `out: Linear(in_dim, out_dim)`.
+#[derive(Clone, Debug)]
+pub struct MambaScan {
+    layers: Vec<MambaBlock>,
+    norm_f: LayerNorm,
+    out: Linear,
+}
+
+impl MambaScan {
+    /// Loads `layers.{i}`, `norm_f`, `out` under `vb`.
+    pub fn new(in_dim: usize, out_dim: usize, n_layer: usize, d_intermediate: usize, vb: VarBuilder) -> Result<Self> {
+        let layers = (0..n_layer).map(|i| MambaBlock::new(in_dim, d_intermediate, vb.pp(format!("layers.{i}")))).collect::<Result<_>>()?;
+        Ok(Self { layers, norm_f: LayerNorm::new(in_dim, NORM_EPS, vb.pp("norm_f"))?, out: Linear::new(in_dim, out_dim, true, vb.pp("out"))? })
+    }
+
+    /// Fresh per-layer states for `batch` sequences.
+    pub fn zero_states(&self, batch: usize) -> Vec<MambaState> {
+        zero_states(&self.layers, batch)
+    }
+
+    /// `x [batch, frames, in_dim]` -> `[batch, frames, out_dim]` from the zero state.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut states = self.zero_states(x.dim(0)?);
+        self.forward_with_state(x, &mut states)
+    }
+
+    /// Continues `states` (one per layer) with the chunk `x [batch, frames, in_dim]`.
+    pub fn forward_with_state(&self, x: &Tensor, states: &mut [MambaState]) -> Result<Tensor> {
+        let h = run_blocks(&self.layers, x, states)?;
+        self.out.forward(&self.norm_f.forward(&h)?)
+    }
+}
+
+/// MambaTalk's `MambaModel`: a 1-layer self-attention encoder (8 heads, post-norm), blocks,
+/// `norm_f`; no output Linear. Non-causal because of the attention.
+#[derive(Clone, Debug)]
+pub struct MambaModel {
+    attention: TransformerEncoderLayer,
+    layers: Vec<MambaBlock>,
+    norm_f: LayerNorm,
+}
+
+impl MambaModel {
+    /// Loads `attention.layers.0`, `layers.{i}`, `norm_f` under `vb`.
+    pub fn new(d_model: usize, n_layer: usize, d_intermediate: usize, vb: VarBuilder) -> Result<Self> {
+        let attention = TransformerEncoderLayer::new(d_model, 8, d_model, vb.pp("attention.layers.0"))?;
+        let layers = (0..n_layer).map(|i| MambaBlock::new(d_model, d_intermediate, vb.pp(format!("layers.{i}")))).collect::<Result<_>>()?;
+        Ok(Self { attention, layers, norm_f: LayerNorm::new(d_model, NORM_EPS, vb.pp("norm_f"))? })
+    }
+
+    /// `x [batch, frames, d]` -> `[batch, frames, d]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let h = self.attention.forward(x)?;
+        let mut states = zero_states(&self.layers, x.dim(0)?);
+        let h = run_blocks(&self.layers, &h, &mut states)?;
+        self.norm_f.forward(&h)
+    }
+}

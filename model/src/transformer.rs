@@ -1,0 +1,238 @@
+//! PyTorch-equivalent transformer layers (eval mode): `nn.MultiheadAttention` with a packed
+//! `in_proj`, post-norm `TransformerEncoderLayer` / `TransformerDecoderLayer` with ReLU, and
+//! MambaTalk's `PeriodicPositionalEncoding` and `MLP`.
+//!
+//! Shapes are batch first: `[batch, frames, d_model]`.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+use crate::nn::{LayerNorm, Linear, leaky_relu, softmax_last};
+
+/// LayerNorm epsilon of PyTorch's transformer layers.
+pub const TRANSFORMER_EPS: f64 = 1e-5;
+
+/// `nn.MultiheadAttention(d, h, batch_first=True)` without masks: `in_proj_weight [3d, d]`
+/// (rows Wq, Wk, Wv), `in_proj_bias [3d]`, `out_proj [d, d]`.
+#[derive(Clone, Debug)]
+pub struct MultiheadAttention {
+    qkv: Linear,
+    q: Linear,
+    kv: Linear,
+    out_proj: Linear,
+    n_head: usize,
+    d: usize,
+}
+
+impl MultiheadAttention {
+    /// Loads `in_proj_weight`, `in_proj_bias`, `out_proj.{weight,bias}` under `vb`.
+    pub fn new(d: usize, n_head: usize, vb: VarBuilder) -> Result<Self> {
+        if n_head == 0 || d % n_head != 0 {
+            candle_core::bail!("d_model {d} is not divisible by {n_head} heads");
+        }
+        let bound = (6.0 / (4 * d) as f64).sqrt();
+        let w = vb.get_with_hints((3 * d, d), "in_proj_weight", Init::Uniform { lo: -bound, up: bound })?;
+        let b = vb.get_with_hints(3 * d, "in_proj_bias", Init::Const(0.0))?;
+        let q = Linear::from_tensors(w.narrow(0, 0, d)?, Some(b.narrow(0, 0, d)?));
+        let kv = Linear::from_tensors(w.narrow(0, d, 2 * d)?, Some(b.narrow(0, d, 2 * d)?));
+        let qkv = Linear::from_tensors(w, Some(b));
+        let out_proj = Linear::new(d, d, true, vb.pp("out_proj"))?;
+        Ok(Self { qkv, q, kv, out_proj, n_head, d })
+    }
+
+    /// Self-attention: `x [b, t, d]` -> `[b, t, d]`.
+    pub fn self_attention(&self, x: &Tensor) -> Result<Tensor> {
+        let qkv = self.qkv.forward(x)?;
+        let d = self.d;
+        let q = qkv.narrow(2, 0, d)?;
+        let k = qkv.narrow(2, d, d)?;
+        let v = qkv.narrow(2, 2 * d, d)?;
+        self.attend(&q, &k, &v, None)
+    }
+
+    /// Cross-attention: queries from `x [b, tq, d]`, keys and values from `memory [b, tk, d]`.
+    pub fn cross_attention(&self, x: &Tensor, memory: &Tensor) -> Result<Tensor> {
+        let q = self.q.forward(x)?;
+        let kv = self.kv.forward(memory)?;
+        let k = kv.narrow(2, 0, self.d)?;
+        let v = kv.narrow(2, self.d, self.d)?;
+        self.attend(&q, &k, &v, None)
+    }
+
+    /// Attention over projected `q [b, tq, d]`, `k, v [b, tk, d]`; `bias [tq, tk]` is added to
+    /// the scores (use `-inf` to mask).
+    pub fn attend(&self, q: &Tensor, k: &Tensor, v: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+        let (b, tq, d) = q.dims3()?;
+        let tk = k.dim(1)?;
+        let h = self.n_head;
+        let dh = d / h;
+        let heads = |x: &Tensor, t: usize| x.reshape((b, t, h, dh))?.transpose(1, 2)?.contiguous();
+        let q = (heads(q, tq)? * (1.0 / (dh as f64).sqrt()))?;
+        let k = heads(k, tk)?;
+        let v = heads(v, tk)?;
+        let mut scores = q.matmul(&k.t()?)?; // [b, h, tq, tk]
+        if let Some(bias) = bias {
+            scores = scores.broadcast_add(bias)?;
+        }
+        let p = softmax_last(&scores)?;
+        let o = p.matmul(&v)?.transpose(1, 2)?.reshape((b, tq, d))?;
+        self.out_proj.forward(&o)
+    }
+}
+
+/// Position-wise feed-forward of the transformer layers: `linear2(relu(linear1(x)))`.
+#[derive(Clone, Debug)]
+struct FeedForward {
+    linear1: Linear,
+    linear2: Linear,
+}
+
+impl FeedForward {
+    fn new(d: usize, ff: usize, vb: &VarBuilder) -> Result<Self> {
+        Ok(Self { linear1: Linear::new(d, ff, true, vb.pp("linear1"))?, linear2: Linear::new(ff, d, true, vb.pp("linear2"))? })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.linear2.forward(&self.linear1.forward(x)?.relu()?)
+    }
+}
+
+/// `nn.TransformerEncoderLayer(d, h, ff, batch_first=True)`, post-norm, ReLU, eval:
+/// `x = norm1(x + sa(x)); x = norm2(x + ff(x))`.
+#[derive(Clone, Debug)]
+pub struct TransformerEncoderLayer {
+    self_attn: MultiheadAttention,
+    ff: FeedForward,
+    norm1: LayerNorm,
+    norm2: LayerNorm,
+}
+
+impl TransformerEncoderLayer {
+    /// Loads `self_attn`, `linear1`, `linear2`, `norm1`, `norm2` under `vb`.
+    pub fn new(d: usize, n_head: usize, ff: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            self_attn: MultiheadAttention::new(d, n_head, vb.pp("self_attn"))?,
+            ff: FeedForward::new(d, ff, &vb)?,
+            norm1: LayerNorm::new(d, TRANSFORMER_EPS, vb.pp("norm1"))?,
+            norm2: LayerNorm::new(d, TRANSFORMER_EPS, vb.pp("norm2"))?,
+        })
+    }
+
+    /// `x [b, t, d]` -> `[b, t, d]` (bidirectional).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let x = self.norm1.forward(&(x + self.self_attn.self_attention(x)?)?)?;
+        self.norm2.forward(&(&x + self.ff.forward(&x)?)?)
+    }
+}
+
+/// `nn.TransformerDecoderLayer(d, h, ff, batch_first=True)`, post-norm, ReLU, eval, no masks:
+/// `x = norm1(x + sa(x)); x = norm2(x + mha(x, mem)); x = norm3(x + ff(x))`.
+#[derive(Clone, Debug)]
+pub struct TransformerDecoderLayer {
+    self_attn: MultiheadAttention,
+    multihead_attn: MultiheadAttention,
+    ff: FeedForward,
+    norm1: LayerNorm,
+    norm2: LayerNorm,
+    norm3: LayerNorm,
+}
+
+impl TransformerDecoderLayer {
+    /// Loads `self_attn`, `multihead_attn`, `linear1`, `linear2`, `norm1..3` under `vb`.
+    pub fn new(d: usize, n_head: usize, ff: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            self_attn: MultiheadAttention::new(d, n_head, vb.pp("self_attn"))?,
+            multihead_attn: MultiheadAttention::new(d, n_head, vb.pp("multihead_attn"))?,
+            ff: FeedForward::new(d, ff, &vb)?,
+            norm1: LayerNorm::new(d, TRANSFORMER_EPS, vb.pp("norm1"))?,
+            norm2: LayerNorm::new(d, TRANSFORMER_EPS, vb.pp("norm2"))?,
+            norm3: LayerNorm::new(d, TRANSFORMER_EPS, vb.pp("norm3"))?,
+        })
+    }
+
+    /// `x [b, t, d]`, `memory [b, tm, d]` -> `[b, t, d]`.
+    pub fn forward(&self, x: &Tensor, memory: &Tensor) -> Result<Tensor> {
+        let x = self.norm1.forward(&(x + self.self_attn.self_attention(x)?)?)?;
+        let x = self.norm2.forward(&(&x + self.multihead_attn.cross_attention(&x, memory)?)?)?;
+        self.norm3.forward(&(&x + self.ff.forward(&x)?)?)
+    }
+}
+
+/// MambaTalk's `PeriodicPositionalEncoding(d, period, max_seq_len)`: the buffer
+/// `pe [1, period * (max_seq_len / period + 1), d]` with `pe[p, 2i] = sin(p w_i)`,
+/// `pe[p, 2i+1] = cos(p w_i)`, `w_i = 10000^(-2i/d)`, `p` taken modulo `period`.
+#[derive(Clone, Debug)]
+pub struct PeriodicPositionalEncoding {
+    pe: Tensor,
+}
+
+impl PeriodicPositionalEncoding {
+    /// Reads the stored `pe` buffer when `vb` has it (official checkpoints do), otherwise
+    /// computes it.
+    pub fn new(d: usize, period: usize, max_seq_len: usize, vb: VarBuilder) -> Result<Self> {
+        let len = period * (max_seq_len / period + 1);
+        let pe = if vb.contains_tensor("pe") {
+            let pe = vb.get((1, len, d), "pe")?;
+            pe.detach()
+        } else {
+            Self::table(d, period, len, vb.device())?
+        };
+        Ok(Self { pe })
+    }
+
+    /// The table `[1, len, d]`.
+    pub fn table(d: usize, period: usize, len: usize, device: &candle_core::Device) -> Result<Tensor> {
+        let mut data = vec![0f32; len * d];
+        for p in 0..len {
+            let pos = (p % period) as f32;
+            for i in (0..d).step_by(2) {
+                let w = (i as f32 * (-(10000f32).ln() / d as f32)).exp();
+                data[p * d + i] = (pos * w).sin();
+                if i + 1 < d {
+                    data[p * d + i + 1] = (pos * w).cos();
+                }
+            }
+        }
+        Tensor::from_vec(data, (1, len, d), device)
+    }
+
+    /// Number of positions in the table.
+    pub fn len(&self) -> usize {
+        self.pe.dims()[1]
+    }
+
+    /// True for an empty table.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// `x [b, t, d]` -> `x + pe[:, :t]`; `t` must not exceed [`Self::len`].
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let t = x.dim(1)?;
+        if t > self.len() {
+            candle_core::bail!("sequence of {t} frames is longer than the positional table ({})", self.len());
+        }
+        x.broadcast_add(&self.pe.narrow(1, 0, t)?)
+    }
+}
+
+/// MambaTalk's `MLP(in, hidden, out)`: `Linear -> LeakyReLU(0.2) -> Linear` (`mlp.0`, `mlp.2`).
+#[derive(Clone, Debug)]
+pub struct Mlp {
+    fc0: Linear,
+    fc2: Linear,
+}
+
+impl Mlp {
+    /// Loads `mlp.0` and `mlp.2` under `vb`.
+    pub fn new(in_dim: usize, hidden: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self { fc0: Linear::new(in_dim, hidden, true, vb.pp("mlp.0"))?, fc2: Linear::new(hidden, out_dim, true, vb.pp("mlp.2"))? })
+    }
+}
+
+impl Module for Mlp {
+    /// `[..., in]` -> `[..., out]`.
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&leaky_relu(&self.fc0.forward(x)?, 0.2)?)
+    }
+}
