@@ -19,6 +19,7 @@ pub mod fixture;
 pub mod generator;
 pub mod mamba;
 pub mod nn;
+pub mod pipeline;
 pub mod rotation;
 pub mod skeleton;
 pub mod transformer;

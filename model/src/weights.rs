@@ -196,3 +196,69 @@ impl SimpleBackend for Tracking {
         self.tensors.contains_key(name)
     }
 }
+
+/// A [`VarBuilder`] of deterministic pseudo-random weights: every tensor follows its
+/// parameter's init hint (uniform / normal / constant), drawn from a generator seeded by
+/// `seed` and the tensor's name, so the same model is rebuilt bit for bit. Useful for tests
+/// and benchmarks of untrained models.
+pub fn seeded_var_builder(seed: u64, dtype: DType, device: &Device) -> VarBuilder<'static> {
+    VarBuilder::from_backend(Box::new(Seeded { seed }), dtype, device.clone())
+}
+
+struct Seeded {
+    seed: u64,
+}
+
+/// SplitMix64: small, fast, and good enough for weight initialisation.
+struct SplitMix(u64);
+
+impl SplitMix {
+    fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in [0, 1).
+    fn next_f64(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    fn normal(&mut self) -> f64 {
+        let u1 = self.next_f64().max(1e-300);
+        let u2 = self.next_f64();
+        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    }
+}
+
+impl SimpleBackend for Seeded {
+    fn get(&self, s: Shape, name: &str, h: candle_nn::Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        let mut hash = self.seed ^ 0xCBF2_9CE4_8422_2325;
+        for b in name.bytes() {
+            hash = (hash ^ b as u64).wrapping_mul(0x0100_0000_01B3);
+        }
+        let mut rng = SplitMix(hash);
+        let n = s.elem_count();
+        let data: Vec<f32> = match h {
+            candle_nn::Init::Const(c) => vec![c as f32; n],
+            candle_nn::Init::Uniform { lo, up } => (0..n).map(|_| (lo + (up - lo) * rng.next_f64()) as f32).collect(),
+            candle_nn::Init::Randn { mean, stdev } => (0..n).map(|_| (mean + stdev * rng.normal()) as f32).collect(),
+            candle_nn::Init::Kaiming { .. } => {
+                let fan_in = s.dims().iter().skip(1).product::<usize>().max(1) as f64;
+                let bound = (3.0 / fan_in).sqrt();
+                (0..n).map(|_| (bound * (2.0 * rng.next_f64() - 1.0)) as f32).collect()
+            }
+        };
+        Tensor::from_vec(data, s, dev)?.to_dtype(dtype)
+    }
+
+    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+        candle_core::bail!("seeded weights have no shape for `{name}`")
+    }
+
+    fn contains_tensor(&self, _name: &str) -> bool {
+        false
+    }
+}

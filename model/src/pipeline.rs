@@ -1,0 +1,411 @@
+//! Official windowed inference (REFERENCE §6, `mambatalk_trainer.py: _g_test`): audio
+//! features, per-frame words, a speaker and seed frames in; SMPL-X axis-angle poses, FLAME
+//! expressions, global translation and foot contacts out.
+//!
+//! The generator runs on 64-frame windows with a hop of 60: window `i` covers frames
+//! `[60i, 60i+64)` and audio samples `[31980 i, 31980 i + 34112)` (533 samples per frame, as
+//! the reference); its first 4 frames are seeds (the caller's for window 0, the previous
+//! window's decoded frames 60..63 after that). Upper, hands and lower codes are classifier
+//! argmaxes; the face uses the nearest code of the regressed latent. All kept codes are
+//! decoded once over the whole sequence, and translation comes from the global-motion VAE,
+//! integrated from the seed's first frame.
+//!
+//! What the caller supplies (see [`OfficialInput`]): 16 kHz audio features `[samples, 3]`
+//! (amplitude envelope, wav2vec2-CTC id, whole-file-normalised waveform:
+//! [`crate::audio::official_features`]; this crate does not run wav2vec2, so the CTC channel is
+//! an input — zeros when unknown), one word id per frame (PAD = 0 for none), the speaker id,
+//! and 4 seed frames of motion (the rest pose when nothing better is known).
+
+use std::path::Path;
+
+use candle_core::{D, DType, Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ModelError, Result};
+use crate::generator::{Generator, GeneratorConfig, GeneratorInput, NUM_SPEAKERS};
+use crate::rotation as rot;
+use crate::skeleton::{HAND_JOINTS, JAW, LOWER_JOINTS, MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, POSE_6D_DIMS, POSE_AA_DIMS, UPPER_JOINTS, scatter_joints};
+use crate::vq::{Vae, VqConfig, VqVae};
+use crate::weights::Weights;
+
+/// Motion frames per second.
+pub const FPS: usize = 30;
+/// Audio sample rate of the features.
+pub const SAMPLE_RATE: usize = 16000;
+/// Audio samples per frame in the official windowing (integer `16000 / 30`).
+pub const OFFICIAL_SAMPLES_PER_FRAME: usize = SAMPLE_RATE / FPS;
+
+/// Everything that sizes the official pipeline.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct OfficialConfig {
+    pub generator: GeneratorConfig,
+    pub face: VqConfig,
+    pub upper: VqConfig,
+    pub hands: VqConfig,
+    pub lower: VqConfig,
+    /// The global-motion autoencoder (`codebook` 0).
+    pub global: VqConfig,
+}
+
+impl OfficialConfig {
+    /// The published configuration (`configs/mambatalk.yaml` and the `cnn_vqvae_*_30.yaml`).
+    pub fn official() -> Self {
+        let vq = |layers, dims, codebook| VqConfig { layers, width: 256, dims, codebook, beta: 1.0 };
+        Self {
+            generator: GeneratorConfig::official(),
+            face: vq(2, 106, 256),
+            upper: vq(2, 78, 256),
+            hands: vq(2, 180, 256),
+            lower: vq(4, 61, 256),
+            global: VqConfig { beta: 0.0, ..vq(4, 61, 0) },
+        }
+    }
+
+    fn validate(&self) -> Result<()> {
+        self.generator.validate().map_err(ModelError::Config)?;
+        let k = self.generator.vae_codebook_size;
+        for (name, vq, dims) in [("face", &self.face, 106), ("upper", &self.upper, 78), ("hands", &self.hands, 180), ("lower", &self.lower, 61), ("global", &self.global, 61)] {
+            if vq.dims != dims {
+                return Err(ModelError::Config(format!("{name} VQ-VAE has {} input dims, the layout needs {dims}", vq.dims)));
+            }
+            if name != "global" && (vq.codebook != k || vq.width != k) {
+                return Err(ModelError::Config(format!(
+                    "{name} VQ-VAE codebook {}x{} must match the generator's vae_codebook_size {k}",
+                    vq.codebook, vq.width
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The checkpoint files of the official pipeline.
+#[derive(Clone, Debug)]
+pub struct OfficialFiles<'a> {
+    pub generator: &'a Path,
+    pub face: &'a Path,
+    pub upper: &'a Path,
+    pub hands: &'a Path,
+    pub lower: &'a Path,
+    pub global: &'a Path,
+}
+
+/// Seed motion for the first window: `pre_frames` frames.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Seed {
+    /// `[frames, 165]` axis-angle poses.
+    pub poses: Vec<f32>,
+    /// `[frames, 3]` absolute translation (metres); frame 0 is also the integration origin.
+    pub trans: Vec<f32>,
+    /// `[frames, 4]` foot contacts.
+    pub contacts: Vec<f32>,
+}
+
+impl Seed {
+    /// `frames` frames of the rest pose at the origin, feet on the ground.
+    pub fn rest(frames: usize) -> Self {
+        Self { poses: vec![0.0; frames * POSE_AA_DIMS], trans: vec![0.0; frames * 3], contacts: vec![1.0; frames * NUM_CONTACTS] }
+    }
+
+    fn frames(&self) -> usize {
+        self.poses.len() / POSE_AA_DIMS
+    }
+}
+
+/// Inputs of [`OfficialModel::infer`].
+#[derive(Clone, Debug)]
+pub struct OfficialInput<'a> {
+    /// `[samples, 3]` row-major 16 kHz features (see the module docs).
+    pub audio: &'a [f32],
+    /// Number of motion frames `N` the audio covers (30 per second).
+    pub frames: usize,
+    /// One word id per frame (`>= frames` entries); `None` = PAD everywhere (audio only).
+    pub words: Option<&'a [u32]>,
+    /// Speaker id, `< 25` (BEAT2 mapping: speaker 2 "scott" -> 1).
+    pub speaker: u32,
+    /// Seed frames for window 0.
+    pub seed: &'a Seed,
+}
+
+/// Generated motion, `frames` rows each.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Motion {
+    pub frames: usize,
+    /// `[frames, 165]` SMPL-X axis-angle (eyes zero).
+    pub poses: Vec<f32>,
+    /// `[frames, 100]` FLAME expression coefficients.
+    pub expressions: Vec<f32>,
+    /// `[frames, 3]` global translation (metres).
+    pub trans: Vec<f32>,
+    /// `[frames, 4]` foot contacts as decoded by the lower VQ-VAE (l_ankle, r_ankle, l_foot, r_foot).
+    pub contacts: Vec<f32>,
+}
+
+/// Frames the official inference outputs for `n` input frames: `60 floor((n8 - 4) / 60) + 4`
+/// with `n8 = n - n % 8` (0 when that is below one window).
+pub fn official_output_frames(n: usize, pose_length: usize, pre_frames: usize) -> usize {
+    let n8 = n - n % 8;
+    let hop = pose_length - pre_frames;
+    if n8 < pose_length { 0 } else { hop * ((n8 - pre_frames) / hop) + pre_frames }
+}
+
+/// The generator, the four part VQ-VAEs and the global-motion VAE.
+#[derive(Debug)]
+pub struct OfficialModel {
+    cfg: OfficialConfig,
+    generator: Generator,
+    face: VqVae,
+    upper: VqVae,
+    hands: VqVae,
+    lower: VqVae,
+    global: Vae,
+    device: Device,
+}
+
+impl OfficialModel {
+    /// Loads the six checkpoints (safetensors or official `.bin`), strictly.
+    pub fn load(cfg: OfficialConfig, files: &OfficialFiles, device: &Device) -> Result<Self> {
+        let read = |p: &Path| Weights::from_file(p, device);
+        Self::from_weights(cfg, [&read(files.generator)?, &read(files.face)?, &read(files.upper)?, &read(files.hands)?, &read(files.lower)?, &read(files.global)?], device)
+    }
+
+    /// Builds from weights in the order generator, face, upper, hands, lower, global.
+    pub fn from_weights(cfg: OfficialConfig, w: [&Weights; 6], device: &Device) -> Result<Self> {
+        cfg.validate()?;
+        let f32 = DType::F32;
+        let generator = w[0].build(f32, device, |vb| Generator::new(cfg.generator.clone(), vb))?;
+        let face = w[1].build(f32, device, |vb| VqVae::new(cfg.face, vb))?;
+        let upper = w[2].build(f32, device, |vb| VqVae::new(cfg.upper, vb))?;
+        let hands = w[3].build(f32, device, |vb| VqVae::new(cfg.hands, vb))?;
+        let lower = w[4].build(f32, device, |vb| VqVae::new(cfg.lower, vb))?;
+        let global = w[5].build(f32, device, |vb| Vae::new(cfg.global, vb))?;
+        Ok(Self { cfg, generator, face, upper, hands, lower, global, device: device.clone() })
+    }
+
+    /// Builds from one [`candle_nn::VarBuilder`] per network (e.g. seeded random weights).
+    pub fn from_var_builders(cfg: OfficialConfig, vbs: [candle_nn::VarBuilder; 6]) -> Result<Self> {
+        cfg.validate()?;
+        let [g, f, u, h, l, gl] = vbs;
+        let device = g.device().clone();
+        Ok(Self {
+            generator: Generator::new(cfg.generator.clone(), g)?,
+            face: VqVae::new(cfg.face, f)?,
+            upper: VqVae::new(cfg.upper, u)?,
+            hands: VqVae::new(cfg.hands, h)?,
+            lower: VqVae::new(cfg.lower, l)?,
+            global: Vae::new(cfg.global, gl)?,
+            cfg,
+            device,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &OfficialConfig {
+        &self.cfg
+    }
+
+    /// The generator.
+    pub fn generator(&self) -> &Generator {
+        &self.generator
+    }
+
+    /// Runs the official windowed inference.
+    pub fn infer(&self, input: &OfficialInput) -> Result<Motion> {
+        let g = &self.cfg.generator;
+        let (len, pre) = (g.pose_length, g.pre_frames);
+        let hop = len - pre;
+        let dev = &self.device;
+        let samples = input.audio.len() / 3;
+        if input.audio.len() % 3 != 0 {
+            return Err(ModelError::Input(format!("audio features have {} values, not a multiple of 3 channels", input.audio.len())));
+        }
+        if let Some(bad) = input.audio.iter().position(|v| !v.is_finite()) {
+            return Err(ModelError::Input(format!("audio feature {bad} is not finite")));
+        }
+        if input.speaker as usize >= NUM_SPEAKERS {
+            return Err(ModelError::Input(format!("speaker id {} is out of range (0..{NUM_SPEAKERS})", input.speaker)));
+        }
+        if input.seed.frames() < pre || input.seed.trans.len() < 3 * pre || input.seed.contacts.len() < NUM_CONTACTS * pre {
+            return Err(ModelError::Input(format!("the seed needs {pre} frames of poses, translation and contacts")));
+        }
+        let n = input.frames - input.frames % 8;
+        let total = official_output_frames(input.frames, len, pre);
+        if total == 0 {
+            return Err(ModelError::Input(format!("{} frames is shorter than one window of {len} frames", input.frames)));
+        }
+        let words: Vec<u32> = match input.words {
+            Some(w) if w.len() < n => return Err(ModelError::Input(format!("{} word ids for {n} frames", w.len()))),
+            Some(w) => {
+                if let Some(bad) = w[..n].iter().find(|&&id| id as usize >= g.word_index_num) {
+                    return Err(ModelError::Input(format!("word id {bad} is outside the vocabulary of {}", g.word_index_num)));
+                }
+                w[..n].to_vec()
+            }
+            None => vec![0; n],
+        };
+        let rounds = (total - pre) / hop;
+        let audio = Tensor::from_slice(input.audio, (1, samples, 3), dev)?;
+        let init_trans = [input.seed.trans[0], input.seed.trans[1], input.seed.trans[2]];
+
+        let mut mask = vec![1f32; len * MOTION_DIMS];
+        mask[..pre * MOTION_DIMS].fill(0.0);
+        let mask = Tensor::from_vec(mask, (1, len, MOTION_DIMS), dev)?;
+        let speakers = Tensor::full(input.speaker, (1, len), dev)?;
+
+        // Seed rows [pre, 337]: 6D pose, translation, contacts.
+        let mut seed_rows = seed_motion(input.seed, pre);
+        let (mut face_z, mut up_idx, mut hand_idx, mut low_idx) = (vec![], vec![], vec![], vec![]);
+        for i in 0..rounds {
+            let f0 = i * hop;
+            let a0 = (f0 * OFFICIAL_SAMPLES_PER_FRAME).min(samples);
+            let a1 = (a0 + len * OFFICIAL_SAMPLES_PER_FRAME).min(samples);
+            if a1 <= a0 {
+                return Err(ModelError::Input(format!("audio ends before window {i} (frame {f0})")));
+            }
+            let mut motion = vec![0f32; len * MOTION_DIMS];
+            motion[..pre * MOTION_DIMS].copy_from_slice(&seed_rows);
+            let motion = Tensor::from_vec(motion, (1, len, MOTION_DIMS), dev)?;
+            let w = Tensor::from_slice(&words[f0..f0 + len], (1, len), dev)?;
+            let out = self.generator.forward(&GeneratorInput { audio: &audio.narrow(1, a0, a1 - a0)?, words: &w, speakers: &speakers, motion: &motion, mask: &mask })?;
+            let up = out.cls_upper.argmax(D::Minus1)?;
+            let hd = out.cls_hands.argmax(D::Minus1)?;
+            let lo = out.cls_lower.argmax(D::Minus1)?;
+            let fz = self.face.quantizer().forward(&out.rec_face)?.z_q;
+            let keep = if i == 0 { 0 } else { pre };
+            face_z.push(fz.narrow(1, keep, len - keep)?);
+            up_idx.push(up.narrow(1, keep, len - keep)?);
+            hand_idx.push(hd.narrow(1, keep, len - keep)?);
+            low_idx.push(lo.narrow(1, keep, len - keep)?);
+            if i + 1 < rounds {
+                seed_rows = self.next_seed(&up, &hd, &lo, init_trans, pre)?;
+            }
+        }
+        let up = self.upper.decode(&Tensor::cat(&up_idx, 1)?)?.squeeze(0)?.to_vec2::<f32>()?;
+        let hd = self.hands.decode(&Tensor::cat(&hand_idx, 1)?)?.squeeze(0)?.to_vec2::<f32>()?;
+        let lower = self.lower.decode(&Tensor::cat(&low_idx, 1)?)?;
+        let face = self.face.decode_latent(&Tensor::cat(&face_z, 1)?)?.squeeze(0)?.to_vec2::<f32>()?;
+        let lo = lower.squeeze(0)?.to_vec2::<f32>()?;
+
+        let mut poses = Vec::with_capacity(total * POSE_AA_DIMS);
+        let mut expressions = Vec::with_capacity(total * NUM_EXPRESSIONS);
+        let mut contacts = Vec::with_capacity(total * NUM_CONTACTS);
+        let mut to_global = Vec::with_capacity(total * 61);
+        for t in 0..total {
+            let mut frame = assemble_pose(&up[t], &hd[t], &lo[t]);
+            let jaw = rot::rot6d_to_axis_angle(six(&face[t][0..6]));
+            frame[3 * JAW..3 * JAW + 3].copy_from_slice(&jaw);
+            // The reference saves poses after one more 6D round trip.
+            for j in 0..POSE_AA_DIMS / 3 {
+                let aa = [frame[3 * j], frame[3 * j + 1], frame[3 * j + 2]];
+                let back = rot::rot6d_to_axis_angle(rot::axis_angle_to_rot6d(aa));
+                frame[3 * j..3 * j + 3].copy_from_slice(&back);
+            }
+            poses.extend_from_slice(&frame);
+            expressions.extend_from_slice(&face[t][6..6 + NUM_EXPRESSIONS]);
+            contacts.extend_from_slice(&lo[t][57..61]);
+            for j in 0..LOWER_JOINTS.len() {
+                to_global.extend_from_slice(&rot::matrix_to_rot6d(&rot::rot6d_to_matrix(six(&lo[t][6 * j..6 * j + 6]))));
+            }
+            to_global.extend_from_slice(&[0.0, 0.0, 0.0]);
+            to_global.extend_from_slice(&lo[t][57..61]);
+        }
+        let g_out = self.global.forward(&Tensor::from_vec(to_global, (1, total, 61), dev)?)?.squeeze(0)?.to_vec2::<f32>()?;
+        let trans = integrate_translation(&g_out, init_trans);
+        Ok(Motion { frames: total, poses, expressions, trans, contacts })
+    }
+
+    /// Seed rows for the next window from this window's codes: frames `len-pre..len` of the
+    /// decoded parts as `[6D pose | translation | contacts]`.
+    fn next_seed(&self, up: &Tensor, hd: &Tensor, lo: &Tensor, init_trans: [f32; 3], pre: usize) -> Result<Vec<f32>> {
+        let up = self.upper.decode(up)?.squeeze(0)?.to_vec2::<f32>()?;
+        let hd = self.hands.decode(hd)?.squeeze(0)?.to_vec2::<f32>()?;
+        let lo = self.lower.decode(lo)?.squeeze(0)?.to_vec2::<f32>()?;
+        let len = lo.len();
+        // The lower VQ's (unsupervised) channels 54..57, integrated like the final translation.
+        let trans = integrate_translation(&lo, init_trans);
+        let mut rows = Vec::with_capacity(pre * MOTION_DIMS);
+        for t in len - pre..len {
+            let frame = assemble_pose(&up[t], &hd[t], &lo[t]);
+            rows.extend_from_slice(&pose_to_6d(&frame));
+            rows.extend_from_slice(&trans[3 * t..3 * t + 3]);
+            rows.extend_from_slice(&lo[t][57..61]);
+        }
+        Ok(rows)
+    }
+}
+
+fn six(v: &[f32]) -> [f32; 6] {
+    [v[0], v[1], v[2], v[3], v[4], v[5]]
+}
+
+/// 165 axis-angle from decoded upper (78), hands (180) and lower (61, legs in `[0:54]`) 6D;
+/// jaw and eyes zero.
+fn assemble_pose(up: &[f32], hd: &[f32], lo: &[f32]) -> Vec<f32> {
+    let mut frame = vec![0f32; POSE_AA_DIMS];
+    for (joints, six6) in [(&UPPER_JOINTS[..], up), (&HAND_JOINTS[..], hd), (&LOWER_JOINTS[..], &lo[..54])] {
+        let aa: Vec<f32> = six6.chunks_exact(6).flat_map(|d| rot::rot6d_to_axis_angle(six(d))).collect();
+        scatter_joints(&mut frame, joints, 3, &aa);
+    }
+    frame
+}
+
+/// 165 axis-angle -> 330 6D.
+fn pose_to_6d(frame: &[f32]) -> Vec<f32> {
+    frame.chunks_exact(3).flat_map(|a| rot::axis_angle_to_rot6d([a[0], a[1], a[2]])).collect()
+}
+
+/// Seed frames as generator motion rows `[frames, 337]`.
+fn seed_motion(seed: &Seed, frames: usize) -> Vec<f32> {
+    let mut rows = Vec::with_capacity(frames * MOTION_DIMS);
+    for t in 0..frames {
+        rows.extend_from_slice(&pose_to_6d(&seed.poses[t * POSE_AA_DIMS..(t + 1) * POSE_AA_DIMS]));
+        rows.extend_from_slice(&seed.trans[3 * t..3 * t + 3]);
+        rows.extend_from_slice(&seed.contacts[NUM_CONTACTS * t..NUM_CONTACTS * (t + 1)]);
+    }
+    debug_assert_eq!(rows.len(), frames * (POSE_6D_DIMS + 3 + NUM_CONTACTS));
+    rows
+}
+
+/// `velocity2position`: `p[0] = init`, `p[t] = p[t-1] + v[t-1] / 30`.
+fn velocity_to_position(v: impl Iterator<Item = f32>, init: f32, frames: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(frames);
+    let mut p = init;
+    for (t, vel) in v.take(frames).enumerate() {
+        if t == 0 {
+            out.push(init);
+        }
+        if t + 1 < frames {
+            p += vel * (1.0 / FPS as f32);
+            out.push(p);
+        }
+    }
+    out
+}
+
+/// Translation `[frames, 3]` from rows whose channels 54 and 56 are x/z velocities and 55 the
+/// height: x and z integrated from `init`, y taken as is.
+fn integrate_translation(rows: &[Vec<f32>], init: [f32; 3]) -> Vec<f32> {
+    let n = rows.len();
+    let x = velocity_to_position(rows.iter().map(|r| r[54]), init[0], n);
+    let z = velocity_to_position(rows.iter().map(|r| r[56]), init[2], n);
+    (0..n).flat_map(|t| [x[t], rows[t][55], z[t]]).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn output_length_follows_the_reference_formula() {
+        assert_eq!(official_output_frames(1906, 64, 4), 60 * ((1904 - 4) / 60) + 4);
+        assert_eq!(official_output_frames(63, 64, 4), 0);
+        assert_eq!(official_output_frames(64, 64, 4), 64);
+        assert_eq!(official_output_frames(130, 64, 4), 124);
+    }
+
+    #[test]
+    fn integration_uses_the_previous_frame_velocity() {
+        let v = [30.0f32, 60.0, 90.0];
+        assert_eq!(velocity_to_position(v.into_iter(), 1.0, 3), vec![1.0, 2.0, 4.0]);
+    }
+}
