@@ -55,16 +55,66 @@ fn stack_out_channels(a: &Conv1d, b: &Conv1d) -> Result<Conv1d> {
     Ok(Conv1d::from_parts(w, bias, a.stride(), a.padding()))
 }
 
+impl BasicBlock {
+    /// One sequence on raw memory: `x [t, in]` -> `([t', out], t')`, with the shortcut and
+    /// both activations fused into the convolutions' output passes.
+    fn forward_raw(&self, x: &[f32], t: usize) -> Result<(Vec<f32>, usize)> {
+        let c = self.out_c;
+        let in_c = x.len() / t.max(1);
+        let (y, t1) = self.conv1.run_raw(x, t, in_c, |_, row, bias| row.copy_from_slice(bias))?;
+        let width = if self.has_downsample { 2 * c } else { c };
+        let mut main = Vec::with_capacity(t1 * c);
+        for row in y.chunks_exact(width) {
+            main.extend(row[..c].iter().map(|&v| lrelu(v)));
+        }
+        let shortcut: &[f32] = if self.has_downsample { &y } else { x };
+        let (s_width, s_off) = if self.has_downsample { (2 * c, c) } else { (c, 0) };
+        if !self.has_downsample && (t1 != t || in_c != c) {
+            candle_core::bail!("identity shortcut needs matching shapes");
+        }
+        let (mut out, t2) = self.conv2.run_raw(&main, t1, c, |r, row, bias| {
+            let sc = &shortcut[r * s_width + s_off..r * s_width + s_off + c];
+            for ((o, b), s) in row.iter_mut().zip(bias).zip(sc) {
+                *o = b + s;
+            }
+        })?;
+        for v in out.iter_mut() {
+            *v = lrelu(*v);
+        }
+        Ok((out, t2))
+    }
+}
+
+#[inline]
+fn lrelu(v: f32) -> f32 {
+    if v >= 0.0 { v } else { v * BLOCK_SLOPE as f32 }
+}
+
 impl Module for BasicBlock {
-    /// `x [batch, in, samples]` -> `[batch, out, samples']`.
+    /// `x [batch, samples, in]` -> `[batch, samples', out]` (time-major).
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = self.conv1.forward(x)?;
+        if !x.track_op() && x.device().is_cpu() && x.dtype() == candle_core::DType::F32 {
+            let (b, t, _) = x.dims3()?;
+            let mut out = Vec::new();
+            let mut t_out = 0;
+            crate::nn::with_f32(x, |xs| {
+                let per = xs.len() / b.max(1);
+                for bi in 0..b {
+                    let (y, t2) = self.forward_raw(&xs[bi * per..(bi + 1) * per], t)?;
+                    t_out = t2;
+                    out.extend_from_slice(&y);
+                }
+                Ok::<(), candle_core::Error>(())
+            })??;
+            return Tensor::from_vec(out, (b, t_out, self.out_c), x.device());
+        }
+        let y = self.conv1.forward_time_major(x)?;
         let (main, shortcut) = if self.has_downsample {
-            (y.narrow(1, 0, self.out_c)?, y.narrow(1, self.out_c, self.out_c)?)
+            (y.narrow(2, 0, self.out_c)?, y.narrow(2, self.out_c, self.out_c)?)
         } else {
             (y, x.clone())
         };
-        let main = self.conv2.forward(&leaky_relu(&main, BLOCK_SLOPE)?)?;
+        let main = self.conv2.forward_time_major(&leaky_relu(&main, BLOCK_SLOPE)?)?;
         leaky_relu(&(main + shortcut)?, BLOCK_SLOPE)
     }
 }
@@ -109,7 +159,7 @@ impl WavEncoder {
 
     /// `audio [batch, samples, audio_in]` -> `[batch, frames, out_dim]`.
     pub fn forward(&self, audio: &Tensor) -> Result<Tensor> {
-        let mut x = audio.transpose(1, 2)?.contiguous()?;
+        let mut x = audio.contiguous()?;
         let mut scales = Vec::with_capacity(3);
         for (i, block) in self.feat_extractor.iter().enumerate() {
             x = block.forward(&x)?;
@@ -124,8 +174,7 @@ impl WavEncoder {
             }
         }
         scales.push(x);
-        let cat = Tensor::cat(&scales, 1)?.transpose(1, 2)?;
-        self.out.forward(&cat)
+        self.out.forward(&Tensor::cat(&scales, 2)?)
     }
 }
 

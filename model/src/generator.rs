@@ -175,30 +175,43 @@ impl GlobalScan {
     /// Returns `(global_motion, global_features)`, both `[b, t, hidden]`, from `motion, mask
     /// [b, t, 337]`, `speaker_body [b, t, hidden]` and `fusion_face [b, t, audio_f]`.
     fn forward(&self, motion: &Tensor, mask: &Tensor, speaker_face: &Tensor, speaker_body: &Tensor, fusion_face: &Tensor, trace: &mut Trace) -> Result<(Tensor, Tensor)> {
-        let query = self.learnable_query.broadcast_as(motion.shape())?;
-        let masked = mask.eq(1.0)?.where_cond(&query, motion)?;
-        let body_features = self.motion_encoder.forward(&masked)?;
+        // Two independent branches: the motion path, and the face scan over the fused audio.
+        let motion_branch = || -> Result<[Tensor; 5]> {
+            let query = self.learnable_query.broadcast_as(motion.shape())?;
+            let masked = mask.eq(1.0)?.where_cond(&query, motion)?;
+            let body_features = self.motion_encoder.forward(&masked)?;
+            let motion_features = self.motion_proj2.forward(&self.motion_proj1.forward(&body_features)?)?;
+            let speaker_body = self.body_q_self_attn.forward(speaker_body)?;
+            let pe_in = self.position_embeddings.forward(&(&speaker_body + &motion_features)?)?;
+            let global_motion = self.motion_self_encoder.forward(&pe_in)?;
+            let body = self.body_scan.forward(&body_features)?;
+            Ok([body_features, motion_features, speaker_body, global_motion, body])
+        };
+        let face_branch = || self.face_scan.forward(fusion_face);
+        let (m, face) = join(trace.is_none(), motion_branch, face_branch);
+        let [body_features, motion_features, speaker_body, global_motion, body] = m?;
+        let face = face?;
         record(trace, "global_scan.motion_encoder.output", &body_features);
-        let motion_features = self.motion_proj2.forward(&self.motion_proj1.forward(&body_features)?)?;
         record(trace, "global_scan.motion_proj2.output", &motion_features);
         if trace.is_some() {
             let dead = self.face_q_self_attn.forward(speaker_face)?;
             record(trace, "global_scan.face_q_self_attn.output", &dead);
         }
-        let speaker_body = self.body_q_self_attn.forward(speaker_body)?;
         record(trace, "global_scan.body_q_self_attn.output", &speaker_body);
-        let motion_features = self.position_embeddings.forward(&(speaker_body + motion_features)?)?;
-        let global_motion = self.motion_self_encoder.forward(&motion_features)?;
         record(trace, "global_scan.motion_self_encoder.output", &global_motion);
-        let face = self.face_scan.forward(fusion_face)?;
         record(trace, "global_scan.face_scan.output", &face);
-        let body = self.body_scan.forward(&body_features)?;
         record(trace, "global_scan.body_scan.output", &body);
         let global_features = self.out.forward(&Tensor::cat(&[face, body], 2)?)?;
         record(trace, "global_scan.output0", &global_motion);
         record(trace, "global_scan.output1", &global_features);
         Ok((global_motion, global_features))
     }
+}
+
+/// `rayon::join` when `parallel`, else the two calls in order (used while tracing, so that
+/// recorded intermediates come from one thread).
+fn join<A: Send, B: Send>(parallel: bool, a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + Send) -> (A, B) {
+    if parallel { rayon::join(a, b) } else { (a(), b()) }
 }
 
 /// One body part's head of [`LocalScan`]: down-projection to the latent and code classifier.
@@ -271,35 +284,46 @@ impl LocalScan {
         })
     }
 
-    #[allow(clippy::too_many_arguments)]
     fn forward(&self, global_motion: &Tensor, global_features: &Tensor, speaker_face: &Tensor, speaker_body: &Tensor, fusion_body: &Tensor, trace: &mut Trace) -> Result<GeneratorOutput> {
         let pe = &self.position_embeddings;
-        let memory = self.body_proj.forward(fusion_body)?;
+        let parallel = trace.is_none();
+        // The face scan needs only the speaker and the global features: it runs beside the
+        // cross-attention decoder and the three body-part scans.
+        let face_branch = || -> Result<Tensor> {
+            let face_in = pe.forward(speaker_face)?;
+            self.face_scan.forward(&self.face_proj.forward(&Tensor::cat(&[&face_in, global_features], 2)?)?)
+        };
+        let body_branch = || -> Result<[Tensor; 8]> {
+            let memory = self.body_proj.forward(fusion_body)?;
+            let mut q = pe.forward(global_motion)?;
+            for layer in &self.motion_cross_attn {
+                q = layer.forward(&q, &memory)?;
+            }
+            let gm = (global_motion + &q)?;
+            let upper = self.motion2latent_upper.forward(&gm)?;
+            let hands = self.motion2latent_hands.forward(&gm)?;
+            let lower = self.motion2latent_lower.forward(&gm)?;
+            let scan = |model: &MambaModel, proj: &Linear, own: &Tensor, a: &Tensor, b: &Tensor| -> Result<Tensor> {
+                let own_in = pe.forward(&own.broadcast_add(speaker_body)?)?;
+                model.forward(&proj.forward(&Tensor::cat(&[&own_in, &(a + b)?], 2)?)?)
+            };
+            let (mu, (mh, ml)) = join(
+                parallel,
+                || scan(&self.upper_scan, &self.upper_proj, &upper, &hands, &lower),
+                || join(parallel, || scan(&self.hands_scan, &self.hands_proj, &hands, &upper, &lower), || scan(&self.lower_scan, &self.lower_proj, &lower, &upper, &hands)),
+            );
+            Ok([memory, q, upper, hands, lower, mu?, mh?, ml?])
+        };
+        let (face, body) = join(parallel, face_branch, body_branch);
+        let (face, [memory, q, upper, hands, lower, mu, mh, ml]) = (face?, body?);
         record(trace, "local_scan.body_proj.output", &memory);
-        let mut q = pe.forward(global_motion)?;
-        for layer in &self.motion_cross_attn {
-            q = layer.forward(&q, &memory)?;
-        }
         record(trace, "local_scan.motion_cross_attn.output", &q);
-        let gm = (global_motion + q)?;
-        let upper = self.motion2latent_upper.forward(&gm)?;
-        let hands = self.motion2latent_hands.forward(&gm)?;
-        let lower = self.motion2latent_lower.forward(&gm)?;
         record(trace, "local_scan.motion2latent_upper.output", &upper);
         record(trace, "local_scan.motion2latent_hands.output", &hands);
         record(trace, "local_scan.motion2latent_lower.output", &lower);
-        let upper_in = pe.forward(&upper.broadcast_add(speaker_body)?)?;
-        let hands_in = pe.forward(&hands.broadcast_add(speaker_body)?)?;
-        let lower_in = pe.forward(&lower.broadcast_add(speaker_body)?)?;
-        let face_in = pe.forward(speaker_face)?;
-
-        let face = self.face_scan.forward(&self.face_proj.forward(&Tensor::cat(&[&face_in, global_features], 2)?)?)?;
         record(trace, "local_scan.face_scan.output", &face);
-        let mu = self.upper_scan.forward(&self.upper_proj.forward(&Tensor::cat(&[&upper_in, &(&hands + &lower)?], 2)?)?)?;
         record(trace, "local_scan.upper_scan.output", &mu);
-        let mh = self.hands_scan.forward(&self.hands_proj.forward(&Tensor::cat(&[&hands_in, &(&upper + &lower)?], 2)?)?)?;
         record(trace, "local_scan.hands_scan.output", &mh);
-        let ml = self.lower_scan.forward(&self.lower_proj.forward(&Tensor::cat(&[&lower_in, &(&upper + &hands)?], 2)?)?)?;
         record(trace, "local_scan.lower_scan.output", &ml);
 
         let (rec_face, cls_face) = self.face.forward(&face)?;
@@ -373,8 +397,12 @@ impl Generator {
         record(&mut trace, "text_encoder_body.output", &word_body);
 
         let audio = input.audio.to_dtype(DType::F32)?;
-        let audio_face = self.audio_pre_encoder_face.forward(&audio)?;
-        let audio_body = self.audio_pre_encoder_body.forward(&audio.narrow(2, 0, 2)?)?;
+        let (audio_face, audio_body) = join(
+            trace.is_none(),
+            || self.audio_pre_encoder_face.forward(&audio),
+            || self.audio_pre_encoder_body.forward(&audio.narrow(2, 0, 2)?),
+        );
+        let (audio_face, audio_body) = (audio_face?, audio_body?);
         record(&mut trace, "audio_pre_encoder_face.output", &audio_face);
         record(&mut trace, "audio_pre_encoder_body.output", &audio_body);
         let audio_face = match_length(&audio_face, t)?;

@@ -146,12 +146,12 @@ pub struct MambaMixer {
     x_proj: Linear,
     dt_proj: Linear,
     out_proj: Linear,
-    /// `[d_inner, d_conv]`
+    /// `[d_conv, d_inner]` (tap-major, so the per-tap loop over channels is contiguous)
     conv_w: Vec<f32>,
     /// `[d_inner]`
     conv_b: Vec<f32>,
-    /// `A = -exp(A_log)`, `[d_inner, d_state]`
-    a: Vec<f32>,
+    /// `A = -exp(A_log)`, transposed: `[d_state, d_inner]`
+    a_t: Vec<f32>,
     /// `[d_inner]`
     d: Vec<f32>,
 }
@@ -169,16 +169,16 @@ impl MambaMixer {
         let a_log = vb.get_with_hints((di, n), "A_log", Init::Const(0.0))?;
         let d_skip = vb.get_with_hints(di, "D", Init::Const(1.0))?;
         let out_proj = Linear::new(di, d, false, vb.pp("out_proj"))?;
-        let a = a_log.exp()?.neg()?.flatten_all()?.to_vec1::<f32>()?;
+        let a_t = a_log.exp()?.neg()?.t()?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
         Ok(Self {
             cfg,
             in_proj,
             x_proj,
             dt_proj,
             out_proj,
-            conv_w: conv_w.flatten_all()?.to_vec1()?,
+            conv_w: conv_w.reshape((di, k))?.t()?.contiguous()?.flatten_all()?.to_vec1()?,
             conv_b: conv_b.to_vec1()?,
-            a,
+            a_t,
             d: d_skip.to_vec1()?,
         })
     }
@@ -218,7 +218,7 @@ impl MambaMixer {
                 with_f32(&xd, |xd| {
                     with_f32(&xz, |xz| {
                         let io = ScanIo { u, dt, xd, xz, batch: b, frames: t, d_inner: di, d_state: n, dt_rank: r };
-                        selective_scan(&io, &self.a, &self.d, &mut state.ssm)
+                        selective_scan(&io, &self.a_t, &self.d, &mut state.ssm)
                     })
                 })
             })
@@ -228,8 +228,9 @@ impl MambaMixer {
     }
 }
 
-/// Causal depthwise conv + SiLU over the x-half of `xz [b, t, 2 di]`, continuing `conv_state`
-/// `[b, di, k]`; returns `u [b, t, di]` and leaves the last `k` inputs in `conv_state`.
+/// Causal depthwise conv + SiLU over the x-half of `xz [b, t, 2 di]` with tap-major weights
+/// `w [k, di]`, continuing `conv_state [b, di, k]`; returns `u [b, t, di]` and leaves the last
+/// `k` inputs in `conv_state`.
 #[allow(clippy::too_many_arguments)]
 fn causal_conv_silu(xz: &[f32], b: usize, t: usize, di: usize, w: &[f32], bias: &[f32], k: usize, conv_state: &mut [f32]) -> Vec<f32> {
     let mut u = vec![0f32; b * t * di];
@@ -244,15 +245,16 @@ fn causal_conv_silu(xz: &[f32], b: usize, t: usize, di: usize, w: &[f32], bias: 
             o.copy_from_slice(bias);
             for j in 0..k {
                 let tau = ti as isize - (k as isize - 1) + j as isize;
+                let wj = &w[j * di..(j + 1) * di];
                 if tau >= 0 {
                     let xrow = &xs[tau as usize * row..tau as usize * row + di];
-                    for c in 0..di {
-                        o[c] += w[c * k + j] * xrow[c];
+                    for ((o, &wv), &xv) in o.iter_mut().zip(wj).zip(xrow) {
+                        *o += wv * xv;
                     }
                 } else {
                     let si = (k as isize + tau) as usize;
                     for c in 0..di {
-                        o[c] += w[c * k + j] * state[c * k + si];
+                        o[c] += wj[c] * state[c * k + si];
                     }
                 }
             }
@@ -294,7 +296,7 @@ const SCAN_BLOCK: usize = 64;
 
 /// Selective scan with softplus on dt, `D` skip and `silu(z)` gating; `ssm [b, di, n]` is
 /// the state before the chunk on entry and after it on return. Returns `y [b, t, di]`.
-fn selective_scan(io: &ScanIo, a: &[f32], d_skip: &[f32], ssm: &mut [f32]) -> Vec<f32> {
+fn selective_scan(io: &ScanIo, a_t: &[f32], d_skip: &[f32], ssm: &mut [f32]) -> Vec<f32> {
     let (b, t, di, n) = (io.batch, io.frames, io.d_inner, io.d_state);
     let blocks = di.div_ceil(SCAN_BLOCK);
     // Each task owns a contiguous slice of the state: batch bi, channels [c0, c1).
@@ -305,30 +307,7 @@ fn selective_scan(io: &ScanIo, a: &[f32], d_skip: &[f32], ssm: &mut [f32]) -> Ve
         }
     }
     let run = |(bi, c0, state): &mut (usize, usize, &mut [f32])| -> (usize, usize, Vec<f32>) {
-        let width = state.len() / n;
-        let mut y = vec![0f32; t * width];
-        let xd_row = io.dt_rank + 2 * n;
-        for ti in 0..t {
-            let base = *bi * t + ti;
-            let bm = &io.xd[base * xd_row + io.dt_rank..base * xd_row + io.dt_rank + n];
-            let cm = &io.xd[base * xd_row + io.dt_rank + n..base * xd_row + io.dt_rank + 2 * n];
-            for j in 0..width {
-                let c = *c0 + j;
-                let uu = io.u[base * di + c];
-                let delta = softplus(io.dt[base * di + c]);
-                let du = delta * uu;
-                let s = &mut state[j * n..(j + 1) * n];
-                let ac = &a[c * n..(c + 1) * n];
-                let mut acc = 0f32;
-                for k in 0..n {
-                    let v = (delta * ac[k]).exp() * s[k] + du * bm[k];
-                    s[k] = v;
-                    acc += v * cm[k];
-                }
-                let z = io.xz[base * 2 * di + di + c];
-                y[ti * width + j] = (acc + d_skip[c] * uu) * silu(z);
-            }
-        }
+        let y = scan_block_dispatch(io, a_t, d_skip, *bi, *c0, state);
         (*bi, *c0, y)
     };
     let work = b * t * di * n;
@@ -348,15 +327,121 @@ fn selective_scan(io: &ScanIo, a: &[f32], d_skip: &[f32], ssm: &mut [f32]) -> Ve
     y
 }
 
-#[inline]
-fn silu(x: f32) -> f32 {
-    x / (1.0 + (-x).exp())
+/// Scans channels `[c0, c0 + state.len() / n)` of sequence `bi`; returns `y [t, width]`.
+///
+/// The loops run over channels innermost (state held as `[n, width]`), so they vectorise
+/// with no reduction inside a vector; the sum over the state index keeps the reference order.
+#[inline(always)]
+fn scan_block(io: &ScanIo, a_t: &[f32], d_skip: &[f32], bi: usize, c0: usize, state: &mut [f32]) -> Vec<f32> {
+    let (t, di, n) = (io.frames, io.d_inner, io.d_state);
+    let width = state.len() / n;
+    let mut y = vec![0f32; t * width];
+    // State, transposed to [n, width].
+    let mut st = vec![0f32; n * width];
+    for j in 0..width {
+        for k in 0..n {
+            st[k * width + j] = state[j * n + k];
+        }
+    }
+    let xd_row = io.dt_rank + 2 * n;
+    let mut delta = vec![0f32; width];
+    let mut du = vec![0f32; width];
+    for ti in 0..t {
+        let base = bi * t + ti;
+        let row = &io.xd[base * xd_row + io.dt_rank..base * xd_row + xd_row];
+        let (bm, cm) = row.split_at(n);
+        let u = &io.u[base * di + c0..base * di + c0 + width];
+        let dt = &io.dt[base * di + c0..base * di + c0 + width];
+        for j in 0..width {
+            delta[j] = softplus(dt[j]);
+            du[j] = delta[j] * u[j];
+        }
+        let out = &mut y[ti * width..(ti + 1) * width];
+        for k in 0..n {
+            let (bk, ck) = (bm[k], cm[k]);
+            let ak = &a_t[k * di + c0..k * di + c0 + width];
+            let sk = &mut st[k * width..(k + 1) * width];
+            for j in 0..width {
+                let v = fast_exp(delta[j] * ak[j]) * sk[j] + du[j] * bk;
+                sk[j] = v;
+                out[j] += v * ck;
+            }
+        }
+        let z = &io.xz[base * 2 * di + di + c0..base * 2 * di + di + c0 + width];
+        let dd = &d_skip[c0..c0 + width];
+        for j in 0..width {
+            out[j] = (out[j] + dd[j] * u[j]) * silu(z[j]);
+        }
+    }
+    for j in 0..width {
+        for k in 0..n {
+            state[j * n + k] = st[k * width + j];
+        }
+    }
+    y
 }
 
-/// PyTorch's softplus (beta 1, threshold 20).
-#[inline]
+/// [`scan_block`] compiled for the widest vector unit the CPU has.
+fn scan_block_dispatch(io: &ScanIo, a: &[f32], d_skip: &[f32], bi: usize, c0: usize, state: &mut [f32]) -> Vec<f32> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        fn avx512(io: &ScanIo, a: &[f32], d: &[f32], bi: usize, c0: usize, s: &mut [f32]) -> Vec<f32> {
+            scan_block(io, a, d, bi, c0, s)
+        }
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2(io: &ScanIo, a: &[f32], d: &[f32], bi: usize, c0: usize, s: &mut [f32]) -> Vec<f32> {
+            scan_block(io, a, d, bi, c0, s)
+        }
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports the features the function was compiled for.
+            return unsafe { avx512(io, a, d_skip, bi, c0, state) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: as above.
+            return unsafe { avx2(io, a, d_skip, bi, c0, state) };
+        }
+    }
+    scan_block(io, a, d_skip, bi, c0, state)
+}
+
+/// `e^x` to about one ulp for `x` in `[-87, 88]` (clamped outside), branch-free so that loops
+/// over it vectorise: `2^n e^r` with `r` in `[-ln2/2, ln2/2]` and a degree-6 Taylor polynomial.
+#[inline(always)]
+pub(crate) fn fast_exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: adding and subtracting rounds to an integer
+    let x = x.clamp(-87.0, 88.0);
+    let n = (x * LOG2E + ROUND) - ROUND;
+    let r = (x - n * LN2_HI) - n * LN2_LO;
+    let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    // SAFETY: n is an integer in [-126, 127] (x was clamped), representable as i32.
+    let n_int: i32 = unsafe { n.to_int_unchecked() };
+    let scale = f32::from_bits(((n_int + 127) as u32) << 23);
+    p * scale
+}
+
+#[inline(always)]
+fn silu(x: f32) -> f32 {
+    x / (1.0 + fast_exp(-x))
+}
+
+/// PyTorch's softplus (beta 1, threshold 20) as `max(x, 0) + log1p(exp(-|x|))`, which equals
+/// `x` in f32 above 20 and vectorises (no branch).
+#[inline(always)]
 fn softplus(x: f32) -> f32 {
-    if x > 20.0 { x } else { x.exp().ln_1p() }
+    x.max(0.0) + fast_log1p(fast_exp(-x.abs()))
+}
+
+/// `ln(1 + y)` for `y` in `[0, 1]` to ~1e-8: `2 atanh(s)` with `s = y / (2 + y) <= 1/3`.
+#[inline(always)]
+fn fast_log1p(y: f32) -> f32 {
+    let s = y / (2.0 + y);
+    let s2 = s * s;
+    let p = 1.0 + s2 * (1.0 / 3.0 + s2 * (1.0 / 5.0 + s2 * (1.0 / 7.0 + s2 * (1.0 / 9.0 + s2 * (1.0 / 11.0 + s2 * (1.0 / 13.0))))));
+    2.0 * s * p
 }
 
 /// mamba_ssm `GatedMLP` without biases: `fc2(a[:h] * silu(a[h:]))`, `a = fc1(x)`, hidden
@@ -509,5 +594,35 @@ impl MambaModel {
         let mut states = zero_states(&self.layers, x.dim(0)?);
         let h = run_blocks(&self.layers, &h, &mut states)?;
         self.norm_f.forward(&h)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::fast_exp;
+
+    #[test]
+    fn softplus_matches_the_reference_formula() {
+        for i in -4000..4000 {
+            let x = i as f32 * 0.01;
+            let reference = if x > 20.0 { x as f64 } else { (x as f64).exp().ln_1p() };
+            let err = (super::softplus(x) as f64 - reference).abs() / reference.max(1e-30);
+            assert!(err < 1e-6, "softplus({x}) off by {err:e}");
+        }
+    }
+
+    #[test]
+    fn fast_exp_is_accurate_to_about_an_ulp() {
+        let mut worst = 0f64;
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let exact = (x as f64).exp();
+            let rel = ((fast_exp(x) as f64 - exact) / exact).abs();
+            worst = worst.max(rel);
+            x += 0.0137;
+        }
+        assert!(worst < 3e-7, "worst relative error {worst:e}");
+        assert_eq!(fast_exp(0.0), 1.0);
+        assert!(fast_exp(-1e4) >= 0.0 && fast_exp(-1e4) < 1e-37);
     }
 }

@@ -8,10 +8,15 @@ use candle_core::{CpuStorage, D, DType, Device, Module, Result, Storage, Tensor}
 use candle_nn::{Init, VarBuilder};
 
 /// A PyTorch `nn.Linear`: `y = x W^T + b`, `weight [out, in]`, optional `bias [out]`.
+///
+/// For inference the weight is kept transposed (`[in, out]`, contiguous), the layout the
+/// GEMM packs fastest; a trainable weight (a `Var`) is kept as loaded.
 #[derive(Clone, Debug)]
 pub struct Linear {
+    /// `[in, out]` contiguous when `transposed`, else `[out, in]`.
     weight: Tensor,
     bias: Option<Tensor>,
+    transposed: bool,
 }
 
 impl Linear {
@@ -24,23 +29,150 @@ impl Linear {
         } else {
             None
         };
-        Ok(Self { weight, bias })
+        Self::from_tensors(weight, bias)
     }
 
     /// Wraps existing tensors (`weight [out, in]`).
-    pub fn from_tensors(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Self { weight, bias }
+    pub fn from_tensors(weight: Tensor, bias: Option<Tensor>) -> Result<Self> {
+        if weight.track_op() || !weight.device().is_cpu() || weight.dtype() != DType::F32 {
+            return Ok(Self { weight, bias, transposed: false });
+        }
+        Ok(Self { weight: weight.t()?.contiguous()?, bias, transposed: true })
     }
 
-    /// `weight [out, in]`.
-    pub fn weight(&self) -> &Tensor {
-        &self.weight
+    /// `weight [out, in]` (a view when stored transposed).
+    pub fn weight(&self) -> Result<Tensor> {
+        if self.transposed { self.weight.t() } else { Ok(self.weight.clone()) }
+    }
+
+    /// Output width.
+    pub fn out_dim(&self) -> usize {
+        self.weight.dims()[if self.transposed { 1 } else { 0 }]
     }
 
     /// `bias [out]`.
     pub fn bias(&self) -> Option<&Tensor> {
         self.bias.as_ref()
     }
+
+    /// Inference on CPU f32: `x [rows, in]` -> `[rows, out]`, one (parallel) GEMM with the
+    /// `[in, out]` weight, bias written first and accumulated into.
+    fn forward_cpu(&self, x: &Tensor) -> Result<Tensor> {
+        let (m, k) = x.dims2()?;
+        let n = self.out_dim();
+        let mut out = vec![0f32; m * n];
+        if let Some(b) = &self.bias {
+            with_f32(b, |b| {
+                for row in out.chunks_exact_mut(n) {
+                    row.copy_from_slice(b);
+                }
+            })?;
+        }
+        let accumulate = self.bias.is_some();
+        with_f32(x, |xs| {
+            with_f32(&self.weight, |w| {
+                // SAFETY: out is m x n, xs is m x k, w is k x n, all row-major.
+                unsafe {
+                    sgemm(&Gemm {
+                        m,
+                        n,
+                        k,
+                        dst: out.as_mut_ptr(),
+                        dst_rs: n,
+                        lhs: xs.as_ptr(),
+                        lhs_rs: k,
+                        rhs: w.as_ptr(),
+                        rhs_rs: n as isize,
+                        rhs_cs: 1,
+                        accumulate,
+                    })
+                }
+            })
+        })???;
+        Tensor::from_vec(out, (m, n), x.device())
+    }
+}
+
+/// One f32 matrix product `dst[m, n] (+)= lhs[m, k] * rhs[k, n]`; `lhs` has unit column
+/// stride, `rhs` any strides (a transposed weight is `rhs_rs = 1, rhs_cs = k`).
+pub(crate) struct Gemm {
+    pub m: usize,
+    pub n: usize,
+    pub k: usize,
+    pub dst: *mut f32,
+    pub dst_rs: usize,
+    pub lhs: *const f32,
+    pub lhs_rs: usize,
+    pub rhs: *const f32,
+    pub rhs_rs: isize,
+    pub rhs_cs: isize,
+    /// Add to `dst` instead of overwriting it.
+    pub accumulate: bool,
+}
+
+/// Below this many multiply-adds a product runs on one thread.
+const PARALLEL_MACS: usize = 1 << 20;
+
+// SAFETY: a `Gemm` is a description of memory the caller guarantees valid for the call;
+// the blocks handed to threads write disjoint parts of `dst` and only read the inputs.
+unsafe impl Send for Gemm {}
+unsafe impl Sync for Gemm {}
+
+/// Runs `g`, split into one block per rayon thread along its longer output dimension, each
+/// block a single-threaded GEMM (gemm's own threading is slow for the thin shapes of this
+/// model: 64-row products ran slower on two threads than on one).
+///
+/// # Safety
+/// The pointers must describe valid, non-overlapping (dst vs inputs) matrices of the given
+/// shapes and strides.
+pub(crate) unsafe fn sgemm(g: &Gemm) -> Result<()> {
+    let threads = rayon::current_num_threads().max(1);
+    let macs = g.m * g.n * g.k;
+    let one = |m0: usize, m1: usize, n0: usize, n1: usize| {
+        // SAFETY: the block [m0, m1) x [n0, n1) of a valid product is a valid product.
+        unsafe {
+            gemm::gemm(
+                m1 - m0,
+                n1 - n0,
+                g.k,
+                g.dst.add(m0 * g.dst_rs + n0),
+                1,
+                g.dst_rs as isize,
+                g.accumulate,
+                g.lhs.add(m0 * g.lhs_rs),
+                1,
+                g.lhs_rs as isize,
+                g.rhs.offset(n0 as isize * g.rhs_cs),
+                g.rhs_cs,
+                g.rhs_rs,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            )
+        }
+    };
+    if threads == 1 || macs < PARALLEL_MACS || g.m == 0 || g.n == 0 {
+        one(0, g.m, 0, g.n);
+        return Ok(());
+    }
+    let split_rows = g.m >= g.n;
+    let len = if split_rows { g.m } else { g.n };
+    // Column blocks stay multiples of 16 (one AVX-512 register) where possible.
+    let align = if split_rows { 1 } else { 16 };
+    let block = len.div_ceil(threads).div_ceil(align) * align;
+    rayon::scope(|s| {
+        for start in (0..len).step_by(block.max(1)) {
+            let end = (start + block).min(len);
+            let one = &one;
+            s.spawn(move |_| {
+                if split_rows { one(start, end, 0, g.n) } else { one(0, g.m, start, end) }
+            });
+        }
+    });
+    Ok(())
 }
 
 impl Module for Linear {
@@ -51,14 +183,19 @@ impl Module for Linear {
         let rows = x.elem_count() / in_dim.max(1);
         // One 2-D GEMM over all leading dims: faster than a broadcast batched matmul.
         let x2 = x.reshape((rows, in_dim))?;
-        let y = x2.matmul(&self.weight.t()?)?;
-        let y = match &self.bias {
-            Some(b) => y.broadcast_add(b)?,
-            None => y,
+        let y = if !self.transposed || x.track_op() || !x.device().is_cpu() || x.dtype() != DType::F32 {
+            let w_t = if self.transposed { self.weight.clone() } else { self.weight.t()? };
+            let y = x2.matmul(&w_t)?;
+            match &self.bias {
+                Some(b) => y.broadcast_add(b)?,
+                None => y,
+            }
+        } else {
+            self.forward_cpu(&x2)?
         };
         let mut out_dims = dims;
         let last = out_dims.len() - 1;
-        out_dims[last] = self.weight.dim(0)?;
+        out_dims[last] = self.out_dim();
         y.reshape(out_dims)
     }
 }
@@ -141,12 +278,20 @@ impl Embedding {
 }
 
 /// A `Conv1d` (cross-correlation, PyTorch semantics) with optional folded BatchNorm.
+///
+/// Besides the channels-first [`Module::forward`], [`Conv1d::forward_time_major`] runs on
+/// `[batch, time, channels]` as ONE matrix product per sequence with no im2col copy: in
+/// time-major memory the im2col row of output step `t` is the contiguous run of `k * in`
+/// values starting at input step `t * stride`, so the padded input itself, read with a row
+/// stride of `stride * in`, is the im2col matrix.
 #[derive(Clone, Debug)]
 pub struct Conv1d {
     weight: Tensor,
     bias: Tensor,
     stride: usize,
     padding: usize,
+    /// `[k * in, out]`: row `j * in + i`, column `o` holds `weight[o, i, j]` (built on first use).
+    packed: std::sync::Arc<std::sync::OnceLock<(Vec<f32>, Vec<f32>)>>,
 }
 
 impl Conv1d {
@@ -155,7 +300,7 @@ impl Conv1d {
         let bound = 1.0 / ((in_c * k) as f64).sqrt();
         let weight = vb.get_with_hints((out_c, in_c, k), "weight", Init::Uniform { lo: -bound, up: bound })?;
         let bias = vb.get_with_hints(out_c, "bias", Init::Uniform { lo: -bound, up: bound })?;
-        Ok(Self { weight, bias, stride, padding })
+        Ok(Self { weight, bias, stride, padding, packed: Default::default() })
     }
 
     /// Folds an eval-mode BatchNorm that follows this conv into its weights:
@@ -164,12 +309,106 @@ impl Conv1d {
         let scale = bn.scale()?;
         let weight = self.weight.broadcast_mul(&scale.reshape((scale.elem_count(), 1, 1))?)?;
         let bias = ((&self.bias - &bn.running_mean)? * &scale)?.add(&bn.bias)?;
-        Ok(Self { weight, bias, stride: self.stride, padding: self.padding })
+        Ok(Self { weight, bias, stride: self.stride, padding: self.padding, packed: Default::default() })
     }
 
     /// Wraps existing tensors: `weight [out, in, k]`, `bias [out]`.
     pub fn from_parts(weight: Tensor, bias: Tensor, stride: usize, padding: usize) -> Self {
-        Self { weight, bias, stride, padding }
+        Self { weight, bias, stride, padding, packed: Default::default() }
+    }
+
+    /// Output channels.
+    pub fn out_channels(&self) -> usize {
+        self.weight.dims()[0]
+    }
+
+    /// Output length for `t` input steps.
+    pub fn output_len(&self, t: usize) -> usize {
+        let k = self.kernel_size();
+        let padded = t + 2 * self.padding;
+        if padded < k { 0 } else { (padded - k) / self.stride + 1 }
+    }
+
+    fn packed(&self) -> Result<&(Vec<f32>, Vec<f32>)> {
+        if let Some(p) = self.packed.get() {
+            return Ok(p);
+        }
+        let (out_c, in_c, k) = self.weight.dims3()?;
+        // [out, in, k] -> [k, in, out]
+        let w = self.weight.permute((2, 1, 0))?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        debug_assert_eq!(w.len(), k * in_c * out_c);
+        let b = self.bias.to_vec1::<f32>()?;
+        Ok(self.packed.get_or_init(|| (w, b)))
+    }
+
+    /// `x [batch, time, in]` -> `[batch, time', out]` (same maths as [`Module::forward`]).
+    /// Differentiable inputs or weights take candle's conv path; otherwise one GEMM per
+    /// sequence over the zero-copy im2col view.
+    pub fn forward_time_major(&self, x: &Tensor) -> Result<Tensor> {
+        if x.track_op() || self.weight.track_op() || !x.device().is_cpu() || x.dtype() != DType::F32 {
+            return self.forward(&x.transpose(1, 2)?.contiguous()?)?.transpose(1, 2)?.contiguous();
+        }
+        let (b, t, in_c) = x.dims3()?;
+        let t_out = self.output_len(t);
+        let out_c = self.out_channels();
+        let mut out = Vec::with_capacity(b * t_out * out_c);
+        with_f32(x, |xs| {
+            for bi in 0..b {
+                let seq = &xs[bi * t * in_c..(bi + 1) * t * in_c];
+                let (y, _) = self.run_raw(seq, t, in_c, |_, row, bias| row.copy_from_slice(bias))?;
+                out.extend_from_slice(&y);
+            }
+            Ok::<(), candle_core::Error>(())
+        })??;
+        Tensor::from_vec(out, (b, t_out, out_c), x.device())
+    }
+
+    /// The time-major conv of one sequence on raw memory: `x [t, in]` -> `([t', out], t')`.
+    /// `init(r, row, bias)` fills output row `r` before the product is added to it (e.g. the
+    /// bias, or bias plus a residual), so epilogues cost no extra pass.
+    pub(crate) fn run_raw(&self, x: &[f32], t: usize, in_c: usize, mut init: impl FnMut(usize, &mut [f32], &[f32])) -> Result<(Vec<f32>, usize)> {
+        let (out_c, w_in, k) = self.weight.dims3()?;
+        if w_in != in_c || x.len() != t * in_c {
+            candle_core::bail!("conv expects {w_in} input channels, got {in_c} ({} values for {t} steps)", x.len());
+        }
+        let t_out = self.output_len(t);
+        let (w, bias) = self.packed()?;
+        let (s, p) = (self.stride, self.padding);
+        let padded;
+        let src: &[f32] = if p == 0 {
+            x
+        } else {
+            let mut buf = vec![0f32; (t + 2 * p) * in_c];
+            buf[p * in_c..(p + t) * in_c].copy_from_slice(x);
+            padded = buf;
+            &padded
+        };
+        let mut dst = vec![0f32; t_out * out_c];
+        for (r, row) in dst.chunks_exact_mut(out_c).enumerate() {
+            init(r, row, bias);
+        }
+        if t_out > 0 {
+            debug_assert!((t_out - 1) * s * in_c + k * in_c <= src.len());
+            // SAFETY: dst is t_out x out_c (row stride out_c); the lhs view reads rows
+            // r*s*in_c .. r*s*in_c + k*in_c of `src`, all in bounds (checked above);
+            // w is (k*in_c) x out_c row-major; no aliasing between dst and the inputs.
+            unsafe {
+                sgemm(&Gemm {
+                    m: t_out,
+                    n: out_c,
+                    k: k * in_c,
+                    dst: dst.as_mut_ptr(),
+                    dst_rs: out_c,
+                    lhs: src.as_ptr(),
+                    lhs_rs: s * in_c,
+                    rhs: w.as_ptr(),
+                    rhs_rs: out_c as isize,
+                    rhs_cs: 1,
+                    accumulate: true,
+                })?;
+            }
+        }
+        Ok((dst, t_out))
     }
 
     /// `weight [out, in, k]`.

@@ -33,9 +33,9 @@ impl MultiheadAttention {
         let bound = (6.0 / (4 * d) as f64).sqrt();
         let w = vb.get_with_hints((3 * d, d), "in_proj_weight", Init::Uniform { lo: -bound, up: bound })?;
         let b = vb.get_with_hints(3 * d, "in_proj_bias", Init::Const(0.0))?;
-        let q = Linear::from_tensors(w.narrow(0, 0, d)?, Some(b.narrow(0, 0, d)?));
-        let kv = Linear::from_tensors(w.narrow(0, d, 2 * d)?, Some(b.narrow(0, d, 2 * d)?));
-        let qkv = Linear::from_tensors(w, Some(b));
+        let q = Linear::from_tensors(w.narrow(0, 0, d)?, Some(b.narrow(0, 0, d)?))?;
+        let kv = Linear::from_tensors(w.narrow(0, d, 2 * d)?, Some(b.narrow(0, d, 2 * d)?))?;
+        let qkv = Linear::from_tensors(w, Some(b))?;
         let out_proj = Linear::new(d, d, true, vb.pp("out_proj"))?;
         Ok(Self { qkv, q, kv, out_proj, n_head, d })
     }

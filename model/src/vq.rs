@@ -2,7 +2,7 @@
 //! autoencoder (`VAEConvZero`), with `VQEncoderV5/V6`, `VQDecoderV5`, `ResBlock`, `Quantizer`.
 //!
 //! Temporal stride 1 everywhere: one latent (and one code) per frame. Sequences are
-//! `[batch, frames, channels]`; the convs run on `[batch, channels, frames]` internally.
+//! `[batch, frames, channels]` throughout (the convs run time-major).
 
 use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -43,9 +43,9 @@ impl ResBlock {
 }
 
 impl Module for ResBlock {
-    /// `[batch, c, frames]` -> same.
+    /// `[batch, frames, c]` -> same.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        x + self.conv2.forward(&leaky_relu(&self.conv0.forward(x)?, SLOPE)?)?
+        x + self.conv2.forward_time_major(&leaky_relu(&self.conv0.forward_time_major(x)?, SLOPE)?)?
     }
 }
 
@@ -68,11 +68,11 @@ impl VqEncoder {
 
     /// `x [batch, frames, in_dim]` -> `[batch, frames, width]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = x.transpose(1, 2)?.contiguous()?;
+        let mut h = x.contiguous()?;
         for (conv, res) in &self.stages {
-            h = res.forward(&leaky_relu(&conv.forward(&h)?, SLOPE)?)?;
+            h = res.forward(&leaky_relu(&conv.forward_time_major(&h)?, SLOPE)?)?;
         }
-        h.transpose(1, 2)?.contiguous()
+        Ok(h)
     }
 }
 
@@ -100,14 +100,14 @@ impl VqDecoder {
 
     /// `z [batch, frames, width]` -> `[batch, frames, out_dim]`.
     pub fn forward(&self, z: &Tensor) -> Result<Tensor> {
-        let mut h = z.transpose(1, 2)?.contiguous()?;
+        let mut h = z.contiguous()?;
         for r in &self.res {
             h = r.forward(&h)?;
         }
         for c in &self.convs {
-            h = leaky_relu(&c.forward(&h)?, SLOPE)?;
+            h = leaky_relu(&c.forward_time_major(&h)?, SLOPE)?;
         }
-        self.last.forward(&h)?.transpose(1, 2)?.contiguous()
+        self.last.forward_time_major(&h)
     }
 }
 
