@@ -1,1 +1,128 @@
-fn main(){}
+//! Benchmarks of the model crate (random weights; `cargo bench -p mambatalk-model`).
+//!
+//! Every group runs inside rayon pools of 1 and 2 threads, so both appear in one run.
+//! Throughput is reported in "elements" = floating-point operations (2 per multiply-add,
+//! REFERENCE §9 counts), so criterion's `Gelem/s` reads as GFLOP/s.
+
+use std::hint::black_box;
+
+use candle_core::{DType, Device, Tensor};
+use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use mambatalk_model::audio::official_features;
+use mambatalk_model::generator::{Generator, GeneratorConfig, GeneratorInput};
+use mambatalk_model::mamba::{MambaConfig, MambaMixer, MambaState};
+use mambatalk_model::pipeline::{OfficialConfig, OfficialInput, OfficialModel, Seed};
+use mambatalk_model::vq::VqVae;
+use mambatalk_model::weights::seeded_var_builder;
+
+/// FLOPs of one official 64-frame generator window (REFERENCE §9).
+const WINDOW_FLOP: u64 = 41_500_000_000;
+
+fn pool(threads: usize) -> rayon::ThreadPool {
+    rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("rayon pool")
+}
+
+fn window_inputs(batch: usize, dev: &Device) -> [Tensor; 5] {
+    let audio = Tensor::randn(0f32, 1.0, (batch, 34112, 3), dev).expect("audio");
+    let words = Tensor::zeros((batch, 64), DType::U32, dev).expect("words");
+    let speakers = Tensor::ones((batch, 64), DType::U32, dev).expect("speakers");
+    let motion = Tensor::randn(0f32, 1.0, (batch, 64, 337), dev).expect("motion");
+    let mut m = vec![1f32; 64 * 337];
+    m[..4 * 337].fill(0.0);
+    let mask = Tensor::from_vec(m, (1, 64, 337), dev).expect("mask").repeat((batch, 1, 1)).expect("repeat");
+    [audio, words, speakers, motion, mask]
+}
+
+fn generator_window(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let g = Generator::new(GeneratorConfig::official(), seeded_var_builder(1, DType::F32, &dev)).expect("generator");
+    let mut group = c.benchmark_group("generator_window_official");
+    group.sample_size(10);
+    for batch in [1usize, 8] {
+        let [audio, words, speakers, motion, mask] = window_inputs(batch, &dev);
+        let input = GeneratorInput { audio: &audio, words: &words, speakers: &speakers, motion: &motion, mask: &mask };
+        group.throughput(Throughput::Elements(WINDOW_FLOP * batch as u64));
+        for threads in [1usize, 2] {
+            let p = pool(threads);
+            group.bench_with_input(BenchmarkId::new(format!("batch{batch}"), format!("{threads}threads")), &input, |b, input| {
+                p.install(|| b.iter(|| black_box(g.forward(input).expect("forward"))))
+            });
+        }
+    }
+    group.finish();
+}
+
+fn mamba_step(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let mut group = c.benchmark_group("mamba_step");
+    for d in [256usize, 768] {
+        let cfg = MambaConfig::new(d);
+        let mixer = MambaMixer::new(cfg, seeded_var_builder(2, DType::F32, &dev).pp("m")).expect("mixer");
+        let (di, r, n) = (cfg.d_inner(), cfg.dt_rank, cfg.d_state);
+        // in_proj + x_proj + dt_proj + out_proj multiply-adds, x2.
+        group.throughput(Throughput::Elements((2 * (d * 2 * di + di * (r + 2 * n) + r * di + di * d)) as u64));
+        for threads in [1usize, 2] {
+            let p = pool(threads);
+            let x = Tensor::randn(0f32, 1.0, (1, 1, d), &dev).expect("x");
+            let mut state = MambaState::zeros(&cfg, 1);
+            group.bench_function(BenchmarkId::new(format!("d{d}"), format!("{threads}threads")), |b| {
+                p.install(|| b.iter(|| black_box(mixer.forward_with_state(&x, &mut state).expect("step"))))
+            });
+        }
+    }
+    group.finish();
+}
+
+fn vq_decode(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let cfg = OfficialConfig::official();
+    let frames = 1800;
+    let mut group = c.benchmark_group("vq_decode_1800_frames");
+    group.sample_size(10);
+    for (name, vq_cfg, mflop_per_frame) in [("upper", cfg.upper, 2.12), ("hands", cfg.hands, 2.44), ("face", cfg.face, 2.20), ("lower", cfg.lower, 2.87)] {
+        let vq = VqVae::new(vq_cfg, seeded_var_builder(3, DType::F32, &dev)).expect("vq");
+        let idx: Vec<u32> = (0..frames as u32).map(|i| (i * 37) % 256).collect();
+        let idx = Tensor::from_vec(idx, (1, frames), &dev).expect("indices");
+        group.throughput(Throughput::Elements((mflop_per_frame * 1e6 * frames as f64) as u64));
+        for threads in [1usize, 2] {
+            let p = pool(threads);
+            group.bench_function(BenchmarkId::new(name, format!("{threads}threads")), |b| p.install(|| b.iter(|| black_box(vq.decode(&idx).expect("decode")))));
+        }
+    }
+    group.finish();
+}
+
+fn official_pipeline(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let vbs = std::array::from_fn(|i| seeded_var_builder(10 + i as u64, DType::F32, &dev));
+    let model = OfficialModel::from_var_builders(OfficialConfig::official(), vbs).expect("official model");
+    let seconds = 60;
+    let x: Vec<f32> = (0..16000 * seconds).map(|i| ((i as f32) * 0.07).sin() * (1.0 + ((i as f32) * 1e-4).sin()) * 0.2).collect();
+    let features = official_features(&x, None).expect("features");
+    let seed = Seed::rest(4);
+    let input = OfficialInput { audio: &features, frames: 30 * seconds, words: None, speaker: 1, seed: &seed };
+    let mut group = c.benchmark_group("official_pipeline_60s");
+    group.sample_size(10);
+    // Elements = seconds of motion produced, so criterion's elem/s is the real-time factor.
+    let out_frames = mambatalk_model::pipeline::official_output_frames(30 * seconds, 64, 4);
+    group.throughput(Throughput::Elements(out_frames as u64 / 30));
+    let p = pool(2);
+    group.bench_function("2threads", |b| p.install(|| b.iter(|| black_box(model.infer(&input).expect("infer")))));
+    group.finish();
+}
+
+fn matmul_reference(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let a = Tensor::randn(0f32, 1.0, (512, 512), &dev).expect("a");
+    let b2 = Tensor::randn(0f32, 1.0, (512, 512), &dev).expect("b");
+    let mut group = c.benchmark_group("candle_matmul_512");
+    group.throughput(Throughput::Elements(2 * 512 * 512 * 512));
+    for threads in [1usize, 2] {
+        let p = pool(threads);
+        group.bench_function(format!("{threads}threads"), |b| p.install(|| b.iter(|| black_box(a.matmul(&b2).expect("matmul")))));
+    }
+    group.finish();
+}
+
+criterion_group!(benches, matmul_reference, generator_window, mamba_step, vq_decode, official_pipeline);
+criterion_main!(benches);

@@ -11,6 +11,7 @@
 //! * [`generator`]: the MambaTalk generator (fusion, speakers, GlobalScan, LocalScan).
 //! * [`rotation`], [`skeleton`]: rotation conversions, SMPL-X joints, part masks, vector layouts.
 //! * [`pipeline`]: official windowed inference from audio features to SMPL-X motion.
+//! * [`stream`]: the causal streaming configuration and its incremental engine.
 //! * [`weights`]: safetensors / PyTorch checkpoint loading with strict name and shape checks.
 
 pub mod audio;
@@ -22,6 +23,7 @@ pub mod nn;
 pub mod pipeline;
 pub mod rotation;
 pub mod skeleton;
+pub mod stream;
 pub mod transformer;
 pub mod vq;
 pub mod weights;

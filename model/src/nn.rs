@@ -126,6 +126,15 @@ unsafe impl Sync for Gemm {}
 /// The pointers must describe valid, non-overlapping (dst vs inputs) matrices of the given
 /// shapes and strides.
 pub(crate) unsafe fn sgemm(g: &Gemm) -> Result<()> {
+    // SAFETY: forwarded from the caller.
+    unsafe { sgemm_scaled(g, 1.0) }
+}
+
+/// [`sgemm`] computing `dst (+)= scale * lhs * rhs`.
+///
+/// # Safety
+/// As [`sgemm`].
+pub(crate) unsafe fn sgemm_scaled(g: &Gemm, scale: f32) -> Result<()> {
     let threads = rayon::current_num_threads().max(1);
     let macs = g.m * g.n * g.k;
     let one = |m0: usize, m1: usize, n0: usize, n1: usize| {
@@ -146,7 +155,7 @@ pub(crate) unsafe fn sgemm(g: &Gemm) -> Result<()> {
                 g.rhs_cs,
                 g.rhs_rs,
                 1.0,
-                1.0,
+                scale,
                 false,
                 false,
                 false,

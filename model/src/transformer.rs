@@ -7,7 +7,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use crate::nn::{LayerNorm, Linear, leaky_relu, softmax_last};
+use crate::nn::{LayerNorm, Linear, leaky_relu, softmax_last, with_f32};
 
 /// LayerNorm epsilon of PyTorch's transformer layers.
 pub const TRANSFORMER_EPS: f64 = 1e-5;
@@ -44,6 +44,13 @@ impl MultiheadAttention {
     pub fn self_attention(&self, x: &Tensor) -> Result<Tensor> {
         let qkv = self.qkv.forward(x)?;
         let d = self.d;
+        if fast_path(&qkv) {
+            let (b, t, _) = qkv.dims3()?;
+            let o = with_f32(&qkv, |p| {
+                attention_raw(&Heads { q: p, k: &p[d..], v: &p[2 * d..], q_rs: 3 * d, kv_rs: 3 * d, b, tq: t, tk: t, h: self.n_head, dh: d / self.n_head }, None)
+            })??;
+            return self.out_proj.forward(&Tensor::from_vec(o, (b, t, d), x.device())?);
+        }
         let q = qkv.narrow(2, 0, d)?;
         let k = qkv.narrow(2, d, d)?;
         let v = qkv.narrow(2, 2 * d, d)?;
@@ -54,6 +61,15 @@ impl MultiheadAttention {
     pub fn cross_attention(&self, x: &Tensor, memory: &Tensor) -> Result<Tensor> {
         let q = self.q.forward(x)?;
         let kv = self.kv.forward(memory)?;
+        let d = self.d;
+        if fast_path(&q) && fast_path(&kv) {
+            let (b, tq, _) = q.dims3()?;
+            let tk = kv.dim(1)?;
+            let o = with_f32(&q, |qp| {
+                with_f32(&kv, |kvp| attention_raw(&Heads { q: qp, k: kvp, v: &kvp[d..], q_rs: d, kv_rs: 2 * d, b, tq, tk, h: self.n_head, dh: d / self.n_head }, None))
+            })???;
+            return self.out_proj.forward(&Tensor::from_vec(o, (b, tq, d), x.device())?);
+        }
         let k = kv.narrow(2, 0, self.d)?;
         let v = kv.narrow(2, self.d, self.d)?;
         self.attend(&q, &k, &v, None)
@@ -78,6 +94,105 @@ impl MultiheadAttention {
         let o = p.matmul(&v)?.transpose(1, 2)?.reshape((b, tq, d))?;
         self.out_proj.forward(&o)
     }
+}
+
+/// True when `t` can take the raw-memory inference path.
+fn fast_path(t: &Tensor) -> bool {
+    !t.track_op() && t.device().is_cpu() && t.dtype() == candle_core::DType::F32 && t.is_contiguous()
+}
+
+/// Head views into projected activations: head `hh` of query row `(bi, i)` is
+/// `q[(bi * tq + i) * q_rs + hh * dh ..][..dh]`, keys and values likewise with `kv_rs`.
+pub(crate) struct Heads<'a> {
+    pub q: &'a [f32],
+    pub k: &'a [f32],
+    pub v: &'a [f32],
+    pub q_rs: usize,
+    pub kv_rs: usize,
+    pub b: usize,
+    pub tq: usize,
+    pub tk: usize,
+    pub h: usize,
+    pub dh: usize,
+}
+
+/// Scaled dot-product attention on raw memory, one (batch, head) pair per task:
+/// `softmax(q k^T / sqrt(dh) + bias) v`, written as `[b, tq, h * dh]`. `bias [tq, tk]` is
+/// added to the scores (`-inf` masks). The products read the heads in place (no transposes).
+pub(crate) fn attention_raw(a: &Heads, bias: Option<&[f32]>) -> Result<Vec<f32>> {
+    use rayon::prelude::*;
+    let d = a.h * a.dh;
+    let scale = 1.0 / (a.dh as f32).sqrt();
+    let tasks: Vec<(usize, usize)> = (0..a.b).flat_map(|bi| (0..a.h).map(move |hh| (bi, hh))).collect();
+    let one = |&(bi, hh): &(usize, usize)| -> Result<Vec<f32>> {
+        let (tq, tk, dh) = (a.tq, a.tk, a.dh);
+        let q = &a.q[bi * tq * a.q_rs + hh * dh..];
+        let k = &a.k[bi * tk * a.kv_rs + hh * dh..];
+        let v = &a.v[bi * tk * a.kv_rs + hh * dh..];
+        let mut scores = match bias {
+            Some(bias) => bias.to_vec(),
+            None => vec![0f32; tq * tk],
+        };
+        // SAFETY: q rows (stride q_rs) and k rows (stride kv_rs) hold dh values each within
+        // the slices; scores is tq x tk; out is tq x dh.
+        unsafe {
+            crate::nn::sgemm_scaled(
+                &crate::nn::Gemm {
+                    m: tq,
+                    n: tk,
+                    k: dh,
+                    dst: scores.as_mut_ptr(),
+                    dst_rs: tk,
+                    lhs: q.as_ptr(),
+                    lhs_rs: a.q_rs,
+                    rhs: k.as_ptr(),
+                    rhs_rs: 1,
+                    rhs_cs: a.kv_rs as isize,
+                    accumulate: bias.is_some(),
+                },
+                scale,
+            )?;
+        }
+        for row in scores.chunks_exact_mut(tk) {
+            let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+            let mut sum = 0f32;
+            for x in row.iter_mut() {
+                *x = (*x - max).exp();
+                sum += *x;
+            }
+            let inv = 1.0 / sum;
+            for x in row.iter_mut() {
+                *x *= inv;
+            }
+        }
+        let mut out = vec![0f32; tq * dh];
+        unsafe {
+            crate::nn::sgemm(&crate::nn::Gemm {
+                m: tq,
+                n: dh,
+                k: tk,
+                dst: out.as_mut_ptr(),
+                dst_rs: dh,
+                lhs: scores.as_ptr(),
+                lhs_rs: tk,
+                rhs: v.as_ptr(),
+                rhs_rs: a.kv_rs as isize,
+                rhs_cs: 1,
+                accumulate: false,
+            })?;
+        }
+        Ok(out)
+    };
+    let parts: Vec<Result<Vec<f32>>> = if tasks.len() > 1 { tasks.par_iter().map(one).collect() } else { tasks.iter().map(one).collect() };
+    let mut o = vec![0f32; a.b * a.tq * d];
+    for (&(bi, hh), part) in tasks.iter().zip(parts) {
+        let part = part?;
+        for i in 0..a.tq {
+            let dst = (bi * a.tq + i) * d + hh * a.dh;
+            o[dst..dst + a.dh].copy_from_slice(&part[i * a.dh..(i + 1) * a.dh]);
+        }
+    }
+    Ok(o)
 }
 
 /// Position-wise feed-forward of the transformer layers: `linear2(relu(linear1(x)))`.
