@@ -52,7 +52,8 @@ impl BasicBlock {
 fn stack_out_channels(a: &Conv1d, b: &Conv1d) -> Result<Conv1d> {
     let w = Tensor::cat(&[a.weight(), b.weight()], 0)?;
     let bias = Tensor::cat(&[a.bias(), b.bias()], 0)?;
-    Ok(Conv1d::from_parts(w, bias, a.stride(), a.padding()))
+    let (left, right) = a.padding();
+    Ok(Conv1d::from_parts(w, bias, a.stride(), 0).with_padding(left, right))
 }
 
 impl BasicBlock {

@@ -22,7 +22,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::nn::{LayerNorm, Linear, with_f32};
-use crate::transformer::TransformerEncoderLayer;
+use crate::transformer::{AttentionSpan, KvCache, TransformerEncoderLayer};
 
 /// LayerNorm epsilon of every Mamba block.
 pub const NORM_EPS: f64 = 1e-5;
@@ -200,16 +200,45 @@ impl MambaMixer {
     pub fn forward_with_state(&self, x: &Tensor, state: &mut MambaState) -> Result<Tensor> {
         let (b, t, d) = x.dims3()?;
         let cfg = &self.cfg;
-        let (di, n, r) = (cfg.d_inner(), cfg.d_state, cfg.dt_rank);
-        if d != cfg.d_model || state.batch != b || state.d_inner != di {
+        if d != cfg.d_model || state.batch != b || state.d_inner != cfg.d_inner() {
             candle_core::bail!("Mamba mixer input [{b},{t},{d}] does not match d_model {} / state batch {}", cfg.d_model, state.batch);
+        }
+        let (cs, ss) = (state.d_inner * state.d_conv, state.d_inner * state.d_state);
+        let mut conv: Vec<&mut [f32]> = state.conv.chunks_mut(cs).collect();
+        let mut ssm: Vec<&mut [f32]> = state.ssm.chunks_mut(ss).collect();
+        self.forward_multi(x, &mut conv, &mut ssm)
+    }
+
+    /// One chunk for `n` independent sequences, each with its own (batch-1) state:
+    /// `x [n, frames, d_model]` -> `[n, frames, d_model]`. The projections run as one batched
+    /// GEMM; the conv and the scan continue each sequence's own state.
+    pub fn step_multi(&self, x: &Tensor, states: &mut [&mut MambaState]) -> Result<Tensor> {
+        if states.iter().any(|s| s.batch != 1 || s.d_inner != self.cfg.d_inner()) {
+            candle_core::bail!("step_multi takes one batch-1 state of matching width per sequence");
+        }
+        let mut conv: Vec<&mut [f32]> = Vec::with_capacity(states.len());
+        let mut ssm: Vec<&mut [f32]> = Vec::with_capacity(states.len());
+        for s in states.iter_mut() {
+            let s: &mut MambaState = s;
+            conv.push(&mut s.conv);
+            ssm.push(&mut s.ssm);
+        }
+        self.forward_multi(x, &mut conv, &mut ssm)
+    }
+
+    fn forward_multi(&self, x: &Tensor, conv_states: &mut [&mut [f32]], ssm_states: &mut [&mut [f32]]) -> Result<Tensor> {
+        let (b, t, d) = x.dims3()?;
+        let cfg = &self.cfg;
+        let (di, n, r) = (cfg.d_inner(), cfg.d_state, cfg.dt_rank);
+        if d != cfg.d_model || conv_states.len() != b || ssm_states.len() != b {
+            candle_core::bail!("Mamba mixer input [{b},{t},{d}] does not match d_model {} / {} states", cfg.d_model, conv_states.len());
         }
         if x.track_op() {
             candle_core::bail!("the Mamba mixer has no differentiable (training) path yet");
         }
         let device = x.device().clone();
         let xz = self.in_proj.forward(x)?.contiguous()?; // [b, t, 2 di]
-        let u = with_f32(&xz, |xz| causal_conv_silu(xz, b, t, di, &self.conv_w, &self.conv_b, cfg.d_conv, &mut state.conv))?;
+        let u = with_f32(&xz, |xz| causal_conv_silu(xz, b, t, di, &self.conv_w, &self.conv_b, cfg.d_conv, conv_states))?;
         let u = Tensor::from_vec(u, (b * t, di), &device)?;
         let xd = self.x_proj.forward(&u)?.contiguous()?; // [b t, r + 2n]
         let dt = self.dt_proj.forward(&xd.narrow(1, 0, r)?.contiguous()?)?.contiguous()?; // [b t, di]
@@ -218,7 +247,7 @@ impl MambaMixer {
                 with_f32(&xd, |xd| {
                     with_f32(&xz, |xz| {
                         let io = ScanIo { u, dt, xd, xz, batch: b, frames: t, d_inner: di, d_state: n, dt_rank: r };
-                        selective_scan(&io, &self.a_t, &self.d, &mut state.ssm)
+                        selective_scan(&io, &self.a_t, &self.d, ssm_states)
                     })
                 })
             })
@@ -232,12 +261,12 @@ impl MambaMixer {
 /// `w [k, di]`, continuing `conv_state [b, di, k]`; returns `u [b, t, di]` and leaves the last
 /// `k` inputs in `conv_state`.
 #[allow(clippy::too_many_arguments)]
-fn causal_conv_silu(xz: &[f32], b: usize, t: usize, di: usize, w: &[f32], bias: &[f32], k: usize, conv_state: &mut [f32]) -> Vec<f32> {
+fn causal_conv_silu(xz: &[f32], b: usize, t: usize, di: usize, w: &[f32], bias: &[f32], k: usize, conv_states: &mut [&mut [f32]]) -> Vec<f32> {
     let mut u = vec![0f32; b * t * di];
     let row = 2 * di;
     for bi in 0..b {
         let xs = &xz[bi * t * row..(bi + 1) * t * row];
-        let state = &mut conv_state[bi * di * k..(bi + 1) * di * k];
+        let state: &mut [f32] = conv_states[bi];
         let out = &mut u[bi * t * di..(bi + 1) * t * di];
         // x at time tau (tau may be negative: then it comes from the state, state[k + tau]).
         for ti in 0..t {
@@ -294,14 +323,15 @@ struct ScanIo<'a> {
 /// Channels per parallel task of the scan.
 const SCAN_BLOCK: usize = 64;
 
-/// Selective scan with softplus on dt, `D` skip and `silu(z)` gating; `ssm [b, di, n]` is
-/// the state before the chunk on entry and after it on return. Returns `y [b, t, di]`.
-fn selective_scan(io: &ScanIo, a_t: &[f32], d_skip: &[f32], ssm: &mut [f32]) -> Vec<f32> {
+/// Selective scan with softplus on dt, `D` skip and `silu(z)` gating; `ssm[b]` (`[di, n]`)
+/// is sequence `b`'s state before the chunk on entry and after it on return.
+/// Returns `y [b, t, di]`.
+fn selective_scan(io: &ScanIo, a_t: &[f32], d_skip: &[f32], ssm: &mut [&mut [f32]]) -> Vec<f32> {
     let (b, t, di, n) = (io.batch, io.frames, io.d_inner, io.d_state);
     let blocks = di.div_ceil(SCAN_BLOCK);
     // Each task owns a contiguous slice of the state: batch bi, channels [c0, c1).
     let mut tasks: Vec<(usize, usize, &mut [f32])> = Vec::with_capacity(b * blocks);
-    for (bi, state_b) in ssm.chunks_mut(di * n).enumerate() {
+    for (bi, state_b) in ssm.iter_mut().enumerate() {
         for (blk, chunk) in state_b.chunks_mut(SCAN_BLOCK * n).enumerate() {
             tasks.push((bi, blk * SCAN_BLOCK, chunk));
         }
@@ -514,6 +544,37 @@ impl MambaBlock {
         let h = self.mlp.forward(&self.norm2.forward(&r2)?)?;
         Ok((h, r2))
     }
+
+    /// [`Self::forward`] for `n` sequences with separate batch-1 states.
+    pub fn step_multi(&self, hidden: &Tensor, residual: Option<&Tensor>, states: &mut [&mut MambaState]) -> Result<(Tensor, Tensor)> {
+        let r1 = match residual {
+            Some(r) => (hidden + r)?,
+            None => hidden.clone(),
+        };
+        let m = self.mixer.step_multi(&self.norm.forward(&r1)?, states)?;
+        let r2 = (m + r1)?;
+        let h = self.mlp.forward(&self.norm2.forward(&r2)?)?;
+        Ok((h, r2))
+    }
+}
+
+/// [`run_blocks`] for `n` sequences with separate per-layer states (`states[i][l]`).
+fn run_blocks_multi(layers: &[MambaBlock], x: &Tensor, states: &mut [&mut [MambaState]]) -> Result<Tensor> {
+    if states.iter().any(|s| s.len() != layers.len()) {
+        candle_core::bail!("expected {} Mamba layer states per sequence", layers.len());
+    }
+    let mut hidden = x.clone();
+    let mut residual: Option<Tensor> = None;
+    for (l, layer) in layers.iter().enumerate() {
+        let mut ls: Vec<&mut MambaState> = states.iter_mut().map(|s| &mut s[l]).collect();
+        let (h, r) = layer.step_multi(&hidden, residual.as_ref(), &mut ls)?;
+        hidden = h;
+        residual = Some(r);
+    }
+    match residual {
+        Some(r) => hidden + r,
+        None => Ok(hidden),
+    }
 }
 
 /// Runs blocks over `x` from `residual = None` and returns `hidden + residual`.
@@ -569,6 +630,13 @@ impl MambaScan {
         let h = run_blocks(&self.layers, x, states)?;
         self.out.forward(&self.norm_f.forward(&h)?)
     }
+
+    /// One chunk of `n` sequences with separate states (`states[i]`: sequence `i`'s per-layer
+    /// batch-1 states): `x [n, frames, in_dim]` -> `[n, frames, out_dim]`.
+    pub fn step_multi(&self, x: &Tensor, states: &mut [&mut [MambaState]]) -> Result<Tensor> {
+        let h = run_blocks_multi(&self.layers, x, states)?;
+        self.out.forward(&self.norm_f.forward(&h)?)
+    }
 }
 
 /// MambaTalk's `MambaModel`: a 1-layer self-attention encoder (8 heads, post-norm), blocks,
@@ -590,9 +658,27 @@ impl MambaModel {
 
     /// `x [batch, frames, d]` -> `[batch, frames, d]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let h = self.attention.forward(x)?;
+        self.forward_span(x, AttentionSpan::Full)
+    }
+
+    /// Whole sequences from the zero state with the attention over `span`.
+    pub fn forward_span(&self, x: &Tensor, span: AttentionSpan) -> Result<Tensor> {
+        let h = self.attention.forward_span(x, span)?;
         let mut states = zero_states(&self.layers, x.dim(0)?);
         let h = run_blocks(&self.layers, &h, &mut states)?;
+        self.norm_f.forward(&h)
+    }
+
+    /// Fresh per-layer states of one stream.
+    pub fn zero_states(&self) -> Vec<MambaState> {
+        zero_states(&self.layers, 1)
+    }
+
+    /// One causal streaming step of `n` sessions: `x [n, 1, d]` -> `[n, 1, d]`.
+    pub fn step_multi(&self, x: &Tensor, caches: &mut [&mut KvCache], states: &mut [&mut [MambaState]]) -> Result<Tensor> {
+        let (n, _, d) = x.dims3()?;
+        let h = self.attention.step(&x.reshape((n, d))?, caches)?.reshape((n, 1, d))?;
+        let h = run_blocks_multi(&self.layers, &h, states)?;
         self.norm_f.forward(&h)
     }
 }

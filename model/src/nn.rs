@@ -298,7 +298,10 @@ pub struct Conv1d {
     weight: Tensor,
     bias: Tensor,
     stride: usize,
-    padding: usize,
+    /// Zeros before the first input step.
+    pad_left: usize,
+    /// Zeros after the last input step (the conv's right context, for stride 1).
+    pad_right: usize,
     /// `[k * in, out]`: row `j * in + i`, column `o` holds `weight[o, i, j]` (built on first use).
     packed: std::sync::Arc<std::sync::OnceLock<(Vec<f32>, Vec<f32>)>>,
 }
@@ -309,7 +312,15 @@ impl Conv1d {
         let bound = 1.0 / ((in_c * k) as f64).sqrt();
         let weight = vb.get_with_hints((out_c, in_c, k), "weight", Init::Uniform { lo: -bound, up: bound })?;
         let bias = vb.get_with_hints(out_c, "bias", Init::Uniform { lo: -bound, up: bound })?;
-        Ok(Self { weight, bias, stride, padding, packed: Default::default() })
+        Ok(Self { weight, bias, stride, pad_left: padding, pad_right: padding, packed: Default::default() })
+    }
+
+    /// The same conv with `left` zeros before and `right` after the input instead (e.g.
+    /// `k - 1, 0` for a causal conv, whose output step `t` sees inputs `t-k+1 ..= t`).
+    pub fn with_padding(mut self, left: usize, right: usize) -> Self {
+        self.pad_left = left;
+        self.pad_right = right;
+        self
     }
 
     /// Folds an eval-mode BatchNorm that follows this conv into its weights:
@@ -318,12 +329,12 @@ impl Conv1d {
         let scale = bn.scale()?;
         let weight = self.weight.broadcast_mul(&scale.reshape((scale.elem_count(), 1, 1))?)?;
         let bias = ((&self.bias - &bn.running_mean)? * &scale)?.add(&bn.bias)?;
-        Ok(Self { weight, bias, stride: self.stride, padding: self.padding, packed: Default::default() })
+        Ok(Self { weight, bias, stride: self.stride, pad_left: self.pad_left, pad_right: self.pad_right, packed: Default::default() })
     }
 
     /// Wraps existing tensors: `weight [out, in, k]`, `bias [out]`.
     pub fn from_parts(weight: Tensor, bias: Tensor, stride: usize, padding: usize) -> Self {
-        Self { weight, bias, stride, padding, packed: Default::default() }
+        Self { weight, bias, stride, pad_left: padding, pad_right: padding, packed: Default::default() }
     }
 
     /// Output channels.
@@ -334,7 +345,7 @@ impl Conv1d {
     /// Output length for `t` input steps.
     pub fn output_len(&self, t: usize) -> usize {
         let k = self.kernel_size();
-        let padded = t + 2 * self.padding;
+        let padded = t + self.pad_left + self.pad_right;
         if padded < k { 0 } else { (padded - k) / self.stride + 1 }
     }
 
@@ -382,13 +393,13 @@ impl Conv1d {
         }
         let t_out = self.output_len(t);
         let (w, bias) = self.packed()?;
-        let (s, p) = (self.stride, self.padding);
+        let (s, pl, pr) = (self.stride, self.pad_left, self.pad_right);
         let padded;
-        let src: &[f32] = if p == 0 {
+        let src: &[f32] = if pl == 0 && pr == 0 {
             x
         } else {
-            let mut buf = vec![0f32; (t + 2 * p) * in_c];
-            buf[p * in_c..(p + t) * in_c].copy_from_slice(x);
+            let mut buf = vec![0f32; (t + pl + pr) * in_c];
+            buf[pl * in_c..(pl + t) * in_c].copy_from_slice(x);
             padded = buf;
             &padded
         };
@@ -435,9 +446,9 @@ impl Conv1d {
         self.stride
     }
 
-    /// Symmetric zero padding.
-    pub fn padding(&self) -> usize {
-        self.padding
+    /// Zero padding `(left, right)`.
+    pub fn padding(&self) -> (usize, usize) {
+        (self.pad_left, self.pad_right)
     }
 
     /// `bias [out]`.
@@ -449,7 +460,11 @@ impl Conv1d {
 impl Module for Conv1d {
     /// `x [batch, in, time]` -> `[batch, out, (time + 2 pad - k) / stride + 1]`.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = x.conv1d(&self.weight, self.padding, self.stride, 1, 1)?;
+        let y = if self.pad_left == self.pad_right {
+            x.conv1d(&self.weight, self.pad_left, self.stride, 1, 1)?
+        } else {
+            x.pad_with_zeros(2, self.pad_left, self.pad_right)?.conv1d(&self.weight, 0, self.stride, 1, 1)?
+        };
         y.broadcast_add(&self.bias.reshape((1, self.bias.elem_count(), 1))?)
     }
 }

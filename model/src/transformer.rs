@@ -42,23 +42,35 @@ impl MultiheadAttention {
 
     /// Self-attention: `x [b, t, d]` -> `[b, t, d]`.
     pub fn self_attention(&self, x: &Tensor) -> Result<Tensor> {
+        self.self_attention_span(x, AttentionSpan::Full)
+    }
+
+    /// Self-attention over the keys `span` allows: `x [b, t, d]` -> `[b, t, d]`.
+    pub fn self_attention_span(&self, x: &Tensor, span: AttentionSpan) -> Result<Tensor> {
         let qkv = self.qkv.forward(x)?;
         let d = self.d;
         if fast_path(&qkv) {
             let (b, t, _) = qkv.dims3()?;
             let o = with_f32(&qkv, |p| {
-                attention_raw(&Heads { q: p, k: &p[d..], v: &p[2 * d..], q_rs: 3 * d, kv_rs: 3 * d, b, tq: t, tk: t, h: self.n_head, dh: d / self.n_head }, None)
+                attention_span_raw(&Heads { q: p, k: &p[d..], v: &p[2 * d..], q_rs: 3 * d, kv_rs: 3 * d, b, tq: t, tk: t, h: self.n_head, dh: d / self.n_head }, span)
             })??;
             return self.out_proj.forward(&Tensor::from_vec(o, (b, t, d), x.device())?);
         }
         let q = qkv.narrow(2, 0, d)?;
         let k = qkv.narrow(2, d, d)?;
         let v = qkv.narrow(2, 2 * d, d)?;
-        self.attend(&q, &k, &v, None)
+        let t = x.dim(1)?;
+        self.attend(&q, &k, &v, span.bias(t, t, x.device())?.as_ref())
     }
 
     /// Cross-attention: queries from `x [b, tq, d]`, keys and values from `memory [b, tk, d]`.
     pub fn cross_attention(&self, x: &Tensor, memory: &Tensor) -> Result<Tensor> {
+        self.cross_attention_span(x, memory, AttentionSpan::Full)
+    }
+
+    /// Cross-attention over the memory frames `span` allows (memory frame `j` is aligned with
+    /// query frame `j`): `x [b, tq, d]`, `memory [b, tk, d]` -> `[b, tq, d]`.
+    pub fn cross_attention_span(&self, x: &Tensor, memory: &Tensor, span: AttentionSpan) -> Result<Tensor> {
         let q = self.q.forward(x)?;
         let kv = self.kv.forward(memory)?;
         let d = self.d;
@@ -66,13 +78,46 @@ impl MultiheadAttention {
             let (b, tq, _) = q.dims3()?;
             let tk = kv.dim(1)?;
             let o = with_f32(&q, |qp| {
-                with_f32(&kv, |kvp| attention_raw(&Heads { q: qp, k: kvp, v: &kvp[d..], q_rs: d, kv_rs: 2 * d, b, tq, tk, h: self.n_head, dh: d / self.n_head }, None))
+                with_f32(&kv, |kvp| attention_span_raw(&Heads { q: qp, k: kvp, v: &kvp[d..], q_rs: d, kv_rs: 2 * d, b, tq, tk, h: self.n_head, dh: d / self.n_head }, span))
             })???;
             return self.out_proj.forward(&Tensor::from_vec(o, (b, tq, d), x.device())?);
         }
         let k = kv.narrow(2, 0, self.d)?;
         let v = kv.narrow(2, self.d, self.d)?;
-        self.attend(&q, &k, &v, None)
+        let (tq, tk) = (x.dim(1)?, memory.dim(1)?);
+        self.attend(&q, &k, &v, span.bias(tq, tk, x.device())?.as_ref())
+    }
+
+    /// One streaming step of causal self-attention for `n` sessions: `x [n, d]` (one frame
+    /// each) -> `[n, d]`; each session's keys and values are appended to its cache first.
+    pub fn step_self(&self, x: &Tensor, caches: &mut [&mut KvCache]) -> Result<Tensor> {
+        let qkv = self.qkv.forward(x)?;
+        let d = self.d;
+        let o = with_f32(&qkv, |p| self.step_attend(caches, |i| (&p[i * 3 * d..i * 3 * d + d], &p[i * 3 * d + d..i * 3 * d + 2 * d], &p[i * 3 * d + 2 * d..i * 3 * d + 3 * d])))??;
+        self.out_proj.forward(&Tensor::from_vec(o, (caches.len(), d), x.device())?)
+    }
+
+    /// One streaming step of causal cross-attention: queries `x [n, d]`, this frame's memory
+    /// `memory [n, d]` (appended to each session's cache) -> `[n, d]`.
+    pub fn step_cross(&self, x: &Tensor, memory: &Tensor, caches: &mut [&mut KvCache]) -> Result<Tensor> {
+        let q = self.q.forward(x)?;
+        let kv = self.kv.forward(memory)?;
+        let d = self.d;
+        let o = with_f32(&q, |qp| with_f32(&kv, |kvp| self.step_attend(caches, |i| (&qp[i * d..(i + 1) * d], &kvp[i * 2 * d..i * 2 * d + d], &kvp[i * 2 * d + d..(i + 1) * 2 * d]))))???;
+        self.out_proj.forward(&Tensor::from_vec(o, (caches.len(), d), x.device())?)
+    }
+
+    fn step_attend<'a>(&self, caches: &mut [&mut KvCache], rows: impl Fn(usize) -> (&'a [f32], &'a [f32], &'a [f32])) -> Result<Vec<f32>> {
+        let d = self.d;
+        let mut out = Vec::with_capacity(caches.len() * d);
+        for (i, cache) in caches.iter_mut().enumerate() {
+            let (q, k, v) = rows(i);
+            cache.push(k, v)?;
+            let len = cache.len();
+            let o = attention_raw(&Heads { q, k: &cache.k, v: &cache.v, q_rs: d, kv_rs: d, b: 1, tq: 1, tk: len, h: self.n_head, dh: d / self.n_head }, None)?;
+            out.extend_from_slice(&o);
+        }
+        Ok(out)
     }
 
     /// Attention over projected `q [b, tq, d]`, `k, v [b, tk, d]`; `bias [tq, tk]` is added to
@@ -96,6 +141,111 @@ impl MultiheadAttention {
     }
 }
 
+/// Which keys each query may attend to.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum AttentionSpan {
+    /// Every key (the official, bidirectional layers).
+    #[default]
+    Full,
+    /// Query frame `i` sees key frames `i - window < j <= i` (causal, sliding window).
+    Causal { window: usize },
+}
+
+impl AttentionSpan {
+    /// The additive score mask `[tq, tk]` (0 or -inf), or None for [`Self::Full`].
+    pub fn bias(&self, tq: usize, tk: usize, device: &candle_core::Device) -> Result<Option<Tensor>> {
+        match *self {
+            AttentionSpan::Full => Ok(None),
+            AttentionSpan::Causal { window } => {
+                let data: Vec<f32> = (0..tq).flat_map(|i| (0..tk).map(move |j| if j <= i && j + window > i { 0.0 } else { f32::NEG_INFINITY })).collect();
+                Ok(Some(Tensor::from_vec(data, (tq, tk), device)?))
+            }
+        }
+    }
+}
+
+/// The keys and values of the last `window` frames of one attention layer of one stream,
+/// oldest first (`[len, d]` each).
+#[derive(Clone, Debug, PartialEq)]
+pub struct KvCache {
+    window: usize,
+    d: usize,
+    k: Vec<f32>,
+    v: Vec<f32>,
+}
+
+impl KvCache {
+    /// An empty cache of `window` frames of width `d`.
+    pub fn new(window: usize, d: usize) -> Self {
+        Self { window: window.max(1), d, k: Vec::with_capacity(window * d), v: Vec::with_capacity(window * d) }
+    }
+
+    /// Frames held.
+    pub fn len(&self) -> usize {
+        self.k.len() / self.d.max(1)
+    }
+
+    /// True before the first frame.
+    pub fn is_empty(&self) -> bool {
+        self.k.is_empty()
+    }
+
+    /// Bytes held (bounded by the window).
+    pub fn size_bytes(&self) -> usize {
+        (self.k.capacity() + self.v.capacity()) * std::mem::size_of::<f32>()
+    }
+
+    /// Appends one frame's key and value, dropping the oldest beyond the window.
+    pub fn push(&mut self, k: &[f32], v: &[f32]) -> Result<()> {
+        if k.len() != self.d || v.len() != self.d {
+            candle_core::bail!("kv cache of width {} got rows of {} and {}", self.d, k.len(), v.len());
+        }
+        if self.len() == self.window {
+            self.k.drain(..self.d);
+            self.v.drain(..self.d);
+        }
+        self.k.extend_from_slice(k);
+        self.v.extend_from_slice(v);
+        Ok(())
+    }
+}
+
+/// [`attention_raw`] restricted to `span`. For a causal window, queries go in blocks of
+/// `window` frames, each against only the keys its block can see (cost linear in length).
+pub(crate) fn attention_span_raw(a: &Heads, span: AttentionSpan) -> Result<Vec<f32>> {
+    let AttentionSpan::Causal { window } = span else {
+        return attention_raw(a, None);
+    };
+    let d = a.h * a.dh;
+    let window = window.max(1);
+    let mut o = vec![0f32; a.b * a.tq * d];
+    for bi in 0..a.b {
+        let mut i0 = 0;
+        while i0 < a.tq {
+            let i1 = (i0 + window).min(a.tq);
+            let k0 = (i0 + 1).saturating_sub(window);
+            let k1 = i1.min(a.tk);
+            if k1 <= k0 {
+                candle_core::bail!("causal attention: query {i0} has no key (keys: {})", a.tk);
+            }
+            let bias: Vec<f32> = (i0..i1).flat_map(|i| (k0..k1).map(move |j| if j <= i && j + window > i { 0.0 } else { f32::NEG_INFINITY })).collect();
+            let heads = Heads {
+                q: &a.q[(bi * a.tq + i0) * a.q_rs..],
+                k: &a.k[(bi * a.tk + k0) * a.kv_rs..],
+                v: &a.v[(bi * a.tk + k0) * a.kv_rs..],
+                b: 1,
+                tq: i1 - i0,
+                tk: k1 - k0,
+                ..*a
+            };
+            let block = attention_raw(&heads, Some(&bias))?;
+            o[(bi * a.tq + i0) * d..(bi * a.tq + i1) * d].copy_from_slice(&block);
+            i0 = i1;
+        }
+    }
+    Ok(o)
+}
+
 /// True when `t` can take the raw-memory inference path.
 fn fast_path(t: &Tensor) -> bool {
     !t.track_op() && t.device().is_cpu() && t.dtype() == candle_core::DType::F32 && t.is_contiguous()
@@ -103,6 +253,7 @@ fn fast_path(t: &Tensor) -> bool {
 
 /// Head views into projected activations: head `hh` of query row `(bi, i)` is
 /// `q[(bi * tq + i) * q_rs + hh * dh ..][..dh]`, keys and values likewise with `kv_rs`.
+#[derive(Clone, Copy)]
 pub(crate) struct Heads<'a> {
     pub q: &'a [f32],
     pub k: &'a [f32],
@@ -183,7 +334,8 @@ pub(crate) fn attention_raw(a: &Heads, bias: Option<&[f32]>) -> Result<Vec<f32>>
         }
         Ok(out)
     };
-    let parts: Vec<Result<Vec<f32>>> = if tasks.len() > 1 { tasks.par_iter().map(one).collect() } else { tasks.iter().map(one).collect() };
+    let work = a.b * a.h * a.tq * a.tk * a.dh;
+    let parts: Vec<Result<Vec<f32>>> = if tasks.len() > 1 && work >= 1 << 16 { tasks.par_iter().map(one).collect() } else { tasks.iter().map(one).collect() };
     let mut o = vec![0f32; a.b * a.tq * d];
     for (&(bi, hh), part) in tasks.iter().zip(parts) {
         let part = part?;
@@ -235,7 +387,18 @@ impl TransformerEncoderLayer {
 
     /// `x [b, t, d]` -> `[b, t, d]` (bidirectional).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let x = self.norm1.forward(&(x + self.self_attn.self_attention(x)?)?)?;
+        self.forward_span(x, AttentionSpan::Full)
+    }
+
+    /// `x [b, t, d]` -> `[b, t, d]` with self-attention over `span`.
+    pub fn forward_span(&self, x: &Tensor, span: AttentionSpan) -> Result<Tensor> {
+        let x = self.norm1.forward(&(x + self.self_attn.self_attention_span(x, span)?)?)?;
+        self.norm2.forward(&(&x + self.ff.forward(&x)?)?)
+    }
+
+    /// One causal streaming step: `x [n, d]` (one frame of `n` sessions) -> `[n, d]`.
+    pub fn step(&self, x: &Tensor, caches: &mut [&mut KvCache]) -> Result<Tensor> {
+        let x = self.norm1.forward(&(x + self.self_attn.step_self(x, caches)?)?)?;
         self.norm2.forward(&(&x + self.ff.forward(&x)?)?)
     }
 }
@@ -267,8 +430,20 @@ impl TransformerDecoderLayer {
 
     /// `x [b, t, d]`, `memory [b, tm, d]` -> `[b, t, d]`.
     pub fn forward(&self, x: &Tensor, memory: &Tensor) -> Result<Tensor> {
-        let x = self.norm1.forward(&(x + self.self_attn.self_attention(x)?)?)?;
-        let x = self.norm2.forward(&(&x + self.multihead_attn.cross_attention(&x, memory)?)?)?;
+        self.forward_span(x, memory, AttentionSpan::Full)
+    }
+
+    /// As [`Self::forward`] with both attentions over `span` (memory frame-aligned with `x`).
+    pub fn forward_span(&self, x: &Tensor, memory: &Tensor, span: AttentionSpan) -> Result<Tensor> {
+        let x = self.norm1.forward(&(x + self.self_attn.self_attention_span(x, span)?)?)?;
+        let x = self.norm2.forward(&(&x + self.multihead_attn.cross_attention_span(&x, memory, span)?)?)?;
+        self.norm3.forward(&(&x + self.ff.forward(&x)?)?)
+    }
+
+    /// One causal streaming step: `x, memory [n, d]` -> `[n, d]`.
+    pub fn step(&self, x: &Tensor, memory: &Tensor, self_caches: &mut [&mut KvCache], cross_caches: &mut [&mut KvCache]) -> Result<Tensor> {
+        let x = self.norm1.forward(&(x + self.self_attn.step_self(x, self_caches)?)?)?;
+        let x = self.norm2.forward(&(&x + self.multihead_attn.step_cross(&x, memory, cross_caches)?)?)?;
         self.norm3.forward(&(&x + self.ff.forward(&x)?)?)
     }
 }
@@ -319,6 +494,16 @@ impl PeriodicPositionalEncoding {
     /// True for an empty table.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
+    }
+
+    /// `x [b, t, d]` -> `x + pe[(start + i) % period]` for frame `i`: the encoding of the
+    /// absolute frame index (streaming), periodic so any length works.
+    pub fn forward_from(&self, x: &Tensor, start: usize, period: usize) -> Result<Tensor> {
+        let t = x.dim(1)?;
+        let period = period.clamp(1, self.len());
+        let idx: Vec<u32> = (0..t).map(|i| ((start + i) % period) as u32).collect();
+        let idx = Tensor::from_vec(idx, t, x.device())?;
+        x.broadcast_add(&self.pe.squeeze(0)?.index_select(&idx, 0)?.unsqueeze(0)?)
     }
 
     /// `x [b, t, d]` -> `x + pe[:, :t]`; `t` must not exceed [`Self::len`].
