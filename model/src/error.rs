@@ -32,6 +32,10 @@ pub enum ModelError {
     /// An error inside candle (shape errors in model code end up here).
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+
+    /// A dataset file (BEAT2 npz / WAV / TextGrid / split / vocabulary) is unusable.
+    #[error(transparent)]
+    Data(#[from] crate::data::DataError),
 }
 
 /// Result alias of this crate.

@@ -398,6 +398,7 @@ impl Checker<'_> {
             dims: fx.config_usize("vae_test_dim")?,
             codebook: if with_codebook { fx.config_usize("vae_codebook_size")? } else { 0 },
             beta: if with_codebook { fx.config_f64("vae_quantizer_lambda").unwrap_or(1.0) } else { 0.0 },
+            causal: false,
         })
     }
 

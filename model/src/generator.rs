@@ -159,7 +159,7 @@ impl GlobalScan {
         let (h, af, mf) = (cfg.hidden_size, cfg.audio_f, cfg.motion_f);
         Ok(Self {
             learnable_query: vb.get_with_hints((1, 1, cfg.motion_dims()), "learnable_query", Init::Const(0.0))?,
-            motion_encoder: VqEncoder::new(3, cfg.motion_dims(), mf, vb.pp("motion_encoder"))?,
+            motion_encoder: VqEncoder::new(3, cfg.motion_dims(), mf, false, vb.pp("motion_encoder"))?,
             motion_proj1: Mlp::new(mf, h, mf, vb.pp("motion_proj1"))?,
             motion_proj2: Linear::new(mf, h, true, vb.pp("motion_proj2"))?,
             position_embeddings: PeriodicPositionalEncoding::new(h, cfg.pose_length, cfg.pose_length, vb.pp("position_embeddings"))?,

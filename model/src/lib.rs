@@ -10,14 +10,18 @@
 //! * [`vq`]: the per-part VQ-VAEs and the global-motion VAE.
 //! * [`generator`]: the MambaTalk generator (fusion, speakers, GlobalScan, LocalScan).
 //! * [`rotation`], [`skeleton`]: rotation conversions, SMPL-X joints, part masks, vector layouts.
+//! * [`kinematics`]: SMPL-X forward kinematics (built-in rest skeleton or a model file) and foot contacts.
+//! * [`data`]: the BEAT2 dataset reader (npz, WAV, TextGrid, vocabulary, windows, part vectors).
 //! * [`pipeline`]: official windowed inference from audio features to SMPL-X motion.
 //! * [`stream`]: the causal streaming configuration and its incremental engine.
 //! * [`weights`]: safetensors / PyTorch checkpoint loading with strict name and shape checks.
 
 pub mod audio;
+pub mod data;
 pub mod error;
 pub mod fixture;
 pub mod generator;
+pub mod kinematics;
 pub mod mamba;
 pub mod nn;
 pub mod pipeline;

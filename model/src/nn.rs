@@ -431,6 +431,63 @@ impl Conv1d {
         Ok((dst, t_out))
     }
 
+    /// A fresh streaming state: the conv must have stride 1 and `pad_left + pad_right = k - 1`
+    /// (its whole-sequence output has one row per input row). The first `pad_right` outputs
+    /// of a stream are warm-up and are not emitted.
+    pub fn stream_state(&self) -> Result<ConvState> {
+        let (_, in_c, k) = self.weight.dims3()?;
+        if self.stride != 1 || self.pad_left + self.pad_right + 1 != k {
+            candle_core::bail!("only stride-1 convs with pad_left + pad_right = k - 1 can stream");
+        }
+        Ok(ConvState { buf: vec![0.0; (k - 1) * in_c], warmup: self.pad_right })
+    }
+
+    /// Frames the output lags the input when streaming (the right context).
+    pub fn lookahead(&self) -> usize {
+        self.pad_right
+    }
+
+    /// One streaming step for `n` streams: `x [n, in]` (one new input frame each) ->
+    /// `[n, out]`, the output frame `lookahead()` frames back; `ready[i]` is false while
+    /// stream `i` is still warming up (its row is then meaningless and must be dropped).
+    pub fn step_multi(&self, x: &[f32], states: &mut [&mut ConvState]) -> Result<(Vec<f32>, Vec<bool>)> {
+        let (out_c, in_c, k) = self.weight.dims3()?;
+        let n = states.len();
+        if x.len() != n * in_c || states.iter().any(|s| s.buf.len() != (k - 1) * in_c) {
+            candle_core::bail!("conv step: {} values for {n} streams of {in_c} channels", x.len());
+        }
+        let (w, bias) = self.packed()?;
+        let kin = k * in_c;
+        let mut cols = Vec::with_capacity(n * kin);
+        for (i, s) in states.iter_mut().enumerate() {
+            cols.extend_from_slice(&s.buf);
+            cols.extend_from_slice(&x[i * in_c..(i + 1) * in_c]);
+            // Shift: keep the last k-1 inputs.
+            let start = cols.len() - (k - 1) * in_c;
+            s.buf.copy_from_slice(&cols[start..]);
+        }
+        let mut out = Vec::with_capacity(n * out_c);
+        for _ in 0..n {
+            out.extend_from_slice(bias);
+        }
+        // SAFETY: out is n x out_c, cols is n x (k*in_c), w is (k*in_c) x out_c, row-major.
+        unsafe {
+            sgemm(&Gemm { m: n, n: out_c, k: kin, dst: out.as_mut_ptr(), dst_rs: out_c, lhs: cols.as_ptr(), lhs_rs: kin, rhs: w.as_ptr(), rhs_rs: out_c as isize, rhs_cs: 1, accumulate: true })?;
+        }
+        let ready = states
+            .iter_mut()
+            .map(|s| {
+                if s.warmup > 0 {
+                    s.warmup -= 1;
+                    false
+                } else {
+                    true
+                }
+            })
+            .collect();
+        Ok((out, ready))
+    }
+
     /// `weight [out, in, k]`.
     pub fn weight(&self) -> &Tensor {
         &self.weight
@@ -466,6 +523,20 @@ impl Module for Conv1d {
             x.pad_with_zeros(2, self.pad_left, self.pad_right)?.conv1d(&self.weight, 0, self.stride, 1, 1)?
         };
         y.broadcast_add(&self.bias.reshape((1, self.bias.elem_count(), 1))?)
+    }
+}
+
+/// Streaming state of one conv for one stream: its last `k - 1` inputs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ConvState {
+    buf: Vec<f32>,
+    warmup: usize,
+}
+
+impl ConvState {
+    /// Bytes held.
+    pub fn size_bytes(&self) -> usize {
+        self.buf.capacity() * std::mem::size_of::<f32>()
     }
 }
 

@@ -50,7 +50,7 @@ pub struct OfficialConfig {
 impl OfficialConfig {
     /// The published configuration (`configs/mambatalk.yaml` and the `cnn_vqvae_*_30.yaml`).
     pub fn official() -> Self {
-        let vq = |layers, dims, codebook| VqConfig { layers, width: 256, dims, codebook, beta: 1.0 };
+        let vq = |layers, dims, codebook| VqConfig { layers, width: 256, dims, codebook, beta: 1.0, causal: false };
         Self {
             generator: GeneratorConfig::official(),
             face: vq(2, 106, 256),

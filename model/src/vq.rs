@@ -8,7 +8,7 @@ use candle_core::{D, DType, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use crate::nn::{Conv1d, leaky_relu};
+use crate::nn::{Conv1d, ConvState, leaky_relu};
 
 /// LeakyReLU slope of the VQ encoders and decoders.
 const SLOPE: f64 = 0.2;
@@ -26,6 +26,47 @@ pub struct VqConfig {
     pub codebook: usize,
     /// Commitment weight `beta` (`vae_quantizer_lambda`).
     pub beta: f64,
+    /// Causal convolutions (left padding only), for streaming decoders. The official models
+    /// are symmetric (false).
+    #[serde(default)]
+    pub causal: bool,
+}
+
+/// A k=3 stride-1 conv, symmetric (official) or causal.
+fn conv3(c_in: usize, c_out: usize, causal: bool, vb: VarBuilder) -> Result<Conv1d> {
+    let c = Conv1d::new(c_in, c_out, 3, 1, 1, vb)?;
+    Ok(if causal { c.with_padding(2, 0) } else { c })
+}
+
+/// Streaming state of a stack of causal convs for one stream (one [`ConvState`] per conv).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ConvStackState {
+    convs: Vec<ConvState>,
+}
+
+impl ConvStackState {
+    /// Bytes held.
+    pub fn size_bytes(&self) -> usize {
+        self.convs.iter().map(ConvState::size_bytes).sum()
+    }
+}
+
+/// Steps conv number `j` of every stream's stack: `x [n, in]` -> `[n, out]`.
+fn step_conv(conv: &Conv1d, j: usize, x: &[f32], states: &mut [&mut ConvStackState]) -> Result<Vec<f32>> {
+    let mut cs: Vec<&mut ConvState> = states.iter_mut().map(|s| &mut s.convs[j]).collect();
+    let (y, ready) = conv.step_multi(x, &mut cs)?;
+    if ready.iter().any(|r| !r) {
+        candle_core::bail!("a causal conv stack cannot have warm-up frames");
+    }
+    Ok(y)
+}
+
+fn lrelu_in_place(v: &mut [f32]) {
+    for x in v.iter_mut() {
+        if *x < 0.0 {
+            *x *= SLOPE as f32;
+        }
+    }
 }
 
 /// `ResBlock(c)`: `x + conv(lrelu(conv(x)))`, k=3, padding 1 (`model.0`, `model.2`).
@@ -37,8 +78,23 @@ pub struct ResBlock {
 
 impl ResBlock {
     /// Loads `model.0` and `model.2` under `vb`.
-    pub fn new(c: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { conv0: Conv1d::new(c, c, 3, 1, 1, vb.pp("model.0"))?, conv2: Conv1d::new(c, c, 3, 1, 1, vb.pp("model.2"))? })
+    pub fn new(c: usize, causal: bool, vb: VarBuilder) -> Result<Self> {
+        Ok(Self { conv0: conv3(c, c, causal, vb.pp("model.0"))?, conv2: conv3(c, c, causal, vb.pp("model.2"))? })
+    }
+
+    fn convs(&self) -> [&Conv1d; 2] {
+        [&self.conv0, &self.conv2]
+    }
+
+    /// Streaming step; uses convs `j` and `j + 1` of the stack states.
+    fn step(&self, j: usize, x: &[f32], states: &mut [&mut ConvStackState]) -> Result<Vec<f32>> {
+        let mut h = step_conv(&self.conv0, j, x, states)?;
+        lrelu_in_place(&mut h);
+        let mut y = step_conv(&self.conv2, j + 1, &h, states)?;
+        for (a, b) in y.iter_mut().zip(x) {
+            *a += b;
+        }
+        Ok(y)
     }
 }
 
@@ -57,13 +113,36 @@ pub struct VqEncoder {
 
 impl VqEncoder {
     /// Loads `main.{3i}` (conv) and `main.{3i+2}` (ResBlock) for `i < layers` under `vb`.
-    pub fn new(layers: usize, in_dim: usize, width: usize, vb: VarBuilder) -> Result<Self> {
+    pub fn new(layers: usize, in_dim: usize, width: usize, causal: bool, vb: VarBuilder) -> Result<Self> {
         let mut stages = Vec::with_capacity(layers);
         for i in 0..layers {
             let c_in = if i == 0 { in_dim } else { width };
-            stages.push((Conv1d::new(c_in, width, 3, 1, 1, vb.pp(format!("main.{}", 3 * i)))?, ResBlock::new(width, vb.pp(format!("main.{}", 3 * i + 2)))?));
+            stages.push((conv3(c_in, width, causal, vb.pp(format!("main.{}", 3 * i)))?, ResBlock::new(width, causal, vb.pp(format!("main.{}", 3 * i + 2)))?));
         }
         Ok(Self { stages })
+    }
+
+    /// A fresh streaming state (causal encoders only).
+    pub fn stream_state(&self) -> Result<ConvStackState> {
+        let mut convs = Vec::new();
+        for (c, r) in &self.stages {
+            convs.push(c.stream_state()?);
+            for rc in r.convs() {
+                convs.push(rc.stream_state()?);
+            }
+        }
+        Ok(ConvStackState { convs })
+    }
+
+    /// One frame of `n` streams: `x [n, in_dim]` -> `[n, width]`.
+    pub fn step_multi(&self, x: &[f32], states: &mut [&mut ConvStackState]) -> Result<Vec<f32>> {
+        let mut h = x.to_vec();
+        for (i, (conv, res)) in self.stages.iter().enumerate() {
+            let mut y = step_conv(conv, 3 * i, &h, states)?;
+            lrelu_in_place(&mut y);
+            h = res.step(3 * i + 1, &y, states)?;
+        }
+        Ok(h)
     }
 
     /// `x [batch, frames, in_dim]` -> `[batch, frames, width]`.
@@ -87,15 +166,40 @@ pub struct VqDecoder {
 
 impl VqDecoder {
     /// Loads `main.0`, `main.1` (ResBlocks), `main.{2+2i}` (convs) and `main.{2+2n}` under `vb`.
-    pub fn new(layers: usize, width: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
-        let res = [ResBlock::new(width, vb.pp("main.0"))?, ResBlock::new(width, vb.pp("main.1"))?];
+    pub fn new(layers: usize, width: usize, out_dim: usize, causal: bool, vb: VarBuilder) -> Result<Self> {
+        let res = [ResBlock::new(width, causal, vb.pp("main.0"))?, ResBlock::new(width, causal, vb.pp("main.1"))?];
         let mut convs = Vec::with_capacity(layers);
         for i in 0..layers {
             let c_out = if i + 1 == layers { out_dim } else { width };
-            convs.push(Conv1d::new(width, c_out, 3, 1, 1, vb.pp(format!("main.{}", 2 + 2 * i)))?);
+            convs.push(conv3(width, c_out, causal, vb.pp(format!("main.{}", 2 + 2 * i)))?);
         }
-        let last = Conv1d::new(out_dim, out_dim, 3, 1, 1, vb.pp(format!("main.{}", 2 + 2 * layers)))?;
+        let last = conv3(out_dim, out_dim, causal, vb.pp(format!("main.{}", 2 + 2 * layers)))?;
         Ok(Self { res, convs, last })
+    }
+
+    /// A fresh streaming state (causal decoders only).
+    pub fn stream_state(&self) -> Result<ConvStackState> {
+        let mut convs = Vec::new();
+        for r in &self.res {
+            for c in r.convs() {
+                convs.push(c.stream_state()?);
+            }
+        }
+        for c in self.convs.iter().chain([&self.last]) {
+            convs.push(c.stream_state()?);
+        }
+        Ok(ConvStackState { convs })
+    }
+
+    /// One latent frame of `n` streams: `z [n, width]` -> `[n, out_dim]`.
+    pub fn step_multi(&self, z: &[f32], states: &mut [&mut ConvStackState]) -> Result<Vec<f32>> {
+        let mut h = self.res[0].step(0, z, states)?;
+        h = self.res[1].step(2, &h, states)?;
+        for (i, c) in self.convs.iter().enumerate() {
+            h = step_conv(c, 4 + i, &h, states)?;
+            lrelu_in_place(&mut h);
+        }
+        step_conv(&self.last, 4 + self.convs.len(), &h, states)
     }
 
     /// `z [batch, frames, width]` -> `[batch, frames, out_dim]`.
@@ -210,9 +314,9 @@ impl VqVae {
         }
         Ok(Self {
             cfg,
-            encoder: VqEncoder::new(cfg.layers, cfg.dims, cfg.width, vb.pp("encoder"))?,
+            encoder: VqEncoder::new(cfg.layers, cfg.dims, cfg.width, false, vb.pp("encoder"))?,
             quantizer: Quantizer::new(cfg.codebook, cfg.width, cfg.beta, vb.pp("quantizer"))?,
-            decoder: VqDecoder::new(cfg.layers, cfg.width, cfg.dims, vb.pp("decoder"))?,
+            decoder: VqDecoder::new(cfg.layers, cfg.width, cfg.dims, cfg.causal, vb.pp("decoder"))?,
         })
     }
 
@@ -251,6 +355,11 @@ impl VqVae {
         self.decoder.forward(z)
     }
 
+    /// The decoder.
+    pub fn decoder(&self) -> &VqDecoder {
+        &self.decoder
+    }
+
     /// The full forward of the reference.
     pub fn forward(&self, x: &Tensor) -> Result<VqVaeOutput> {
         let q = self.quantizer.forward(&self.encoder.forward(x)?)?;
@@ -270,8 +379,8 @@ impl Vae {
     /// Loads `encoder` and `decoder` under `vb`.
     pub fn new(cfg: VqConfig, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            encoder: VqEncoder::new(cfg.layers, cfg.dims, cfg.width, vb.pp("encoder"))?,
-            decoder: VqDecoder::new(cfg.layers, cfg.width, cfg.dims, vb.pp("decoder"))?,
+            encoder: VqEncoder::new(cfg.layers, cfg.dims, cfg.width, false, vb.pp("encoder"))?,
+            decoder: VqDecoder::new(cfg.layers, cfg.width, cfg.dims, cfg.causal, vb.pp("decoder"))?,
         })
     }
 
@@ -283,5 +392,15 @@ impl Vae {
     /// `x [batch, frames, dims]` -> reconstruction `[batch, frames, dims]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.decoder.forward(&self.encoder.forward(x)?)
+    }
+
+    /// The encoder.
+    pub fn encoder(&self) -> &VqEncoder {
+        &self.encoder
+    }
+
+    /// The decoder.
+    pub fn decoder(&self) -> &VqDecoder {
+        &self.decoder
     }
 }

@@ -9,7 +9,7 @@ use mambatalk_model::weights::seeded_var_builder;
 
 fn small_config() -> OfficialConfig {
     let k = 32;
-    let vq = |layers, dims, codebook| VqConfig { layers, width: k, dims, codebook, beta: 1.0 };
+    let vq = |layers, dims, codebook| VqConfig { layers, width: k, dims, codebook, beta: 1.0, causal: false };
     OfficialConfig {
         generator: GeneratorConfig { hidden_size: 64, audio_f: 64, motion_f: 32, vae_codebook_size: k, word_index_num: 50, ..GeneratorConfig::official() },
         face: vq(2, 106, k),

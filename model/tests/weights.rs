@@ -15,7 +15,7 @@ fn face_weights() -> Weights {
     Weights::from_pytorch(fixtures().join("vqvae_face_official_format.bin"), &Device::Cpu).expect("official .bin")
 }
 
-const FACE: VqConfig = VqConfig { layers: 2, width: 256, dims: 106, codebook: 256, beta: 1.0 };
+const FACE: VqConfig = VqConfig { layers: 2, width: 256, dims: 106, codebook: 256, beta: 1.0, causal: false };
 
 fn build(w: &Weights) -> Result<VqVae, ModelError> {
     w.build(DType::F32, &Device::Cpu, |vb| VqVae::new(FACE, vb))

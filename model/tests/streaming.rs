@@ -1,0 +1,151 @@
+//! The streaming contract: every causal block run chunk by chunk (down to one frame) with
+//! carried state equals the same block run on the whole sequence.
+
+use candle_core::{DType, Device, Tensor};
+use mambatalk_model::mamba::{MambaModel, MambaScan, MambaState};
+use mambatalk_model::transformer::{AttentionSpan, KvCache, TransformerDecoderLayer, TransformerEncoderLayer};
+use mambatalk_model::vq::{VqConfig, VqVae};
+use mambatalk_model::weights::seeded_var_builder;
+
+const TOL: f32 = 1e-4;
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b).expect("sub").abs().expect("abs").flatten_all().expect("flat").max(0).expect("max").to_scalar::<f32>().expect("scalar")
+}
+
+fn randn(shape: (usize, usize, usize), seed: u64) -> Tensor {
+    // Deterministic pseudo-random input.
+    let n = shape.0 * shape.1 * shape.2;
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let data: Vec<f32> = (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect();
+    Tensor::from_vec(data, shape, &Device::Cpu).expect("tensor")
+}
+
+/// Chunk sizes used everywhere: single frames, primes, and the whole.
+fn chunkings(t: usize) -> Vec<Vec<usize>> {
+    let mut out = vec![vec![1; t], vec![t]];
+    for c in [7usize, 13] {
+        let mut v = vec![c; t / c];
+        if t % c != 0 {
+            v.push(t % c);
+        }
+        out.push(v);
+    }
+    // Irregular sizes.
+    let mut v = vec![];
+    let (mut left, mut k) = (t, 1usize);
+    while left > 0 {
+        let c = (k * 5 % 11 + 1).min(left);
+        v.push(c);
+        left -= c;
+        k += 1;
+    }
+    out.push(v);
+    out
+}
+
+#[test]
+fn mamba_scan_chunked_equals_whole() {
+    let dev = Device::Cpu;
+    let scan = MambaScan::new(32, 24, 2, 48, seeded_var_builder(1, DType::F32, &dev)).expect("scan");
+    let t = 90;
+    let x = randn((2, t, 32), 3);
+    let whole = scan.forward(&x).expect("whole");
+    for chunks in chunkings(t) {
+        // Two independent sequences stepped as a batch of separate states.
+        let mut s0 = scan.zero_states(1);
+        let mut s1 = scan.zero_states(1);
+        let mut outs = vec![];
+        let mut at = 0;
+        for c in chunks {
+            let xc = x.narrow(1, at, c).expect("narrow");
+            let mut st: Vec<&mut [MambaState]> = vec![&mut s0, &mut s1];
+            outs.push(scan.step_multi(&xc, &mut st).expect("step"));
+            at += c;
+        }
+        let streamed = Tensor::cat(&outs, 1).expect("cat");
+        assert!(max_diff(&streamed, &whole) < TOL, "diff {}", max_diff(&streamed, &whole));
+    }
+}
+
+#[test]
+fn causal_encoder_layer_steps_equal_the_masked_sequence() {
+    let dev = Device::Cpu;
+    let layer = TransformerEncoderLayer::new(32, 4, 32, seeded_var_builder(2, DType::F32, &dev)).expect("layer");
+    let (t, w) = (70, 16);
+    let x = randn((2, t, 32), 5);
+    let whole = layer.forward_span(&x, AttentionSpan::Causal { window: w }).expect("whole");
+    let mut caches = [KvCache::new(w, 32), KvCache::new(w, 32)];
+    let mut outs = vec![];
+    for i in 0..t {
+        let xi = x.narrow(1, i, 1).expect("narrow").reshape((2, 32)).expect("reshape");
+        let [c0, c1] = &mut caches;
+        outs.push(layer.step(&xi, &mut [c0, c1]).expect("step").unsqueeze(1).expect("unsqueeze"));
+    }
+    let streamed = Tensor::cat(&outs, 1).expect("cat");
+    assert!(max_diff(&streamed, &whole) < TOL, "diff {}", max_diff(&streamed, &whole));
+    assert!(caches[0].len() == w);
+}
+
+#[test]
+fn causal_decoder_layer_steps_equal_the_masked_sequence() {
+    let dev = Device::Cpu;
+    let layer = TransformerDecoderLayer::new(32, 4, 32, seeded_var_builder(3, DType::F32, &dev)).expect("layer");
+    let (t, w) = (50, 8);
+    let x = randn((1, t, 32), 6);
+    let mem = randn((1, t, 32), 7);
+    let whole = layer.forward_span(&x, &mem, AttentionSpan::Causal { window: w }).expect("whole");
+    let (mut sc, mut cc) = (KvCache::new(w, 32), KvCache::new(w, 32));
+    let mut outs = vec![];
+    for i in 0..t {
+        let xi = x.narrow(1, i, 1).expect("x").reshape((1, 32)).expect("r");
+        let mi = mem.narrow(1, i, 1).expect("m").reshape((1, 32)).expect("r");
+        outs.push(layer.step(&xi, &mi, &mut [&mut sc], &mut [&mut cc]).expect("step").unsqueeze(1).expect("u"));
+    }
+    let streamed = Tensor::cat(&outs, 1).expect("cat");
+    assert!(max_diff(&streamed, &whole) < TOL, "diff {}", max_diff(&streamed, &whole));
+}
+
+#[test]
+fn causal_mamba_model_steps_equal_the_sequence() {
+    let dev = Device::Cpu;
+    let model = MambaModel::new(32, 1, 32, seeded_var_builder(4, DType::F32, &dev)).expect("model");
+    let (t, w) = (40, 12);
+    let x = randn((1, t, 32), 8);
+    let whole = model.forward_span(&x, AttentionSpan::Causal { window: w }).expect("whole");
+    let mut cache = KvCache::new(w, 32);
+    let mut states = model.zero_states();
+    let mut outs = vec![];
+    for i in 0..t {
+        let xi = x.narrow(1, i, 1).expect("x");
+        let mut st: Vec<&mut [MambaState]> = vec![&mut states];
+        outs.push(model.step_multi(&xi, &mut [&mut cache], &mut st).expect("step"));
+    }
+    let streamed = Tensor::cat(&outs, 1).expect("cat");
+    assert!(max_diff(&streamed, &whole) < TOL, "diff {}", max_diff(&streamed, &whole));
+}
+
+#[test]
+fn causal_vq_decoder_streams_frame_by_frame() {
+    let dev = Device::Cpu;
+    let cfg = VqConfig { layers: 2, width: 32, dims: 78, codebook: 16, beta: 1.0, causal: true };
+    let vq = VqVae::new(cfg, seeded_var_builder(5, DType::F32, &dev)).expect("vq");
+    let t = 45;
+    let z = randn((1, t, 32), 9);
+    let whole = vq.decode_latent(&z).expect("whole");
+    let mut st = vq.decoder().stream_state().expect("state");
+    let zs = z.flatten_all().expect("f").to_vec1::<f32>().expect("v");
+    let mut out = vec![];
+    for i in 0..t {
+        out.extend(vq.decoder().step_multi(&zs[i * 32..(i + 1) * 32], &mut [&mut st]).expect("step"));
+    }
+    let streamed = Tensor::from_vec(out, (1, t, 78), &dev).expect("t");
+    assert!(max_diff(&streamed, &whole) < TOL, "diff {}", max_diff(&streamed, &whole));
+}
