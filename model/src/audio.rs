@@ -246,3 +246,112 @@ pub fn official_features(x: &[f32], ctc_ids: Option<&[f32]>) -> crate::Result<Ve
     }
     Ok(out)
 }
+
+/// The `stream` configuration's audio encoder: causal convolutions over the 30 fps
+/// front-end features ([`crate::stream::frontend`]), `[batch, frames, features]` ->
+/// `[batch, frames, out_dim]`, one output per input frame.
+///
+/// `norm.{mean,std}` (fixed dataset statistics) normalise the features; `conv0` (kernel
+/// `lookahead + 3`: two past frames, the current one and `lookahead` future ones) and
+/// `layers - 1` residual causal k=3 convs (`convs.{i}`) with LeakyReLU(0.2) follow; `out` is a
+/// Linear. The right context of `conv0` is the encoder's whole look-ahead.
+#[derive(Clone, Debug)]
+pub struct FrameEncoder {
+    mean: Vec<f32>,
+    inv_std: Vec<f32>,
+    conv0: Conv1d,
+    convs: Vec<Conv1d>,
+    out: Linear,
+}
+
+/// Streaming state of a [`FrameEncoder`] for one stream.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameEncoderState {
+    convs: Vec<crate::nn::ConvState>,
+}
+
+impl FrameEncoderState {
+    /// Bytes held.
+    pub fn size_bytes(&self) -> usize {
+        self.convs.iter().map(|c| c.size_bytes()).sum()
+    }
+}
+
+const FRAME_SLOPE: f32 = 0.2;
+
+impl FrameEncoder {
+    /// Loads `norm.{mean,std}`, `conv0`, `convs.{i}`, `out` under `vb`.
+    pub fn new(features: usize, out_dim: usize, layers: usize, lookahead: usize, vb: VarBuilder) -> Result<Self> {
+        let mean = vb.pp("norm").get_with_hints(features, "mean", candle_nn::Init::Const(0.0))?.to_vec1::<f32>()?;
+        let std = vb.pp("norm").get_with_hints(features, "std", candle_nn::Init::Const(1.0))?.to_vec1::<f32>()?;
+        let inv_std = std.iter().map(|s| 1.0 / s.max(1e-6)).collect();
+        let conv0 = Conv1d::new(features, out_dim, lookahead + 3, 1, 0, vb.pp("conv0"))?.with_padding(2, lookahead);
+        let convs = (0..layers.saturating_sub(1))
+            .map(|i| Ok(Conv1d::new(out_dim, out_dim, 3, 1, 0, vb.pp(format!("convs.{i}")))?.with_padding(2, 0)))
+            .collect::<Result<_>>()?;
+        let out = Linear::new(out_dim, out_dim, true, vb.pp("out"))?;
+        Ok(Self { mean, inv_std, conv0, convs, out })
+    }
+
+    /// Frames of look-ahead (the output lags the input by this much when streaming).
+    pub fn lookahead(&self) -> usize {
+        self.conv0.lookahead()
+    }
+
+    fn normalise(&self, x: &mut [f32]) {
+        let f = self.mean.len();
+        for row in x.chunks_exact_mut(f) {
+            for ((v, m), s) in row.iter_mut().zip(&self.mean).zip(&self.inv_std) {
+                *v = (*v - m) * s;
+            }
+        }
+    }
+
+    /// Whole sequences: `x [batch, frames, features]` -> `[batch, frames, out_dim]` (zeros
+    /// past the end stand in for the look-ahead of the last frames).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, t, f) = x.dims3()?;
+        let mut v = x.flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?;
+        self.normalise(&mut v);
+        let mut h = self.conv0.forward_time_major(&Tensor::from_vec(v, (b, t, f), x.device())?)?;
+        h = leaky_relu(&h, FRAME_SLOPE as f64)?;
+        for c in &self.convs {
+            h = (&h + leaky_relu(&c.forward_time_major(&h)?, FRAME_SLOPE as f64)?)?;
+        }
+        self.out.forward(&h)
+    }
+
+    /// A fresh streaming state.
+    pub fn stream_state(&self) -> Result<FrameEncoderState> {
+        let convs = std::iter::once(&self.conv0).chain(&self.convs).map(|c| c.stream_state()).collect::<Result<_>>()?;
+        Ok(FrameEncoderState { convs })
+    }
+
+    /// One input frame for each of `n` streams: `x [n, features]` -> `([n, out_dim], ready)`:
+    /// row `i` is the encoding of frame `lookahead()` frames back, meaningless while
+    /// `ready[i]` is false (the first `lookahead()` steps of a stream).
+    pub fn step_multi(&self, x: &[f32], states: &mut [&mut FrameEncoderState], device: &candle_core::Device) -> Result<(Tensor, Vec<bool>)> {
+        let n = states.len();
+        let mut v = x.to_vec();
+        self.normalise(&mut v);
+        let mut cs: Vec<&mut crate::nn::ConvState> = states.iter_mut().map(|s| &mut s.convs[0]).collect();
+        let (mut h, ready) = self.conv0.step_multi(&v, &mut cs)?;
+        for v in h.iter_mut() {
+            if *v < 0.0 {
+                *v *= FRAME_SLOPE;
+            }
+        }
+        for (j, c) in self.convs.iter().enumerate() {
+            // Warming-up streams feed their (dropped) rows too: their conv buffers only ever
+            // hold frames before the stream's first real output... so reset below.
+            let mut cs: Vec<&mut crate::nn::ConvState> = states.iter_mut().map(|s| &mut s.convs[j + 1]).collect();
+            let (mut y, _) = c.step_multi(&h, &mut cs)?;
+            for (a, b) in y.iter_mut().zip(&h) {
+                *a = if *a < 0.0 { *a * FRAME_SLOPE } else { *a } + b;
+            }
+            h = y;
+        }
+        let out = self.out.forward(&Tensor::from_vec(h, (n, self.out.out_dim()), device)?)?;
+        Ok((out, ready))
+    }
+}
