@@ -327,31 +327,42 @@ impl FrameEncoder {
         Ok(FrameEncoderState { convs })
     }
 
-    /// One input frame for each of `n` streams: `x [n, features]` -> `([n, out_dim], ready)`:
-    /// row `i` is the encoding of frame `lookahead()` frames back, meaningless while
-    /// `ready[i]` is false (the first `lookahead()` steps of a stream).
-    pub fn step_multi(&self, x: &[f32], states: &mut [&mut FrameEncoderState], device: &candle_core::Device) -> Result<(Tensor, Vec<bool>)> {
+    /// One input frame for each of `n` streams: `x [n, features]` (raw front-end features,
+    /// or `None` for the zero frames that flush the look-ahead at the end of a stream).
+    /// Returns the encodings `[m, out_dim]` of the streams whose output became ready, and
+    /// their indices: stream `i`'s output is its frame `lookahead()` steps back, and nothing
+    /// comes out during its first `lookahead()` steps.
+    pub fn step_multi(&self, x: Option<&[f32]>, states: &mut [&mut FrameEncoderState], device: &candle_core::Device) -> Result<(Tensor, Vec<usize>)> {
         let n = states.len();
-        let mut v = x.to_vec();
-        self.normalise(&mut v);
-        let mut cs: Vec<&mut crate::nn::ConvState> = states.iter_mut().map(|s| &mut s.convs[0]).collect();
-        let (mut h, ready) = self.conv0.step_multi(&v, &mut cs)?;
-        for v in h.iter_mut() {
-            if *v < 0.0 {
-                *v *= FRAME_SLOPE;
+        let f = self.mean.len();
+        let v = match x {
+            Some(x) => {
+                let mut v = x.to_vec();
+                self.normalise(&mut v);
+                v
             }
-        }
-        for (j, c) in self.convs.iter().enumerate() {
-            // Warming-up streams feed their (dropped) rows too: their conv buffers only ever
-            // hold frames before the stream's first real output... so reset below.
-            let mut cs: Vec<&mut crate::nn::ConvState> = states.iter_mut().map(|s| &mut s.convs[j + 1]).collect();
-            let (mut y, _) = c.step_multi(&h, &mut cs)?;
+            // Zeros in the normalised domain, as the whole-sequence padding.
+            None => vec![0.0; n * f],
+        };
+        let mut cs: Vec<&mut crate::nn::ConvState> = states.iter_mut().map(|s| &mut s.convs[0]).collect();
+        let (h, ready) = self.conv0.step_multi(&v, &mut cs)?;
+        let c = self.conv0.out_channels();
+        let idx: Vec<usize> = (0..n).filter(|&i| ready[i]).collect();
+        let mut h: Vec<f32> = idx.iter().flat_map(|&i| h[i * c..(i + 1) * c].iter().map(|&v| if v < 0.0 { v * FRAME_SLOPE } else { v })).collect();
+        for (j, conv) in self.convs.iter().enumerate() {
+            let mut cs: Vec<&mut crate::nn::ConvState> = Vec::with_capacity(idx.len());
+            for (i, s) in states.iter_mut().enumerate() {
+                if ready[i] {
+                    cs.push(&mut s.convs[j + 1]);
+                }
+            }
+            let (mut y, _) = conv.step_multi(&h, &mut cs)?;
             for (a, b) in y.iter_mut().zip(&h) {
                 *a = if *a < 0.0 { *a * FRAME_SLOPE } else { *a } + b;
             }
             h = y;
         }
-        let out = self.out.forward(&Tensor::from_vec(h, (n, self.out.out_dim()), device)?)?;
-        Ok((out, ready))
+        let out = self.out.forward(&Tensor::from_vec(h, (idx.len(), c), device)?)?;
+        Ok((out, idx))
     }
 }

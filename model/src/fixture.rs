@@ -441,6 +441,7 @@ impl Checker<'_> {
             pose_dims: fx.config_usize("pose_dims")?,
             word_index_num: fx.config_usize("word_vocab").or_else(|_| fx.config_usize("word_index_num"))?,
             word_dims: fx.config_usize("word_dims")?,
+            stream: None,
         };
         let generator = self.build(|vb| Generator::new(cfg, vb))?;
         let t = |name: &str| fx.tensor(&format!("input.{name}"));

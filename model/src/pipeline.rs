@@ -22,7 +22,7 @@ use candle_core::{D, DType, Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
-use crate::generator::{Generator, GeneratorConfig, GeneratorInput, NUM_SPEAKERS};
+use crate::generator::{Generator, GeneratorConfig, NUM_SPEAKERS};
 use crate::rotation as rot;
 use crate::skeleton::{HAND_JOINTS, JAW, LOWER_JOINTS, MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, POSE_6D_DIMS, POSE_AA_DIMS, UPPER_JOINTS, scatter_joints};
 use crate::vq::{Vae, VqConfig, VqVae};
@@ -255,18 +255,29 @@ impl OfficialModel {
         // Seed rows [pre, 337]: 6D pose, translation, contacts.
         let mut seed_rows = seed_motion(input.seed, pre);
         let (mut face_z, mut up_idx, mut hand_idx, mut low_idx) = (vec![], vec![], vec![], vec![]);
-        for i in 0..rounds {
+        // Speech of window i+1 is encoded while window i runs (it does not depend on seeds).
+        let encode = |i: usize| -> Result<crate::generator::Speech> {
             let f0 = i * hop;
             let a0 = (f0 * OFFICIAL_SAMPLES_PER_FRAME).min(samples);
             let a1 = (a0 + len * OFFICIAL_SAMPLES_PER_FRAME).min(samples);
             if a1 <= a0 {
                 return Err(ModelError::Input(format!("audio ends before window {i} (frame {f0})")));
             }
+            let w = Tensor::from_slice(&words[f0..f0 + len], (1, len), dev)?;
+            Ok(self.generator.encode_speech(&audio.narrow(1, a0, a1 - a0)?, &w)?)
+        };
+        let mut next = Some(encode(0)?);
+        for i in 0..rounds {
+            let speech = next.take().ok_or_else(|| ModelError::Input("internal: missing window encoding".into()))?;
             let mut motion = vec![0f32; len * MOTION_DIMS];
             motion[..pre * MOTION_DIMS].copy_from_slice(&seed_rows);
             let motion = Tensor::from_vec(motion, (1, len, MOTION_DIMS), dev)?;
-            let w = Tensor::from_slice(&words[f0..f0 + len], (1, len), dev)?;
-            let out = self.generator.forward(&GeneratorInput { audio: &audio.narrow(1, a0, a1 - a0)?, words: &w, speakers: &speakers, motion: &motion, mask: &mask })?;
+            let (out, upcoming) = rayon::join(
+                || self.generator.forward_speech(&speech, &speakers, &motion, &mask),
+                || if i + 1 < rounds { encode(i + 1).map(Some) } else { Ok(None) },
+            );
+            let out = out?;
+            next = upcoming?;
             let up = out.cls_upper.argmax(D::Minus1)?;
             let hd = out.cls_hands.argmax(D::Minus1)?;
             let lo = out.cls_lower.argmax(D::Minus1)?;

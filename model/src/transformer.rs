@@ -496,6 +496,14 @@ impl PeriodicPositionalEncoding {
         self.len() == 0
     }
 
+    /// Encodings of the absolute frames `positions` (one per row): `[n, d]`.
+    pub fn rows(&self, positions: &[usize], period: usize) -> Result<Tensor> {
+        let period = period.clamp(1, self.len());
+        let idx: Vec<u32> = positions.iter().map(|&p| (p % period) as u32).collect();
+        let n = idx.len();
+        self.pe.squeeze(0)?.index_select(&Tensor::from_vec(idx, n, self.pe.device())?, 0)
+    }
+
     /// `x [b, t, d]` -> `x + pe[(start + i) % period]` for frame `i`: the encoding of the
     /// absolute frame index (streaming), periodic so any length works.
     pub fn forward_from(&self, x: &Tensor, start: usize, period: usize) -> Result<Tensor> {

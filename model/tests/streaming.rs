@@ -149,3 +149,72 @@ fn causal_vq_decoder_streams_frame_by_frame() {
     let streamed = Tensor::from_vec(out, (1, t, 78), &dev).expect("t");
     assert!(max_diff(&streamed, &whole) < TOL, "diff {}", max_diff(&streamed, &whole));
 }
+
+mod generator {
+    use super::*;
+    use mambatalk_model::generator::{Generator, GeneratorConfig, GeneratorInput, StepInput, StreamOptions};
+    use mambatalk_model::stream::frontend::FrontEndConfig;
+
+    pub fn small_stream_config() -> GeneratorConfig {
+        GeneratorConfig {
+            hidden_size: 32,
+            audio_f: 32,
+            motion_f: 16,
+            vae_codebook_size: 16,
+            word_index_num: 12,
+            word_dims: 8,
+            stream: Some(StreamOptions { front_end: FrontEndConfig { n_fft: 256, n_mels: 10, ..FrontEndConfig::default() }, window: 8, audio_layers: 2, audio_lookahead: 2 }),
+            ..GeneratorConfig::stream_default()
+        }
+    }
+
+    /// The whole `stream` generator stepped frame by frame (audio encoders with their
+    /// look-ahead, then the core) equals its causal whole-sequence forward.
+    #[test]
+    fn stream_generator_steps_equal_the_whole_sequence() {
+        let dev = Device::Cpu;
+        let cfg = small_stream_config();
+        let g = Generator::new(cfg.clone(), seeded_var_builder(11, DType::F32, &dev)).expect("generator");
+        let t = 40;
+        let f = 12;
+        let feats = randn((1, t, f), 21);
+        let words: Vec<u32> = (0..t as u32).map(|i| i % 12).collect();
+        let words_t = Tensor::from_vec(words.clone(), (1, t), &dev).expect("w");
+        let speakers = Tensor::full(3u32, (1, t), &dev).expect("s");
+        let motion = randn((1, t, 337), 22);
+        let mut mask = vec![1f32; t * 337];
+        mask[..4 * 337].fill(0.0);
+        let mask = Tensor::from_vec(mask, (1, t, 337), &dev).expect("m");
+        let whole = g.forward(&GeneratorInput { audio: &feats, words: &words_t, speakers: &speakers, motion: &motion, mask: &mask }).expect("whole");
+
+        let mut st = g.stream_state().expect("state");
+        let fv = feats.flatten_all().expect("f").to_vec1::<f32>().expect("v");
+        let mv = motion.flatten_all().expect("f").to_vec1::<f32>().expect("v");
+        let mut outs = vec![];
+        let mut core = |face: &Tensor, body: &Tensor, st: &mut mambatalk_model::generator::GeneratorState, outs: &mut Vec<Tensor>| {
+            let i = st.frame();
+            let fr = face.flatten_all().expect("f").to_vec1::<f32>().expect("v");
+            let br = body.flatten_all().expect("f").to_vec1::<f32>().expect("v");
+            let m = (i < 4).then(|| &mv[i * 337..(i + 1) * 337]);
+            let input = StepInput { audio_face: &fr, audio_body: &br, word: words[i], speaker: 3, motion: m };
+            let o = g.step(&[input], &mut [st]).expect("step");
+            outs.push(Tensor::cat(&[o.rec_face, o.cls_upper, o.rec_lower, o.cls_hands], 2).expect("cat"));
+        };
+        for i in 0..t {
+            let (face, body, idx) = g.step_audio(Some(&fv[i * f..(i + 1) * f]), &mut [&mut st]).expect("audio");
+            if !idx.is_empty() {
+                core(&face, &body, &mut st, &mut outs);
+            }
+        }
+        for _ in 0..g.audio_lookahead() {
+            let (face, body, idx) = g.step_audio(None, &mut [&mut st]).expect("flush");
+            assert_eq!(idx, vec![0]);
+            core(&face, &body, &mut st, &mut outs);
+        }
+        let streamed = Tensor::cat(&outs, 1).expect("cat");
+        let expected = Tensor::cat(&[whole.rec_face, whole.cls_upper, whole.rec_lower, whole.cls_hands], 2).expect("cat");
+        assert_eq!(streamed.dims(), expected.dims());
+        let d = max_diff(&streamed, &expected);
+        assert!(d < TOL, "diff {d}");
+    }
+}
