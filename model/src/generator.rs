@@ -91,7 +91,7 @@ impl GeneratorConfig {
             hidden_size: 128,
             audio_f: 128,
             motion_f: 64,
-            vae_codebook_size: 256,
+            vae_codebook_size: 128,
             pose_length: 64,
             pre_frames: 4,
             pose_dims: 330,

@@ -62,6 +62,34 @@ pub fn matrix_to_quaternion(m: &Mat3) -> [f32; 4] {
     [w, copysign(x, m[2][1] - m[1][2]), copysign(y, m[0][2] - m[2][0]), copysign(z, m[1][0] - m[0][1])]
 }
 
+/// Rotation matrix -> unit quaternion `(w, x, y, z)`, `w >= 0`, by Shepperd's method (the
+/// largest of `w, x, y, z` from the diagonal, the rest from off-diagonal sums): accurate for
+/// every rotation, unlike the reference's variant near 0 and π. Used by the `stream` model,
+/// whose outputs need not reproduce the official rounding.
+pub fn matrix_to_quaternion_stable(m: &Mat3) -> [f32; 4] {
+    let (m00, m11, m22) = (m[0][0], m[1][1], m[2][2]);
+    let tr = m00 + m11 + m22;
+    let q = if tr > 0.0 {
+        let s = (tr + 1.0).sqrt() * 2.0;
+        [0.25 * s, (m[2][1] - m[1][2]) / s, (m[0][2] - m[2][0]) / s, (m[1][0] - m[0][1]) / s]
+    } else if m00 > m11 && m00 > m22 {
+        let s = (1.0 + m00 - m11 - m22).sqrt() * 2.0;
+        [(m[2][1] - m[1][2]) / s, 0.25 * s, (m[0][1] + m[1][0]) / s, (m[0][2] + m[2][0]) / s]
+    } else if m11 > m22 {
+        let s = (1.0 + m11 - m00 - m22).sqrt() * 2.0;
+        [(m[0][2] - m[2][0]) / s, (m[0][1] + m[1][0]) / s, 0.25 * s, (m[1][2] + m[2][1]) / s]
+    } else {
+        let s = (1.0 + m22 - m00 - m11).sqrt() * 2.0;
+        [(m[1][0] - m[0][1]) / s, (m[0][2] + m[2][0]) / s, (m[1][2] + m[2][1]) / s, 0.25 * s]
+    };
+    if q[0] < 0.0 { [-q[0], -q[1], -q[2], -q[3]] } else { q }
+}
+
+/// 6D -> axis-angle through [`matrix_to_quaternion_stable`].
+pub fn rot6d_to_axis_angle_stable(d: [f32; 6]) -> [f32; 3] {
+    quaternion_to_axis_angle(matrix_to_quaternion_stable(&rot6d_to_matrix(d)))
+}
+
 /// Quaternion `(w, x, y, z)` -> axis-angle; the angle lies in `[0, π]` when `w >= 0`.
 pub fn quaternion_to_axis_angle(q: [f32; 4]) -> [f32; 3] {
     let n = (q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
@@ -203,6 +231,19 @@ mod tests {
     #[test]
     fn zero_axis_angle_is_identity_6d() {
         assert_eq!(axis_angle_to_rot6d([0.0; 3]), [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]);
+    }
+
+    #[test]
+    fn stable_conversion_round_trips_near_pi_and_zero() {
+        for aa in [[0.3f32, -1.1, 0.7], [3.1415, 0.0, 0.0], [2.2, 2.2, 0.0001], [1e-7, 0.0, 0.0], [0.0, 3.14159, 0.0]] {
+            let m = axis_angle_to_matrix(aa);
+            let back = axis_angle_to_matrix(quaternion_to_axis_angle(matrix_to_quaternion_stable(&m)));
+            for (r, b) in m.iter().zip(&back) {
+                for (x, y) in r.iter().zip(b) {
+                    assert!((x - y).abs() < 1e-5, "{aa:?}");
+                }
+            }
+        }
     }
 
     #[test]

@@ -376,10 +376,11 @@ pub struct Vae {
 }
 
 impl Vae {
-    /// Loads `encoder` and `decoder` under `vb`.
+    /// Loads `encoder` and `decoder` under `vb` (both causal when `cfg.causal`: the
+    /// global-motion autoencoder runs at inference, encoder included).
     pub fn new(cfg: VqConfig, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            encoder: VqEncoder::new(cfg.layers, cfg.dims, cfg.width, false, vb.pp("encoder"))?,
+            encoder: VqEncoder::new(cfg.layers, cfg.dims, cfg.width, cfg.causal, vb.pp("encoder"))?,
             decoder: VqDecoder::new(cfg.layers, cfg.width, cfg.dims, cfg.causal, vb.pp("decoder"))?,
         })
     }

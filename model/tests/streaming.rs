@@ -191,7 +191,7 @@ mod generator {
         let fv = feats.flatten_all().expect("f").to_vec1::<f32>().expect("v");
         let mv = motion.flatten_all().expect("f").to_vec1::<f32>().expect("v");
         let mut outs = vec![];
-        let mut core = |face: &Tensor, body: &Tensor, st: &mut mambatalk_model::generator::GeneratorState, outs: &mut Vec<Tensor>| {
+        let core = |face: &Tensor, body: &Tensor, st: &mut mambatalk_model::generator::GeneratorState, outs: &mut Vec<Tensor>| {
             let i = st.frame();
             let fr = face.flatten_all().expect("f").to_vec1::<f32>().expect("v");
             let br = body.flatten_all().expect("f").to_vec1::<f32>().expect("v");
@@ -216,5 +216,108 @@ mod generator {
         assert_eq!(streamed.dims(), expected.dims());
         let d = max_diff(&streamed, &expected);
         assert!(d < TOL, "diff {d}");
+    }
+}
+
+mod session {
+    use super::*;
+    use mambatalk_model::stream::frontend::frame_centre;
+    use mambatalk_model::stream::session::{Frame, INTERRUPT_FRAMES, SessionConfig, StreamModel, StreamModelConfig, StreamSession, advance_sessions};
+
+    fn model() -> StreamModel {
+        StreamModel::from_var_builder(StreamModelConfig::default_stream(), seeded_var_builder(31, DType::F32, &Device::Cpu)).expect("stream model")
+    }
+
+    /// The BEAT2 sample (64 s of real speech, 16 kHz).
+    fn speech() -> Vec<f32> {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/data/beat2/2_scott_0_1_1.wav");
+        mambatalk_model::data::wav::read_wav_16k_mono(std::path::Path::new(path)).expect("sample wav")
+    }
+
+    fn run(model: &StreamModel, pcm: &[f32], chunks: &mut dyn Iterator<Item = usize>) -> Vec<Frame> {
+        let mut s = StreamSession::new(model, SessionConfig { speaker: 1, ..Default::default() }).expect("session");
+        let mut frames = vec![];
+        let mut at = 0;
+        while at < pcm.len() {
+            let c = chunks.next().unwrap_or(pcm.len()).clamp(1, pcm.len() - at);
+            frames.extend(s.push_pcm(&pcm[at..at + c]).expect("push"));
+            at += c;
+        }
+        frames.extend(s.finish().expect("finish"));
+        assert!(s.is_done());
+        frames
+    }
+
+    /// Rotation matrices of a frame's joints: axis-angle near pi is ill-conditioned (a 1e-7
+    /// change of the decoded 6D can move it by 1e-3), so poses are compared as rotations.
+    fn matrices(poses: &[f32]) -> Vec<f32> {
+        poses.chunks_exact(3).flat_map(|a| mambatalk_model::rotation::axis_angle_to_matrix([a[0], a[1], a[2]]).into_iter().flatten()).collect()
+    }
+
+    /// Max difference of two frame sequences (same indices and time codes required).
+    fn frame_diff(a: &[Frame], b: &[Frame]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        let mut d = 0f32;
+        for (x, y) in a.iter().zip(b) {
+            assert_eq!((x.index, x.time_code), (y.index, y.time_code));
+            let (mx, my) = (matrices(&x.poses), matrices(&y.poses));
+            for (p, q) in mx.iter().chain(&x.expressions).chain(&x.trans).chain(&x.contacts).zip(my.iter().chain(&y.expressions).chain(&y.trans).chain(&y.contacts)) {
+                d = d.max((p - q).abs());
+            }
+        }
+        d
+    }
+
+    #[test]
+    fn session_equals_the_whole_sequence_model_for_any_chunking() {
+        let model = model();
+        let pcm = speech();
+        assert!(pcm.len() >= 60 * 16000);
+        let whole = model.offline(&pcm, &SessionConfig { speaker: 1, ..Default::default() }).expect("offline");
+        assert_eq!(whole.len() as u64, mambatalk_model::stream::frontend::frames_for_samples(pcm.len() as u64));
+        let mut rng = 12345u64;
+        let mut random = std::iter::from_fn(move || {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            Some((rng % 4000) as usize + 1)
+        });
+        let chunkings: Vec<(&str, Box<dyn Iterator<Item = usize>>)> = vec![
+            ("whole", Box::new(std::iter::once(pcm.len()))),
+            ("1 sample", Box::new(std::iter::repeat(1))),
+            ("7", Box::new(std::iter::repeat(7))),
+            ("333", Box::new(std::iter::repeat(333))),
+            ("1601", Box::new(std::iter::repeat(1601))),
+            ("20 ms", Box::new(std::iter::repeat(320))),
+            ("100 ms", Box::new(std::iter::repeat(1600))),
+            ("random", Box::new(std::iter::from_fn(move || random.next()))),
+        ];
+        for (name, mut chunks) in chunkings {
+            let frames = run(&model, &pcm, &mut *chunks);
+            let d = frame_diff(&frames, &whole);
+            assert!(d < 1e-4, "{name}: max diff {d}");
+            assert!(frames.iter().all(|f| f.poses.iter().chain(&f.expressions).chain(&f.trans).all(|v| v.is_finite())), "{name}: non-finite output");
+        }
+    }
+
+    #[test]
+    fn frames_are_emitted_exactly_when_their_lookahead_has_arrived() {
+        let model = model();
+        let (la, extra) = model.latency();
+        let pcm = speech();
+        let mut s = StreamSession::new(&model, SessionConfig::default()).expect("session");
+        let mut emitted = 0u64;
+        let mut received = 0u64;
+        let mut k = 1usize;
+        for chunk in pcm[..16000 * 3].chunks(97) {
+            emitted += s.push_pcm(chunk).expect("push").len() as u64;
+            received += chunk.len() as u64;
+            k += 1;
+            // Frame i is ready iff samples up to centre(i + la) + extra arrived.
+            let ready = (0..).take_while(|&i| frame_centre(i + la as u64) + extra as u64 <= received).count() as u64;
+            assert_eq!(emitted, ready, "after {received} samples");
+        }
+        assert!(k > 10 && emitted > 80);
+        assert!(model.latency_ms() <= 150.0, "declared latency {} ms", model.latency_ms());
     }
 }

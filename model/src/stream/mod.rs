@@ -2,5 +2,8 @@
 //! engine that carries their state across chunks (DESIGN §3-4).
 //!
 //! * [`frontend`]: causal audio features on an exact 30 fps grid.
+//! * [`session`]: the stream model and the per-client incremental engine, batched across
+//!   sessions.
 
 pub mod frontend;
+pub mod session;

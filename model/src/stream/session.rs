@@ -1,0 +1,665 @@
+//! [`StreamModel`] (the causal generator, its VQ decoders and the global-motion VAE) and
+//! [`StreamSession`], the per-client incremental engine (DESIGN §4).
+//!
+//! A session turns 16 kHz PCM (and optional word timings) into 30 fps frames as soon as each
+//! frame's look-ahead has arrived. Weights are shared (`&StreamModel`); the session owns every
+//! piece of mutable state, and its size does not grow with the stream. Many sessions advance
+//! together with [`advance_sessions`], which stacks their next frames into one batch per step
+//! (each frame equals what the session would compute alone, up to the accumulation order of
+//! the batched products).
+//!
+//! Per frame: front-end features -> audio encoders (3 frames of look-ahead) -> generator step
+//! -> per-part codes (classifier argmax; nearest code of the face latent) -> causal VQ
+//! decoders -> axis-angle pose, expressions, contacts; translation from the causal
+//! global-motion autoencoder, integrated from the seed's position.
+
+use std::collections::VecDeque;
+
+use candle_core::{D, DType, Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ModelError, Result};
+use crate::generator::{Generator, GeneratorConfig, GeneratorState, NUM_SPEAKERS, StepInput};
+use crate::pipeline::Seed;
+use crate::rotation as rot;
+use crate::skeleton::{HAND_JOINTS, JAW, LOWER_JOINTS, MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, POSE_AA_DIMS, UPPER_JOINTS, scatter_joints};
+use crate::stream::frontend::{FPS, FrontEnd, FrontEndState, SAMPLE_RATE, frame_centre};
+use crate::vq::{ConvStackState, Vae, VqConfig, VqVae};
+use crate::weights::Weights;
+
+/// Frames an [`StreamSession::interrupt`] takes to reach the rest pose (and, afterwards, to
+/// blend back into live motion): 10 frames = 333 ms.
+pub const INTERRUPT_FRAMES: usize = 10;
+
+/// Everything that sizes a stream model.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StreamModelConfig {
+    /// The generator; must carry `stream` options.
+    pub generator: GeneratorConfig,
+    pub face: VqConfig,
+    pub upper: VqConfig,
+    pub hands: VqConfig,
+    pub lower: VqConfig,
+    /// The global-motion autoencoder (`codebook` 0).
+    pub global: VqConfig,
+}
+
+impl StreamModelConfig {
+    /// The default `stream` model (docs/MODEL.md).
+    pub fn default_stream() -> Self {
+        let generator = GeneratorConfig::stream_default();
+        let k = generator.vae_codebook_size;
+        let vq = |layers, dims, codebook| VqConfig { layers, width: k, dims, codebook, beta: 1.0, causal: true };
+        Self { face: vq(2, 106, k), upper: vq(2, 78, k), hands: vq(2, 180, k), lower: vq(4, 61, k), global: VqConfig { beta: 0.0, ..vq(4, 61, 0) }, generator }
+    }
+
+    fn validate(&self) -> Result<()> {
+        self.generator.validate().map_err(ModelError::Config)?;
+        if self.generator.stream.is_none() {
+            return Err(ModelError::Config("a stream model needs a generator with `stream` options".into()));
+        }
+        let k = self.generator.vae_codebook_size;
+        for (name, vq, dims) in [("face", &self.face, 106), ("upper", &self.upper, 78), ("hands", &self.hands, 180), ("lower", &self.lower, 61), ("global", &self.global, 61)] {
+            if vq.dims != dims || !vq.causal {
+                return Err(ModelError::Config(format!("{name}: a stream model needs a causal VQ of {dims} dims")));
+            }
+            if name != "global" && (vq.codebook != k || vq.width != k) {
+                return Err(ModelError::Config(format!("{name}: codebook {}x{} must match vae_codebook_size {k}", vq.codebook, vq.width)));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The shared, immutable part of streaming: weights and the front-end plan.
+#[derive(Debug)]
+pub struct StreamModel {
+    cfg: StreamModelConfig,
+    generator: Generator,
+    face: VqVae,
+    upper: VqVae,
+    hands: VqVae,
+    lower: VqVae,
+    global: Vae,
+    front_end: FrontEnd,
+    device: Device,
+}
+
+/// Names of the five networks in a stream checkpoint (`<name>.<state_dict key>`).
+pub const NETWORKS: [&str; 6] = ["generator", "face", "upper", "hands", "lower", "global"];
+
+impl StreamModel {
+    /// Builds from one [`candle_nn::VarBuilder`] whose tensors are prefixed by the network
+    /// names of [`NETWORKS`] (a `VarMap` for training, seeded weights for tests).
+    pub fn from_var_builder(cfg: StreamModelConfig, vb: candle_nn::VarBuilder) -> Result<Self> {
+        cfg.validate()?;
+        let device = vb.device().clone();
+        let front_end = FrontEnd::new(cfg.generator.stream.as_ref().map(|s| s.front_end.clone()).unwrap_or_default())?;
+        Ok(Self {
+            generator: Generator::new(cfg.generator.clone(), vb.pp("generator"))?,
+            face: VqVae::new(cfg.face, vb.pp("face"))?,
+            upper: VqVae::new(cfg.upper, vb.pp("upper"))?,
+            hands: VqVae::new(cfg.hands, vb.pp("hands"))?,
+            lower: VqVae::new(cfg.lower, vb.pp("lower"))?,
+            global: Vae::new(cfg.global, vb.pp("global"))?,
+            front_end,
+            cfg,
+            device,
+        })
+    }
+
+    /// Loads a checkpoint strictly (every tensor used, every tensor present).
+    pub fn from_weights(cfg: StreamModelConfig, weights: &Weights, device: &Device) -> Result<Self> {
+        weights.build(DType::F32, device, |vb| Self::from_var_builder(cfg, vb).map_err(|e| candle_core::Error::Msg(e.to_string())))
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &StreamModelConfig {
+        &self.cfg
+    }
+
+    /// The generator.
+    pub fn generator(&self) -> &Generator {
+        &self.generator
+    }
+
+    /// The front-end.
+    pub fn front_end(&self) -> &FrontEnd {
+        &self.front_end
+    }
+
+    /// Declared algorithmic latency: `(frames of audio look-ahead, extra samples)`. Frame `i`
+    /// can be emitted once samples up to `frame_centre(i + frames) + samples` have arrived.
+    pub fn latency(&self) -> (usize, usize) {
+        (self.generator.audio_lookahead(), self.front_end.config().lookahead_samples())
+    }
+
+    /// The declared latency in milliseconds.
+    pub fn latency_ms(&self) -> f64 {
+        let (f, s) = self.latency();
+        f as f64 * 1000.0 / FPS as f64 + s as f64 * 1000.0 / SAMPLE_RATE as f64
+    }
+}
+
+/// A word with its timing on the audio clock (seconds from the stream start).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Word {
+    pub word: String,
+    pub start: f64,
+    pub end: f64,
+}
+
+/// Per-session settings.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SessionConfig {
+    /// Speaker id (`< 25`).
+    pub speaker: u32,
+    /// Motion intensity: scales every joint rotation except the pelvis, and the expressions.
+    pub intensity: f32,
+    /// How long a frame waits for word timings, in milliseconds of audio received past the
+    /// frame's own look-ahead; 0 = never wait. A frame proceeds as soon as words up to its
+    /// instant are known, or after this wait, or at `end_utterance` / `finish`.
+    pub word_wait_ms: u32,
+    /// Word -> id of the model's vocabulary (PAD = 0, UNK = 3); empty for audio-only models.
+    pub vocab: std::collections::HashMap<String, u32>,
+    /// Motion of the first frames (rest pose by default).
+    pub seed: Option<Seed>,
+}
+
+impl Default for SessionConfig {
+    fn default() -> Self {
+        Self { speaker: 0, intensity: 1.0, word_wait_ms: 0, vocab: Default::default(), seed: None }
+    }
+}
+
+/// One output frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Frame {
+    /// Frame index from the stream start.
+    pub index: u64,
+    /// Its instant in 16 kHz samples: `floor(index * 1600 / 3)`.
+    pub time_code: u64,
+    /// `[165]` SMPL-X axis-angle (eyes zero).
+    pub poses: Vec<f32>,
+    /// `[100]` FLAME expression coefficients.
+    pub expressions: Vec<f32>,
+    /// Global translation (metres).
+    pub trans: [f32; 3],
+    /// Foot contacts (l_ankle, r_ankle, l_foot, r_foot).
+    pub contacts: [f32; 4],
+}
+
+#[derive(Clone, Debug, PartialEq)]
+struct Interrupt {
+    /// Frames since the interrupt (or since the blend back started).
+    step: usize,
+    /// First frame index whose audio arrived after the interrupt.
+    resume_at: u64,
+    /// Blending back to live motion.
+    returning: bool,
+}
+
+/// The per-client streaming engine. See the module docs.
+#[derive(Debug)]
+pub struct StreamSession<'m> {
+    model: &'m StreamModel,
+    cfg: SessionConfig,
+    front: FrontEndState,
+    /// Front-end frames not yet through the audio encoders.
+    features: VecDeque<Vec<f32>>,
+    /// Look-ahead flush steps still to run (after `finish`).
+    flush: usize,
+    /// Audio encodings `(face, body)` awaiting their generator step, in frame order.
+    encoded: VecDeque<(Vec<f32>, Vec<f32>)>,
+    generator: GeneratorState,
+    decoders: [ConvStackState; 4],
+    global_encoder: ConvStackState,
+    global_decoder: ConvStackState,
+    seed_rows: Vec<f32>,
+    words: Vec<(u32, f64, f64)>,
+    /// Words are known up to this time (seconds).
+    words_until: f64,
+    words_released: bool,
+    next_frame: u64,
+    motion: MotionState,
+    finished: bool,
+}
+
+impl<'m> StreamSession<'m> {
+    /// A new session at the start of a stream.
+    pub fn new(model: &'m StreamModel, cfg: SessionConfig) -> Result<Self> {
+        if cfg.speaker as usize >= NUM_SPEAKERS {
+            return Err(ModelError::Input(format!("speaker id {} is out of range (0..{NUM_SPEAKERS})", cfg.speaker)));
+        }
+        if !cfg.intensity.is_finite() || !(0.0..=2.0).contains(&cfg.intensity) {
+            return Err(ModelError::Input(format!("intensity {} must be within 0..=2", cfg.intensity)));
+        }
+        let pre = model.cfg.generator.pre_frames;
+        let seed = cfg.seed.clone().unwrap_or_else(|| Seed::rest(pre));
+        if seed.poses.len() < pre * POSE_AA_DIMS || seed.trans.len() < 3 * pre || seed.contacts.len() < NUM_CONTACTS * pre {
+            return Err(ModelError::Input(format!("the seed needs {pre} frames of poses, translation and contacts")));
+        }
+        let mut seed_rows = Vec::with_capacity(pre * MOTION_DIMS);
+        for t in 0..pre {
+            for a in seed.poses[t * POSE_AA_DIMS..(t + 1) * POSE_AA_DIMS].chunks_exact(3) {
+                seed_rows.extend_from_slice(&rot::axis_angle_to_rot6d([a[0], a[1], a[2]]));
+            }
+            seed_rows.extend_from_slice(&seed.trans[3 * t..3 * t + 3]);
+            seed_rows.extend_from_slice(&seed.contacts[NUM_CONTACTS * t..NUM_CONTACTS * (t + 1)]);
+        }
+        Ok(Self {
+            model,
+            front: FrontEndState::default(),
+            features: VecDeque::new(),
+            flush: 0,
+            encoded: VecDeque::new(),
+            generator: model.generator.stream_state()?,
+            decoders: [model.face.decoder().stream_state()?, model.upper.decoder().stream_state()?, model.hands.decoder().stream_state()?, model.lower.decoder().stream_state()?],
+            global_encoder: model.global.encoder().stream_state()?,
+            global_decoder: model.global.decoder().stream_state()?,
+            seed_rows,
+            words: Vec::new(),
+            words_until: 0.0,
+            words_released: false,
+            next_frame: 0,
+            motion: MotionState::new([seed.trans[0], seed.trans[1], seed.trans[2]]),
+            finished: false,
+            cfg,
+        })
+    }
+
+    /// Index of the next frame to be emitted.
+    pub fn next_frame(&self) -> u64 {
+        self.next_frame
+    }
+
+    /// 16 kHz samples received.
+    pub fn received_samples(&self) -> u64 {
+        self.front.received()
+    }
+
+    /// True after [`Self::finish`] once every frame has been emitted.
+    pub fn is_done(&self) -> bool {
+        self.finished && self.features.is_empty() && self.flush == 0 && self.encoded.is_empty()
+    }
+
+    /// Bytes of mutable state held (bounded; independent of the stream length).
+    pub fn state_bytes(&self) -> usize {
+        let queued: usize = self.features.iter().map(|f| f.len()).sum::<usize>() + self.encoded.iter().map(|(a, b)| a.len() + b.len()).sum::<usize>();
+        self.front.size_bytes()
+            + self.generator.size_bytes()
+            + self.decoders.iter().map(ConvStackState::size_bytes).sum::<usize>()
+            + self.global_encoder.size_bytes()
+            + self.global_decoder.size_bytes()
+            + (queued + self.seed_rows.len()) * std::mem::size_of::<f32>()
+            + self.words.len() * std::mem::size_of::<(u32, f64, f64)>()
+    }
+
+    /// Feeds 16 kHz mono PCM without computing anything (for [`advance_sessions`]).
+    /// Non-finite samples are an error and nothing is consumed.
+    pub fn feed_pcm(&mut self, pcm: &[f32]) -> Result<()> {
+        if self.finished {
+            return Err(ModelError::Input("audio after finish".into()));
+        }
+        if let Some(i) = pcm.iter().position(|v| !v.is_finite()) {
+            return Err(ModelError::Input(format!("sample {i} of the chunk is not finite")));
+        }
+        let mut out = Vec::new();
+        let n = self.front.push(&self.model.front_end, pcm, &mut out);
+        let dims = self.model.front_end.config().dims();
+        for f in out.chunks_exact(dims).take(n) {
+            self.features.push_back(f.to_vec());
+        }
+        Ok(())
+    }
+
+    /// Adds PCM and returns the frames that became ready.
+    pub fn push_pcm(&mut self, pcm: &[f32]) -> Result<Vec<Frame>> {
+        self.feed_pcm(pcm)?;
+        self.advance()
+    }
+
+    /// Adds word timings (seconds on the audio clock). Frames already emitted keep theirs.
+    pub fn push_words(&mut self, words: &[Word]) -> Result<Vec<Frame>> {
+        for w in words {
+            if !(w.start.is_finite() && w.end.is_finite()) || w.start < 0.0 || w.end < w.start {
+                return Err(ModelError::Input(format!("word `{}` has invalid times {}..{}", w.word, w.start, w.end)));
+            }
+        }
+        for w in words {
+            let id = if w.word == " " { 0 } else { self.cfg.vocab.get(&w.word).copied().unwrap_or(3) };
+            self.words.push((id, w.start, w.end));
+            self.words_until = self.words_until.max(w.end);
+        }
+        self.words.sort_by(|a, b| a.1.total_cmp(&b.1));
+        self.advance()
+    }
+
+    /// Changes speaker and/or intensity from the next frame on.
+    pub fn set_control(&mut self, speaker: Option<u32>, intensity: Option<f32>) -> Result<()> {
+        if let Some(s) = speaker {
+            if s as usize >= NUM_SPEAKERS {
+                return Err(ModelError::Input(format!("speaker id {s} is out of range (0..{NUM_SPEAKERS})")));
+            }
+            self.cfg.speaker = s;
+        }
+        if let Some(i) = intensity {
+            if !i.is_finite() || !(0.0..=2.0).contains(&i) {
+                return Err(ModelError::Input(format!("intensity {i} must be within 0..=2")));
+            }
+            self.cfg.intensity = i;
+        }
+        Ok(())
+    }
+
+    /// End of an utterance: frames stop waiting for words.
+    pub fn end_utterance(&mut self) -> Result<Vec<Frame>> {
+        self.words_released = true;
+        self.advance()
+    }
+
+    /// Returns smoothly to the rest pose: the next [`INTERRUPT_FRAMES`] frames blend to rest,
+    /// frames of audio received before the interrupt stay at rest, and live motion blends back
+    /// in over [`INTERRUPT_FRAMES`] frames from the first frame of newer audio.
+    pub fn interrupt(&mut self) -> Result<Vec<Frame>> {
+        let resume_at = crate::stream::frontend::frames_for_samples(self.front.received());
+        self.motion.interrupt = Some(Interrupt { step: 0, resume_at, returning: false });
+        self.advance()
+    }
+
+    /// Ends the stream: every remaining frame (up to `ceil(samples * 30 / 16000)`) is
+    /// computed and returned.
+    pub fn finish(&mut self) -> Result<Vec<Frame>> {
+        if !self.finished {
+            let mut out = Vec::new();
+            let n = self.front.finish(&self.model.front_end, &mut out);
+            let dims = self.model.front_end.config().dims();
+            for f in out.chunks_exact(dims).take(n) {
+                self.features.push_back(f.to_vec());
+            }
+            self.finished = true;
+            self.words_released = true;
+            self.flush = self.model.generator.audio_lookahead();
+        }
+        self.advance()
+    }
+
+    fn advance(&mut self) -> Result<Vec<Frame>> {
+        let model = self.model;
+        let mut out = advance_sessions(model, &mut [self])?;
+        Ok(out.pop().unwrap_or_default())
+    }
+
+    /// True when the next encoded frame may run: its word timings are known or waited for.
+    fn words_ready(&self) -> bool {
+        if self.cfg.word_wait_ms == 0 || self.words_released {
+            return true;
+        }
+        let t = self.next_frame as f64 / FPS as f64;
+        if self.words_until >= t {
+            return true;
+        }
+        let (la, extra) = self.model.latency();
+        let needed = frame_centre(self.next_frame + la as u64) + extra as u64 + self.cfg.word_wait_ms as u64 * SAMPLE_RATE / 1000;
+        self.front.received() >= needed
+    }
+
+    fn word_at(&self, frame: u64) -> u32 {
+        let t = frame as f64 / FPS as f64;
+        self.words.iter().find(|(_, s, e)| *s <= t && t <= *e).map_or(0, |w| w.0)
+    }
+}
+
+/// Advances every session as far as its input allows, batching their steps: each round runs
+/// one audio-encoder step for every session with pending features, then one generator step
+/// for every session with an encoded frame ready. Returns the new frames of each session.
+pub fn advance_sessions(model: &StreamModel, sessions: &mut [&mut StreamSession]) -> Result<Vec<Vec<Frame>>> {
+    if sessions.iter().any(|s| !std::ptr::eq(s.model, model)) {
+        return Err(ModelError::Input("all sessions must belong to the model".into()));
+    }
+    let mut frames: Vec<Vec<Frame>> = vec![Vec::new(); sessions.len()];
+    loop {
+        let mut progressed = false;
+        // Audio encoders: sessions with features, then sessions flushing the look-ahead.
+        for flush in [false, true] {
+            let idx: Vec<usize> = (0..sessions.len())
+                .filter(|&i| if flush { sessions[i].features.is_empty() && sessions[i].flush > 0 } else { !sessions[i].features.is_empty() })
+                .collect();
+            if idx.is_empty() {
+                continue;
+            }
+            progressed = true;
+            let mut rows = Vec::new();
+            if !flush {
+                for &i in &idx {
+                    if let Some(f) = sessions[i].features.pop_front() {
+                        rows.extend(f);
+                    }
+                }
+            } else {
+                for &i in &idx {
+                    sessions[i].flush -= 1;
+                }
+            }
+                    let mut states = select(sessions, &idx, |s| &mut s.generator);
+            let (face, body, ready) = model.generator.step_audio(if flush { None } else { Some(&rows) }, &mut states)?;
+            let face = face.to_vec2::<f32>()?;
+            let body = body.to_vec2::<f32>()?;
+            for (k, &r) in ready.iter().enumerate() {
+                sessions[idx[r]].encoded.push_back((face[k].clone(), body[k].clone()));
+            }
+        }
+        // Generator + decoders for every session with a frame ready.
+        let idx: Vec<usize> = (0..sessions.len()).filter(|&i| !sessions[i].encoded.is_empty() && sessions[i].words_ready()).collect();
+        if !idx.is_empty() {
+            progressed = true;
+            let new = core_step(model, sessions, &idx)?;
+            for (k, f) in new.into_iter().enumerate() {
+                frames[idx[k]].push(f);
+            }
+        }
+        if !progressed {
+            return Ok(frames);
+        }
+    }
+}
+
+/// One generator + decoder step for the sessions `idx`.
+fn core_step(model: &StreamModel, sessions: &mut [&mut StreamSession], idx: &[usize]) -> Result<Vec<Frame>> {
+    let pre = model.cfg.generator.pre_frames as u64;
+    let encoded: Vec<(Vec<f32>, Vec<f32>)> = idx.iter().map(|&i| sessions[i].encoded.pop_front().unwrap_or_default()).collect();
+    let words: Vec<u32> = idx.iter().map(|&i| sessions[i].word_at(sessions[i].next_frame)).collect();
+    // Copies of what the step reads from the sessions, so their states can be borrowed.
+    let seeds: Vec<Option<Vec<f32>>> = idx
+        .iter()
+        .map(|&i| {
+            let (s, f) = (&sessions[i], sessions[i].next_frame);
+            (f < pre).then(|| s.seed_rows[f as usize * MOTION_DIMS..(f as usize + 1) * MOTION_DIMS].to_vec())
+        })
+        .collect();
+    let speakers: Vec<u32> = idx.iter().map(|&i| sessions[i].cfg.speaker).collect();
+    let inputs: Vec<StepInput> = (0..idx.len())
+        .map(|k| StepInput { audio_face: &encoded[k].0, audio_body: &encoded[k].1, word: words[k], speaker: speakers[k], motion: seeds[k].as_deref() })
+        .collect();
+    let mut states = select(sessions, idx, |s| &mut s.generator);
+    let out = model.generator.step(&inputs, &mut states)?;
+    let n = idx.len();
+
+    // Codes -> latents (face: nearest code of the regressed latent; others: argmax).
+    let face_idx = model.face.quantizer().map2index(&out.rec_face)?;
+    let face_z = model.face.quantizer().get_codebook_entry(&face_idx)?;
+    let latent = |vq: &VqVae, cls: &Tensor| -> Result<Vec<f32>> { Ok(vq.quantizer().get_codebook_entry(&cls.argmax(D::Minus1)?)?.flatten_all()?.to_vec1::<f32>()?) };
+    let up_z = latent(&model.upper, &out.cls_upper)?;
+    let hd_z = latent(&model.hands, &out.cls_hands)?;
+    let lo_z = latent(&model.lower, &out.cls_lower)?;
+    let face_z = face_z.flatten_all()?.to_vec1::<f32>()?;
+    let decode = |vq: &VqVae, z: &[f32], part: usize, sessions: &mut [&mut StreamSession]| -> Result<Vec<f32>> {
+        let mut st = select(sessions, idx, |s| &mut s.decoders[part]);
+        Ok(vq.decoder().step_multi(z, &mut st)?)
+    };
+    let face = decode(&model.face, &face_z, 0, sessions)?;
+    let up = decode(&model.upper, &up_z, 1, sessions)?;
+    let hd = decode(&model.hands, &hd_z, 2, sessions)?;
+    let lo = decode(&model.lower, &lo_z, 3, sessions)?;
+
+    // Global motion: re-orthonormalised leg 6D, zero translation, decoded contacts.
+    let mut g_in = Vec::with_capacity(n * 61);
+    for k in 0..n {
+        let l = &lo[k * 61..(k + 1) * 61];
+        for j in 0..LOWER_JOINTS.len() {
+            g_in.extend_from_slice(&rot::matrix_to_rot6d(&rot::rot6d_to_matrix(six(&l[6 * j..6 * j + 6]))));
+        }
+        g_in.extend_from_slice(&[0.0; 3]);
+        g_in.extend_from_slice(&l[57..61]);
+    }
+    let mut ge = select(sessions, idx, |s| &mut s.global_encoder);
+    let g_lat = model.global.encoder().step_multi(&g_in, &mut ge)?;
+    let mut gd = select(sessions, idx, |s| &mut s.global_decoder);
+    let g_out = model.global.decoder().step_multi(&g_lat, &mut gd)?;
+
+    let mut frames = Vec::with_capacity(n);
+    for (k, &i) in idx.iter().enumerate() {
+        let s = &mut *sessions[i];
+        let index = s.next_frame;
+        s.next_frame += 1;
+        let parts = Decoded { upper: &up[k * 78..(k + 1) * 78], hands: &hd[k * 180..(k + 1) * 180], lower: &lo[k * 61..(k + 1) * 61], face: &face[k * 106..(k + 1) * 106], global: &g_out[k * 61..(k + 1) * 61] };
+        let intensity = s.cfg.intensity;
+        frames.push(s.motion.frame(index, &parts, intensity));
+    }
+    Ok(frames)
+}
+
+/// One frame's decoded part vectors.
+struct Decoded<'a> {
+    upper: &'a [f32],
+    hands: &'a [f32],
+    lower: &'a [f32],
+    face: &'a [f32],
+    global: &'a [f32],
+}
+
+/// Turns decoded parts into output frames: axis-angle assembly, translation integration,
+/// intensity and interrupt blending. Shared by the session and the offline reference.
+#[derive(Clone, Debug)]
+struct MotionState {
+    trans: [f32; 3],
+    velocity: Option<[f32; 2]>,
+    interrupt: Option<Interrupt>,
+}
+
+impl MotionState {
+    fn new(init: [f32; 3]) -> Self {
+        Self { trans: init, velocity: None, interrupt: None }
+    }
+
+    fn frame(&mut self, index: u64, p: &Decoded, intensity: f32) -> Frame {
+        let mut poses = vec![0f32; POSE_AA_DIMS];
+        for (joints, six6) in [(&UPPER_JOINTS[..], p.upper), (&HAND_JOINTS[..], p.hands), (&LOWER_JOINTS[..], &p.lower[..54])] {
+            let aa: Vec<f32> = six6.chunks_exact(6).flat_map(|d| rot::rot6d_to_axis_angle_stable(six(d))).collect();
+            scatter_joints(&mut poses, joints, 3, &aa);
+        }
+        poses[3 * JAW..3 * JAW + 3].copy_from_slice(&rot::rot6d_to_axis_angle_stable(six(&p.face[0..6])));
+        let mut expressions = p.face[6..6 + NUM_EXPRESSIONS].to_vec();
+        let contacts = [p.lower[57], p.lower[58], p.lower[59], p.lower[60]];
+        // Translation: forward Euler with the previous frame's velocity (x, z), height as is.
+        if let Some([vx, vz]) = self.velocity {
+            self.trans[0] += vx / FPS as f32;
+            self.trans[2] += vz / FPS as f32;
+        }
+        self.velocity = Some([p.global[54], p.global[56]]);
+        let trans = [self.trans[0], p.global[55], self.trans[2]];
+        // Intensity and interrupt blending scale rotations (towards identity along the
+        // geodesic: axis-angle scaled) and expressions.
+        let scale = intensity * (1.0 - self.interrupt_weight(index));
+        if scale != 1.0 {
+            for v in poses[3..].iter_mut() {
+                *v *= scale;
+            }
+            for v in expressions.iter_mut() {
+                *v *= scale;
+            }
+        }
+        Frame { index, time_code: frame_centre(index), poses, expressions, trans, contacts }
+    }
+
+    /// Rest weight of frame `index` (0 = live motion, 1 = rest), advancing the interrupt.
+    fn interrupt_weight(&mut self, index: u64) -> f32 {
+        let Some(int) = &mut self.interrupt else { return 0.0 };
+        let ramp = INTERRUPT_FRAMES as f32;
+        if !int.returning {
+            int.step += 1;
+            let w = (int.step as f32 / ramp).min(1.0);
+            if int.step >= INTERRUPT_FRAMES && index + 1 >= int.resume_at {
+                int.returning = true;
+                int.step = 0;
+            }
+            w
+        } else {
+            int.step += 1;
+            let w = 1.0 - (int.step as f32 / ramp).min(1.0);
+            if int.step >= INTERRUPT_FRAMES {
+                self.interrupt = None;
+            }
+            w
+        }
+    }
+}
+
+impl StreamModel {
+    /// The same causal model run on a whole clip at once (no state carried, every network
+    /// over the full sequence): the reference a session of any chunking must equal.
+    /// `pcm` is 16 kHz mono; words are PAD (no timings).
+    pub fn offline(&self, pcm: &[f32], cfg: &SessionConfig) -> Result<Vec<Frame>> {
+        let dev = &self.device;
+        let session = StreamSession::new(self, cfg.clone())?;
+        let feats = self.front_end.clip_features(pcm);
+        let dims = self.front_end.config().dims();
+        let t = feats.len() / dims;
+        if t == 0 {
+            return Ok(vec![]);
+        }
+        let pre = self.cfg.generator.pre_frames.min(t);
+        let mut motion = vec![0f32; t * MOTION_DIMS];
+        motion[..pre * MOTION_DIMS].copy_from_slice(&session.seed_rows[..pre * MOTION_DIMS]);
+        let mut mask = vec![1f32; t * MOTION_DIMS];
+        mask[..pre * MOTION_DIMS].fill(0.0);
+        let audio = Tensor::from_vec(feats, (1, t, dims), dev)?;
+        let words = Tensor::zeros((1, t), DType::U32, dev)?;
+        let speakers = Tensor::full(cfg.speaker, (1, t), dev)?;
+        let motion = Tensor::from_vec(motion, (1, t, MOTION_DIMS), dev)?;
+        let mask = Tensor::from_vec(mask, (1, t, MOTION_DIMS), dev)?;
+        let out = self.generator.forward(&crate::generator::GeneratorInput { audio: &audio, words: &words, speakers: &speakers, motion: &motion, mask: &mask })?;
+        let face_z = self.face.quantizer().get_codebook_entry(&self.face.quantizer().map2index(&out.rec_face)?)?;
+        let face = self.face.decode_latent(&face_z)?.flatten_all()?.to_vec1::<f32>()?;
+        let dec = |vq: &VqVae, cls: &Tensor| -> Result<Vec<f32>> { Ok(vq.decode(&cls.argmax(D::Minus1)?)?.flatten_all()?.to_vec1::<f32>()?) };
+        let up = dec(&self.upper, &out.cls_upper)?;
+        let hd = dec(&self.hands, &out.cls_hands)?;
+        let lo = dec(&self.lower, &out.cls_lower)?;
+        let mut g_in = Vec::with_capacity(t * 61);
+        for k in 0..t {
+            let l = &lo[k * 61..(k + 1) * 61];
+            for j in 0..LOWER_JOINTS.len() {
+                g_in.extend_from_slice(&rot::matrix_to_rot6d(&rot::rot6d_to_matrix(six(&l[6 * j..6 * j + 6]))));
+            }
+            g_in.extend_from_slice(&[0.0; 3]);
+            g_in.extend_from_slice(&l[57..61]);
+        }
+        let g = self.global.forward(&Tensor::from_vec(g_in, (1, t, 61), dev)?)?.flatten_all()?.to_vec1::<f32>()?;
+        let mut state = session.motion.clone();
+        Ok((0..t)
+            .map(|k| {
+                let parts = Decoded { upper: &up[k * 78..(k + 1) * 78], hands: &hd[k * 180..(k + 1) * 180], lower: &lo[k * 61..(k + 1) * 61], face: &face[k * 106..(k + 1) * 106], global: &g[k * 61..(k + 1) * 61] };
+                state.frame(k as u64, &parts, cfg.intensity)
+            })
+            .collect())
+    }
+}
+
+fn six(v: &[f32]) -> [f32; 6] {
+    [v[0], v[1], v[2], v[3], v[4], v[5]]
+}
+
+/// Mutable references to one part of the state of the sessions `idx` (ascending), in order.
+fn select<'a, 'm: 'a, T: 'a>(sessions: &'a mut [&mut StreamSession<'m>], idx: &[usize], part: impl Fn(&'a mut StreamSession<'m>) -> &'a mut T) -> Vec<&'a mut T> {
+    sessions.iter_mut().enumerate().filter(|(i, _)| idx.contains(i)).map(|(_, s)| part(&mut **s)).collect()
+}
