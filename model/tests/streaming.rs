@@ -320,4 +320,149 @@ mod session {
         assert!(k > 10 && emitted > 80);
         assert!(model.latency_ms() <= 150.0, "declared latency {} ms", model.latency_ms());
     }
+
+    /// Sessions stepped together (different audio, chunkings, start and end times) give the
+    /// frames each gives alone.
+    #[test]
+    fn batched_sessions_equal_solo_sessions() {
+        let model = model();
+        let pcm = speech();
+        // (audio offset, length, chunk size, joins at round, speaker)
+        let plans = [(0usize, 16000 * 6, 320usize, 0usize, 1u32), (16000 * 10, 16000 * 4, 1601, 3, 2), (16000 * 20, 16000 * 8, 777, 0, 5), (16000 * 30, 16000 * 3, 4000, 40, 1)];
+        let cfg = |sp: u32| SessionConfig { speaker: sp, ..Default::default() };
+        let solo: Vec<Vec<Frame>> = plans
+            .iter()
+            .map(|&(off, len, chunk, _, sp)| {
+                let mut s = StreamSession::new(&model, cfg(sp)).expect("session");
+                let mut f = vec![];
+                for c in pcm[off..off + len].chunks(chunk) {
+                    f.extend(s.push_pcm(c).expect("push"));
+                }
+                f.extend(s.finish().expect("finish"));
+                f
+            })
+            .collect();
+        let mut sessions: Vec<StreamSession> = plans.iter().map(|p| StreamSession::new(&model, cfg(p.4)).expect("session")).collect();
+        let mut cursor = vec![0usize; plans.len()];
+        let mut out: Vec<Vec<Frame>> = vec![vec![]; plans.len()];
+        let mut round = 0;
+        loop {
+            let mut active = vec![];
+            for (i, &(off, len, chunk, join, _)) in plans.iter().enumerate() {
+                if round < join || sessions[i].is_done() {
+                    continue;
+                }
+                if cursor[i] < len {
+                    let end = (cursor[i] + chunk).min(len);
+                    sessions[i].feed_pcm(&pcm[off + cursor[i]..off + end]).expect("feed");
+                    cursor[i] = end;
+                } else {
+                    // Leaves: the remaining frames come out of finish.
+                    out[i].extend(sessions[i].finish().expect("finish"));
+                    continue;
+                }
+                active.push(i);
+            }
+            if active.is_empty() && sessions.iter().all(|s| s.is_done()) {
+                break;
+            }
+            let mut refs: Vec<&mut StreamSession> = sessions.iter_mut().enumerate().filter(|(i, _)| active.contains(i)).map(|(_, s)| s).collect();
+            let new = advance_sessions(&model, &mut refs).expect("advance");
+            for (k, f) in new.into_iter().enumerate() {
+                out[active[k]].extend(f);
+            }
+            round += 1;
+        }
+        for i in 0..plans.len() {
+            let d = frame_diff(&out[i], &solo[i]);
+            assert!(d < 1e-5, "session {i}: max diff {d}");
+        }
+    }
+
+    #[test]
+    fn state_size_does_not_grow_and_outputs_stay_finite() {
+        let cfg = StreamModelConfig {
+            generator: mambatalk_model::generator::GeneratorConfig { hidden_size: 32, audio_f: 32, motion_f: 16, vae_codebook_size: 16, ..mambatalk_model::generator::GeneratorConfig::stream_default() },
+            ..StreamModelConfig::default_stream()
+        };
+        let k = 16;
+        let cfg = StreamModelConfig {
+            face: mambatalk_model::vq::VqConfig { width: k, codebook: k, ..cfg.face },
+            upper: mambatalk_model::vq::VqConfig { width: k, codebook: k, ..cfg.upper },
+            hands: mambatalk_model::vq::VqConfig { width: k, codebook: k, ..cfg.hands },
+            lower: mambatalk_model::vq::VqConfig { width: k, codebook: k, ..cfg.lower },
+            global: mambatalk_model::vq::VqConfig { width: k, ..cfg.global },
+            ..cfg
+        };
+        let model = StreamModel::from_var_builder(cfg, seeded_var_builder(41, DType::F32, &Device::Cpu)).expect("model");
+        let pcm = speech();
+        let mut s = StreamSession::new(&model, SessionConfig::default()).expect("session");
+        s.push_pcm(&pcm[..16000]).expect("1 s");
+        let after_1s = s.state_bytes();
+        let mut last = vec![];
+        // 30 minutes: the sample over and over.
+        let mut fed = 16000usize;
+        while fed < 30 * 60 * 16000 {
+            let start = fed % pcm.len();
+            let end = (start + 16000).min(pcm.len());
+            last = s.push_pcm(&pcm[start..end]).expect("push");
+            fed += end - start;
+            assert!(last.iter().all(|f| f.poses.iter().chain(&f.expressions).chain(&f.trans).all(|v| v.is_finite())), "non-finite output at {fed}");
+        }
+        assert!(!last.is_empty());
+        assert_eq!(s.state_bytes(), after_1s, "state grew from {after_1s} bytes");
+    }
+
+    #[test]
+    fn interrupt_returns_smoothly_to_rest_and_the_session_continues() {
+        let model = model();
+        let pcm = speech();
+        let cfg = SessionConfig { speaker: 1, ..Default::default() };
+        // A twin session without the interrupt gives the live motion to compare with.
+        let mut live = StreamSession::new(&model, cfg.clone()).expect("session");
+        let mut s = StreamSession::new(&model, cfg).expect("session");
+        let (a, b, c) = (16000 * 3, 16000 * 4, 16000 * 6);
+        let before = s.push_pcm(&pcm[..a]).expect("3 s");
+        let live_before = live.push_pcm(&pcm[..a]).expect("3 s");
+        assert_eq!(before, live_before);
+        assert!(s.interrupt().expect("interrupt").is_empty(), "interrupt itself emits nothing new");
+        let mut frames = s.push_pcm(&pcm[a..c]).expect("3 s more");
+        frames.extend(s.finish().expect("finish"));
+        let mut twin = live.push_pcm(&pcm[a..c]).expect("3 s more");
+        twin.extend(live.finish().expect("finish"));
+        assert_eq!(frames.len(), twin.len());
+        assert!(s.is_done());
+        // Per frame, the interrupted pose is the live one scaled towards rest (axis-angle of every
+        // joint but the pelvis, and the expressions) by a factor that moves by at most 1/K per
+        // frame: 1 -> 0 over K frames, 0 while older audio plays out, 0 -> 1 over K frames.
+        let scale = |f: &Frame, l: &Frame| -> f32 {
+            let (num, den) = f.poses[3..].iter().zip(&l.poses[3..]).fold((0f32, 0f32), |(n, d), (x, y)| (n + x * y, d + y * y));
+            if den > 0.0 { num / den } else { 1.0 }
+        };
+        let resume = mambatalk_model::stream::frontend::frames_for_samples(a as u64);
+        let mut prev = 1f32;
+        let mut reached_rest = None;
+        let k = INTERRUPT_FRAMES as f32;
+        for (f, l) in frames.iter().zip(&twin) {
+            assert_eq!(f.poses[..3], l.poses[..3], "the pelvis keeps its orientation");
+            let w = scale(f, l);
+            for (x, y) in f.poses[3..].iter().zip(&l.poses[3..]) {
+                assert!((x - w * y).abs() <= 1e-5 * (1.0 + y.abs()), "frame {}: not a scaled pose", f.index);
+            }
+            assert!((w - prev).abs() <= 1.0 / k + 1e-5, "frame {}: blend jumped from {prev} to {w}", f.index);
+            if w == 0.0 && reached_rest.is_none() {
+                reached_rest = Some(f.index);
+                assert!(f.expressions.iter().all(|&v| v == 0.0));
+            }
+            if f.index < resume {
+                assert!(w <= prev + 1e-6, "no return before the newer audio");
+            }
+            prev = w;
+        }
+        let first = frames[0].index;
+        assert_eq!(reached_rest, Some(first + INTERRUPT_FRAMES as u64 - 1), "rest is reached after {INTERRUPT_FRAMES} frames");
+        assert!((prev - 1.0).abs() < 1e-6, "live motion came back");
+        let idx: Vec<u64> = before.iter().chain(&frames).map(|f| f.index).collect();
+        assert!(idx.windows(2).all(|w| w[1] == w[0] + 1), "indices stay contiguous");
+    }
 }

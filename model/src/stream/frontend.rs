@@ -193,20 +193,38 @@ impl FrontEndState {
         self.finished
     }
 
-    /// Bytes held.
+    /// Bytes held: the fixed-capacity sample buffer and the counters.
     pub fn size_bytes(&self) -> usize {
         self.buffer.capacity() * std::mem::size_of::<f32>() + std::mem::size_of::<Self>()
     }
 
     /// Adds 16 kHz samples and appends the features of every frame that became ready to
     /// `out` (`dims` values each); returns how many. Samples after `finish` are ignored.
-    pub fn push(&mut self, fe: &FrontEnd, pcm: &[f32], out: &mut Vec<f32>) -> usize {
+    /// However large the chunk, the buffer never holds more than [`Self::capacity`] samples:
+    /// the chunk is taken in pieces, frames emitted between them.
+    pub fn push(&mut self, fe: &FrontEnd, mut pcm: &[f32], out: &mut Vec<f32>) -> usize {
         if self.finished {
             return 0;
         }
-        self.buffer.extend(pcm.iter().copied());
-        self.received += pcm.len() as u64;
-        self.drain(fe, out, self.received)
+        let cap = Self::capacity(fe);
+        if self.buffer.capacity() < cap {
+            self.buffer.reserve_exact(cap - self.buffer.len());
+        }
+        let mut n = 0;
+        while !pcm.is_empty() {
+            let room = cap.saturating_sub(self.buffer.len()).max(1);
+            let (now, rest) = pcm.split_at(room.min(pcm.len()));
+            self.buffer.extend(now.iter().copied());
+            self.received += now.len() as u64;
+            n += self.drain(fe, out, self.received);
+            pcm = rest;
+        }
+        n
+    }
+
+    /// Samples the buffer holds at most: one window plus one frame hop, rounded up.
+    pub fn capacity(fe: &FrontEnd) -> usize {
+        fe.cfg.n_fft + 1024
     }
 
     /// Ends the stream: computes the remaining frames (zeros after the end) up to
