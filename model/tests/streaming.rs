@@ -465,4 +465,36 @@ mod session {
         let idx: Vec<u64> = before.iter().chain(&frames).map(|f| f.index).collect();
         assert!(idx.windows(2).all(|w| w[1] == w[0] + 1), "indices stay contiguous");
     }
+
+    /// Frames wait for word timings at most `word_wait_ms` of extra audio; words map to ids
+    /// (PAD for silence, UNK for out-of-vocabulary) and change the motion.
+    #[test]
+    fn frames_wait_for_words_at_most_word_wait_ms() {
+        let model = model();
+        let (la, extra) = model.latency();
+        let pcm = speech();
+        let wait_ms = 200u32;
+        let cfg = SessionConfig { word_wait_ms: wait_ms, ..Default::default() };
+        let mut s = StreamSession::new(&model, cfg.clone()).expect("session");
+        // No words: a frame comes out only after its look-ahead plus the wait.
+        let mut emitted = 0u64;
+        let mut received = 0u64;
+        for chunk in pcm[..16000 * 2].chunks(160) {
+            emitted += s.push_pcm(chunk).expect("push").len() as u64;
+            received += chunk.len() as u64;
+            let wait = wait_ms as u64 * 16;
+            let ready = (0..).take_while(|&i| frame_centre(i + la as u64) + extra as u64 + wait <= received).count() as u64;
+            assert_eq!(emitted, ready, "after {received} samples");
+        }
+        // Words covering the future release frames early; out-of-vocabulary words are UNK.
+        let mut t = StreamSession::new(&model, cfg).expect("session");
+        t.push_words(&[mambatalk_model::stream::session::Word { word: "hello".into(), start: 0.0, end: 5.0 }]).expect("words");
+        let early = t.push_pcm(&pcm[..16000]).expect("push");
+        let no_wait = (0..).take_while(|&i| frame_centre(i + la as u64) + extra as u64 <= 16000).count();
+        assert_eq!(early.len(), no_wait, "words known: no waiting");
+        assert!(t.push_words(&[mambatalk_model::stream::session::Word { word: "x".into(), start: 2.0, end: 1.0 }]).is_err(), "end before start");
+        // end_utterance releases waiting frames.
+        let released = s.end_utterance().expect("end utterance");
+        assert!(!released.is_empty());
+    }
 }

@@ -217,8 +217,8 @@ pub struct StreamSession<'m> {
     global_decoder: ConvStackState,
     seed_rows: Vec<f32>,
     words: Vec<(u32, f64, f64)>,
-    /// Words are known up to this time (seconds).
-    words_until: f64,
+    /// Words are known up to this time (seconds), once any arrived.
+    words_until: Option<f64>,
     words_released: bool,
     next_frame: u64,
     motion: MotionState,
@@ -259,7 +259,7 @@ impl<'m> StreamSession<'m> {
             global_decoder: model.global.decoder().stream_state()?,
             seed_rows,
             words: Vec::new(),
-            words_until: 0.0,
+            words_until: None,
             words_released: false,
             next_frame: 0,
             motion: MotionState::new([seed.trans[0], seed.trans[1], seed.trans[2]]),
@@ -329,7 +329,7 @@ impl<'m> StreamSession<'m> {
         for w in words {
             let id = if w.word == " " { 0 } else { self.cfg.vocab.get(&w.word).copied().unwrap_or(3) };
             self.words.push((id, w.start, w.end));
-            self.words_until = self.words_until.max(w.end);
+            self.words_until = Some(self.words_until.map_or(w.end, |u| u.max(w.end)));
         }
         self.words.sort_by(|a, b| a.1.total_cmp(&b.1));
         self.advance()
@@ -396,7 +396,7 @@ impl<'m> StreamSession<'m> {
             return true;
         }
         let t = self.next_frame as f64 / FPS as f64;
-        if self.words_until >= t {
+        if self.words_until.is_some_and(|u| u >= t) {
             return true;
         }
         let (la, extra) = self.model.latency();
