@@ -233,11 +233,10 @@ pub fn normalize_waveform(x: &[f32]) -> Vec<f32> {
 /// mono audio, row-major. `ctc_ids` are per-sample wav2vec2-CTC argmax ids as floats (0..31),
 /// the same length as `x`; `None` fills the channel with zeros (the CTC blank id).
 pub fn official_features(x: &[f32], ctc_ids: Option<&[f32]>) -> crate::Result<Vec<f32>> {
-    if let Some(c) = ctc_ids {
-        if c.len() != x.len() {
+    if let Some(c) = ctc_ids
+        && c.len() != x.len() {
             return Err(crate::ModelError::Input(format!("CTC channel has {} samples, audio has {}", c.len(), x.len())));
         }
-    }
     let env = amplitude_envelope(x);
     let wave = normalize_waveform(x);
     let mut out = Vec::with_capacity(3 * x.len());

@@ -116,10 +116,10 @@ impl GeneratorConfig {
 
     /// Checks the widths the architecture needs (divisibility by the head counts, ...).
     pub fn validate(&self) -> std::result::Result<(), String> {
-        if self.hidden_size == 0 || self.hidden_size % 8 != 0 {
+        if self.hidden_size == 0 || !self.hidden_size.is_multiple_of(8) {
             return Err(format!("hidden_size {} must be a positive multiple of 8", self.hidden_size));
         }
-        if self.audio_f == 0 || self.audio_f % 4 != 0 {
+        if self.audio_f == 0 || !self.audio_f.is_multiple_of(4) {
             return Err(format!("audio_f {} must be a positive multiple of 4", self.audio_f));
         }
         if self.motion_f == 0 || self.vae_codebook_size == 0 || self.word_index_num == 0 || self.word_dims == 0 {
@@ -128,11 +128,10 @@ impl GeneratorConfig {
         if self.pose_length == 0 || self.pre_frames >= self.pose_length {
             return Err(format!("pre_frames {} must be smaller than pose_length {}", self.pre_frames, self.pose_length));
         }
-        if let Some(o) = &self.stream {
-            if o.window == 0 || o.audio_layers == 0 {
+        if let Some(o) = &self.stream
+            && (o.window == 0 || o.audio_layers == 0) {
                 return Err("stream window and audio_layers must be positive".into());
             }
-        }
         if self.motion_dims() != MOTION_DIMS {
             return Err(format!("pose_dims {} gives a motion input of {} channels, the skeleton has {MOTION_DIMS}", self.pose_dims, self.motion_dims()));
         }

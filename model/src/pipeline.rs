@@ -216,7 +216,7 @@ impl OfficialModel {
         let hop = len - pre;
         let dev = &self.device;
         let samples = input.audio.len() / 3;
-        if input.audio.len() % 3 != 0 {
+        if !input.audio.len().is_multiple_of(3) {
             return Err(ModelError::Input(format!("audio features have {} values, not a multiple of 3 channels", input.audio.len())));
         }
         if let Some(bad) = input.audio.iter().position(|v| !v.is_finite()) {

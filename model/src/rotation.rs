@@ -235,7 +235,7 @@ mod tests {
 
     #[test]
     fn stable_conversion_round_trips_near_pi_and_zero() {
-        for aa in [[0.3f32, -1.1, 0.7], [3.1415, 0.0, 0.0], [2.2, 2.2, 0.0001], [1e-7, 0.0, 0.0], [0.0, 3.14159, 0.0]] {
+        for aa in [[0.3f32, -1.1, 0.7], [std::f32::consts::PI - 1e-4, 0.0, 0.0], [2.2, 2.2, 0.0001], [1e-7, 0.0, 0.0], [0.0, std::f32::consts::PI, 0.0]] {
             let m = axis_angle_to_matrix(aa);
             let back = axis_angle_to_matrix(quaternion_to_axis_angle(matrix_to_quaternion_stable(&m)));
             for (r, b) in m.iter().zip(&back) {

@@ -27,7 +27,7 @@ pub struct MultiheadAttention {
 impl MultiheadAttention {
     /// Loads `in_proj_weight`, `in_proj_bias`, `out_proj.{weight,bias}` under `vb`.
     pub fn new(d: usize, n_head: usize, vb: VarBuilder) -> Result<Self> {
-        if n_head == 0 || d % n_head != 0 {
+        if n_head == 0 || !d.is_multiple_of(n_head) {
             candle_core::bail!("d_model {d} is not divisible by {n_head} heads");
         }
         let bound = (6.0 / (4 * d) as f64).sqrt();

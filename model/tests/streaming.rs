@@ -33,7 +33,7 @@ fn chunkings(t: usize) -> Vec<Vec<usize>> {
     let mut out = vec![vec![1; t], vec![t]];
     for c in [7usize, 13] {
         let mut v = vec![c; t / c];
-        if t % c != 0 {
+        if !t.is_multiple_of(c) {
             v.push(t % c);
         }
         out.push(v);
@@ -421,7 +421,7 @@ mod session {
         // A twin session without the interrupt gives the live motion to compare with.
         let mut live = StreamSession::new(&model, cfg.clone()).expect("session");
         let mut s = StreamSession::new(&model, cfg).expect("session");
-        let (a, b, c) = (16000 * 3, 16000 * 4, 16000 * 6);
+        let (a, c) = (16000 * 3, 16000 * 6);
         let before = s.push_pcm(&pcm[..a]).expect("3 s");
         let live_before = live.push_pcm(&pcm[..a]).expect("3 s");
         assert_eq!(before, live_before);

@@ -55,7 +55,7 @@ impl FrontEndConfig {
     }
 
     fn validate(&self) -> Result<(), String> {
-        if self.n_fft < 64 || self.n_fft % 2 != 0 {
+        if self.n_fft < 64 || !self.n_fft.is_multiple_of(2) {
             return Err(format!("n_fft {} must be even and at least 64", self.n_fft));
         }
         if self.n_mels == 0 || !(0.0..self.f_max).contains(&self.f_min) || self.f_max > 8000.0 {
@@ -259,11 +259,10 @@ impl FrontEndState {
         let mut window = vec![0f32; n_fft];
         for (k, w) in window.iter_mut().enumerate() {
             let pos = centre as i64 - half as i64 + k as i64;
-            if pos >= self.start as i64 {
-                if let Some(&v) = self.buffer.get((pos - self.start as i64) as usize) {
+            if pos >= self.start as i64
+                && let Some(&v) = self.buffer.get((pos - self.start as i64) as usize) {
                     *w = v;
                 }
-            }
         }
         fe.features(&window, out);
         self.next_frame += 1;

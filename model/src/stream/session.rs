@@ -661,5 +661,5 @@ fn six(v: &[f32]) -> [f32; 6] {
 
 /// Mutable references to one part of the state of the sessions `idx` (ascending), in order.
 fn select<'a, 'm: 'a, T: 'a>(sessions: &'a mut [&mut StreamSession<'m>], idx: &[usize], part: impl Fn(&'a mut StreamSession<'m>) -> &'a mut T) -> Vec<&'a mut T> {
-    sessions.iter_mut().enumerate().filter(|(i, _)| idx.contains(i)).map(|(_, s)| part(&mut **s)).collect()
+    sessions.iter_mut().enumerate().filter(|(i, _)| idx.contains(i)).map(|(_, s)| part(s)).collect()
 }
