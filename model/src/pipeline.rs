@@ -291,17 +291,46 @@ impl OfficialModel {
                 seed_rows = self.next_seed(&up, &hd, &lo, init_trans, pre)?;
             }
         }
-        let up = self.upper.decode(&Tensor::cat(&up_idx, 1)?)?.squeeze(0)?.to_vec2::<f32>()?;
-        let hd = self.hands.decode(&Tensor::cat(&hand_idx, 1)?)?.squeeze(0)?.to_vec2::<f32>()?;
-        let lower = self.lower.decode(&Tensor::cat(&low_idx, 1)?)?;
-        let face = self.face.decode_latent(&Tensor::cat(&face_z, 1)?)?.squeeze(0)?.to_vec2::<f32>()?;
-        let lo = lower.squeeze(0)?.to_vec2::<f32>()?;
+        let codes = Codes {
+            start: 0,
+            up: Tensor::cat(&up_idx, 1)?.flatten_all()?.to_vec1::<u32>()?,
+            hd: Tensor::cat(&hand_idx, 1)?.flatten_all()?.to_vec1::<u32>()?,
+            lo: Tensor::cat(&low_idx, 1)?.flatten_all()?.to_vec1::<u32>()?,
+            face: Tensor::cat(&face_z, 1)?.flatten_all()?.to_vec1::<f32>()?,
+        };
+        let mut integrator = Integrator::new(init_trans);
+        self.decode_frames(&codes, 0, total, 0, total, &mut integrator)
+    }
 
-        let mut poses = Vec::with_capacity(total * POSE_AA_DIMS);
-        let mut expressions = Vec::with_capacity(total * NUM_EXPRESSIONS);
-        let mut contacts = Vec::with_capacity(total * NUM_CONTACTS);
-        let mut to_global = Vec::with_capacity(total * 61);
-        for t in 0..total {
+    /// Decodes the codes of frames `[s, e)` (absolute indices, inside `codes`) as one
+    /// sequence and returns the motion of frames `[from, to)`; `integrator` must stand at
+    /// frame `from`. Frames at least [`DECODE_CONTEXT`] from both ends of `[s, e)` (or at the
+    /// sequence's real ends) equal a decode of the whole sequence.
+    fn decode_frames(&self, codes: &Codes, s: usize, e: usize, from: usize, to: usize, integrator: &mut Integrator) -> Result<Motion> {
+        let dev = &self.device;
+        let k = self.cfg.generator.vae_codebook_size;
+        let span = e - s;
+        let (i0, i1) = (s - codes.start, e - codes.start);
+        let idx = |v: &[u32]| Tensor::from_slice(&v[i0..i1], (1, span), dev);
+        let up = self.upper.decode(&idx(&codes.up)?)?.squeeze(0)?.to_vec2::<f32>()?;
+        let hd = self.hands.decode(&idx(&codes.hd)?)?.squeeze(0)?.to_vec2::<f32>()?;
+        let lo = self.lower.decode(&idx(&codes.lo)?)?.squeeze(0)?.to_vec2::<f32>()?;
+        let face = self.face.decode_latent(&Tensor::from_slice(&codes.face[i0 * k..i1 * k], (1, span, k), dev)?)?.squeeze(0)?.to_vec2::<f32>()?;
+        let mut to_global = Vec::with_capacity(span * 61);
+        for row in &lo {
+            for j in 0..LOWER_JOINTS.len() {
+                to_global.extend_from_slice(&rot::matrix_to_rot6d(&rot::rot6d_to_matrix(six(&row[6 * j..6 * j + 6]))));
+            }
+            to_global.extend_from_slice(&[0.0, 0.0, 0.0]);
+            to_global.extend_from_slice(&row[57..61]);
+        }
+        let g_out = self.global.forward(&Tensor::from_vec(to_global, (1, span, 61), dev)?)?.squeeze(0)?.to_vec2::<f32>()?;
+        let frames = to - from;
+        let mut poses = Vec::with_capacity(frames * POSE_AA_DIMS);
+        let mut expressions = Vec::with_capacity(frames * NUM_EXPRESSIONS);
+        let mut contacts = Vec::with_capacity(frames * NUM_CONTACTS);
+        let mut trans = Vec::with_capacity(frames * 3);
+        for t in from - s..to - s {
             let mut frame = assemble_pose(&up[t], &hd[t], &lo[t]);
             let jaw = rot::rot6d_to_axis_angle(six(&face[t][0..6]));
             frame[3 * JAW..3 * JAW + 3].copy_from_slice(&jaw);
@@ -314,15 +343,9 @@ impl OfficialModel {
             poses.extend_from_slice(&frame);
             expressions.extend_from_slice(&face[t][6..6 + NUM_EXPRESSIONS]);
             contacts.extend_from_slice(&lo[t][57..61]);
-            for j in 0..LOWER_JOINTS.len() {
-                to_global.extend_from_slice(&rot::matrix_to_rot6d(&rot::rot6d_to_matrix(six(&lo[t][6 * j..6 * j + 6]))));
-            }
-            to_global.extend_from_slice(&[0.0, 0.0, 0.0]);
-            to_global.extend_from_slice(&lo[t][57..61]);
+            trans.extend_from_slice(&integrator.next(&g_out[t]));
         }
-        let g_out = self.global.forward(&Tensor::from_vec(to_global, (1, total, 61), dev)?)?.squeeze(0)?.to_vec2::<f32>()?;
-        let trans = integrate_translation(&g_out, init_trans);
-        Ok(Motion { frames: total, poses, expressions, trans, contacts })
+        Ok(Motion { frames, poses, expressions, trans, contacts })
     }
 
     /// Seed rows for the next window from this window's codes: frames `len-pre..len` of the
@@ -342,6 +365,45 @@ impl OfficialModel {
             rows.extend_from_slice(&lo[t][57..61]);
         }
         Ok(rows)
+    }
+}
+
+/// Frames of context each side that make a decode of a sub-sequence equal the whole-sequence
+/// decode: the lower VQ decoder sees ±9 frames and the global-motion VAE ±21 on top of it.
+pub const DECODE_CONTEXT: usize = 30;
+
+/// Kept codes of a run of frames from `start`: per-part indices and the face latents.
+#[derive(Clone, Debug, Default)]
+struct Codes {
+    start: usize,
+    up: Vec<u32>,
+    hd: Vec<u32>,
+    lo: Vec<u32>,
+    /// `[frames, codebook]`
+    face: Vec<f32>,
+}
+
+/// `velocity2position` one frame at a time: `p[0] = init`, `p[t] = p[t-1] + v[t-1] / 30` for
+/// x and z (channels 54 and 56 of the global VAE's output), y = channel 55.
+#[derive(Clone, Debug)]
+struct Integrator {
+    x: f32,
+    z: f32,
+    velocity: Option<[f32; 2]>,
+}
+
+impl Integrator {
+    fn new(init: [f32; 3]) -> Self {
+        Self { x: init[0], z: init[2], velocity: None }
+    }
+
+    fn next(&mut self, row: &[f32]) -> [f32; 3] {
+        if let Some([vx, vz]) = self.velocity {
+            self.x += vx * (1.0 / FPS as f32);
+            self.z += vz * (1.0 / FPS as f32);
+        }
+        self.velocity = Some([row[54], row[56]]);
+        [self.x, row[55], self.z]
     }
 }
 
@@ -418,5 +480,183 @@ mod tests {
     fn integration_uses_the_previous_frame_velocity() {
         let v = [30.0f32, 60.0, 90.0];
         assert_eq!(velocity_to_position(v.into_iter(), 1.0, 3), vec![1.0, 2.0, 4.0]);
+    }
+}
+
+/// The official model served live: the windowed inference of [`OfficialModel::infer`] run as
+/// audio arrives. Window `i` runs once its 34112 feature samples (from `31980 i`) are in;
+/// a frame is emitted once the codes [`DECODE_CONTEXT`] frames past it are known and it is
+/// certain to be inside the official output length. Given the same features, the frames are
+/// those of `infer` (the windows, seeds and decoding are the same computation).
+///
+/// Declared latency: see [`OfficialSession::latency_samples`] (about 2.8 s of audio).
+#[derive(Debug)]
+pub struct OfficialSession<'m> {
+    model: &'m OfficialModel,
+    speaker: u32,
+    init_trans: [f32; 3],
+    seed_rows: Vec<f32>,
+    /// Feature rows `[n, 3]` from sample `f_start` on.
+    features: Vec<f32>,
+    f_start: usize,
+    samples: usize,
+    next_window: usize,
+    codes: Codes,
+    emitted: usize,
+    integrator: Integrator,
+    finished: bool,
+}
+
+impl<'m> OfficialSession<'m> {
+    /// Starts a stream for `speaker` from `seed`.
+    pub fn new(model: &'m OfficialModel, speaker: u32, seed: &Seed) -> Result<Self> {
+        let pre = model.cfg.generator.pre_frames;
+        if speaker as usize >= NUM_SPEAKERS {
+            return Err(ModelError::Input(format!("speaker id {speaker} is out of range (0..{NUM_SPEAKERS})")));
+        }
+        if seed.frames() < pre || seed.trans.len() < 3 * pre || seed.contacts.len() < NUM_CONTACTS * pre {
+            return Err(ModelError::Input(format!("the seed needs {pre} frames of poses, translation and contacts")));
+        }
+        let init_trans = [seed.trans[0], seed.trans[1], seed.trans[2]];
+        Ok(Self {
+            model,
+            speaker,
+            init_trans,
+            seed_rows: seed_motion(seed, pre),
+            features: Vec::new(),
+            f_start: 0,
+            samples: 0,
+            next_window: 0,
+            codes: Codes::default(),
+            emitted: 0,
+            integrator: Integrator::new(init_trans),
+            finished: false,
+        })
+    }
+
+    /// Samples of audio past a frame's instant needed before it is emitted (worst case over
+    /// the frames of a window): the next window's audio plus the decoding context.
+    pub fn latency_samples(&self) -> usize {
+        let g = &self.model.cfg.generator;
+        let (len, pre) = (g.pose_length, g.pre_frames);
+        let hop = len - pre;
+        // Frame f needs the codes of f + DECODE_CONTEXT, kept by window w; the earliest frame
+        // that waits for window w is the one DECODE_CONTEXT before its first new code.
+        (0..4)
+            .map(|w: usize| {
+                let first_new = if w == 0 { 0 } else { hop * w + pre };
+                let frame = first_new.saturating_sub(DECODE_CONTEXT);
+                let audio_end = w * hop * OFFICIAL_SAMPLES_PER_FRAME + len * OFFICIAL_SAMPLES_PER_FRAME;
+                audio_end.saturating_sub(frame * SAMPLE_RATE / FPS)
+            })
+            .max()
+            .unwrap_or(0)
+    }
+
+    /// Adds official feature rows (`[n, 3]`: envelope, CTC id, normalised wave, 16 kHz) and
+    /// returns the frames that became ready.
+    pub fn push_features(&mut self, rows: &[f32]) -> Result<Vec<crate::stream::session::Frame>> {
+        if self.finished {
+            return Err(ModelError::Input("features after finish".into()));
+        }
+        if rows.len() % 3 != 0 {
+            return Err(ModelError::Input(format!("{} feature values are not rows of 3", rows.len())));
+        }
+        if let Some(bad) = rows.iter().position(|v| !v.is_finite()) {
+            return Err(ModelError::Input(format!("feature {bad} is not finite")));
+        }
+        self.features.extend_from_slice(rows);
+        self.samples += rows.len() / 3;
+        self.run()
+    }
+
+    /// Ends the stream: runs the remaining windows (clamped audio, as the reference) and
+    /// returns every remaining frame of the official output length.
+    pub fn finish(&mut self) -> Result<Vec<crate::stream::session::Frame>> {
+        self.finished = true;
+        self.run()
+    }
+
+    /// Output frames for the samples received so far.
+    fn total_frames(&self) -> usize {
+        let g = &self.model.cfg.generator;
+        official_output_frames(self.samples * FPS / SAMPLE_RATE, g.pose_length, g.pre_frames)
+    }
+
+    fn run(&mut self) -> Result<Vec<crate::stream::session::Frame>> {
+        let model = self.model;
+        let g = &model.cfg.generator;
+        let (len, pre) = (g.pose_length, g.pre_frames);
+        let hop = len - pre;
+        let dev = &model.device;
+        let total = self.total_frames();
+        let rounds = if total == 0 { 0 } else { (total - pre) / hop };
+        let mut mask = vec![1f32; len * MOTION_DIMS];
+        mask[..pre * MOTION_DIMS].fill(0.0);
+        let mask = Tensor::from_vec(mask, (1, len, MOTION_DIMS), dev)?;
+        let speakers = Tensor::full(self.speaker, (1, len), dev)?;
+        let words = Tensor::zeros((1, len), DType::U32, dev)?;
+        while self.next_window < rounds {
+            let i = self.next_window;
+            let a0 = i * hop * OFFICIAL_SAMPLES_PER_FRAME;
+            let a1 = (a0 + len * OFFICIAL_SAMPLES_PER_FRAME).min(self.samples);
+            if a0 + len * OFFICIAL_SAMPLES_PER_FRAME > self.samples && !self.finished {
+                break;
+            }
+            let audio = Tensor::from_slice(&self.features[(a0 - self.f_start) * 3..(a1 - self.f_start) * 3], (1, a1 - a0, 3), dev)?;
+            let speech = model.generator.encode_speech(&audio, &words)?;
+            let mut motion = vec![0f32; len * MOTION_DIMS];
+            motion[..pre * MOTION_DIMS].copy_from_slice(&self.seed_rows);
+            let motion = Tensor::from_vec(motion, (1, len, MOTION_DIMS), dev)?;
+            let out = model.generator.forward_speech(&speech, &speakers, &motion, &mask)?;
+            let up = out.cls_upper.argmax(D::Minus1)?;
+            let hd = out.cls_hands.argmax(D::Minus1)?;
+            let lo = out.cls_lower.argmax(D::Minus1)?;
+            let fz = model.face.quantizer().forward(&out.rec_face)?.z_q;
+            let keep = if i == 0 { 0 } else { pre };
+            let take = |t: &Tensor| -> Result<Vec<u32>> { Ok(t.narrow(1, keep, len - keep)?.flatten_all()?.to_vec1::<u32>()?) };
+            self.codes.up.extend(take(&up)?);
+            self.codes.hd.extend(take(&hd)?);
+            self.codes.lo.extend(take(&lo)?);
+            self.codes.face.extend(fz.narrow(1, keep, len - keep)?.flatten_all()?.to_vec1::<f32>()?);
+            self.seed_rows = model.next_seed(&up, &hd, &lo, self.init_trans, pre)?;
+            self.next_window += 1;
+            // Audio before the next window is no longer needed.
+            let drop_to = (self.next_window * hop * OFFICIAL_SAMPLES_PER_FRAME).min(self.samples);
+            self.features.drain(..(drop_to - self.f_start) * 3);
+            self.f_start = drop_to;
+        }
+        let known = self.codes.start + self.codes.up.len();
+        let all_done = self.finished && self.next_window >= rounds;
+        let limit = if all_done { total.min(known) } else { known.saturating_sub(DECODE_CONTEXT).min(total) };
+        if limit <= self.emitted {
+            return Ok(vec![]);
+        }
+        let s = self.emitted.saturating_sub(DECODE_CONTEXT).max(self.codes.start);
+        let m = model.decode_frames(&self.codes, s, known, self.emitted, limit, &mut self.integrator)?;
+        let first = self.emitted;
+        self.emitted = limit;
+        // Codes older than the left decoding context are no longer needed.
+        let keep_from = self.emitted.saturating_sub(DECODE_CONTEXT).max(self.codes.start);
+        let k = model.cfg.generator.vae_codebook_size;
+        let cut = keep_from - self.codes.start;
+        self.codes.up.drain(..cut);
+        self.codes.hd.drain(..cut);
+        self.codes.lo.drain(..cut);
+        self.codes.face.drain(..cut * k);
+        self.codes.start = keep_from;
+        Ok((0..m.frames)
+            .map(|t| {
+                let index = (first + t) as u64;
+                crate::stream::session::Frame {
+                    index,
+                    time_code: crate::stream::frontend::frame_centre(index),
+                    poses: m.poses[t * POSE_AA_DIMS..(t + 1) * POSE_AA_DIMS].to_vec(),
+                    expressions: m.expressions[t * NUM_EXPRESSIONS..(t + 1) * NUM_EXPRESSIONS].to_vec(),
+                    trans: [m.trans[3 * t], m.trans[3 * t + 1], m.trans[3 * t + 2]],
+                    contacts: [m.contacts[4 * t], m.contacts[4 * t + 1], m.contacts[4 * t + 2], m.contacts[4 * t + 3]],
+                }
+            })
+            .collect())
     }
 }

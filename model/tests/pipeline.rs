@@ -87,3 +87,39 @@ fn inputs_that_cannot_be_served_are_clear_errors() {
     assert!(model.infer(&OfficialInput { seed: &short_seed, ..ok.clone() }).is_err(), "seed too short");
     assert!(model.infer(&ok).is_ok());
 }
+
+/// The official model served live: feeding the features in chunks gives the frames of the
+/// offline windowed inference, and frames only leave once certain.
+#[test]
+fn official_session_streams_the_windowed_inference() {
+    use mambatalk_model::pipeline::OfficialSession;
+    let model = model();
+    let seconds = 9;
+    let x = signal(16000 * seconds + 777);
+    let features = official_features(&x, None).expect("features");
+    let seed = Seed { trans: [0.2f32, 0.8, 0.1].repeat(4), ..Seed::rest(4) };
+    let frames = x.len() * 30 / 16000;
+    let offline = model.infer(&OfficialInput { audio: &features, frames, words: None, speaker: 2, seed: &seed }).expect("infer");
+    let mut live = OfficialSession::new(&model, 2, &seed).expect("session");
+    let mut out = vec![];
+    for chunk in features.chunks(3 * 1601) {
+        out.extend(live.push_features(chunk).expect("push"));
+    }
+    let before_finish = out.len();
+    out.extend(live.finish().expect("finish"));
+    assert!(before_finish > 0 && before_finish < out.len());
+    assert_eq!(out.len(), offline.frames);
+    let m = |aa: &[f32]| -> Vec<f32> { aa.chunks_exact(3).flat_map(|a| mambatalk_model::rotation::axis_angle_to_matrix([a[0], a[1], a[2]]).into_iter().flatten()).collect() };
+    let mut worst = 0f32;
+    for (t, f) in out.iter().enumerate() {
+        assert_eq!(f.index as usize, t);
+        let a = m(&f.poses);
+        let b = m(&offline.poses[t * 165..(t + 1) * 165]);
+        let rest = f.expressions.iter().chain(&f.trans).chain(&f.contacts).zip(offline.expressions[t * 100..(t + 1) * 100].iter().chain(&offline.trans[t * 3..t * 3 + 3]).chain(&offline.contacts[t * 4..t * 4 + 4]));
+        for (p, q) in a.iter().zip(&b).chain(rest) {
+            worst = worst.max((p - q).abs());
+        }
+    }
+    assert!(worst < 1e-4, "max diff {worst}");
+    assert!(live.latency_samples() > 16000 * 2 && live.latency_samples() < 16000 * 3, "latency {}", live.latency_samples());
+}
