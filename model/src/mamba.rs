@@ -154,6 +154,9 @@ pub struct MambaMixer {
     a_t: Vec<f32>,
     /// `[d_inner]`
     d: Vec<f32>,
+    /// The parameters as tensors (`conv1d.weight [di,1,k]`, `conv1d.bias [di]`, `A_log [di,n]`,
+    /// `D [di]`) for the differentiable path.
+    tensors: [Tensor; 4],
 }
 
 impl MambaMixer {
@@ -170,16 +173,18 @@ impl MambaMixer {
         let d_skip = vb.get_with_hints(di, "D", Init::Const(1.0))?;
         let out_proj = Linear::new(di, d, false, vb.pp("out_proj"))?;
         let a_t = a_log.exp()?.neg()?.t()?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let conv_w_rows = conv_w.reshape((di, k))?.t()?.contiguous()?.flatten_all()?.to_vec1()?;
         Ok(Self {
             cfg,
             in_proj,
             x_proj,
             dt_proj,
             out_proj,
-            conv_w: conv_w.reshape((di, k))?.t()?.contiguous()?.flatten_all()?.to_vec1()?,
+            conv_w: conv_w_rows,
             conv_b: conv_b.to_vec1()?,
             a_t,
             d: d_skip.to_vec1()?,
+            tensors: [conv_w, conv_b, a_log, d_skip],
         })
     }
 
@@ -233,8 +238,8 @@ impl MambaMixer {
         if d != cfg.d_model || conv_states.len() != b || ssm_states.len() != b {
             candle_core::bail!("Mamba mixer input [{b},{t},{d}] does not match d_model {} / {} states", cfg.d_model, conv_states.len());
         }
-        if x.track_op() {
-            candle_core::bail!("the Mamba mixer has no differentiable (training) path yet");
+        if x.track_op() || self.tensors.iter().any(Tensor::track_op) {
+            return self.forward_diff(x, conv_states, ssm_states);
         }
         let device = x.device().clone();
         let xz = self.in_proj.forward(x)?.contiguous()?; // [b, t, 2 di]
@@ -253,6 +258,69 @@ impl MambaMixer {
             })
         })????;
         let y = Tensor::from_vec(y, (b, t, di), &device)?;
+        self.out_proj.forward(&y)
+    }
+}
+
+impl MambaMixer {
+    /// The differentiable formulation (training): the same maths in candle ops, the scan as a
+    /// loop over frames. Continues and updates the states (their values enter as constants).
+    fn forward_diff(&self, x: &Tensor, conv_states: &mut [&mut [f32]], ssm_states: &mut [&mut [f32]]) -> Result<Tensor> {
+        let (b, t, _) = x.dims3()?;
+        let cfg = &self.cfg;
+        let (di, n, r, k) = (cfg.d_inner(), cfg.d_state, cfg.dt_rank, cfg.d_conv);
+        let dev = x.device();
+        let [conv_w, conv_b, a_log, d_skip] = &self.tensors;
+        let xz = self.in_proj.forward(x)?;
+        let xs = xz.narrow(2, 0, di)?;
+        let z = xz.narrow(2, di, di)?;
+        // Causal depthwise conv over [previous k-1 inputs | chunk].
+        let mut prev = Vec::with_capacity(b * (k - 1) * di);
+        for st in conv_states.iter() {
+            for j in 1..k {
+                prev.extend((0..di).map(|c| st[c * k + j]));
+            }
+        }
+        let prev = Tensor::from_vec(prev, (b, k - 1, di), dev)?.to_dtype(x.dtype())?;
+        let padded = Tensor::cat(&[&prev, &xs], 1)?;
+        let w = conv_w.reshape((di, k))?;
+        let mut xc = conv_b.reshape((1, 1, di))?.broadcast_as((b, t, di))?.contiguous()?;
+        for j in 0..k {
+            xc = (xc + padded.narrow(1, j, t)?.broadcast_mul(&w.narrow(1, j, 1)?.reshape((1, 1, di))?)?)?;
+        }
+        let u = candle_nn::ops::silu(&xc)?;
+        let xd = self.x_proj.forward(&u)?;
+        let dt = self.dt_proj.forward(&xd.narrow(2, 0, r)?)?;
+        // softplus(x) = max(x, 0) + log(1 + exp(-|x|))
+        let delta = (dt.relu()? + (dt.abs()?.neg()?.exp()? + 1.0)?.log()?)?;
+        let bm = xd.narrow(2, r, n)?;
+        let cm = xd.narrow(2, r + n, n)?;
+        let a = a_log.exp()?.neg()?; // [di, n]
+        let s0: Vec<f32> = ssm_states.iter().flat_map(|s| s.iter().copied()).collect();
+        let mut s = Tensor::from_vec(s0, (b, di, n), dev)?.to_dtype(x.dtype())?;
+        let mut ys = Vec::with_capacity(t);
+        for ti in 0..t {
+            let dl = delta.narrow(1, ti, 1)?.reshape((b, di, 1))?;
+            let ut = u.narrow(1, ti, 1)?.reshape((b, di, 1))?;
+            let bt = bm.narrow(1, ti, 1)?.reshape((b, 1, n))?;
+            let ct = cm.narrow(1, ti, 1)?.reshape((b, 1, n))?;
+            let da = dl.broadcast_mul(&a.unsqueeze(0)?)?.exp()?;
+            s = ((da * &s)? + (dl * ut)?.broadcast_mul(&bt)?)?;
+            ys.push(s.broadcast_mul(&ct)?.sum(2)?); // [b, di]
+        }
+        let y = Tensor::stack(&ys, 1)?; // [b, t, di]
+        let y = (y + u.broadcast_mul(&d_skip.reshape((1, 1, di))?)?)?;
+        let y = (y * candle_nn::ops::silu(&z)?)?;
+        // Carry the states on (as values).
+        let s_end = s.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?;
+        for (bi, st) in ssm_states.iter_mut().enumerate() {
+            st.copy_from_slice(&s_end[bi * di * n..(bi + 1) * di * n]);
+        }
+        let tail = padded.narrow(1, t + k - 1 - k, k)?.detach().to_dtype(candle_core::DType::F32)?; // last k inputs [b, k, di]
+        let tail = tail.transpose(1, 2)?.contiguous()?.flatten_all()?.to_vec1::<f32>()?; // [b, di, k]
+        for (bi, st) in conv_states.iter_mut().enumerate() {
+            st.copy_from_slice(&tail[bi * di * k..(bi + 1) * di * k]);
+        }
         self.out_proj.forward(&y)
     }
 }
