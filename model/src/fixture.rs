@@ -13,7 +13,7 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 
-use candle_core::{D, DType, Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use serde_json::Value;
 
 use crate::audio::WavEncoder;
@@ -524,9 +524,4 @@ impl Checker<'_> {
         self.out.push(Comparison { name: format!("{key} (as matrices)"), diff, tolerance: TOL_ROTATION, relative: false });
         Ok(())
     }
-}
-
-/// Largest absolute value of a tensor's last-dim norm (used by callers for sanity checks).
-pub fn max_norm(t: &Tensor) -> Result<f32> {
-    Ok(t.sqr()?.sum(D::Minus1)?.sqrt()?.flatten_all()?.max(0)?.to_scalar::<f32>()?)
 }
