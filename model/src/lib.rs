@@ -14,9 +14,11 @@
 //! * [`data`]: the BEAT2 dataset reader (npz, WAV, TextGrid, vocabulary, windows, part vectors).
 //! * [`pipeline`]: official windowed inference from audio features to SMPL-X motion.
 //! * [`stream`]: the causal streaming configuration and its incremental engine.
+//! * [`config`]: the whole-model configuration (official and stream presets).
 //! * [`weights`]: safetensors / PyTorch checkpoint loading with strict name and shape checks.
 
 pub mod audio;
+pub mod config;
 pub mod data;
 pub mod error;
 pub mod fixture;

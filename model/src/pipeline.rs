@@ -19,13 +19,14 @@
 use std::path::Path;
 
 use candle_core::{D, DType, Device, Tensor};
-use serde::{Deserialize, Serialize};
 
+
+use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
-use crate::generator::{Generator, GeneratorConfig, NUM_SPEAKERS};
+use crate::generator::{Generator, NUM_SPEAKERS};
 use crate::rotation as rot;
 use crate::skeleton::{HAND_JOINTS, JAW, LOWER_JOINTS, MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, POSE_6D_DIMS, POSE_AA_DIMS, UPPER_JOINTS, scatter_joints};
-use crate::vq::{Vae, VqConfig, VqVae};
+use crate::vq::{Vae, VqVae};
 use crate::weights::Weights;
 
 /// Motion frames per second.
@@ -35,49 +36,8 @@ pub const SAMPLE_RATE: usize = 16000;
 /// Audio samples per frame in the official windowing (integer `16000 / 30`).
 pub const OFFICIAL_SAMPLES_PER_FRAME: usize = SAMPLE_RATE / FPS;
 
-/// Everything that sizes the official pipeline.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct OfficialConfig {
-    pub generator: GeneratorConfig,
-    pub face: VqConfig,
-    pub upper: VqConfig,
-    pub hands: VqConfig,
-    pub lower: VqConfig,
-    /// The global-motion autoencoder (`codebook` 0).
-    pub global: VqConfig,
-}
-
-impl OfficialConfig {
-    /// The published configuration (`configs/mambatalk.yaml` and the `cnn_vqvae_*_30.yaml`).
-    pub fn official() -> Self {
-        let vq = |layers, dims, codebook| VqConfig { layers, width: 256, dims, codebook, beta: 1.0, causal: false };
-        Self {
-            generator: GeneratorConfig::official(),
-            face: vq(2, 106, 256),
-            upper: vq(2, 78, 256),
-            hands: vq(2, 180, 256),
-            lower: vq(4, 61, 256),
-            global: VqConfig { beta: 0.0, ..vq(4, 61, 0) },
-        }
-    }
-
-    fn validate(&self) -> Result<()> {
-        self.generator.validate().map_err(ModelError::Config)?;
-        let k = self.generator.vae_codebook_size;
-        for (name, vq, dims) in [("face", &self.face, 106), ("upper", &self.upper, 78), ("hands", &self.hands, 180), ("lower", &self.lower, 61), ("global", &self.global, 61)] {
-            if vq.dims != dims {
-                return Err(ModelError::Config(format!("{name} VQ-VAE has {} input dims, the layout needs {dims}", vq.dims)));
-            }
-            if name != "global" && (vq.codebook != k || vq.width != k) {
-                return Err(ModelError::Config(format!(
-                    "{name} VQ-VAE codebook {}x{} must match the generator's vae_codebook_size {k}",
-                    vq.codebook, vq.width
-                )));
-            }
-        }
-        Ok(())
-    }
-}
+/// The configuration of the official pipeline (the shared [`ModelConfig`]).
+pub type OfficialConfig = ModelConfig;
 
 /// The checkpoint files of the official pipeline.
 #[derive(Clone, Debug)]
@@ -171,7 +131,7 @@ impl OfficialModel {
 
     /// Builds from weights in the order generator, face, upper, hands, lower, global.
     pub fn from_weights(cfg: OfficialConfig, w: [&Weights; 6], device: &Device) -> Result<Self> {
-        cfg.validate()?;
+        Self::check(&cfg)?;
         let f32 = DType::F32;
         let generator = w[0].build(f32, device, |vb| Generator::new(cfg.generator.clone(), vb))?;
         let face = w[1].build(f32, device, |vb| VqVae::new(cfg.face, vb))?;
@@ -184,7 +144,7 @@ impl OfficialModel {
 
     /// Builds from one [`candle_nn::VarBuilder`] per network (e.g. seeded random weights).
     pub fn from_var_builders(cfg: OfficialConfig, vbs: [candle_nn::VarBuilder; 6]) -> Result<Self> {
-        cfg.validate()?;
+        Self::check(&cfg)?;
         let [g, f, u, h, l, gl] = vbs;
         let device = g.device().clone();
         Ok(Self {
@@ -197,6 +157,14 @@ impl OfficialModel {
             cfg,
             device,
         })
+    }
+
+    fn check(cfg: &OfficialConfig) -> Result<()> {
+        cfg.validate()?;
+        if cfg.is_stream() {
+            return Err(ModelError::Config("the official pipeline runs the official (non-causal) generator; use StreamModel for `stream` configs".into()));
+        }
+        Ok(())
     }
 
     /// The configuration.

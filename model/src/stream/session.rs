@@ -16,60 +16,23 @@
 use std::collections::VecDeque;
 
 use candle_core::{D, DType, Device, Tensor};
-use serde::{Deserialize, Serialize};
 
+use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
-use crate::generator::{Generator, GeneratorConfig, GeneratorState, NUM_SPEAKERS, StepInput};
+use crate::generator::{Generator, GeneratorState, NUM_SPEAKERS, StepInput};
 use crate::pipeline::Seed;
 use crate::rotation as rot;
 use crate::skeleton::{HAND_JOINTS, JAW, LOWER_JOINTS, MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, POSE_AA_DIMS, UPPER_JOINTS, scatter_joints};
 use crate::stream::frontend::{FPS, FrontEnd, FrontEndState, SAMPLE_RATE, frame_centre};
-use crate::vq::{ConvStackState, Vae, VqConfig, VqVae};
+use crate::vq::{ConvStackState, Vae, VqVae};
 use crate::weights::Weights;
 
 /// Frames an [`StreamSession::interrupt`] takes to reach the rest pose (and, afterwards, to
 /// blend back into live motion): 10 frames = 333 ms.
 pub const INTERRUPT_FRAMES: usize = 10;
 
-/// Everything that sizes a stream model.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct StreamModelConfig {
-    /// The generator; must carry `stream` options.
-    pub generator: GeneratorConfig,
-    pub face: VqConfig,
-    pub upper: VqConfig,
-    pub hands: VqConfig,
-    pub lower: VqConfig,
-    /// The global-motion autoencoder (`codebook` 0).
-    pub global: VqConfig,
-}
-
-impl StreamModelConfig {
-    /// The default `stream` model (docs/MODEL.md).
-    pub fn default_stream() -> Self {
-        let generator = GeneratorConfig::stream_default();
-        let k = generator.vae_codebook_size;
-        let vq = |layers, dims, codebook| VqConfig { layers, width: k, dims, codebook, beta: 1.0, causal: true };
-        Self { face: vq(2, 106, k), upper: vq(2, 78, k), hands: vq(2, 180, k), lower: vq(4, 61, k), global: VqConfig { beta: 0.0, ..vq(4, 61, 0) }, generator }
-    }
-
-    fn validate(&self) -> Result<()> {
-        self.generator.validate().map_err(ModelError::Config)?;
-        if self.generator.stream.is_none() {
-            return Err(ModelError::Config("a stream model needs a generator with `stream` options".into()));
-        }
-        let k = self.generator.vae_codebook_size;
-        for (name, vq, dims) in [("face", &self.face, 106), ("upper", &self.upper, 78), ("hands", &self.hands, 180), ("lower", &self.lower, 61), ("global", &self.global, 61)] {
-            if vq.dims != dims || !vq.causal {
-                return Err(ModelError::Config(format!("{name}: a stream model needs a causal VQ of {dims} dims")));
-            }
-            if name != "global" && (vq.codebook != k || vq.width != k) {
-                return Err(ModelError::Config(format!("{name}: codebook {}x{} must match vae_codebook_size {k}", vq.codebook, vq.width)));
-            }
-        }
-        Ok(())
-    }
-}
+/// The configuration of a stream model (the shared [`ModelConfig`], with `stream` options).
+pub type StreamModelConfig = ModelConfig;
 
 /// The shared, immutable part of streaming: weights and the front-end plan.
 #[derive(Debug)]
@@ -93,6 +56,9 @@ impl StreamModel {
     /// names of [`NETWORKS`] (a `VarMap` for training, seeded weights for tests).
     pub fn from_var_builder(cfg: StreamModelConfig, vb: candle_nn::VarBuilder) -> Result<Self> {
         cfg.validate()?;
+        if !cfg.is_stream() {
+            return Err(ModelError::Config("a stream model needs a generator with `stream` options".into()));
+        }
         let device = vb.device().clone();
         let front_end = FrontEnd::new(cfg.generator.stream.as_ref().map(|s| s.front_end.clone()).unwrap_or_default())?;
         Ok(Self {

@@ -1,0 +1,66 @@
+//! The configuration of a whole model: the generator and its five VQ networks. The same type
+//! sizes the official model ([`ModelConfig::official`]) and the streaming one
+//! ([`ModelConfig::default_stream`]); checkpoints carry it as a JSON sidecar.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ModelError, Result};
+use crate::generator::GeneratorConfig;
+use crate::vq::VqConfig;
+
+/// The generator, the four part VQ-VAEs and the global-motion autoencoder.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    pub generator: GeneratorConfig,
+    pub face: VqConfig,
+    pub upper: VqConfig,
+    pub hands: VqConfig,
+    pub lower: VqConfig,
+    /// The global-motion autoencoder (`codebook` 0).
+    pub global: VqConfig,
+}
+
+impl ModelConfig {
+    /// The published configuration (`configs/mambatalk.yaml` and the `cnn_vqvae_*_30.yaml`).
+    pub fn official() -> Self {
+        Self::with_vqs(GeneratorConfig::official(), false)
+    }
+
+    /// The default `stream` model (docs/MODEL.md): causal everywhere.
+    pub fn default_stream() -> Self {
+        Self::with_vqs(GeneratorConfig::stream_default(), true)
+    }
+
+    /// `generator` with the five VQ networks at the official depths (2 layers for face,
+    /// upper, hands; 4 for lower and global), width and codebook `vae_codebook_size`.
+    pub fn with_vqs(generator: GeneratorConfig, causal: bool) -> Self {
+        let k = generator.vae_codebook_size;
+        let vq = |layers, dims, codebook| VqConfig { layers, width: k, dims, codebook, beta: 1.0, causal };
+        Self { face: vq(2, 106, k), upper: vq(2, 78, k), hands: vq(2, 180, k), lower: vq(4, 61, k), global: VqConfig { beta: 0.0, ..vq(4, 61, 0) }, generator }
+    }
+
+    /// True for the causal streaming configuration.
+    pub fn is_stream(&self) -> bool {
+        self.generator.stream.is_some()
+    }
+
+    /// Checks widths and layouts, and that causality is consistent: a stream generator needs
+    /// causal VQ decoders, the official one symmetric ones.
+    pub fn validate(&self) -> Result<()> {
+        self.generator.validate().map_err(ModelError::Config)?;
+        let k = self.generator.vae_codebook_size;
+        let causal = self.is_stream();
+        for (name, vq, dims) in [("face", &self.face, 106), ("upper", &self.upper, 78), ("hands", &self.hands, 180), ("lower", &self.lower, 61), ("global", &self.global, 61)] {
+            if vq.dims != dims {
+                return Err(ModelError::Config(format!("{name} VQ network has {} input dims, the layout needs {dims}", vq.dims)));
+            }
+            if vq.causal != causal {
+                return Err(ModelError::Config(format!("{name} VQ network must be {} like the generator", if causal { "causal" } else { "symmetric" })));
+            }
+            if name != "global" && (vq.codebook != k || vq.width != k) {
+                return Err(ModelError::Config(format!("{name} VQ-VAE codebook {}x{} must match the generator's vae_codebook_size {k}", vq.codebook, vq.width)));
+            }
+        }
+        Ok(())
+    }
+}
