@@ -200,6 +200,10 @@ impl<'m> StreamSession<'m> {
         if !cfg.intensity.is_finite() || !(0.0..=2.0).contains(&cfg.intensity) {
             return Err(ModelError::Input(format!("intensity {} must be within 0..=2", cfg.intensity)));
         }
+        let vocab_size = model.cfg.generator.word_index_num;
+        if let Some((w, id)) = cfg.vocab.iter().find(|(_, id)| **id as usize >= vocab_size) {
+            return Err(ModelError::Input(format!("vocabulary maps `{w}` to {id}, outside the model's {vocab_size} words")));
+        }
         let pre = model.cfg.generator.pre_frames;
         let seed = cfg.seed.clone().unwrap_or_else(|| Seed::rest(pre));
         if seed.poses.len() < pre * POSE_AA_DIMS || seed.trans.len() < 3 * pre || seed.contacts.len() < NUM_CONTACTS * pre {
@@ -293,7 +297,9 @@ impl<'m> StreamSession<'m> {
             }
         }
         for w in words {
-            let id = if w.word == " " { 0 } else { self.cfg.vocab.get(&w.word).copied().unwrap_or(3) };
+            // UNK (3) only exists in vocabularies of more than the special tokens.
+            let unk = if self.model.cfg.generator.word_index_num > 3 { 3 } else { 0 };
+            let id = if w.word == " " { 0 } else { self.cfg.vocab.get(&w.word).copied().unwrap_or(unk) };
             self.words.push((id, w.start, w.end));
             self.words_until = Some(self.words_until.map_or(w.end, |u| u.max(w.end)));
         }
