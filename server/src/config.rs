@@ -1,0 +1,234 @@
+//! Server configuration: [`Config`] (what [`crate::serve`] needs) and [`Cli`], its
+//! command-line / environment form.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use candle_core::{DType, Device};
+use clap::Parser;
+use mambatalk_model::stream::session::{StreamModel, StreamModelConfig};
+
+use crate::error::ServerError;
+
+/// Seed of the random weights served until a trained default model exists.
+pub const DEFAULT_SEED: u64 = 42;
+
+/// Where the served model comes from.
+#[derive(Clone)]
+pub enum ModelSource {
+    /// The default `stream` configuration with seeded random (untrained) weights.
+    Seeded(u64),
+    /// A checkpoint (`.safetensors`, `.bin`, `.pt`, `.pth`) with its config in `PATH.json`.
+    File(PathBuf),
+    /// An already built model (tests share one between servers).
+    Loaded {
+        /// The model.
+        model: Arc<StreamModel>,
+        /// Whether its weights are trained.
+        trained: bool,
+        /// Its identifier.
+        id: String,
+    },
+}
+
+impl std::fmt::Debug for ModelSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ModelSource::Seeded(s) => write!(f, "Seeded({s})"),
+            ModelSource::File(p) => write!(f, "File({})", p.display()),
+            ModelSource::Loaded { id, .. } => write!(f, "Loaded({id})"),
+        }
+    }
+}
+
+impl ModelSource {
+    /// Builds or loads the model (blocking; call from a blocking context).
+    pub fn load(&self) -> Result<Arc<StreamModel>, ServerError> {
+        let dev = Device::Cpu;
+        match self {
+            ModelSource::Seeded(seed) => Ok(Arc::new(seeded_model(*seed)?)),
+            ModelSource::File(path) => {
+                let cfg_path = config_path(path);
+                let text = std::fs::read_to_string(&cfg_path).map_err(|e| ServerError::ModelConfig {
+                    path: cfg_path.display().to_string(),
+                    reason: e.to_string(),
+                })?;
+                let cfg: StreamModelConfig = serde_json::from_str(&text).map_err(|e| ServerError::ModelConfig {
+                    path: cfg_path.display().to_string(),
+                    reason: e.to_string(),
+                })?;
+                let weights = mambatalk_model::weights::Weights::from_file(path, &dev)?;
+                Ok(Arc::new(StreamModel::from_weights(cfg, &weights, &dev)?))
+            }
+            ModelSource::Loaded { model, .. } => Ok(model.clone()),
+        }
+    }
+
+    /// Whether the weights are trained (seeded random weights are not).
+    pub fn trained(&self) -> bool {
+        match self {
+            ModelSource::Seeded(_) => false,
+            ModelSource::File(_) => true,
+            ModelSource::Loaded { trained, .. } => *trained,
+        }
+    }
+
+    /// The model identifier announced in `ready.model` and `/v1/models`.
+    pub fn id(&self) -> String {
+        match self {
+            ModelSource::Seeded(seed) => format!("mambatalk-stream-random-seed{seed}"),
+            ModelSource::File(path) => path
+                .file_stem()
+                .map_or_else(|| "mambatalk-stream".to_owned(), |s| s.to_string_lossy().into_owned()),
+            ModelSource::Loaded { id, .. } => id.clone(),
+        }
+    }
+}
+
+/// The default `stream` model with seeded random weights.
+pub fn seeded_model(seed: u64) -> Result<StreamModel, ServerError> {
+    let vb = mambatalk_model::weights::seeded_var_builder(seed, DType::F32, &Device::Cpu);
+    Ok(StreamModel::from_var_builder(StreamModelConfig::default_stream(), vb)?)
+}
+
+/// `PATH.json` beside a checkpoint `PATH`.
+fn config_path(path: &std::path::Path) -> PathBuf {
+    let mut s = path.as_os_str().to_owned();
+    s.push(".json");
+    PathBuf::from(s)
+}
+
+/// Everything [`crate::serve`] needs.
+#[derive(Debug, Clone)]
+pub struct Config {
+    /// The model to serve.
+    pub model: ModelSource,
+    /// Most concurrent sessions; more get `too_many_sessions` (4429).
+    pub max_sessions: usize,
+    /// Largest client message in bytes (`message_too_large`, 4413).
+    pub max_message_bytes: usize,
+    /// Longest session in seconds of received audio (`session_too_long`, 4413).
+    pub max_session_seconds: u32,
+    /// Longest gap between client data messages (`idle_timeout`, 4408).
+    pub idle_timeout: Duration,
+    /// Most frames queued for a client that does not read (`slow_consumer`, 4429).
+    pub output_queue_frames: usize,
+    /// Longest time one socket write may take before the client counts as a slow consumer.
+    pub write_timeout: Duration,
+    /// Bearer token required from clients, if any.
+    pub token: Option<String>,
+    /// Allowed `Origin` headers; empty = any.
+    pub allowed_origins: Vec<String>,
+    /// Inference worker threads.
+    pub workers: usize,
+    /// Directory served at `/` (the web client), if any.
+    pub web_root: Option<PathBuf>,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            model: ModelSource::Seeded(DEFAULT_SEED),
+            max_sessions: 64,
+            max_message_bytes: 1 << 20,
+            max_session_seconds: 3600,
+            idle_timeout: Duration::from_secs(30),
+            output_queue_frames: 300,
+            write_timeout: Duration::from_secs(10),
+            token: None,
+            allowed_origins: Vec::new(),
+            workers: default_workers(),
+            web_root: Some(default_web_root()),
+        }
+    }
+}
+
+impl Config {
+    /// The limits announced in `ready.limits`. Resumption is not implemented, so the grace
+    /// period is announced as 0.
+    pub fn limits(&self) -> mambatalk_protocol::Limits {
+        mambatalk_protocol::Limits {
+            max_message_bytes: self.max_message_bytes as u64,
+            max_session_seconds: self.max_session_seconds,
+            idle_timeout_seconds: u32::try_from(self.idle_timeout.as_secs_f64().ceil() as u64).unwrap_or(u32::MAX),
+            output_queue_frames: u32::try_from(self.output_queue_frames).unwrap_or(u32::MAX),
+            resume_grace_seconds: 0,
+        }
+    }
+}
+
+/// Number of cores (at least 1).
+pub fn default_workers() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// The repository's `web_client` folder, located at build time.
+pub fn default_web_root() -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../web_client"))
+}
+
+/// Command line and environment of the `mambatalk-server` binary.
+#[derive(Debug, Parser)]
+#[command(name = "mambatalk-server", version, about = "Streams speech PCM in, 30 fps SMPL-X motion out (protocol v1)")]
+pub struct Cli {
+    /// Address to listen on.
+    #[arg(long, env = "MAMBATALK_BIND", default_value = "127.0.0.1:8080")]
+    pub bind: SocketAddr,
+    /// Checkpoint to serve (config in PATH.json); default: the untrained seeded model.
+    #[arg(long, env = "MAMBATALK_MODEL")]
+    pub model: Option<PathBuf>,
+    /// Most concurrent sessions.
+    #[arg(long, env = "MAMBATALK_MAX_SESSIONS", default_value_t = 64)]
+    pub max_sessions: usize,
+    /// Largest client message, bytes.
+    #[arg(long, env = "MAMBATALK_MAX_MESSAGE_BYTES", default_value_t = 1 << 20)]
+    pub max_message_bytes: usize,
+    /// Longest session, seconds of audio.
+    #[arg(long, env = "MAMBATALK_MAX_SESSION_SECONDS", default_value_t = 3600)]
+    pub max_session_seconds: u32,
+    /// Idle timeout, seconds.
+    #[arg(long, env = "MAMBATALK_IDLE_TIMEOUT_SECONDS", default_value_t = 30)]
+    pub idle_timeout_seconds: u64,
+    /// Most frames queued per client before `slow_consumer`.
+    #[arg(long, env = "MAMBATALK_OUTPUT_QUEUE_FRAMES", default_value_t = 300)]
+    pub output_queue_frames: usize,
+    /// Longest socket write before `slow_consumer`, seconds.
+    #[arg(long, env = "MAMBATALK_WRITE_TIMEOUT_SECONDS", default_value_t = 10)]
+    pub write_timeout_seconds: u64,
+    /// Bearer token clients must present (header or `start.token`).
+    #[arg(long, env = "MAMBATALK_TOKEN")]
+    pub token: Option<String>,
+    /// Comma-separated allowed Origin values (empty = any).
+    #[arg(long, env = "MAMBATALK_ALLOWED_ORIGINS", value_delimiter = ',')]
+    pub allowed_origins: Vec<String>,
+    /// Inference worker threads (default: number of cores).
+    #[arg(long, env = "MAMBATALK_WORKERS")]
+    pub workers: Option<usize>,
+    /// Directory served at `/` (default: the repository's web_client).
+    #[arg(long, env = "MAMBATALK_WEB_ROOT")]
+    pub web_root: Option<PathBuf>,
+    /// Seed of the random weights when no --model is given.
+    #[arg(long, env = "MAMBATALK_SEED", default_value_t = DEFAULT_SEED)]
+    pub seed: u64,
+}
+
+impl Cli {
+    /// The server configuration these options describe.
+    pub fn to_config(&self) -> Config {
+        Config {
+            model: self.model.clone().map_or(ModelSource::Seeded(self.seed), ModelSource::File),
+            max_sessions: self.max_sessions,
+            max_message_bytes: self.max_message_bytes,
+            max_session_seconds: self.max_session_seconds,
+            idle_timeout: Duration::from_secs(self.idle_timeout_seconds.max(1)),
+            output_queue_frames: self.output_queue_frames.max(1),
+            write_timeout: Duration::from_secs(self.write_timeout_seconds.max(1)),
+            token: self.token.clone().filter(|t| !t.is_empty()),
+            allowed_origins: self.allowed_origins.iter().map(|o| o.trim().to_owned()).filter(|o| !o.is_empty()).collect(),
+            workers: self.workers.unwrap_or_else(default_workers).max(1),
+            web_root: Some(self.web_root.clone().unwrap_or_else(default_web_root)),
+        }
+    }
+}

@@ -1,0 +1,110 @@
+//! `mambatalk-server`: the real-time websocket + HTTP service around `mambatalk-model`.
+//!
+//! A client streams speech PCM over `GET /v1/stream` (protocol v1, `docs/PROTOCOL.md`) and
+//! receives 30 fps SMPL-X frames. The pieces:
+//!
+//! | module       | content                                                              |
+//! |--------------|----------------------------------------------------------------------|
+//! | [`config`]   | [`Config`]: limits, auth, origins, workers, model source              |
+//! | [`pool`]     | inference workers: dedicated std threads batching their sessions      |
+//! | [`ws`]       | the per-connection session task (protocol state machine)              |
+//! | [`http`]     | router: `/health`, `/ready`, `/metrics`, `/v1/models`, static files   |
+//! | [`resample`] | per-session streaming resampler (any rate 8–48 kHz → 16 kHz)          |
+//! | [`metrics`]  | Prometheus recorder and the metric names                              |
+//! | [`error`]    | [`ServerError`]                                                       |
+//!
+//! [`serve`] runs the whole server on a bound listener until its shutdown future resolves,
+//! then drains every session (flush, `done`, `status`, close) before returning.
+
+pub mod config;
+pub mod error;
+pub mod http;
+pub mod metrics;
+pub mod pool;
+pub mod resample;
+pub mod ws;
+
+use std::future::Future;
+use std::sync::Arc;
+
+use tokio::net::TcpListener;
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
+use tracing::info;
+
+pub use config::{Config, ModelSource};
+pub use error::ServerError;
+
+/// Shared state of a running server (cheap to clone).
+#[derive(Clone)]
+pub struct AppState {
+    /// The configuration.
+    pub config: Arc<Config>,
+    /// The inference workers.
+    pub pool: Arc<pool::Pool>,
+    /// Cancelled when the server starts shutting down.
+    pub shutdown: CancellationToken,
+    /// Tracks every websocket session task.
+    pub tasks: TaskTracker,
+    /// Session slots (`max_sessions`).
+    pub slots: Arc<tokio::sync::Semaphore>,
+    /// Websocket connections open (with or without a session).
+    pub connections: Arc<std::sync::atomic::AtomicUsize>,
+    /// Renders `/metrics`.
+    pub metrics: metrics::MetricsHandle,
+    /// Description of the served model (`/v1/models`, `ready.model`).
+    pub model_info: Arc<pool::ModelInfo>,
+}
+
+/// Runs the server on `listener` until `shutdown` resolves, then stops accepting, tells every
+/// session to finish (flush its frames, send `done` and `status`, close) and waits for them.
+///
+/// The model is loaded (or built) before the first connection is accepted; `/ready` answers
+/// 200 from then on.
+pub async fn serve(
+    listener: TcpListener,
+    config: Config,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServerError> {
+    let metrics = metrics::install();
+    let config = Arc::new(config);
+    let model = {
+        let source = config.model.clone();
+        tokio::task::spawn_blocking(move || source.load())
+            .await
+            .map_err(|e| ServerError::Internal(format!("model loader panicked: {e}")))??
+    };
+    let pool = Arc::new(pool::Pool::start(model, config.workers.max(1), config.output_queue_frames)?);
+    let model_info = Arc::new(pool.model_info(&config.model));
+    let token = CancellationToken::new();
+    let state = AppState {
+        slots: Arc::new(tokio::sync::Semaphore::new(config.max_sessions)),
+        connections: Arc::new(std::sync::atomic::AtomicUsize::new(0)),
+        config: config.clone(),
+        pool: pool.clone(),
+        shutdown: token.clone(),
+        tasks: TaskTracker::new(),
+        metrics,
+        model_info,
+    };
+    let tasks = state.tasks.clone();
+    let app = http::router(state);
+    info!(addr = ?listener.local_addr().ok(), workers = pool.workers(), model = %config.model.id(), "serving");
+    let stop = token.clone();
+    let signal = async move {
+        shutdown.await;
+        info!("shutdown requested: draining sessions");
+        stop.cancel();
+    };
+    // Frames are small and latency-sensitive: no Nagle.
+    let listener = axum::serve::ListenerExt::tap_io(listener, |tcp| {
+        let _ = tcp.set_nodelay(true);
+    });
+    axum::serve(listener, app).with_graceful_shutdown(signal).await?;
+    // axum does not wait for upgraded connections: the tracker does.
+    token.cancel();
+    tasks.close();
+    tasks.wait().await;
+    info!("all sessions finished");
+    Ok(())
+}

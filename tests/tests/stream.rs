@@ -1,0 +1,153 @@
+//! Complete sessions at several rates, encodings and chunkings: frame counts follow the
+//! end-of-stream rule, time codes the client's clock, and the frames equal a direct
+//! `StreamSession` run on the same resampled audio.
+
+#![allow(clippy::unwrap_used)]
+
+use mambatalk_model::stream::session::SessionConfig;
+use mambatalk_protocol::{AudioEncoding, ChannelGroup, OutputFormat, RotationFormat};
+use mambatalk_tests::*;
+
+/// Seconds of BEAT2 audio per streaming test (kept short for CI).
+const SECONDS: f64 = 6.0;
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stream_48k_stereo_s16_in_20ms_chunks_matches_direct_session() {
+    let server = TestServer::start(test_config()).await;
+    let audio = resample_linear(&beat2_16k(SECONDS), 16_000, 48_000);
+    let mut s = start(48_000, 2, AudioEncoding::PcmS16le);
+    s.output.format = OutputFormat::Binary;
+    let bytes = s.audio.encode(&to_stereo(&audio));
+    let t = stream_session(&server.url(), &s, &bytes, 960 * 4).await;
+    let n = audio.len() as u64;
+    check_completed(&t, n, 48_000);
+    assert_eq!(t.close, Some(1000));
+    let ready = t.ready.as_ref().unwrap();
+    assert_eq!(ready.sample_rate, 48_000);
+    assert_eq!(ready.fps, 30);
+    assert_eq!(ready.joint_names.len(), 55);
+    assert_eq!(ready.expression_names.len(), 100);
+    let expected = expected_frames(&decoded_mono(&s.audio, &bytes), 48_000, SessionConfig::default());
+    let diff = max_diff(&t.frames(), &expected);
+    assert!(diff <= 1e-5, "max difference {diff}");
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stream_16k_mono_json_in_1s_chunks_matches_direct_session() {
+    let server = TestServer::start(test_config()).await;
+    let audio = beat2_16k(SECONDS);
+    let s = start(16_000, 1, AudioEncoding::PcmF32le);
+    let bytes = s.audio.encode(&audio);
+    let t = stream_session(&server.url(), &s, &bytes, 16_000 * 4).await;
+    check_completed(&t, audio.len() as u64, 16_000);
+    let expected = expected_frames(&audio, 16_000, SessionConfig::default());
+    let diff = max_diff(&t.frames(), &expected);
+    assert!(diff <= 1e-5, "max difference {diff}");
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stream_8k_in_1_sample_messages() {
+    let server = TestServer::start(test_config()).await;
+    // 1.5 s plus an odd tail, so that the last frame is a partial one.
+    let mut audio = resample_linear(&beat2_16k(1.5), 16_000, 8_000);
+    audio.truncate(12_001);
+    let s = start(8_000, 1, AudioEncoding::PcmS16le);
+    let bytes = s.audio.encode(&audio);
+    let t = stream_session(&server.url(), &s, &bytes, 2).await;
+    check_completed(&t, audio.len() as u64, 8_000);
+    let expected = expected_frames(&decoded_mono(&s.audio, &bytes), 8_000, SessionConfig::default());
+    let diff = max_diff(&t.frames(), &expected);
+    assert!(diff <= 1e-5, "max difference {diff}");
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stream_44k1_in_uneven_chunks_with_all_channels() {
+    let server = TestServer::start(test_config()).await;
+    let audio = resample_linear(&beat2_16k(3.0), 16_000, 44_100);
+    let mut s = start(44_100, 1, AudioEncoding::PcmF32le);
+    s.output.rotation = RotationFormat::Quaternion;
+    s.output.channels.contacts = true;
+    s.output.channels.joint_positions = true;
+    s.output.format = OutputFormat::Binary;
+    let bytes = s.audio.encode(&audio);
+    // Uneven chunks of 17..4000 sample frames (deterministic).
+    let mut ws = connect(&server.url()).await;
+    send_msg(&mut ws, &mambatalk_protocol::ClientMessage::Start(s.clone())).await;
+    let mut offset = 0;
+    let mut k: usize = 1;
+    while offset < bytes.len() {
+        k = (k * 7919 + 13) % 3984;
+        let len = ((17 + k) * 4).min(bytes.len() - offset);
+        send_binary(&mut ws, bytes[offset..offset + len].to_vec()).await;
+        offset += len;
+    }
+    send_msg(&mut ws, &mambatalk_protocol::ClientMessage::End).await;
+    let mut t = Transcript::default();
+    collect(&mut ws, &mut t).await;
+    check_completed(&t, audio.len() as u64, 44_100);
+    let layout = t.ready.as_ref().unwrap().layout;
+    assert_eq!(layout.floats_per_frame(), 100 + 120 + 100 + 3 + 4 + 165);
+    let expected = expected_frames(&audio, 44_100, SessionConfig::default());
+    assert_eq!(t.indices().len(), expected.len());
+    for (b, e) in t.batches.iter().flat_map(|b| (0..b.count()).map(move |i| (b, i))).zip(&expected) {
+        let (batch, i) = b;
+        let trans = batch.group(i, ChannelGroup::Trans).unwrap();
+        for (a, x) in trans.iter().zip(e.trans) {
+            assert!((a - x).abs() <= 1e-5);
+        }
+        let quat = batch.group(i, ChannelGroup::Body).unwrap();
+        assert!(quat.chunks_exact(4).all(|q| q[0] >= 0.0 && (q.iter().map(|v| v * v).sum::<f32>() - 1.0).abs() < 1e-4));
+        let pos = batch.group(i, ChannelGroup::JointPositions).unwrap();
+        assert_eq!(pos.len(), 165);
+        assert!(pos.iter().all(|v| v.is_finite()));
+    }
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn whole_utterance_in_one_message_with_a_small_output_queue() {
+    let mut config = test_config();
+    config.output_queue_frames = 30;
+    let server = TestServer::start(config).await;
+    let audio = beat2_16k(7.5);
+    let s = start(16_000, 1, AudioEncoding::PcmS16le);
+    let bytes = s.audio.encode(&audio);
+    // Two messages of 3.75 s each, ~112 frames each: far above the 30-frame queue.
+    let t = stream_session(&server.url(), &s, &bytes, bytes.len() / 2).await;
+    check_completed(&t, audio.len() as u64, 16_000);
+    let expected = expected_frames(&decoded_mono(&s.audio, &bytes), 16_000, SessionConfig::default());
+    let diff = max_diff(&t.frames(), &expected);
+    assert!(diff <= 1e-5, "max difference {diff}");
+    assert!(t.batches.iter().all(|b| b.count() <= 40), "batches stay within the budget");
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn words_control_interrupt_and_ping_mid_stream() {
+    let server = TestServer::start(test_config()).await;
+    let audio = beat2_16k(3.0);
+    let s = start(16_000, 1, AudioEncoding::PcmS16le);
+    let mut ws = connect(&server.url()).await;
+    send_msg(&mut ws, &mambatalk_protocol::ClientMessage::Start(s.clone())).await;
+    for (k, chunk) in audio.chunks(1600).enumerate() {
+        send_binary(&mut ws, s.audio.encode(chunk)).await;
+        match k {
+            3 => send_text(&mut ws, r#"{"type":"words","words":[{"word":"hello","start":0.1,"end":0.4}]}"#).await,
+            5 => send_text(&mut ws, r#"{"type":"words","alignment":{"chars":["h","i"],"charStartTimesMs":[0,100],"charDurationsMs":[100,100]},"offset":0.5}"#).await,
+            8 => send_text(&mut ws, r#"{"type":"control","speaker":3,"intensity":1.5}"#).await,
+            12 => send_text(&mut ws, r#"{"type":"interrupt"}"#).await,
+            14 => send_text(&mut ws, r#"{"type":"ping"}"#).await,
+            _ => {}
+        }
+    }
+    send_text(&mut ws, r#"{"type":"end"}"#).await;
+    send_text(&mut ws, r#"{"type":"end"}"#).await; // a repeated end is ignored
+    let mut t = Transcript::default();
+    collect(&mut ws, &mut t).await;
+    check_completed(&t, audio.len() as u64, 16_000);
+    assert_eq!(t.close, Some(1000));
+    server.shutdown().await.unwrap();
+}
