@@ -14,6 +14,7 @@
 //! * [`data`]: the BEAT2 dataset reader (npz, WAV, TextGrid, vocabulary, windows, part vectors).
 //! * [`pipeline`]: official windowed inference from audio features to SMPL-X motion.
 //! * [`stream`]: the causal streaming configuration and its incremental engine.
+//! * [`train`]: training maths: stage-1/2 losses, batches, seeded init, Adam with saveable state.
 //! * [`config`]: the whole-model configuration (official and stream presets).
 //! * [`weights`]: safetensors / PyTorch checkpoint loading with strict name and shape checks.
 
@@ -30,6 +31,7 @@ pub mod pipeline;
 pub mod rotation;
 pub mod skeleton;
 pub mod stream;
+pub mod train;
 pub mod transformer;
 pub mod vq;
 pub mod weights;

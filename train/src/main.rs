@@ -1,7 +1,11 @@
-//! `mambatalk-train`: the training binary. Not built yet: it arrives with the training issue.
-//! Until then the binary says so and exits with an error.
+//! `mambatalk-train`: trains the `stream` model on a BEAT2-layout dataset. See
+//! `mambatalk-train --help` and the library docs ([`mambatalk_train`]).
 
-fn main() -> std::process::ExitCode {
-    eprintln!("mambatalk-train is not implemented yet: training arrives with the training issue (see README)");
-    std::process::ExitCode::FAILURE
+use clap::Parser;
+
+fn main() -> anyhow::Result<()> {
+    let args = mambatalk_train::Args::parse();
+    let summary = mambatalk_train::run(&args)?;
+    println!("{summary}");
+    Ok(())
 }

@@ -1,0 +1,58 @@
+//! Shared set-up of the training tests: a temporary BEAT2-layout root holding the real sample
+//! take, a small stream config, and argument lists.
+#![allow(dead_code, clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+
+use clap::Parser;
+use mambatalk_model::stream::session::StreamModelConfig;
+use mambatalk_model::train::small_stream_config;
+use mambatalk_train::Args;
+
+pub const ID: &str = "2_scott_0_1_1";
+const SAMPLE_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/data/beat2");
+
+/// A fresh temporary directory for test `name`.
+pub fn temp_dir(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("mambatalk-train-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn link(from: &Path, to: &Path) {
+    #[cfg(unix)]
+    if std::os::unix::fs::symlink(from, to).is_ok() {
+        return;
+    }
+    std::fs::copy(from, to).unwrap();
+}
+
+/// A BEAT2-layout root under `dir` with the sample take as the only training take.
+pub fn dataset(dir: &Path) -> PathBuf {
+    let root = dir.join("beat2");
+    for sub in ["smplxflame_30", "wave16k"] {
+        std::fs::create_dir_all(root.join(sub)).unwrap();
+    }
+    link(&Path::new(SAMPLE_DIR).join(format!("{ID}.npz")), &root.join("smplxflame_30").join(format!("{ID}.npz")));
+    link(&Path::new(SAMPLE_DIR).join(format!("{ID}.wav")), &root.join("wave16k").join(format!("{ID}.wav")));
+    std::fs::write(root.join("train_test_split.csv"), format!("id,type\n{ID},train\n")).unwrap();
+    root
+}
+
+/// The test model: generator width 32, codebooks of 32 codes.
+pub fn small_config() -> StreamModelConfig {
+    small_stream_config(32, 32)
+}
+
+/// Writes the test config as JSON under `dir`.
+pub fn config_file(dir: &Path) -> PathBuf {
+    let path = dir.join("config.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&small_config()).unwrap()).unwrap();
+    path
+}
+
+/// Parses a command line (without the program name).
+pub fn args(line: &[&str]) -> Args {
+    Args::parse_from(std::iter::once("mambatalk-train").chain(line.iter().copied()))
+}
