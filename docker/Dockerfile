@@ -1,0 +1,28 @@
+# mambatalk-server image. Build from the repository root:
+#   docker build -f docker/Dockerfile -t mambatalk-server .
+# The runtime stage is what server/tests/container.rs starts (entrypoint, command and every
+# ENV line below, with the bind port and the web-root path mapped to the test machine).
+
+FROM rust:1.95-bookworm AS build
+WORKDIR /src
+COPY . .
+RUN cargo build --release -p mambatalk-server \
+ && strip target/release/mambatalk-server
+
+FROM debian:bookworm-slim AS runtime
+RUN apt-get update \
+ && apt-get install -y --no-install-recommends curl ca-certificates \
+ && rm -rf /var/lib/apt/lists/* \
+ && useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin mambatalk
+COPY --from=build /src/target/release/mambatalk-server /usr/local/bin/mambatalk-server
+COPY web_client /app/web_client
+ENV MAMBATALK_BIND=0.0.0.0:8080
+ENV MAMBATALK_WEB_ROOT=/app/web_client
+ENV MAMBATALK_MAX_SESSIONS=64
+ENV MAMBATALK_IDLE_TIMEOUT_SECONDS=30
+ENV RUST_LOG=info
+USER mambatalk
+EXPOSE 8080
+HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=3 CMD ["curl", "-fsS", "http://127.0.0.1:8080/ready"]
+ENTRYPOINT ["/usr/local/bin/mambatalk-server"]
+CMD ["--workers", "2"]
