@@ -58,7 +58,9 @@ pub struct MambaState {
     d_state: usize,
     /// `[batch, d_inner, d_conv]`, oldest input first.
     conv: Vec<f32>,
-    /// `[batch, d_inner, d_state]`.
+    /// Per sequence, tiled by [`SCAN_BLOCK`] channels: for each block of `w` channels, its
+    /// `[d_state, w]` state, contiguous (the layout the scan works in, so a step copies
+    /// nothing). [`MambaState::ssm_tensor`] gives the `mamba_ssm` layout.
     ssm: Vec<f32>,
 }
 
@@ -86,9 +88,11 @@ impl MambaState {
         Tensor::from_slice(&self.conv, (self.batch, self.d_inner, self.d_conv), device)
     }
 
-    /// SSM state as a tensor `[batch, d_inner, d_state]`.
+    /// SSM state as a tensor `[batch, d_inner, d_state]` (the `mamba_ssm` layout).
     pub fn ssm_tensor(&self, device: &candle_core::Device) -> Result<Tensor> {
-        Tensor::from_slice(&self.ssm, (self.batch, self.d_inner, self.d_state), device)
+        let per = self.d_inner * self.d_state;
+        let data: Vec<f32> = self.ssm.chunks(per.max(1)).flat_map(|t| tiled_to_standard(t, self.d_inner, self.d_state)).collect();
+        Tensor::from_vec(data, (self.batch, self.d_inner, self.d_state), device)
     }
 
     /// Bytes held.
@@ -296,7 +300,7 @@ impl MambaMixer {
         let bm = xd.narrow(2, r, n)?;
         let cm = xd.narrow(2, r + n, n)?;
         let a = a_log.exp()?.neg()?; // [di, n]
-        let s0: Vec<f32> = ssm_states.iter().flat_map(|s| s.iter().copied()).collect();
+        let s0: Vec<f32> = ssm_states.iter().flat_map(|s| tiled_to_standard(s, di, n)).collect();
         let mut s = Tensor::from_vec(s0, (b, di, n), dev)?.to_dtype(x.dtype())?;
         let mut ys = Vec::with_capacity(t);
         for ti in 0..t {
@@ -314,7 +318,7 @@ impl MambaMixer {
         // Carry the states on (as values).
         let s_end = s.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?;
         for (bi, st) in ssm_states.iter_mut().enumerate() {
-            st.copy_from_slice(&s_end[bi * di * n..(bi + 1) * di * n]);
+            st.copy_from_slice(&standard_to_tiled(&s_end[bi * di * n..(bi + 1) * di * n], di, n));
         }
         let tail = padded.narrow(1, t + k - 1 - k, k)?.detach().to_dtype(candle_core::DType::F32)?; // last k inputs [b, k, di]
         let tail = tail.transpose(1, 2)?.contiguous()?.flatten_all()?.to_vec1::<f32>()?; // [b, di, k]
@@ -388,8 +392,36 @@ struct ScanIo<'a> {
     dt_rank: usize,
 }
 
-/// Channels per parallel task of the scan.
+/// Channels per parallel task of the scan (and per tile of the SSM state).
 const SCAN_BLOCK: usize = 64;
+
+/// One sequence's tiled state -> `[d_inner, d_state]`.
+fn tiled_to_standard(tiled: &[f32], di: usize, n: usize) -> Vec<f32> {
+    let mut out = vec![0f32; di * n];
+    for (blk, tile) in tiled.chunks(SCAN_BLOCK * n).enumerate() {
+        let w = tile.len() / n;
+        for k in 0..n {
+            for j in 0..w {
+                out[(blk * SCAN_BLOCK + j) * n + k] = tile[k * w + j];
+            }
+        }
+    }
+    out
+}
+
+/// `[d_inner, d_state]` -> one sequence's tiled state.
+fn standard_to_tiled(standard: &[f32], di: usize, n: usize) -> Vec<f32> {
+    let mut out = vec![0f32; di * n];
+    for (blk, tile) in out.chunks_mut(SCAN_BLOCK * n).enumerate() {
+        let w = tile.len() / n;
+        for k in 0..n {
+            for j in 0..w {
+                tile[k * w + j] = standard[(blk * SCAN_BLOCK + j) * n + k];
+            }
+        }
+    }
+    out
+}
 
 /// Selective scan with softplus on dt, `D` skip and `silu(z)` gating; `ssm[b]` (`[di, n]`)
 /// is sequence `b`'s state before the chunk on entry and after it on return.
@@ -434,13 +466,8 @@ fn scan_block(io: &ScanIo, a_t: &[f32], d_skip: &[f32], bi: usize, c0: usize, st
     let (t, di, n) = (io.frames, io.d_inner, io.d_state);
     let width = state.len() / n;
     let mut y = vec![0f32; t * width];
-    // State, transposed to [n, width].
-    let mut st = vec![0f32; n * width];
-    for j in 0..width {
-        for k in 0..n {
-            st[k * width + j] = state[j * n + k];
-        }
-    }
+    // The block's state tile, [n, width].
+    let st = state;
     let xd_row = io.dt_rank + 2 * n;
     let mut delta = vec![0f32; width];
     let mut du = vec![0f32; width];
@@ -469,11 +496,6 @@ fn scan_block(io: &ScanIo, a_t: &[f32], d_skip: &[f32], bi: usize, c0: usize, st
         let dd = &d_skip[c0..c0 + width];
         for j in 0..width {
             out[j] = (out[j] + dd[j] * u[j]) * silu(z[j]);
-        }
-    }
-    for j in 0..width {
-        for k in 0..n {
-            state[j * n + k] = st[k * width + j];
         }
     }
     y

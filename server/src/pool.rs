@@ -345,6 +345,9 @@ impl Slot<'_> {
 /// 16 kHz samples per output frame, rounded down.
 const SAMPLES_PER_FRAME: usize = 533;
 
+/// How long a worker with several sessions gathers input before a batched step.
+const BATCH_WINDOW: std::time::Duration = std::time::Duration::from_millis(10);
+
 /// The body of one worker thread.
 fn worker_loop(model: &StreamModel, mut rx: mpsc::Receiver<Command>, index: usize) {
     let mut slots: HashMap<u64, Slot<'_>> = HashMap::new();
@@ -365,9 +368,19 @@ fn worker_loop(model: &StreamModel, mut rx: mpsc::Receiver<Command>, index: usiz
             }
         };
         if let Some(cmd) = first {
+            // With several sessions, gather input for a short window before stepping, so that
+            // one batched step serves many sessions (a frame is due only every 33 ms, and a
+            // lone session costs as much per step as dozens batched).
+            let window_end = std::time::Instant::now() + if slots.len() > 1 { BATCH_WINDOW } else { std::time::Duration::ZERO };
             handle(model, &mut slots, &mut dirty, cmd);
-            while let Ok(cmd) = rx.try_recv() {
-                handle(model, &mut slots, &mut dirty, cmd);
+            loop {
+                while let Ok(cmd) = rx.try_recv() {
+                    handle(model, &mut slots, &mut dirty, cmd);
+                }
+                if std::time::Instant::now() >= window_end {
+                    break;
+                }
+                std::thread::sleep(std::time::Duration::from_micros(500));
             }
         }
         slots.retain(|_, s| !s.shared.closed.load(Ordering::Acquire));

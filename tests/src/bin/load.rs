@@ -1,0 +1,254 @@
+//! Load client: N concurrent websocket sessions paced at real time from a WAV.
+//!
+//! ```text
+//! cargo run --release -p mambatalk-tests --bin load -- --sessions 64 --realtime --spawn-server
+//! ```
+//!
+//! Each session streams 16 kHz PCM16 in 20 ms chunks (at real-time pace with `--realtime`),
+//! then `end`. Reports the sessions sustained (completed with every frame, in order, status
+//! ok), the frame emission latency (arrival time minus the instant the audio of the frame's
+//! time code was due to be sent), frames lost, and the server's CPU and peak RSS (from /proc,
+//! with `--server-pid` or `--spawn-server`).
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use clap::Parser;
+use futures_util::{SinkExt, StreamExt};
+use mambatalk_protocol::{AudioEncoding, ClientMessage, FrameBatch, ServerMessage, encode_pcm, frame_count};
+use mambatalk_tests::start;
+use tokio_tungstenite::tungstenite::Message;
+
+#[derive(Parser, Debug)]
+#[command(about = "Concurrent real-time sessions against a mambatalk-server")]
+struct Args {
+    /// Websocket URL of the server.
+    #[arg(long, default_value = "ws://127.0.0.1:8080/v1/stream")]
+    url: String,
+    /// Concurrent sessions.
+    #[arg(long, default_value_t = 8)]
+    sessions: usize,
+    /// Seconds of audio per session.
+    #[arg(long, default_value_t = 20.0)]
+    seconds: f64,
+    /// Pace the audio at real time (otherwise as fast as possible).
+    #[arg(long)]
+    realtime: bool,
+    /// 16 kHz mono WAV to stream (default: the BEAT2 test sample).
+    #[arg(long)]
+    wav: Option<PathBuf>,
+    /// Server process to measure (CPU, RSS).
+    #[arg(long)]
+    server_pid: Option<u32>,
+    /// Start `mambatalk-server` from beside this binary on a free loopback port.
+    #[arg(long)]
+    spawn_server: bool,
+}
+
+#[derive(Default)]
+struct SessionResult {
+    ok: bool,
+    frames: u64,
+    expected: u64,
+    latencies_ms: Vec<f64>,
+    error: Option<String>,
+}
+
+fn read_wav(path: &PathBuf, seconds: f64) -> anyhow::Result<Vec<f32>> {
+    let mut r = hound::WavReader::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let spec = r.spec();
+    if spec.sample_rate != 16_000 || spec.channels != 1 {
+        bail!("{} must be 16 kHz mono", path.display());
+    }
+    let n = (seconds * 16_000.0) as usize;
+    let x: Vec<f32> = match spec.sample_format {
+        hound::SampleFormat::Float => r.samples::<f32>().take(n).collect::<Result<_, _>>()?,
+        hound::SampleFormat::Int => {
+            let scale = 1.0 / (1u64 << (spec.bits_per_sample - 1)) as f32;
+            r.samples::<i32>().take(n).map(|s| s.map(|v| v as f32 * scale)).collect::<Result<_, _>>()?
+        }
+    };
+    Ok(x)
+}
+
+async fn session(url: String, pcm: std::sync::Arc<Vec<f32>>, realtime: bool, delay: Duration) -> SessionResult {
+    tokio::time::sleep(delay).await;
+    let mut res = SessionResult { expected: frame_count(pcm.len() as u64, 16_000), ..Default::default() };
+    let (ws, _) = match tokio_tungstenite::connect_async(url.as_str()).await {
+        Ok(c) => c,
+        Err(e) => {
+            res.error = Some(format!("connect: {e}"));
+            return res;
+        }
+    };
+    let (mut tx, mut rx) = ws.split();
+    let start_msg = ClientMessage::Start(start(16_000, 1, AudioEncoding::PcmS16le)).to_json();
+    if tx.send(Message::Text(start_msg.into())).await.is_err() {
+        res.error = Some("send start".into());
+        return res;
+    }
+    let t0 = Instant::now();
+    let sender = {
+        let pcm = pcm.clone();
+        tokio::spawn(async move {
+            for (k, chunk) in pcm.chunks(320).enumerate() {
+                if realtime {
+                    let due = t0 + Duration::from_millis(20 * k as u64);
+                    tokio::time::sleep_until(due.into()).await;
+                }
+                if tx.send(Message::Binary(encode_pcm(chunk, AudioEncoding::PcmS16le).into())).await.is_err() {
+                    return;
+                }
+            }
+            let _ = tx.send(Message::Text(ClientMessage::End.to_json().into())).await;
+            // Keep the sink alive until the reader is done.
+            tokio::time::sleep(Duration::from_secs(600)).await;
+        })
+    };
+    let mut next = 0u64;
+    let mut in_order = true;
+    while let Ok(Some(msg)) = tokio::time::timeout(Duration::from_secs(60), rx.next()).await {
+        let batch = match msg {
+            Ok(Message::Text(t)) => match ServerMessage::from_json(t.as_str()) {
+                Ok(ServerMessage::Frames(b)) => Some(b),
+                Ok(ServerMessage::Status(s)) => {
+                    res.ok = s.ok;
+                    break;
+                }
+                Ok(ServerMessage::Error(e)) => {
+                    res.error = Some(format!("{:?}: {}", e.code, e.message));
+                    None
+                }
+                Ok(_) => None,
+                Err(e) => {
+                    res.error = Some(format!("bad message: {e}"));
+                    break;
+                }
+            },
+            Ok(Message::Binary(b)) => FrameBatch::from_binary(&b).ok(),
+            Ok(Message::Close(_)) | Err(_) => break,
+            Ok(_) => None,
+        };
+        if let Some(b) = batch {
+            let now = t0.elapsed().as_secs_f64();
+            for (idx, tc) in b.indices().into_iter().zip(b.time_codes().iter()) {
+                in_order &= idx == next;
+                next = idx + 1;
+                res.frames += 1;
+                // The audio of this instant was due at tc / 16000 s after the start.
+                res.latencies_ms.push((now - *tc as f64 / 16_000.0) * 1000.0);
+            }
+        }
+    }
+    sender.abort();
+    res.ok &= in_order && res.frames == res.expected;
+    res
+}
+
+fn proc_cpu_ticks(pid: u32) -> Option<u64> {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let after = stat.rsplit_once(')')?.1;
+    let f: Vec<&str> = after.split_whitespace().collect();
+    Some(f.get(11)?.parse::<u64>().ok()? + f.get(12)?.parse::<u64>().ok()?)
+}
+
+fn proc_rss_kib(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    status.lines().find(|l| l.starts_with("VmRSS:"))?.split_whitespace().nth(1)?.parse().ok()
+}
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+#[tokio::main(flavor = "multi_thread", worker_threads = 1)]
+async fn main() -> anyhow::Result<()> {
+    let args = Args::parse();
+    let wav = args.wav.clone().unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/data/beat2/2_scott_0_1_1.wav")));
+    let pcm = std::sync::Arc::new(read_wav(&wav, args.seconds)?);
+    let mut child = None;
+    let mut url = args.url.clone();
+    let mut pid = args.server_pid;
+    if args.spawn_server {
+        let exe = std::env::current_exe()?.with_file_name("mambatalk-server");
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+        let c = tokio::process::Command::new(&exe)
+            .args(["--bind", &format!("127.0.0.1:{port}"), "--max-sessions", &args.sessions.max(1).to_string()])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .with_context(|| format!("cannot start {} (build it with cargo build --release -p mambatalk-server)", exe.display()))?;
+        pid = c.id();
+        child = Some(c);
+        url = format!("ws://127.0.0.1:{port}/v1/stream");
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while tokio::net::TcpStream::connect(("127.0.0.1", port)).await.is_err() {
+            if Instant::now() > deadline {
+                bail!("server did not start");
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    }
+    let ticks_per_s = 100.0; // Linux USER_HZ
+    let cpu0 = pid.and_then(proc_cpu_ticks);
+    let wall0 = Instant::now();
+    let peak_rss = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let sampler = pid.map(|p| {
+        let peak = peak_rss.clone();
+        tokio::spawn(async move {
+            loop {
+                if let Some(r) = proc_rss_kib(p) {
+                    peak.fetch_max(r, std::sync::atomic::Ordering::Relaxed);
+                }
+                tokio::time::sleep(Duration::from_millis(250)).await;
+            }
+        })
+    });
+    let tasks: Vec<_> = (0..args.sessions)
+        .map(|i| tokio::spawn(session(url.clone(), pcm.clone(), args.realtime, Duration::from_millis((i as u64 * 997) % 1000))))
+        .collect();
+    let mut results = Vec::new();
+    for t in tasks {
+        results.push(t.await?);
+    }
+    let wall = wall0.elapsed().as_secs_f64();
+    let cpu = match (cpu0, pid.and_then(proc_cpu_ticks)) {
+        (Some(a), Some(b)) => Some((b - a) as f64 / ticks_per_s / wall * 100.0),
+        _ => None,
+    };
+    if let Some(s) = sampler {
+        s.abort();
+    }
+    let sustained = results.iter().filter(|r| r.ok).count();
+    let lost: u64 = results.iter().map(|r| r.expected.saturating_sub(r.frames)).sum();
+    let mut lat: Vec<f64> = results.iter().flat_map(|r| r.latencies_ms.iter().copied()).collect();
+    lat.sort_by(f64::total_cmp);
+    println!(
+        "sessions {} sustained {} | emission latency p50 {:.0} ms p95 {:.0} ms p99 {:.0} ms | frames {} lost {} | server CPU {} RSS {}",
+        args.sessions,
+        sustained,
+        percentile(&lat, 0.5),
+        percentile(&lat, 0.95),
+        percentile(&lat, 0.99),
+        lat.len(),
+        lost,
+        cpu.map_or("n/a".into(), |c| format!("{c:.0} %")),
+        match peak_rss.load(std::sync::atomic::Ordering::Relaxed) {
+            0 => "n/a".into(),
+            kib => format!("{:.0} MiB", kib as f64 / 1024.0),
+        }
+    );
+    for (i, r) in results.iter().enumerate().filter(|(_, r)| !r.ok).take(5) {
+        println!("  session {i}: {} of {} frames, error {:?}", r.frames, r.expected, r.error);
+    }
+    if let Some(mut c) = child {
+        let _ = c.start_kill();
+        let _ = c.wait().await;
+    }
+    Ok(())
+}
