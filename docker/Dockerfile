@@ -1,6 +1,6 @@
 # mambatalk-server image. Build from the repository root:
 #   docker build -f docker/Dockerfile -t mambatalk-server .
-# The runtime stage is what server/tests/container.rs starts (entrypoint, command and every
+# The runtime stage is what server/tests/binary.rs starts (entrypoint, command and every
 # ENV line below, with the bind port and the web-root path mapped to the test machine).
 
 FROM rust:1.95-bookworm AS build

@@ -1,4 +1,8 @@
-//! The binary: flags and environment, `/health`, and a clean exit 0 on SIGTERM.
+//! The binary: flags and environment, `/health`, a clean exit 0 on SIGTERM, and the
+//! container's runtime contract: the binary starts with exactly the entrypoint, command and
+//! environment of docker/Dockerfile (only the bind port and the web-root path are mapped to
+//! this machine), passes the HEALTHCHECK's `/ready`, and exits 0 on SIGTERM. No docker engine
+//! is needed: the Dockerfile is parsed.
 
 #![allow(clippy::unwrap_used)]
 
@@ -6,6 +10,8 @@ use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
+
+const DOCKERFILE: &str = include_str!("../../docker/Dockerfile");
 
 fn get(addr: &str, path: &str) -> Option<String> {
     let mut s = TcpStream::connect(addr).ok()?;
@@ -16,34 +22,27 @@ fn get(addr: &str, path: &str) -> Option<String> {
     Some(out)
 }
 
-#[cfg(unix)]
-#[test]
-fn serves_health_and_exits_cleanly_on_sigterm() {
+/// A free loopback address.
+fn free_addr() -> String {
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let addr = format!("127.0.0.1:{port}");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_mambatalk-server"))
-        .env("MAMBATALK_BIND", &addr)
-        .args(["--workers", "1", "--max-sessions", "4"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    format!("127.0.0.1:{port}")
+}
+
+/// Polls `path` until the server answers; returns the response.
+fn wait_for(addr: &str, path: &str) -> String {
     let deadline = Instant::now() + Duration::from_secs(30);
-    let ready = loop {
-        if let Some(r) = get(&addr, "/ready") {
-            break r;
+    loop {
+        if let Some(r) = get(addr, path) {
+            return r;
         }
         assert!(Instant::now() < deadline, "server did not come up");
         std::thread::sleep(Duration::from_millis(50));
-    };
-    assert!(ready.starts_with("HTTP/1.1 200"), "{ready}");
-    assert!(get(&addr, "/health").unwrap().starts_with("HTTP/1.1 200"));
-    let models = get(&addr, "/v1/models").unwrap();
-    assert!(models.contains("\"trained\":false"), "{models}");
-    let index = get(&addr, "/").unwrap();
-    assert!(index.starts_with("HTTP/1.1 200") && index.contains("<html"), "web client at /");
-    let status = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
-    assert!(status.success());
+    }
+}
+
+/// Sends SIGTERM and asserts a clean exit.
+fn terminate(mut child: std::process::Child) {
+    assert!(Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success());
     let deadline = Instant::now() + Duration::from_secs(30);
     let code = loop {
         if let Some(code) = child.try_wait().unwrap() {
@@ -53,4 +52,80 @@ fn serves_health_and_exits_cleanly_on_sigterm() {
         std::thread::sleep(Duration::from_millis(50));
     };
     assert!(code.success(), "exit status {code}");
+}
+
+#[cfg(unix)]
+#[test]
+fn serves_health_and_exits_cleanly_on_sigterm() {
+    let addr = free_addr();
+    let child = Command::new(env!("CARGO_BIN_EXE_mambatalk-server"))
+        .env("MAMBATALK_BIND", &addr)
+        .args(["--workers", "1", "--max-sessions", "4"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let ready = wait_for(&addr, "/ready");
+    assert!(ready.starts_with("HTTP/1.1 200"), "{ready}");
+    assert!(get(&addr, "/health").unwrap().starts_with("HTTP/1.1 200"));
+    let models = get(&addr, "/v1/models").unwrap();
+    assert!(models.contains("\"trained\":false"), "{models}");
+    let index = get(&addr, "/").unwrap();
+    assert!(index.starts_with("HTTP/1.1 200") && index.contains("<html"), "web client at /");
+    terminate(child);
+}
+
+/// `["a", "b"]` of an exec-form instruction.
+fn exec_form(line: &str) -> Vec<String> {
+    let inner = line.trim().trim_start_matches('[').trim_end_matches(']');
+    inner.split(',').map(|s| s.trim().trim_matches('"').to_owned()).filter(|s| !s.is_empty()).collect()
+}
+
+/// The runtime stage's ENV pairs, ENTRYPOINT, CMD and HEALTHCHECK command.
+fn runtime_stage() -> (Vec<(String, String)>, Vec<String>, Vec<String>, Vec<String>) {
+    let stage = DOCKERFILE.split("AS runtime").nth(1).expect("a runtime stage");
+    let (mut env, mut entry, mut cmd, mut health) = (vec![], vec![], vec![], vec![]);
+    for line in stage.lines() {
+        if let Some(kv) = line.strip_prefix("ENV ") {
+            let (k, v) = kv.split_once('=').expect("ENV KEY=VALUE");
+            env.push((k.trim().to_owned(), v.trim().to_owned()));
+        } else if let Some(rest) = line.strip_prefix("ENTRYPOINT ") {
+            entry = exec_form(rest);
+        } else if let Some(rest) = line.strip_prefix("CMD ") {
+            cmd = exec_form(rest);
+        } else if line.starts_with("HEALTHCHECK ") {
+            health = exec_form(line.split(" CMD ").nth(1).expect("HEALTHCHECK ... CMD [...]"));
+        }
+    }
+    (env, entry, cmd, health)
+}
+
+#[cfg(unix)]
+#[test]
+fn the_binary_starts_with_the_containers_entrypoint_command_and_environment() {
+    let (env, entry, cmd, health) = runtime_stage();
+    assert_eq!(entry, vec!["/usr/local/bin/mambatalk-server".to_owned()]);
+    assert!(env.iter().any(|(k, _)| k == "MAMBATALK_BIND"));
+    let ready_url = health.iter().find(|a| a.starts_with("http://")).expect("healthcheck url");
+    let ready_path = &ready_url[ready_url.find("/ready").expect("healthcheck on /ready")..];
+
+    let addr = free_addr();
+    let web_root = concat!(env!("CARGO_MANIFEST_DIR"), "/../web_client");
+    let mut command = Command::new(env!("CARGO_BIN_EXE_mambatalk-server"));
+    command.env_clear().env("PATH", std::env::var("PATH").unwrap_or_default());
+    for (k, v) in &env {
+        let v = match k.as_str() {
+            "MAMBATALK_BIND" => addr.clone(),
+            "MAMBATALK_WEB_ROOT" => web_root.to_owned(),
+            _ => v.clone(),
+        };
+        command.env(k, v);
+    }
+    let child = command.args(&cmd).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let ready = wait_for(&addr, ready_path);
+    assert!(ready.starts_with("HTTP/1.1 200"), "{ready}");
+    assert!(get(&addr, "/").unwrap().contains("<html"), "the web client from the container's web root");
+    let metrics = get(&addr, "/metrics").unwrap();
+    assert!(metrics.starts_with("HTTP/1.1 200"), "{metrics}");
+    terminate(child);
 }
