@@ -286,11 +286,7 @@ impl OfficialModel {
         let face = self.face.decode_latent(&Tensor::from_slice(&codes.face[i0 * k..i1 * k], (1, span, k), dev)?)?.squeeze(0)?.to_vec2::<f32>()?;
         let mut to_global = Vec::with_capacity(span * 61);
         for row in &lo {
-            for j in 0..LOWER_JOINTS.len() {
-                to_global.extend_from_slice(&rot::matrix_to_rot6d(&rot::rot6d_to_matrix(six(&row[6 * j..6 * j + 6]))));
-            }
-            to_global.extend_from_slice(&[0.0, 0.0, 0.0]);
-            to_global.extend_from_slice(&row[57..61]);
+            global_input_row(row, &mut to_global);
         }
         let g_out = self.global.forward(&Tensor::from_vec(to_global, (1, span, 61), dev)?)?.squeeze(0)?.to_vec2::<f32>()?;
         let frames = to - from;
@@ -324,16 +320,27 @@ impl OfficialModel {
         let lo = self.lower.decode(lo)?.squeeze(0)?.to_vec2::<f32>()?;
         let len = lo.len();
         // The lower VQ's (unsupervised) channels 54..57, integrated like the final translation.
-        let trans = integrate_translation(&lo, init_trans);
+        let mut integrator = Integrator::new(init_trans);
+        let trans: Vec<[f32; 3]> = lo.iter().map(|row| integrator.next(row)).collect();
         let mut rows = Vec::with_capacity(pre * MOTION_DIMS);
         for t in len - pre..len {
             let frame = assemble_pose(&up[t], &hd[t], &lo[t]);
             rows.extend_from_slice(&pose_to_6d(&frame));
-            rows.extend_from_slice(&trans[3 * t..3 * t + 3]);
+            rows.extend_from_slice(&trans[t]);
             rows.extend_from_slice(&lo[t][57..61]);
         }
         Ok(rows)
     }
+}
+
+/// The global-motion VAE's input for one decoded lower row (`[61]`): re-orthonormalised leg
+/// 6D, zero translation, the decoded contacts; appended to `out`.
+pub(crate) fn global_input_row(lower: &[f32], out: &mut Vec<f32>) {
+    for j in 0..LOWER_JOINTS.len() {
+        out.extend_from_slice(&rot::matrix_to_rot6d(&rot::rot6d_to_matrix(six(&lower[6 * j..6 * j + 6]))));
+    }
+    out.extend_from_slice(&[0.0; 3]);
+    out.extend_from_slice(&lower[57..61]);
 }
 
 /// Frames of context each side that make a decode of a sub-sequence equal the whole-sequence
@@ -354,18 +361,18 @@ struct Codes {
 /// `velocity2position` one frame at a time: `p[0] = init`, `p[t] = p[t-1] + v[t-1] / 30` for
 /// x and z (channels 54 and 56 of the global VAE's output), y = channel 55.
 #[derive(Clone, Debug)]
-struct Integrator {
+pub(crate) struct Integrator {
     x: f32,
     z: f32,
     velocity: Option<[f32; 2]>,
 }
 
 impl Integrator {
-    fn new(init: [f32; 3]) -> Self {
+    pub(crate) fn new(init: [f32; 3]) -> Self {
         Self { x: init[0], z: init[2], velocity: None }
     }
 
-    fn next(&mut self, row: &[f32]) -> [f32; 3] {
+    pub(crate) fn next(&mut self, row: &[f32]) -> [f32; 3] {
         if let Some([vx, vz]) = self.velocity {
             self.x += vx * (1.0 / FPS as f32);
             self.z += vz * (1.0 / FPS as f32);
@@ -396,7 +403,7 @@ fn pose_to_6d(frame: &[f32]) -> Vec<f32> {
 }
 
 /// Seed frames as generator motion rows `[frames, 337]`.
-fn seed_motion(seed: &Seed, frames: usize) -> Vec<f32> {
+pub(crate) fn seed_motion(seed: &Seed, frames: usize) -> Vec<f32> {
     let mut rows = Vec::with_capacity(frames * MOTION_DIMS);
     for t in 0..frames {
         rows.extend_from_slice(&pose_to_6d(&seed.poses[t * POSE_AA_DIMS..(t + 1) * POSE_AA_DIMS]));
@@ -405,31 +412,6 @@ fn seed_motion(seed: &Seed, frames: usize) -> Vec<f32> {
     }
     debug_assert_eq!(rows.len(), frames * (POSE_6D_DIMS + 3 + NUM_CONTACTS));
     rows
-}
-
-/// `velocity2position`: `p[0] = init`, `p[t] = p[t-1] + v[t-1] / 30`.
-fn velocity_to_position(v: impl Iterator<Item = f32>, init: f32, frames: usize) -> Vec<f32> {
-    let mut out = Vec::with_capacity(frames);
-    let mut p = init;
-    for (t, vel) in v.take(frames).enumerate() {
-        if t == 0 {
-            out.push(init);
-        }
-        if t + 1 < frames {
-            p += vel * (1.0 / FPS as f32);
-            out.push(p);
-        }
-    }
-    out
-}
-
-/// Translation `[frames, 3]` from rows whose channels 54 and 56 are x/z velocities and 55 the
-/// height: x and z integrated from `init`, y taken as is.
-fn integrate_translation(rows: &[Vec<f32>], init: [f32; 3]) -> Vec<f32> {
-    let n = rows.len();
-    let x = velocity_to_position(rows.iter().map(|r| r[54]), init[0], n);
-    let z = velocity_to_position(rows.iter().map(|r| r[56]), init[2], n);
-    (0..n).flat_map(|t| [x[t], rows[t][55], z[t]]).collect()
 }
 
 #[cfg(test)]
@@ -447,7 +429,9 @@ mod tests {
     #[test]
     fn integration_uses_the_previous_frame_velocity() {
         let v = [30.0f32, 60.0, 90.0];
-        assert_eq!(velocity_to_position(v.into_iter(), 1.0, 3), vec![1.0, 2.0, 4.0]);
+        let mut integrator = Integrator::new([1.0, 0.0, 0.0]);
+        let x: Vec<f32> = v.iter().map(|&vx| { let mut row = vec![0f32; 61]; row[54] = vx; integrator.next(&row)[0] }).collect();
+        assert_eq!(x, vec![1.0, 2.0, 4.0]);
     }
 }
 

@@ -20,7 +20,7 @@ use candle_core::{D, DType, Device, Tensor};
 use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
 use crate::generator::{Generator, GeneratorState, NUM_SPEAKERS, StepInput};
-use crate::pipeline::Seed;
+use crate::pipeline::{Integrator, Seed, global_input_row};
 use crate::rotation as rot;
 use crate::skeleton::{HAND_JOINTS, JAW, LOWER_JOINTS, MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, POSE_AA_DIMS, UPPER_JOINTS, scatter_joints};
 use crate::stream::frontend::{FPS, FrontEnd, FrontEndState, SAMPLE_RATE, frame_centre};
@@ -209,14 +209,7 @@ impl<'m> StreamSession<'m> {
         if seed.poses.len() < pre * POSE_AA_DIMS || seed.trans.len() < 3 * pre || seed.contacts.len() < NUM_CONTACTS * pre {
             return Err(ModelError::Input(format!("the seed needs {pre} frames of poses, translation and contacts")));
         }
-        let mut seed_rows = Vec::with_capacity(pre * MOTION_DIMS);
-        for t in 0..pre {
-            for a in seed.poses[t * POSE_AA_DIMS..(t + 1) * POSE_AA_DIMS].chunks_exact(3) {
-                seed_rows.extend_from_slice(&rot::axis_angle_to_rot6d([a[0], a[1], a[2]]));
-            }
-            seed_rows.extend_from_slice(&seed.trans[3 * t..3 * t + 3]);
-            seed_rows.extend_from_slice(&seed.contacts[NUM_CONTACTS * t..NUM_CONTACTS * (t + 1)]);
-        }
+        let seed_rows = crate::pipeline::seed_motion(&seed, pre);
         Ok(Self {
             model,
             front: FrontEndState::default(),
@@ -477,12 +470,7 @@ fn core_step(model: &StreamModel, sessions: &mut [&mut StreamSession], idx: &[us
     // Global motion: re-orthonormalised leg 6D, zero translation, decoded contacts.
     let mut g_in = Vec::with_capacity(n * 61);
     for k in 0..n {
-        let l = &lo[k * 61..(k + 1) * 61];
-        for j in 0..LOWER_JOINTS.len() {
-            g_in.extend_from_slice(&rot::matrix_to_rot6d(&rot::rot6d_to_matrix(six(&l[6 * j..6 * j + 6]))));
-        }
-        g_in.extend_from_slice(&[0.0; 3]);
-        g_in.extend_from_slice(&l[57..61]);
+        global_input_row(&lo[k * 61..(k + 1) * 61], &mut g_in);
     }
     let mut ge = select(sessions, idx, |s| &mut s.global_encoder);
     let g_lat = model.global.encoder().step_multi(&g_in, &mut ge)?;
@@ -514,14 +502,13 @@ struct Decoded<'a> {
 /// intensity and interrupt blending. Shared by the session and the offline reference.
 #[derive(Clone, Debug)]
 struct MotionState {
-    trans: [f32; 3],
-    velocity: Option<[f32; 2]>,
+    integrator: Integrator,
     interrupt: Option<Interrupt>,
 }
 
 impl MotionState {
     fn new(init: [f32; 3]) -> Self {
-        Self { trans: init, velocity: None, interrupt: None }
+        Self { integrator: Integrator::new(init), interrupt: None }
     }
 
     fn frame(&mut self, index: u64, p: &Decoded, intensity: f32) -> Frame {
@@ -534,12 +521,7 @@ impl MotionState {
         let mut expressions = p.face[6..6 + NUM_EXPRESSIONS].to_vec();
         let contacts = [p.lower[57], p.lower[58], p.lower[59], p.lower[60]];
         // Translation: forward Euler with the previous frame's velocity (x, z), height as is.
-        if let Some([vx, vz]) = self.velocity {
-            self.trans[0] += vx / FPS as f32;
-            self.trans[2] += vz / FPS as f32;
-        }
-        self.velocity = Some([p.global[54], p.global[56]]);
-        let trans = [self.trans[0], p.global[55], self.trans[2]];
+        let trans = self.integrator.next(p.global);
         // Intensity and interrupt blending scale rotations (towards identity along the
         // geodesic: axis-angle scaled) and expressions.
         let scale = intensity * (1.0 - self.interrupt_weight(index));
@@ -609,12 +591,7 @@ impl StreamModel {
         let lo = dec(&self.lower, &out.cls_lower)?;
         let mut g_in = Vec::with_capacity(t * 61);
         for k in 0..t {
-            let l = &lo[k * 61..(k + 1) * 61];
-            for j in 0..LOWER_JOINTS.len() {
-                g_in.extend_from_slice(&rot::matrix_to_rot6d(&rot::rot6d_to_matrix(six(&l[6 * j..6 * j + 6]))));
-            }
-            g_in.extend_from_slice(&[0.0; 3]);
-            g_in.extend_from_slice(&l[57..61]);
+            global_input_row(&lo[k * 61..(k + 1) * 61], &mut g_in);
         }
         let g = self.global.forward(&Tensor::from_vec(g_in, (1, t, 61), dev)?)?.flatten_all()?.to_vec1::<f32>()?;
         let mut state = session.motion.clone();
