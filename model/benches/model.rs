@@ -127,7 +127,7 @@ fn matmul_reference(c: &mut Criterion) {
 /// Streaming: N sessions of the default `stream` model advanced together, 3 frames each per
 /// iteration (1600 samples of speech-like audio each). Elements = session-frames.
 fn stream_sessions(c: &mut Criterion) {
-    use mambatalk_model::stream::session::{SessionConfig, StreamModel, StreamModelConfig, StreamSession, advance_sessions};
+    use mambatalk_model::stream::session::{StreamModel, StreamModelConfig, StreamSession};
     let dev = Device::Cpu;
     let model = StreamModel::from_var_builder(StreamModelConfig::default_stream(), seeded_var_builder(7, DType::F32, &dev)).expect("stream model");
     let pcm: Vec<f32> = (0..16000 * 20).map(|i| ((i as f32 * 0.031).sin() * (i as f32 * 0.0011).sin() + 0.05 * (i as f32 * 1.3).cos()) * 0.3).collect();
@@ -137,28 +137,9 @@ fn stream_sessions(c: &mut Criterion) {
         group.throughput(Throughput::Elements(3 * n as u64));
         for threads in [1usize, 2] {
             let p = pool(threads);
-            let mut sessions: Vec<StreamSession> = (0..n).map(|_| StreamSession::new(&model, SessionConfig::default()).expect("session")).collect();
-            let mut at = vec![0usize; n];
-            // Warm up past the look-ahead, staggering the sessions' positions.
-            for (i, s) in sessions.iter_mut().enumerate() {
-                at[i] = (i * 4801) % (pcm.len() - 16000);
-                s.push_pcm(&pcm[at[i]..at[i] + 16000]).expect("warm-up");
-                at[i] += 16000;
-            }
+            let (mut sessions, mut at) = warm_sessions(&model, &pcm, n, 0);
             group.bench_function(BenchmarkId::new(format!("{n}sessions"), format!("{threads}threads")), |b| {
-                p.install(|| {
-                    b.iter(|| {
-                        for (i, s) in sessions.iter_mut().enumerate() {
-                            if at[i] + 1600 > pcm.len() {
-                                at[i] = 0;
-                            }
-                            s.feed_pcm(&pcm[at[i]..at[i] + 1600]).expect("feed");
-                            at[i] += 1600;
-                        }
-                        let mut refs: Vec<&mut StreamSession> = sessions.iter_mut().collect();
-                        black_box(advance_sessions(&model, &mut refs).expect("advance"))
-                    })
-                })
+                p.install(|| b.iter(|| step_sessions(&model, &pcm, &mut sessions, &mut at)))
             });
         }
     }
@@ -167,42 +148,46 @@ fn stream_sessions(c: &mut Criterion) {
     for n in [32usize, 64, 96] {
         group.throughput(Throughput::Elements(3 * n as u64));
         let pools = [pool(1), pool(1)];
-        let mut halves: Vec<(Vec<StreamSession>, Vec<usize>)> = (0..2)
-            .map(|h| {
-                let mut ss: Vec<StreamSession> = (0..n / 2).map(|_| StreamSession::new(&model, SessionConfig::default()).expect("session")).collect();
-                let mut at = vec![0usize; n / 2];
-                for (i, s) in ss.iter_mut().enumerate() {
-                    at[i] = ((h * n / 2 + i) * 4801) % (pcm.len() - 16000);
-                    s.push_pcm(&pcm[at[i]..at[i] + 16000]).expect("warm-up");
-                    at[i] += 16000;
-                }
-                (ss, at)
-            })
-            .collect();
+        let mut halves: Vec<(Vec<StreamSession>, Vec<usize>)> = (0..2).map(|h| warm_sessions(&model, &pcm, n / 2, h * n / 2)).collect();
         group.bench_function(BenchmarkId::new(format!("{n}sessions"), "2workers"), |b| {
             b.iter(|| {
                 std::thread::scope(|scope| {
                     for ((sessions, at), p) in halves.iter_mut().zip(&pools) {
                         let (model, pcm) = (&model, &pcm);
-                        scope.spawn(move || {
-                            p.install(|| {
-                                for (i, s) in sessions.iter_mut().enumerate() {
-                                    if at[i] + 1600 > pcm.len() {
-                                        at[i] = 0;
-                                    }
-                                    s.feed_pcm(&pcm[at[i]..at[i] + 1600]).expect("feed");
-                                    at[i] += 1600;
-                                }
-                                let mut refs: Vec<&mut StreamSession> = sessions.iter_mut().collect();
-                                black_box(advance_sessions(model, &mut refs).expect("advance"));
-                            })
-                        });
+                        scope.spawn(move || p.install(|| step_sessions(model, pcm, sessions, at)));
                     }
                 })
             })
         });
     }
     group.finish();
+}
+
+/// `n` sessions warmed up past the look-ahead with 1 s of audio each, at staggered positions
+/// (`first` offsets the stagger); returns them and their positions in `pcm`.
+fn warm_sessions<'m>(model: &'m mambatalk_model::stream::session::StreamModel, pcm: &[f32], n: usize, first: usize) -> (Vec<mambatalk_model::stream::session::StreamSession<'m>>, Vec<usize>) {
+    use mambatalk_model::stream::session::{SessionConfig, StreamSession};
+    let mut sessions: Vec<StreamSession> = (0..n).map(|_| StreamSession::new(model, SessionConfig::default()).expect("session")).collect();
+    let mut at = vec![0usize; n];
+    for (i, s) in sessions.iter_mut().enumerate() {
+        at[i] = ((first + i) * 4801) % (pcm.len() - 16000);
+        s.push_pcm(&pcm[at[i]..at[i] + 16000]).expect("warm-up");
+        at[i] += 16000;
+    }
+    (sessions, at)
+}
+
+/// Feeds every session 1600 samples (looping over `pcm`) and advances them together.
+fn step_sessions(model: &mambatalk_model::stream::session::StreamModel, pcm: &[f32], sessions: &mut [mambatalk_model::stream::session::StreamSession], at: &mut [usize]) {
+    for (i, s) in sessions.iter_mut().enumerate() {
+        if at[i] + 1600 > pcm.len() {
+            at[i] = 0;
+        }
+        s.feed_pcm(&pcm[at[i]..at[i] + 1600]).expect("feed");
+        at[i] += 1600;
+    }
+    let mut refs: Vec<&mut mambatalk_model::stream::session::StreamSession> = sessions.iter_mut().collect();
+    black_box(mambatalk_model::stream::session::advance_sessions(model, &mut refs).expect("advance"));
 }
 
 criterion_group!(benches, matmul_reference, generator_window, mamba_step, vq_decode, official_pipeline, stream_sessions);
