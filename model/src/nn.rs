@@ -390,7 +390,10 @@ impl Conv1d {
     /// Differentiable inputs or weights take candle's conv path; otherwise one GEMM per
     /// sequence over the zero-copy im2col view.
     pub fn forward_time_major(&self, x: &Tensor) -> Result<Tensor> {
-        if x.track_op() || self.weight.track_op() || !x.device().is_cpu() || x.dtype() != DType::F32 {
+        if x.track_op() || self.weight.track_op() {
+            return self.forward_diff_time_major(x);
+        }
+        if !x.device().is_cpu() || x.dtype() != DType::F32 {
             return self.forward(&x.transpose(1, 2)?.contiguous()?)?.transpose(1, 2)?.contiguous();
         }
         let (b, t, in_c) = x.dims3()?;
@@ -406,6 +409,43 @@ impl Conv1d {
             Ok::<(), candle_core::Error>(())
         })??;
         Tensor::from_vec(out, (b, t_out, out_c), x.device())
+    }
+
+    /// The differentiable formulation: `x [batch, time, in]` -> `[batch, time', out]` as an
+    /// explicit im2col (the `k` shifted views of the padded input side by side) times the
+    /// `[k * in, out]` weight. Built from pad, narrow, cat and matmul only, whose gradients
+    /// are exact; candle 0.11's own `conv1d` backward is not (its kernel and padded-input
+    /// gradients disagree with finite differences, `tests/training_paths.rs`).
+    pub fn forward_diff_time_major(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, t, in_c) = x.dims3()?;
+        let (out_c, w_in, k) = self.weight.dims3()?;
+        if w_in != in_c {
+            candle_core::bail!("conv expects {w_in} input channels, got {in_c}");
+        }
+        let t_out = self.output_len(t);
+        if t_out == 0 {
+            return Tensor::zeros((b, 0, out_c), x.dtype(), x.device());
+        }
+        let padded = x.pad_with_zeros(1, self.pad_left, self.pad_right)?;
+        let span = (t_out - 1) * self.stride + 1;
+        let every = if self.stride > 1 {
+            let idx: Vec<u32> = (0..t_out).map(|i| (i * self.stride) as u32).collect();
+            Some(Tensor::from_vec(idx, t_out, x.device())?)
+        } else {
+            None
+        };
+        let mut cols = Vec::with_capacity(k);
+        for j in 0..k {
+            let view = padded.narrow(1, j, span)?;
+            cols.push(match &every {
+                Some(idx) => view.index_select(idx, 1)?,
+                None => view,
+            });
+        }
+        let cols = Tensor::cat(&cols, 2)?.reshape((b * t_out, k * in_c))?;
+        // [out, in, k] -> [k, in, out] -> [k * in, out]: row j * in + c multiplies column block j.
+        let w = self.weight.permute((2, 1, 0))?.contiguous()?.reshape((k * in_c, out_c))?;
+        cols.matmul(&w)?.broadcast_add(&self.bias)?.reshape((b, t_out, out_c))
     }
 
     /// The time-major conv of one sequence on raw memory: `x [t, in]` -> `([t', out], t')`.
@@ -542,6 +582,9 @@ impl Conv1d {
 impl Module for Conv1d {
     /// `x [batch, in, time]` -> `[batch, out, (time + 2 pad - k) / stride + 1]`.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if x.track_op() || self.weight.track_op() {
+            return self.forward_diff_time_major(&x.transpose(1, 2)?)?.transpose(1, 2);
+        }
         let y = if self.pad_left == self.pad_right {
             x.conv1d(&self.weight, self.pad_left, self.stride, 1, 1)?
         } else {

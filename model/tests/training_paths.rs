@@ -66,3 +66,122 @@ fn mamba_scan_trains_through_layer_norms_and_mlps() {
         assert!(g.abs().expect("abs").sum_all().expect("sum").to_scalar::<f32>().expect("s") > 0.0, "zero gradient for {name}");
     }
 }
+
+/// Central finite differences of `loss` against the analytic gradient on a few elements of
+/// every variable (f64 would be exact; in f32 the step is large enough to rise above noise
+/// and the tolerance is relative). A variable whose perturbation changes a discrete choice
+/// (a VQ code) is skipped by the caller.
+fn check_gradients(varmap: &VarMap, loss: &dyn Fn() -> Tensor, skip: &dyn Fn(&str) -> bool) -> usize {
+    let l0 = loss();
+    let grads = l0.backward().expect("backward");
+    let data = varmap.data().lock().expect("var map").clone();
+    let mut checked = 0;
+    let mut bad = Vec::new();
+    let mut names: Vec<&String> = data.keys().filter(|n| !skip(n)).collect();
+    names.sort();
+    for name in names {
+        let var = &data[name];
+        let g = grads.get(var.as_tensor()).map(|g| g.flatten_all().expect("flat").to_vec1::<f32>().expect("vec")).unwrap_or_default();
+        let orig = var.as_tensor().flatten_all().expect("flat").to_vec1::<f32>().expect("vec");
+        let shape = var.as_tensor().shape().clone();
+        let n = orig.len();
+        for &i in &[0, n / 3, n / 2, n - 1] {
+            let eval = |delta: f32| {
+                let mut w = orig.clone();
+                w[i] += delta;
+                var.set(&Tensor::from_vec(w, &shape, &Device::Cpu).expect("t")).expect("set");
+                loss().to_scalar::<f32>().expect("s") as f64
+            };
+            let an = g.get(i).copied().unwrap_or(0.0) as f64;
+            // Two steps: a large one rises above f32 rounding, a small one rarely crosses a
+            // LeakyReLU kink. A wrong gradient (off by a factor or a sign) fails both.
+            let fds: Vec<f64> = [1e-2f32, 2.5e-3]
+                .iter()
+                .map(|&rel| {
+                    let h = rel * orig[i].abs().max(1.0);
+                    (eval(h) - eval(-h)) / (2.0 * h as f64)
+                })
+                .collect();
+            let ok = fds.iter().any(|fd| (fd - an).abs() / fd.abs().max(an.abs()).max(5e-3) < 0.1);
+            var.set(&Tensor::from_vec(orig.clone(), &shape, &Device::Cpu).expect("t")).expect("set");
+            if !ok {
+                bad.push(format!("{name}[{i}]: analytic {an:e}, finite differences {fds:?}"));
+            }
+            checked += 1;
+        }
+    }
+    assert!(bad.is_empty(), "{} of {checked} gradients differ:\n{}", bad.len(), bad.join("\n"));
+    checked
+}
+
+#[test]
+fn stage1_losses_have_correct_gradients() {
+    use mambatalk_model::rotation::axis_angle_to_rot6d;
+    use mambatalk_model::skeleton::Part;
+    use mambatalk_model::stream::session::StreamModelConfig;
+    use mambatalk_model::train::init::init_var_map;
+    use mambatalk_model::train::losses::{global_vae_loss, part_vq_loss};
+    use mambatalk_model::vq::{Vae, VqVae};
+
+    let dev = Device::Cpu;
+    let (b, t) = (2, 16);
+    let wave = |n: usize, f: f32, a: f32| (0..n).map(|i| a * (f * i as f32 + 0.3 * (i % 7) as f32).sin()).collect::<Vec<f32>>();
+    // Smooth rotations of the 13 upper-body joints.
+    let rot6d = |phase: f32| {
+        let mut rows = Vec::new();
+        for k in 0..b * t {
+            for j in 0..13 {
+                let s = (k as f32 * 0.07 + j as f32 + phase).sin();
+                rows.extend_from_slice(&axis_angle_to_rot6d([0.3 * s, 0.2 * (j as f32 + phase).cos(), 0.1 + 0.05 * s]));
+            }
+        }
+        Tensor::from_vec(rows, (b, t, 78), &dev).expect("rot6d")
+    };
+    let gt = rot6d(0.0);
+
+    // The causal part VQ-VAE's decoder (convs, residuals, LeakyReLU) under a smooth loss. The
+    // encoder and the codebook only move through the straight-through estimator, which has no
+    // finite-difference counterpart.
+    let mut cfg = StreamModelConfig::default_stream().upper;
+    cfg.width = 16;
+    cfg.codebook = 8;
+    let varmap = VarMap::new();
+    let vq = VqVae::new(cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).expect("vq");
+    init_var_map(&varmap, 7, |_| true).expect("init");
+    let mse_loss = || {
+        let z = vq.encode(&gt).expect("encode");
+        let q = vq.quantizer().forward(&z).expect("quantize");
+        let rec = vq.decode_latent(&q.z_q).expect("decode");
+        (rec - &gt).expect("d").sqr().expect("s").mean_all().expect("m")
+    };
+    assert!(check_gradients(&varmap, &mse_loss, &|n| !n.starts_with("decoder.")) > 0);
+
+    // The part losses themselves (geodesic angle through 6D Gram-Schmidt, velocity,
+    // acceleration), on a reconstruction well away from the ground truth (acos is smooth there).
+    let varmap = VarMap::new();
+    let rec = varmap.get((b, t, 78), "rec", candle_nn::Init::Const(0.0), DType::F32, &dev).expect("rec");
+    let start = (rot6d(0.8) + Tensor::from_vec(wave(b * t * 78, 0.23, 0.05), (b, t, 78), &dev).expect("noise")).expect("start");
+    varmap.data().lock().expect("var map")["rec"].set(&start).expect("set");
+    let zero = Tensor::zeros((), DType::F32, &dev).expect("zero");
+    let loss = || part_vq_loss(Part::Upper, &rec, &gt, &zero).expect("loss").total().expect("total");
+    assert!(check_gradients(&varmap, &loss, &|_| false) > 0);
+
+    // The global-motion autoencoder (a deeper causal conv stack) under a smooth loss, and
+    // its loss (velocities, integrated positions, contacts) against its input.
+    let mut gcfg = StreamModelConfig::default_stream().global;
+    gcfg.width = 16;
+    let varmap = VarMap::new();
+    let vae = Vae::new(gcfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).expect("vae");
+    init_var_map(&varmap, 7, |_| true).expect("init");
+    let x = Tensor::from_vec(wave(b * t * 61, 0.37, 0.5), (b, t, 61), &dev).expect("x");
+    let target = Tensor::from_vec(wave(b * t * 61, 0.13, 0.3), (b, t, 61), &dev).expect("target");
+    let loss = || (vae.forward(&x).expect("vae") - &target).expect("d").sqr().expect("s").mean_all().expect("m");
+    assert!(check_gradients(&varmap, &loss, &|_| false) > 0);
+    let trans = Tensor::from_vec(wave(b * t * 3, 0.11, 0.1), (b, t, 3), &dev).expect("trans").cumsum(1).expect("cumsum");
+    let contacts = Tensor::from_vec(wave(b * t * 4, 0.9, 1.0), (b, t, 4), &dev).expect("contacts").ge(0.0).expect("ge").to_dtype(DType::F32).expect("f32");
+    let varmap = VarMap::new();
+    let out = varmap.get((b, t, 61), "out", candle_nn::Init::Const(0.0), DType::F32, &dev).expect("out");
+    varmap.data().lock().expect("var map")["out"].set(&Tensor::from_vec(wave(b * t * 61, 0.29, 0.7), (b, t, 61), &dev).expect("start")).expect("set");
+    let loss = || global_vae_loss(&out, &trans, &contacts).expect("loss").total().expect("total");
+    assert!(check_gradients(&varmap, &loss, &|_| false) > 0);
+}
