@@ -71,7 +71,7 @@ fn mamba_scan_trains_through_layer_norms_and_mlps() {
 /// every variable (f64 would be exact; in f32 the step is large enough to rise above noise
 /// and the tolerance is relative). A variable whose perturbation changes a discrete choice
 /// (a VQ code) is skipped by the caller.
-fn check_gradients(varmap: &VarMap, loss: &dyn Fn() -> Tensor, skip: &dyn Fn(&str) -> bool) -> usize {
+fn check_gradients(varmap: &VarMap, loss: &dyn Fn() -> Tensor, skip: &dyn Fn(&str) -> bool, elements: usize) -> usize {
     let l0 = loss();
     let grads = l0.backward().expect("backward");
     let data = varmap.data().lock().expect("var map").clone();
@@ -85,7 +85,8 @@ fn check_gradients(varmap: &VarMap, loss: &dyn Fn() -> Tensor, skip: &dyn Fn(&st
         let orig = var.as_tensor().flatten_all().expect("flat").to_vec1::<f32>().expect("vec");
         let shape = var.as_tensor().shape().clone();
         let n = orig.len();
-        for &i in &[0, n / 3, n / 2, n - 1] {
+        let picks = [n / 2, 0, n - 1, n / 3];
+        for &i in &picks[..elements.min(4)] {
             let eval = |delta: f32| {
                 let mut w = orig.clone();
                 w[i] += delta;
@@ -154,7 +155,7 @@ fn stage1_losses_have_correct_gradients() {
         let rec = vq.decode_latent(&q.z_q).expect("decode");
         (rec - &gt).expect("d").sqr().expect("s").mean_all().expect("m")
     };
-    assert!(check_gradients(&varmap, &mse_loss, &|n| !n.starts_with("decoder.")) > 0);
+    assert!(check_gradients(&varmap, &mse_loss, &|n| !n.starts_with("decoder."), 4) > 0);
 
     // The part losses themselves (geodesic angle through 6D Gram-Schmidt, velocity,
     // acceleration), on a reconstruction well away from the ground truth (acos is smooth there).
@@ -164,7 +165,7 @@ fn stage1_losses_have_correct_gradients() {
     varmap.data().lock().expect("var map")["rec"].set(&start).expect("set");
     let zero = Tensor::zeros((), DType::F32, &dev).expect("zero");
     let loss = || part_vq_loss(Part::Upper, &rec, &gt, &zero).expect("loss").total().expect("total");
-    assert!(check_gradients(&varmap, &loss, &|_| false) > 0);
+    assert!(check_gradients(&varmap, &loss, &|_| false, 4) > 0);
 
     // The global-motion autoencoder (a deeper causal conv stack) under a smooth loss, and
     // its loss (velocities, integrated positions, contacts) against its input.
@@ -176,12 +177,48 @@ fn stage1_losses_have_correct_gradients() {
     let x = Tensor::from_vec(wave(b * t * 61, 0.37, 0.5), (b, t, 61), &dev).expect("x");
     let target = Tensor::from_vec(wave(b * t * 61, 0.13, 0.3), (b, t, 61), &dev).expect("target");
     let loss = || (vae.forward(&x).expect("vae") - &target).expect("d").sqr().expect("s").mean_all().expect("m");
-    assert!(check_gradients(&varmap, &loss, &|_| false) > 0);
+    assert!(check_gradients(&varmap, &loss, &|_| false, 4) > 0);
     let trans = Tensor::from_vec(wave(b * t * 3, 0.11, 0.1), (b, t, 3), &dev).expect("trans").cumsum(1).expect("cumsum");
     let contacts = Tensor::from_vec(wave(b * t * 4, 0.9, 1.0), (b, t, 4), &dev).expect("contacts").ge(0.0).expect("ge").to_dtype(DType::F32).expect("f32");
     let varmap = VarMap::new();
     let out = varmap.get((b, t, 61), "out", candle_nn::Init::Const(0.0), DType::F32, &dev).expect("out");
     varmap.data().lock().expect("var map")["out"].set(&Tensor::from_vec(wave(b * t * 61, 0.29, 0.7), (b, t, 61), &dev).expect("start")).expect("set");
     let loss = || global_vae_loss(&out, &trans, &contacts).expect("loss").total().expect("total");
-    assert!(check_gradients(&varmap, &loss, &|_| false) > 0);
+    assert!(check_gradients(&varmap, &loss, &|_| false, 4) > 0);
+}
+
+#[test]
+fn stage2_generator_has_correct_gradients() {
+    use mambatalk_model::generator::{Generator, GeneratorInput};
+    use mambatalk_model::train::batch::seed_mask;
+    use mambatalk_model::train::init::init_var_map;
+    use mambatalk_model::train::losses::{PartTargets, generator_pass};
+    use mambatalk_model::train::small_stream_config;
+
+    let dev = Device::Cpu;
+    let (b, t) = (2, 8);
+    let wave = |n: usize, f: f32, a: f32| (0..n).map(|i| a * (f * i as f32 + 0.3 * (i % 7) as f32).sin()).collect::<Vec<f32>>();
+    let cfg = small_stream_config(16, 8).generator;
+    let lookahead = cfg.stream.as_ref().map_or(0, |s| s.audio_lookahead);
+    let dims = cfg.stream.as_ref().map_or(42, |s| s.front_end.dims());
+    let varmap = VarMap::new();
+    let generator = Generator::new(cfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).expect("generator");
+    init_var_map(&varmap, 11, |_| true).expect("init");
+    let audio = Tensor::from_vec(wave(b * (t + lookahead) * dims, 0.41, 1.0), (b, t + lookahead, dims), &dev).expect("audio");
+    let words = Tensor::zeros((b, t), DType::U32, &dev).expect("words");
+    let speakers = Tensor::zeros((b, t), DType::U32, &dev).expect("speakers");
+    let motion = Tensor::from_vec(wave(b * t * 337, 0.17, 0.5), (b, t, 337), &dev).expect("motion");
+    let mask = seed_mask(b, t, 4, &dev).expect("mask");
+    let target = |k: u32| PartTargets {
+        index: Tensor::from_vec((0..(b * t) as u32).map(|i| (i * 5 + k) % 8).collect(), (b, t), &dev).expect("index"),
+        latent: Tensor::from_vec(wave(b * t * 8, 0.3 + k as f32 * 0.1, 0.5), (b, t, 8), &dev).expect("latent"),
+    };
+    let targets = [target(0), target(1), target(2), target(3)];
+    let loss = || {
+        let input = GeneratorInput { audio: &audio, words: &words, speakers: &speakers, motion: &motion, mask: &mask };
+        let out = generator.forward(&input).expect("forward");
+        generator_pass(&out, &targets, 3.0, [1.0; 4]).expect("loss").total().expect("total")
+    };
+    // Audio feature statistics are fixed, not trained.
+    assert!(check_gradients(&varmap, &loss, &|n| n.ends_with(".norm.mean") || n.ends_with(".norm.std"), 1) > 0);
 }

@@ -42,6 +42,9 @@ use mambatalk_model::train::optim::{Adam, AdamConfig, clip_grad_norm};
 use mambatalk_model::train::{Stage1Options, Stage2Options, VqNets, init, part_targets, revive_codes, stage1_loss, stage2_loss};
 use serde::{Deserialize, Serialize};
 
+pub mod eval;
+pub use eval::{EvalArgs, Report, run_eval};
+
 /// Which stages to run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum StageArg {
@@ -84,7 +87,7 @@ pub struct Args {
     /// Frames between window starts (default: window / 4, rounded up).
     #[arg(long)]
     pub stride: Option<usize>,
-    /// Learning rate of both stages (default: 1.5e-4 for stage 1, 2.5e-4 for stage 2).
+    /// Learning rate (default: the reference's 1.5e-4 for stage 1, 2.5e-4 for stage 2).
     #[arg(long)]
     pub lr: Option<f64>,
     /// Seed of the initialisation, the window order and the masks.
@@ -112,10 +115,16 @@ pub struct Args {
     /// Epochs over which the stage-2 mask ratio ramps from 0.05 to 1.
     #[arg(long, default_value_t = 200)]
     pub mask_epochs: usize,
-    /// Stage 1: reset dead codes to encoder outputs at each epoch end (not in the reference;
-    /// experimental: it fights codebook collapse but destabilises short runs).
+    /// Stage 1 without codebook revival. By default (not in the reference, which trains on
+    /// hours of data) the codebooks start on encoder outputs and every code no training
+    /// frame chose during an epoch is reset to an encoder output at the epoch's end; without
+    /// it a small dataset collapses onto a handful of codes.
     #[arg(long)]
-    pub revive_codes: bool,
+    pub no_revive_codes: bool,
+    /// The reference's step schedule: the learning rate drops x0.1 from this epoch on
+    /// (the reference VQ-VAEs use 780 of 800; default: constant).
+    #[arg(long)]
+    pub lr_decay_epoch: Option<usize>,
     /// Start the decoders' output biases at zero as the reference does, instead of at the
     /// data mean (mean pose, mean height and contact rate).
     #[arg(long)]
@@ -200,7 +209,7 @@ impl fmt::Display for Summary {
     }
 }
 
-const MODEL_FILE: &str = "model.safetensors";
+pub(crate) const MODEL_FILE: &str = "model.safetensors";
 const OPTIMIZER_FILE: &str = "optimizer.safetensors";
 const STATE_FILE: &str = "state.json";
 const HISTORY_FILE: &str = "history.jsonl";
@@ -227,12 +236,12 @@ fn stage_vars(stage: u8, name: &str) -> bool {
 }
 
 /// The networks built on a var map.
-struct Nets {
-    model: StreamModel,
-    vq: VqNets,
+pub(crate) struct Nets {
+    pub(crate) model: StreamModel,
+    pub(crate) vq: VqNets,
 }
 
-fn build(cfg: &StreamModelConfig, varmap: &VarMap, dev: &Device) -> Result<Nets> {
+pub(crate) fn build(cfg: &StreamModelConfig, varmap: &VarMap, dev: &Device) -> Result<Nets> {
     let vb = VarBuilder::from_varmap(varmap, DType::F32, dev);
     let model = StreamModel::from_var_builder(cfg.clone(), vb.clone())?;
     let vq = VqNets::new(cfg, vb)?;
@@ -249,7 +258,7 @@ struct Data {
     train_ranges: Vec<(usize, Range<usize>)>,
 }
 
-fn list_ids(ds: &Beat2) -> Result<Vec<String>> {
+pub(crate) fn list_ids(ds: &Beat2) -> Result<Vec<String>> {
     let dir = ds.root().join("smplxflame_30");
     let mut ids: Vec<String> = std::fs::read_dir(&dir)
         .with_context(|| format!("reading {}", dir.display()))?
@@ -559,8 +568,14 @@ fn run_stage(ctx: &Ctx, stage: u8, varmap: &VarMap, nets: &Nets, resume: Option<
     let mut last_val_step = None;
     let mut state = State { stage, step: start, epoch: start / spe, seed: args.seed, batch: args.batch, window: ctx.window, stride: ctx.stride, val_loss: resume.and_then(|s| s.val_loss) };
     let mut epoch_loss = (0f64, 0usize);
+    if stage == 1 && !args.no_revive_codes && start == 0 && total > 0 {
+        // Codebooks start on encoder outputs: random codes far from the data never win.
+        let n = revive(ctx, nets, varmap, usize::MAX)?;
+        say(format!("stage 1: codebooks started on encoder outputs ({n:?} codes replaced)"));
+    }
     for step in start..total {
         let epoch = step / spe;
+        adam.set_lr(if args.lr_decay_epoch.is_some_and(|d| epoch >= d) { lr * 0.1 } else { lr });
         let windows = ctx.step_windows(stage, step, &mut perm);
         let batch = ctx.batch(&windows, ctx.window)?;
         let mut rng = Rng::derive(args.seed, &[stage as u64, RNG_MASK, step as u64]);
@@ -585,7 +600,7 @@ fn run_stage(ctx: &Ctx, stage: u8, varmap: &VarMap, nets: &Nets, resume: Option<
         let epoch_end = (step + 1) % spe == 0;
         if epoch_end || step + 1 == total {
             let mut line = format!("stage {stage} epoch {} step {}: train {:.4}", epoch + 1, step + 1, epoch_loss.0 / epoch_loss.1.max(1) as f64);
-            if stage == 1 && epoch_end && args.revive_codes {
+            if stage == 1 && epoch_end && !args.no_revive_codes {
                 let n = revive(ctx, nets, varmap, epoch)?;
                 line.push_str(&format!(", revived codes {n:?}"));
             }

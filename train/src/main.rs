@@ -1,9 +1,17 @@
-//! `mambatalk-train`: trains the `stream` model on a BEAT2-layout dataset. See
-//! `mambatalk-train --help` and the library docs ([`mambatalk_train`]).
+//! `mambatalk-train`: trains the `stream` model on a BEAT2-layout dataset, and evaluates a
+//! checkpoint on held-out data (`mambatalk-train eval`). See `mambatalk-train --help`,
+//! `mambatalk-train eval --help` and the library docs ([`mambatalk_train`]).
 
 use clap::Parser;
 
 fn main() -> anyhow::Result<()> {
+    let argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
+    if argv.get(1).is_some_and(|a| a == "eval") {
+        let args = mambatalk_train::EvalArgs::parse_from(std::iter::once(argv[0].clone()).chain(argv[2..].iter().cloned()));
+        let report = mambatalk_train::run_eval(&args)?;
+        println!("{}", report.markdown());
+        return Ok(());
+    }
     let args = mambatalk_train::Args::parse();
     let summary = mambatalk_train::run(&args)?;
     println!("{summary}");
