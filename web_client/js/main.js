@@ -68,10 +68,30 @@ const state = {
   done: null,
   capturing: false,
   clockSample: null, // the stream sample being heard (the audio clock), last tick
+  inputPeak: 0, // peak |sample| (0..1) of the captured audio over about the last second
+  inputPeakAt: 0,
 };
 
+/** Tracks the input level: the peak of the captured chunks, held for 1 s. */
+function noteLevel(pcm) {
+  let m = 0;
+  for (let i = 0; i < pcm.length; i++) {
+    const a = pcm[i] < 0 ? -pcm[i] : pcm[i];
+    if (a > m) m = a;
+  }
+  const peak = Math.min(1, m / 32767);
+  const now = performance.now();
+  if (peak >= state.inputPeak || now - state.inputPeakAt > 1000) {
+    state.inputPeak = peak;
+    state.inputPeakAt = now;
+  }
+}
+
 const audio = new AudioEngine({
-  onChunk: (pcm) => state.session && state.session.sendAudio(pcm),
+  onChunk: (pcm) => {
+    noteLevel(pcm);
+    if (state.session) state.session.sendAudio(pcm);
+  },
   onStopped: () => {
     state.capturing = false;
     if (state.session) state.session.end();
@@ -161,7 +181,7 @@ async function connect() {
   face.clear();
   receivedMeter.reset();
   displayedMeter.reset();
-  Object.assign(state, { clockSample: null, ready: null, layout: null, delayS: null, emissionMs: null, rttMs: null, lastStatus: null, done: null });
+  Object.assign(state, { clockSample: null, inputPeak: 0, inputPeakAt: 0, ready: null, layout: null, delayS: null, emissionMs: null, rttMs: null, lastStatus: null, done: null });
   ui.delay.textContent = "–";
 
   const token = ui.token.value.trim();
@@ -417,6 +437,7 @@ function snapshot() {
     sampleRate: s ? s.sampleRate : 0,
     samplesSent: s ? s.sent : 0,
     samplesCaptured: s ? s.captured : 0,
+    inputPeak: state.inputPeak,
     audioClock: s && state.clockSample !== null ? state.clockSample / s.sampleRate : null,
     latencyMs: state.ready ? state.ready.latency_ms : null,
     latencyFrames: state.ready ? state.ready.latency_frames : null,

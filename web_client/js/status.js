@@ -79,8 +79,9 @@ export class StatusPanel {
     this.el.frames.textContent = `${s.framesReceived} received, ${s.framesDisplayed} displayed` +
       (s.totalFrames !== null ? ` of ${s.totalFrames}` : "");
     this.el.rtt.textContent = ms(s.rttMs);
+    const level = s.inputPeak > 0 ? `, peak ${Math.round(20 * Math.log10(s.inputPeak))} dBFS` : "";
     this.el.audio.textContent = s.sampleRate
-      ? `${(s.samplesSent / s.sampleRate).toFixed(2)} s sent at ${s.sampleRate} Hz`
+      ? `${(s.samplesSent / s.sampleRate).toFixed(2)} s sent at ${s.sampleRate} Hz${level}`
       : "–";
     this.el.session.textContent = s.sessionActive
       ? `active${s.resumes > 0 ? `, resumed ${s.resumes}×` : ""}`
