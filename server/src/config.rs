@@ -117,6 +117,8 @@ pub struct Config {
     pub output_queue_frames: usize,
     /// Longest time one socket write may take before the client counts as a slow consumer.
     pub write_timeout: Duration,
+    /// How long a session whose connection dropped waits for a resume (0 = not resumable).
+    pub resume_grace: Duration,
     /// Bearer token required from clients, if any.
     pub token: Option<String>,
     /// Allowed `Origin` headers; empty = any.
@@ -137,6 +139,7 @@ impl Default for Config {
             idle_timeout: Duration::from_secs(30),
             output_queue_frames: 300,
             write_timeout: Duration::from_secs(10),
+            resume_grace: Duration::from_secs(DEFAULT_RESUME_GRACE_SECONDS),
             token: None,
             allowed_origins: Vec::new(),
             workers: default_workers(),
@@ -145,16 +148,18 @@ impl Default for Config {
     }
 }
 
+/// Default of [`Config::resume_grace`], seconds.
+pub const DEFAULT_RESUME_GRACE_SECONDS: u64 = 30;
+
 impl Config {
-    /// The limits announced in `ready.limits`. Resumption is not implemented, so the grace
-    /// period is announced as 0.
+    /// The limits announced in `ready.limits`.
     pub fn limits(&self) -> mambatalk_protocol::Limits {
         mambatalk_protocol::Limits {
             max_message_bytes: self.max_message_bytes as u64,
             max_session_seconds: self.max_session_seconds,
             idle_timeout_seconds: u32::try_from(self.idle_timeout.as_secs_f64().ceil() as u64).unwrap_or(u32::MAX),
             output_queue_frames: u32::try_from(self.output_queue_frames).unwrap_or(u32::MAX),
-            resume_grace_seconds: 0,
+            resume_grace_seconds: u32::try_from(self.resume_grace.as_secs()).unwrap_or(u32::MAX),
         }
     }
 }
@@ -197,6 +202,9 @@ pub struct Cli {
     /// Longest socket write before `slow_consumer`, seconds.
     #[arg(long, env = "MAMBATALK_WRITE_TIMEOUT_SECONDS", default_value_t = 10)]
     pub write_timeout_seconds: u64,
+    /// Seconds a session survives a dropped connection, waiting for a resume (0 = off).
+    #[arg(long, env = "MAMBATALK_RESUME_GRACE_SECONDS", default_value_t = DEFAULT_RESUME_GRACE_SECONDS)]
+    pub resume_grace_seconds: u64,
     /// Bearer token clients must present (header or `start.token`).
     #[arg(long, env = "MAMBATALK_TOKEN")]
     pub token: Option<String>,
@@ -225,6 +233,7 @@ impl Cli {
             idle_timeout: Duration::from_secs(self.idle_timeout_seconds.max(1)),
             output_queue_frames: self.output_queue_frames.max(1),
             write_timeout: Duration::from_secs(self.write_timeout_seconds.max(1)),
+            resume_grace: Duration::from_secs(self.resume_grace_seconds),
             token: self.token.clone().filter(|t| !t.is_empty()),
             allowed_origins: self.allowed_origins.iter().map(|o| o.trim().to_owned()).filter(|o| !o.is_empty()).collect(),
             workers: self.workers.unwrap_or_else(default_workers).max(1),

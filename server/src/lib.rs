@@ -10,6 +10,7 @@
 //! | [`ws`]       | the per-connection session task (protocol state machine)              |
 //! | [`http`]     | router: `/health`, `/ready`, `/metrics`, `/v1/models`, static files   |
 //! | [`resample`] | per-session streaming resampler (any rate 8–48 kHz → 16 kHz)          |
+//! | [`resume`]   | sessions kept across a dropped connection, waiting for a resume       |
 //! | [`metrics`]  | Prometheus recorder and the metric names                              |
 //! | [`error`]    | [`ServerError`]                                                       |
 //!
@@ -22,6 +23,7 @@ pub mod http;
 pub mod metrics;
 pub mod pool;
 pub mod resample;
+pub mod resume;
 pub mod ws;
 
 use std::future::Future;
@@ -54,6 +56,8 @@ pub struct AppState {
     pub metrics: metrics::MetricsHandle,
     /// Description of the served model (`/v1/models`, `ready.model`).
     pub model_info: Arc<pool::ModelInfo>,
+    /// Sessions that can be resumed (attached to a connection, or parked after it dropped).
+    pub resumable: Arc<resume::Registry<ws::Active>>,
 }
 
 /// Runs the server on `listener` until `shutdown` resolves, then stops accepting, tells every
@@ -86,8 +90,10 @@ pub async fn serve(
         tasks: TaskTracker::new(),
         metrics,
         model_info,
+        resumable: Arc::new(resume::Registry::default()),
     };
     let tasks = state.tasks.clone();
+    let resumable = state.resumable.clone();
     let app = http::router(state);
     info!(addr = ?listener.local_addr().ok(), workers = pool.workers(), model = %config.model.id(), "serving");
     let stop = token.clone();
@@ -101,8 +107,10 @@ pub async fn serve(
         let _ = tcp.set_nodelay(true);
     });
     axum::serve(listener, app).with_graceful_shutdown(signal).await?;
-    // axum does not wait for upgraded connections: the tracker does.
+    // axum does not wait for upgraded connections: the tracker does. Parked sessions cannot
+    // be resumed any more.
     token.cancel();
+    resumable.clear_parked();
     tasks.close();
     tasks.wait().await;
     info!("all sessions finished");

@@ -8,6 +8,10 @@ use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
 pub const SESSIONS_ACTIVE: &str = "mambatalk_sessions_active";
 /// Counter: sessions opened since start.
 pub const SESSIONS_TOTAL: &str = "mambatalk_sessions_total";
+/// Counter: sessions parked after their connection dropped (waiting for a resume).
+pub const SESSIONS_PARKED: &str = "mambatalk_sessions_parked_total";
+/// Counter: sessions resumed on a new connection.
+pub const SESSIONS_RESUMED: &str = "mambatalk_sessions_resumed_total";
 /// Counter: frames sent to clients.
 pub const FRAMES_EMITTED: &str = "mambatalk_frames_emitted_total";
 /// Histogram: wall time of one batched `advance_sessions` call, seconds.

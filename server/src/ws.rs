@@ -6,7 +6,15 @@
 //! JSON or binary batches. Every failure becomes `error` + `status` + the documented close
 //! code. On server shutdown a streaming session is ended as if the client had sent `end`:
 //! its remaining frames, `done` and `status` are sent, then the socket closes with 1001.
+//!
+//! Resume (PROTOCOL §11): when a connection drops before `status` (and the client did not
+//! close with 1000), the task parks its [`Active`] session in the [`crate::resume::Registry`]
+//! instead of dropping it. The worker keeps generating into the session's event channel (up
+//! to the output budget); a `start` with `resume` on a new connection claims the session,
+//! gets `ready` with `next_frame` / `received_samples`, the frames it missed from the
+//! session's replay ring, and then everything else as if nothing had happened.
 
+use std::collections::VecDeque;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::Duration;
@@ -29,6 +37,7 @@ use tracing::{Instrument, debug, info, info_span, warn};
 use crate::AppState;
 use crate::metrics as m;
 use crate::pool::{Event, SessionHandle};
+use crate::resume::Take;
 use crate::resample::{MODEL_RATE, StreamResampler};
 
 /// Extra bytes axum accepts above `max_message_bytes`, so that oversize messages reach us and
@@ -91,16 +100,21 @@ fn bearer_token(headers: &HeaderMap) -> Option<String> {
     Some(token.trim().to_owned())
 }
 
+/// How long a resume waits for the session's old connection to hand it over.
+const TAKEOVER_WAIT: Duration = Duration::from_secs(3);
+
 /// A fatal session error.
 #[derive(Debug)]
 struct Failure {
     code: ErrorCode,
     message: String,
+    /// The socket itself failed: nothing more can be sent (the session may be resumed).
+    gone: bool,
 }
 
 impl Failure {
     fn new(code: ErrorCode, message: impl Into<String>) -> Self {
-        Failure { code, message: message.into() }
+        Failure { code, message: message.into(), gone: false }
     }
 }
 
@@ -122,8 +136,12 @@ enum Outcome {
     Completed,
     /// A fatal error: `error`, `status`, close with its code.
     Failed(Failure),
-    /// The connection is gone; nothing can be sent.
+    /// The connection is gone; nothing can be sent. The session is resumable.
     Gone,
+    /// The client closed with 1000 before the end: the session is abandoned.
+    Abandoned,
+    /// A resume on another connection claimed the session: close this one with 1001.
+    TakenOver,
 }
 
 /// Counts open connections and active sessions for the metrics and the connection cap.
@@ -135,8 +153,10 @@ impl Drop for ConnGuard {
     }
 }
 
-/// A started session.
-struct Active {
+/// A started session (what a dropped connection parks for a resume).
+pub struct Active {
+    /// The id announced in `ready` (the resume capability).
+    session_id: String,
     start: Start,
     handle: SessionHandle,
     resampler: StreamResampler,
@@ -152,6 +172,9 @@ struct Active {
     ended: bool,
     /// Longest socket write before `slow_consumer`.
     write_timeout: Duration,
+    /// The last frames sent (at most `retain`), replayed to a resuming client.
+    sent: VecDeque<Frame>,
+    retain: usize,
     _permit: OwnedSemaphorePermit,
     _active: ActiveGauge,
 }
@@ -185,6 +208,7 @@ async fn run(mut socket: WebSocket, state: AppState, header_token: Option<String
     let mut shared: Option<Arc<crate::pool::SessionShared>> = None;
     let mut draining = false;
     let shutdown = state.shutdown.clone();
+    let takeover = CancellationToken::new();
 
     let outcome = loop {
         // Stop reading the client while the worker has more than the output budget's worth
@@ -208,6 +232,7 @@ async fn run(mut socket: WebSocket, state: AppState, header_token: Option<String
                     }
                 }
             }
+            () = takeover.cancelled() => break Outcome::TakenOver,
             () = cancelled(&overflow) => {
                 break Outcome::Failed(Failure::new(ErrorCode::SlowConsumer, "too many frames are waiting to be sent to the client"));
             }
@@ -233,6 +258,7 @@ async fn run(mut socket: WebSocket, state: AppState, header_token: Option<String
             () = progress(&shared), if !reading => {}
             msg = socket.recv(), if reading => {
                 let msg = match msg {
+                    Some(Ok(Message::Close(Some(frame)))) if frame.code == 1000 => break Outcome::Abandoned,
                     None | Some(Err(_)) | Some(Ok(Message::Close(_))) => break Outcome::Gone,
                     Some(Ok(Message::Ping(_) | Message::Pong(_))) => continue,
                     Some(Ok(msg)) => msg,
@@ -257,6 +283,9 @@ async fn run(mut socket: WebSocket, state: AppState, header_token: Option<String
                     events = a.handle.events.take();
                     overflow = Some(a.handle.shared.overflow.clone());
                     shared = Some(a.handle.shared.clone());
+                    if !state.config.resume_grace.is_zero() {
+                        state.resumable.attach(&a.session_id, takeover.clone());
+                    }
                 }
             }
             () = sleep_until(deadline), if idle_applies => {
@@ -264,10 +293,27 @@ async fn run(mut socket: WebSocket, state: AppState, header_token: Option<String
             }
         }
     };
-    // Free the session slot and the worker's session before the (lingering) close.
-    drop(active);
-    drop(events);
+    let outcome = match outcome {
+        Outcome::Failed(f) if f.gone => Outcome::Gone,
+        other => other,
+    };
     drop(shared);
+    if let Some(mut a) = active {
+        let resumable = matches!(outcome, Outcome::Gone | Outcome::TakenOver) && !draining && !state.config.resume_grace.is_zero();
+        if resumable {
+            // The worker's events wait in the parked session for the next connection.
+            a.handle.events = events.take();
+            info!(frames_sent = a.next_index, "connection lost: session parked for a resume");
+            metrics::counter!(m::SESSIONS_PARKED).increment(1);
+            let id = a.session_id.clone();
+            state.resumable.park(&id, a, state.config.resume_grace);
+        } else {
+            state.resumable.remove(&a.session_id);
+            // Free the session slot and the worker's session before the (lingering) close.
+            drop(a);
+        }
+    }
+    drop(events);
     finish(socket, outcome, draining, state.config.write_timeout).await;
 }
 
@@ -303,6 +349,8 @@ async fn finish(mut socket: WebSocket, outcome: Outcome, draining: bool, write_t
             debug!("connection lost");
             return;
         }
+        Outcome::Abandoned => (1000, "abandoned"),
+        Outcome::TakenOver => (1001, "session resumed on another connection"),
         Outcome::Completed => {
             let _ = send_text(&mut socket, ServerMessage::Status(Status::completed()).to_json(), write_timeout).await;
             if draining { (1001, "server shutting down") } else { (1000, "completed") }
@@ -338,7 +386,7 @@ async fn send_text(socket: &mut WebSocket, text: String, limit: Duration) -> Res
 async fn send(socket: &mut WebSocket, msg: Message, limit: Duration) -> Result<(), Failure> {
     match timeout(limit, socket.send(msg)).await {
         Ok(Ok(())) => Ok(()),
-        Ok(Err(e)) => Err(Failure::new(ErrorCode::Internal, format!("socket write failed: {e}"))),
+        Ok(Err(e)) => Err(Failure { gone: true, ..Failure::new(ErrorCode::Internal, format!("socket write failed: {e}")) }),
         Err(_) => Err(Failure::new(ErrorCode::SlowConsumer, "the client does not read")),
     }
 }
@@ -358,6 +406,22 @@ async fn on_text(
     let msg = ClientMessage::from_json(text)?;
     match (active.as_mut(), msg) {
         (_, ClientMessage::Ping { id }) => send_text(socket, ServerMessage::Pong { id }.to_json(), state.config.write_timeout).await,
+        (None, ClientMessage::Start(start)) if start.resume.is_some() => {
+            let (mut a, next) = resume(start, state, header_token).await?;
+            let mut ready = a.ready(state);
+            ready.resumed = true;
+            ready.next_frame = next;
+            ready.received_samples = a.received;
+            let sent = send_text(socket, ServerMessage::Ready(Box::new(ready)).to_json(), state.config.write_timeout).await;
+            let sent = match sent {
+                Ok(()) => a.replay(next, socket).await,
+                Err(f) => Err(f),
+            };
+            // From here on the session is this connection's, whatever happens next.
+            *active = Some(a);
+            metrics::counter!(m::SESSIONS_RESUMED).increment(1);
+            sent
+        }
         (None, ClientMessage::Start(start)) => {
             let a = open(start, state, header_token).await?;
             let ready = a.ready(state);
@@ -421,17 +485,61 @@ async fn on_binary(bytes: &[u8], state: &AppState, active: &mut Option<Active>, 
     a.release(socket, false).await
 }
 
-/// Validates a `start` and opens the session.
-async fn open(start: Start, state: &AppState, header_token: Option<&str>) -> Result<Active, Failure> {
+/// The bearer-token check of a `start` (header first, then `start.token`).
+fn authorize(start: &Start, state: &AppState, header_token: Option<&str>) -> Result<(), Failure> {
     if let Some(expected) = state.config.token.as_deref() {
         let presented = header_token.or(start.token.as_deref());
         if !presented.is_some_and(|t| constant_time_eq(t.as_bytes(), expected.as_bytes())) {
             return Err(Failure::new(ErrorCode::Unauthorized, if presented.is_some() { "invalid token" } else { "missing token" }));
         }
     }
-    if start.resume.is_some() {
-        return Err(Failure::new(ErrorCode::UnknownSession, "unknown session: this server does not retain sessions for resumption"));
+    Ok(())
+}
+
+/// Claims a parked session for a `start` with `resume`: returns it and the first frame to
+/// send. A session still attached to an older connection is taken over (that connection is
+/// closed with 1001). A request that does not match the session leaves it parked.
+async fn resume(start: Start, state: &AppState, header_token: Option<&str>) -> Result<(Active, u64), Failure> {
+    authorize(&start, state, header_token)?;
+    let Some(request) = start.resume.clone() else {
+        return Err(Failure::new(ErrorCode::Internal, "resume without `resume`"));
+    };
+    let unknown = || Failure::new(ErrorCode::UnknownSession, "unknown, expired or finished session");
+    if state.config.resume_grace.is_zero() || state.shutdown.is_cancelled() {
+        return Err(unknown());
     }
+    let give_up = Instant::now() + TAKEOVER_WAIT;
+    let a = loop {
+        match state.resumable.take(&request.session_id) {
+            Take::Parked(a) => break *a,
+            Take::Unknown => return Err(unknown()),
+            Take::Attached if Instant::now() < give_up => tokio::time::sleep(Duration::from_millis(20)).await,
+            Take::Attached => return Err(Failure::new(ErrorCode::BadResume, "the session is still attached to another connection")),
+        }
+    };
+    let next = request.next_frame();
+    let problem = if a.start.audio != start.audio || a.start.output != start.output {
+        Some("the resume parameters differ from the session's (sample_rate, channels, encoding, rotation, format and channel groups must match)".to_owned())
+    } else if next > a.next_index {
+        Some(format!("last_frame {} was never sent (frames sent: {})", next.saturating_sub(1), a.next_index))
+    } else if next < a.next_index.saturating_sub(a.sent.len() as u64) {
+        Some(format!("frame {next} is no longer retained (oldest retained: {})", a.next_index - a.sent.len() as u64))
+    } else {
+        None
+    };
+    if let Some(message) = problem {
+        let id = a.session_id.clone();
+        state.resumable.park(&id, a, state.config.resume_grace);
+        return Err(Failure::new(ErrorCode::BadResume, message));
+    }
+    tracing::Span::current().record("id", a.session_id.as_str());
+    info!(next_frame = next, received = a.received, "session resumed");
+    Ok((a, next))
+}
+
+/// Validates a `start` and opens the session.
+async fn open(start: Start, state: &AppState, header_token: Option<&str>) -> Result<Active, Failure> {
+    authorize(&start, state, header_token)?;
     let speaker = start.speaker.as_ref().map(|s| speaker_id(s, "speaker")).transpose()?.unwrap_or(0);
     let permit = state
         .slots
@@ -449,6 +557,7 @@ async fn open(start: Start, state: &AppState, header_token: Option<&str>) -> Res
     let layout = start.output.layout();
     let skeleton = start.output.channels.joint_positions.then(Skeleton::default_smplx);
     Ok(Active {
+        session_id: uuid::Uuid::new_v4().to_string(),
         start,
         handle,
         resampler,
@@ -459,6 +568,8 @@ async fn open(start: Start, state: &AppState, header_token: Option<&str>) -> Res
         pending: Vec::new(),
         ended: false,
         write_timeout: state.config.write_timeout,
+        sent: VecDeque::new(),
+        retain: state.config.output_queue_frames.max(1),
         _permit: permit,
         _active: ActiveGauge::new(),
     })
@@ -471,7 +582,7 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 impl Active {
     /// The `ready` answer.
     fn ready(&self, state: &AppState) -> Ready {
-        let session_id = uuid::Uuid::new_v4().to_string();
+        let session_id = self.session_id.clone();
         tracing::Span::current().record("id", session_id.as_str());
         let info = &state.model_info;
         let (frames, samples) = info.latency;
@@ -534,18 +645,40 @@ impl Active {
             if chunk[0].index != self.next_index {
                 return Err(Failure::new(ErrorCode::Internal, format!("frame {} out of order (expected {})", chunk[0].index, self.next_index)));
             }
-            let motion: Vec<MotionFrame> = chunk.iter().map(|f| motion_frame(f, self.skeleton.as_ref())).collect();
-            let batch = FrameBatch::from_motion(self.next_index, self.layout, self.start.audio.sample_rate, &motion)
-                .map_err(|e| Failure::new(ErrorCode::Internal, format!("frame encoding: {e}")))?;
-            let msg = match batch.encode(self.start.output.format) {
-                WsMessage::Text(t) => Message::Text(t.into()),
-                WsMessage::Binary(b) => Message::Binary(b.into()),
-            };
-            send(socket, msg, self.write_timeout).await?;
+            // Retained before the write: a frame lost with the connection is replayed.
+            self.sent.extend(chunk.iter().cloned());
+            while self.sent.len() > self.retain {
+                self.sent.pop_front();
+            }
             self.next_index += chunk.len() as u64;
+            self.send_batch(chunk, socket).await?;
             metrics::counter!(m::FRAMES_EMITTED).increment(chunk.len() as u64);
         }
         Ok(())
+    }
+
+    /// Resume: sends the retained frames from index `next` on (those the client missed).
+    async fn replay(&mut self, next: u64, socket: &mut WebSocket) -> Result<(), Failure> {
+        let first = self.next_index - self.sent.len() as u64;
+        let skip = usize::try_from(next.saturating_sub(first)).unwrap_or(usize::MAX);
+        let frames: Vec<Frame> = self.sent.iter().skip(skip).cloned().collect();
+        for chunk in frames.chunks(MAX_BATCH) {
+            self.send_batch(chunk, socket).await?;
+        }
+        Ok(())
+    }
+
+    /// One `frames` message of consecutive frames.
+    async fn send_batch(&self, chunk: &[Frame], socket: &mut WebSocket) -> Result<(), Failure> {
+        let Some(first) = chunk.first() else { return Ok(()) };
+        let motion: Vec<MotionFrame> = chunk.iter().map(|f| motion_frame(f, self.skeleton.as_ref())).collect();
+        let batch = FrameBatch::from_motion(first.index, self.layout, self.start.audio.sample_rate, &motion)
+            .map_err(|e| Failure::new(ErrorCode::Internal, format!("frame encoding: {e}")))?;
+        let msg = match batch.encode(self.start.output.format) {
+            WsMessage::Text(t) => Message::Text(t.into()),
+            WsMessage::Binary(b) => Message::Binary(b.into()),
+        };
+        send(socket, msg, self.write_timeout).await
     }
 }
 

@@ -47,6 +47,8 @@ pub fn test_config() -> Config {
         idle_timeout: Duration::from_secs(20),
         output_queue_frames: 3000,
         write_timeout: Duration::from_secs(10),
+        // Off unless a test turns it on: a dropped connection frees its slot at once.
+        resume_grace: Duration::ZERO,
         token: None,
         allowed_origins: Vec::new(),
         workers: 1,
