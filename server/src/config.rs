@@ -127,6 +127,12 @@ pub struct Config {
     pub workers: usize,
     /// Directory served at `/` (the web client), if any.
     pub web_root: Option<PathBuf>,
+    /// Largest `POST /v1/generate` request body in bytes (`body_too_large`, 413).
+    pub max_body_bytes: usize,
+    /// Longest audio file `POST /v1/generate` accepts, seconds (`audio_too_long`, 413).
+    pub max_audio_seconds: u32,
+    /// Most `POST /v1/generate` jobs decoding or running at once; more get `busy` (429).
+    pub max_jobs: usize,
 }
 
 impl Default for Config {
@@ -144,9 +150,19 @@ impl Default for Config {
             allowed_origins: Vec::new(),
             workers: default_workers(),
             web_root: Some(default_web_root()),
+            max_body_bytes: DEFAULT_MAX_BODY_BYTES,
+            max_audio_seconds: DEFAULT_MAX_AUDIO_SECONDS,
+            max_jobs: DEFAULT_MAX_JOBS,
         }
     }
 }
+
+/// Default of [`Config::max_body_bytes`]: 100 MiB (about 9 minutes of 48 kHz stereo PCM16 WAV).
+pub const DEFAULT_MAX_BODY_BYTES: usize = 100 << 20;
+/// Default of [`Config::max_audio_seconds`]: 10 minutes.
+pub const DEFAULT_MAX_AUDIO_SECONDS: u32 = 600;
+/// Default of [`Config::max_jobs`].
+pub const DEFAULT_MAX_JOBS: usize = 2;
 
 /// Default of [`Config::resume_grace`], seconds.
 pub const DEFAULT_RESUME_GRACE_SECONDS: u64 = 30;
@@ -220,6 +236,15 @@ pub struct Cli {
     /// Seed of the random weights when no --model is given.
     #[arg(long, env = "MAMBATALK_SEED", default_value_t = DEFAULT_SEED)]
     pub seed: u64,
+    /// Largest `POST /v1/generate` body, bytes.
+    #[arg(long, env = "MAMBATALK_MAX_BODY_BYTES", default_value_t = DEFAULT_MAX_BODY_BYTES)]
+    pub max_body_bytes: usize,
+    /// Longest audio file `POST /v1/generate` accepts, seconds.
+    #[arg(long, env = "MAMBATALK_MAX_AUDIO_SECONDS", default_value_t = DEFAULT_MAX_AUDIO_SECONDS)]
+    pub max_audio_seconds: u32,
+    /// Most concurrent `POST /v1/generate` jobs.
+    #[arg(long, env = "MAMBATALK_MAX_JOBS", default_value_t = DEFAULT_MAX_JOBS)]
+    pub max_jobs: usize,
 }
 
 impl Cli {
@@ -238,6 +263,9 @@ impl Cli {
             allowed_origins: self.allowed_origins.iter().map(|o| o.trim().to_owned()).filter(|o| !o.is_empty()).collect(),
             workers: self.workers.unwrap_or_else(default_workers).max(1),
             web_root: Some(self.web_root.clone().unwrap_or_else(default_web_root)),
+            max_body_bytes: self.max_body_bytes,
+            max_audio_seconds: self.max_audio_seconds,
+            max_jobs: self.max_jobs.max(1),
         }
     }
 }

@@ -22,6 +22,12 @@ pub const STEP_BATCH: &str = "mambatalk_step_batch_sessions";
 pub const REJECTED: &str = "mambatalk_rejected_total";
 /// Gauge: frames waiting in output queues, over all sessions.
 pub const QUEUE_DEPTH: &str = "mambatalk_output_queue_frames";
+/// Counter (label `outcome`: `ok`, `cancelled` or an error code): `POST /v1/generate` requests.
+pub const GENERATE_REQUESTS: &str = "mambatalk_generate_requests_total";
+/// Gauge: `POST /v1/generate` jobs decoding or running.
+pub const GENERATE_JOBS: &str = "mambatalk_generate_jobs_active";
+/// Summary: wall time of a completed `POST /v1/generate` job (decode + inference + encoding), seconds.
+pub const GENERATE_SECONDS: &str = "mambatalk_generate_seconds";
 
 /// Renders the metrics text (a no-op renderer if another recorder was installed first).
 #[derive(Clone)]
@@ -75,4 +81,12 @@ fn describe() {
 /// Counts a refusal or failure with its reason (an error code).
 pub fn rejected(reason: &'static str) {
     metrics::counter!(REJECTED, "reason" => reason).increment(1);
+}
+
+/// Describes the `POST /v1/generate` metrics (called once when the route is built).
+pub fn describe_generate() {
+    metrics::describe_counter!(GENERATE_REQUESTS, "POST /v1/generate requests, by outcome");
+    metrics::describe_gauge!(GENERATE_JOBS, "POST /v1/generate jobs decoding or running");
+    metrics::describe_histogram!(GENERATE_SECONDS, metrics::Unit::Seconds, "Wall time of a completed POST /v1/generate job");
+    metrics::gauge!(GENERATE_JOBS).increment(0.0);
 }

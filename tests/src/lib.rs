@@ -53,6 +53,9 @@ pub fn test_config() -> Config {
         allowed_origins: Vec::new(),
         workers: 1,
         web_root: None,
+        max_body_bytes: 32 << 20,
+        max_audio_seconds: 120,
+        max_jobs: 2,
     }
 }
 
