@@ -64,6 +64,27 @@ pub struct StreamOptions {
     pub audio_layers: usize,
     /// Future frames the audio encoders see (their only right context).
     pub audio_lookahead: usize,
+    /// How the body parts' codes are chosen at inference (the face always takes the nearest
+    /// code of its regressed latent).
+    #[serde(default)]
+    pub body_codes: CodeChoice,
+    /// Output smoothing: each frame's decoded part vectors (6D rotations, expressions) are
+    /// `s = smoothing * s_prev + (1 - smoothing) * x`, a causal one-pole low-pass carried in
+    /// the session (0 = off; 0.5 lags the motion by about one frame).
+    #[serde(default)]
+    pub smoothing: f32,
+}
+
+/// How a streaming session turns the generator's outputs into body-part codes.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CodeChoice {
+    /// The classifier's argmax (the reference's inference).
+    #[default]
+    Classifier,
+    /// The nearest code of the regressed latent (`rec_*`), as the reference does for the
+    /// face: steadier when the classifier is unsure (small training sets).
+    Latent,
 }
 
 impl GeneratorConfig {
@@ -97,7 +118,7 @@ impl GeneratorConfig {
             pose_dims: 330,
             word_index_num: 4,
             word_dims: 64,
-            stream: Some(StreamOptions { front_end: FrontEndConfig::default(), window: 32, audio_layers: 3, audio_lookahead: 3 }),
+            stream: Some(StreamOptions { front_end: FrontEndConfig::default(), window: 32, audio_layers: 3, audio_lookahead: 3, body_codes: CodeChoice::Classifier, smoothing: 0.0 }),
         }
     }
 

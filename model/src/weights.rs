@@ -38,6 +38,13 @@ impl Weights {
         Ok(Self { tensors })
     }
 
+    /// Reads every tensor of safetensors bytes (an embedded file) onto `device`; `name`
+    /// labels errors.
+    pub fn from_safetensors_bytes(bytes: &[u8], name: &str, device: &Device) -> Result<Self> {
+        let tensors = candle_core::safetensors::load_buffer(bytes, device).map_err(|e| ModelError::file(Path::new(name), e))?;
+        Ok(Self { tensors })
+    }
+
     /// Reads an official PyTorch checkpoint: a zip-pickle `{'model_state': state_dict}`
     /// (`torch.save` format of torch >= 1.6). One leading `module.` is stripped from every key
     /// that carries it (checkpoints saved from `DataParallel`). A file that is a plain

@@ -163,7 +163,7 @@ mod generator {
             vae_codebook_size: 16,
             word_index_num: 12,
             word_dims: 8,
-            stream: Some(StreamOptions { front_end: FrontEndConfig { n_fft: 256, n_mels: 10, ..FrontEndConfig::default() }, window: 8, audio_layers: 2, audio_lookahead: 2 }),
+            stream: Some(StreamOptions { front_end: FrontEndConfig { n_fft: 256, n_mels: 10, ..FrontEndConfig::default() }, window: 8, audio_layers: 2, audio_lookahead: 2, body_codes: Default::default(), smoothing: 0.0 }),
             ..GeneratorConfig::stream_default()
         }
     }
@@ -298,6 +298,33 @@ mod session {
             assert!(d < 1e-4, "{name}: max diff {d}");
             assert!(frames.iter().all(|f| f.poses.iter().chain(&f.expressions).chain(&f.trans).all(|v| v.is_finite())), "{name}: non-finite output");
         }
+    }
+
+    /// Output smoothing and latent code choice are carried state like the rest: chunked
+    /// sessions still equal the offline run, and smoothing lowers frame-to-frame motion.
+    #[test]
+    fn smoothing_and_latent_codes_keep_chunking_invariance() {
+        use mambatalk_model::generator::CodeChoice;
+        let pcm = speech();
+        let pcm = &pcm[..16000 * 8];
+        let mut cfg = StreamModelConfig::default_stream();
+        let opts = cfg.generator.stream.as_mut().expect("stream options");
+        opts.smoothing = 0.5;
+        opts.body_codes = CodeChoice::Latent;
+        let smooth = StreamModel::from_var_builder(cfg, seeded_var_builder(31, DType::F32, &Device::Cpu)).expect("model");
+        let whole = smooth.offline(pcm, &SessionConfig { speaker: 1, ..Default::default() }).expect("offline");
+        for chunk in [1usize, 333, 1600] {
+            let frames = run(&smooth, pcm, &mut std::iter::repeat(chunk));
+            let d = frame_diff(&frames, &whole);
+            assert!(d < 1e-4, "chunks of {chunk}: max diff {d}");
+        }
+        // The same weights unsmoothed (latent codes) move more from frame to frame.
+        let mut cfg = StreamModelConfig::default_stream();
+        cfg.generator.stream.as_mut().expect("stream options").body_codes = CodeChoice::Latent;
+        let raw = StreamModel::from_var_builder(cfg, seeded_var_builder(31, DType::F32, &Device::Cpu)).expect("model");
+        let rough = raw.offline(pcm, &SessionConfig { speaker: 1, ..Default::default() }).expect("offline");
+        let jitter = |f: &[Frame]| -> f32 { f.windows(2).map(|w| w[0].expressions.iter().zip(&w[1].expressions).map(|(a, b)| (a - b).abs()).sum::<f32>()).sum() };
+        assert!(jitter(&whole) < 0.8 * jitter(&rough), "smoothed {} vs raw {}", jitter(&whole), jitter(&rough));
     }
 
     #[test]

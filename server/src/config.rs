@@ -12,12 +12,22 @@ use mambatalk_model::stream::session::{StreamModel, StreamModelConfig};
 
 use crate::error::ServerError;
 
-/// Seed of the random weights served until a trained default model exists.
+/// Seed of the random weights of `--random-weights`.
 pub const DEFAULT_SEED: u64 = 42;
+
+/// The default model, compiled into the binary: the `stream` configuration trained by
+/// `mambatalk-train` on the BEAT2 sample (audio only; docs/TRAINING.md), f16 storage.
+pub static DEFAULT_MODEL: &[u8] = include_bytes!("../model/default.safetensors");
+/// Its configuration (`StreamModelConfig` JSON).
+pub static DEFAULT_MODEL_CONFIG: &str = include_str!("../model/default.safetensors.json");
+/// Its identifier.
+pub const DEFAULT_MODEL_ID: &str = "mambatalk-stream-beat2-sample";
 
 /// Where the served model comes from.
 #[derive(Clone)]
 pub enum ModelSource {
+    /// The trained default model compiled into the binary ([`DEFAULT_MODEL`]).
+    Embedded,
     /// The default `stream` configuration with seeded random (untrained) weights.
     Seeded(u64),
     /// A checkpoint (`.safetensors`, `.bin`, `.pt`, `.pth`) with its config in `PATH.json`.
@@ -36,6 +46,7 @@ pub enum ModelSource {
 impl std::fmt::Debug for ModelSource {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
+            ModelSource::Embedded => write!(f, "Embedded({DEFAULT_MODEL_ID})"),
             ModelSource::Seeded(s) => write!(f, "Seeded({s})"),
             ModelSource::File(p) => write!(f, "File({})", p.display()),
             ModelSource::Loaded { id, .. } => write!(f, "Loaded({id})"),
@@ -48,6 +59,7 @@ impl ModelSource {
     pub fn load(&self) -> Result<Arc<StreamModel>, ServerError> {
         let dev = Device::Cpu;
         match self {
+            ModelSource::Embedded => Ok(Arc::new(default_model()?)),
             ModelSource::Seeded(seed) => Ok(Arc::new(seeded_model(*seed)?)),
             ModelSource::File(path) => {
                 let cfg_path = config_path(path);
@@ -69,6 +81,7 @@ impl ModelSource {
     /// Whether the weights are trained (seeded random weights are not).
     pub fn trained(&self) -> bool {
         match self {
+            ModelSource::Embedded => true,
             ModelSource::Seeded(_) => false,
             ModelSource::File(_) => true,
             ModelSource::Loaded { trained, .. } => *trained,
@@ -78,6 +91,7 @@ impl ModelSource {
     /// The model identifier announced in `ready.model` and `/v1/models`.
     pub fn id(&self) -> String {
         match self {
+            ModelSource::Embedded => DEFAULT_MODEL_ID.to_owned(),
             ModelSource::Seeded(seed) => format!("mambatalk-stream-random-seed{seed}"),
             ModelSource::File(path) => path
                 .file_stem()
@@ -85,6 +99,14 @@ impl ModelSource {
             ModelSource::Loaded { id, .. } => id.clone(),
         }
     }
+}
+
+/// The trained default model ([`DEFAULT_MODEL`]).
+pub fn default_model() -> Result<StreamModel, ServerError> {
+    let dev = Device::Cpu;
+    let cfg: StreamModelConfig = serde_json::from_str(DEFAULT_MODEL_CONFIG).map_err(|e| ServerError::ModelConfig { path: "embedded default model".into(), reason: e.to_string() })?;
+    let weights = mambatalk_model::weights::Weights::from_safetensors_bytes(DEFAULT_MODEL, "embedded default model", &dev)?;
+    Ok(StreamModel::from_weights(cfg, &weights, &dev)?)
 }
 
 /// The default `stream` model with seeded random weights.
@@ -138,7 +160,7 @@ pub struct Config {
 impl Default for Config {
     fn default() -> Self {
         Config {
-            model: ModelSource::Seeded(DEFAULT_SEED),
+            model: ModelSource::Embedded,
             max_sessions: 64,
             max_message_bytes: 1 << 20,
             max_session_seconds: 3600,
@@ -197,9 +219,13 @@ pub struct Cli {
     /// Address to listen on.
     #[arg(long, env = "MAMBATALK_BIND", default_value = "127.0.0.1:8080")]
     pub bind: SocketAddr,
-    /// Checkpoint to serve (config in PATH.json); default: the untrained seeded model.
+    /// Checkpoint to serve (config in PATH.json); default: the trained model compiled into
+    /// the binary.
     #[arg(long, env = "MAMBATALK_MODEL")]
     pub model: Option<PathBuf>,
+    /// Serve the default architecture with seeded random (untrained) weights instead.
+    #[arg(long, env = "MAMBATALK_RANDOM_WEIGHTS", conflicts_with = "model")]
+    pub random_weights: bool,
     /// Most concurrent sessions.
     #[arg(long, env = "MAMBATALK_MAX_SESSIONS", default_value_t = 64)]
     pub max_sessions: usize,
@@ -233,7 +259,7 @@ pub struct Cli {
     /// Directory served at `/` (default: the repository's web_client).
     #[arg(long, env = "MAMBATALK_WEB_ROOT")]
     pub web_root: Option<PathBuf>,
-    /// Seed of the random weights when no --model is given.
+    /// Seed of --random-weights.
     #[arg(long, env = "MAMBATALK_SEED", default_value_t = DEFAULT_SEED)]
     pub seed: u64,
     /// Largest `POST /v1/generate` body, bytes.
@@ -251,7 +277,11 @@ impl Cli {
     /// The server configuration these options describe.
     pub fn to_config(&self) -> Config {
         Config {
-            model: self.model.clone().map_or(ModelSource::Seeded(self.seed), ModelSource::File),
+            model: match (&self.model, self.random_weights) {
+                (Some(path), _) => ModelSource::File(path.clone()),
+                (None, true) => ModelSource::Seeded(self.seed),
+                (None, false) => ModelSource::Embedded,
+            },
             max_sessions: self.max_sessions,
             max_message_bytes: self.max_message_bytes,
             max_session_seconds: self.max_session_seconds,

@@ -61,7 +61,7 @@ async fn models(State(state): State<AppState>) -> Json<serde_json::Value> {
             "id": info.id,
             "default": true,
             "trained": info.trained,
-            "weights": if info.trained { "checkpoint" } else { "random (seeded, untrained): motion is not meaningful" },
+            "weights": if info.trained { "trained" } else { "random (seeded, untrained): motion is not meaningful" },
             "latency_ms": info.latency_ms,
             "latency_frames": info.latency.0,
             "latency_extra_samples_16k": info.latency.1,

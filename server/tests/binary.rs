@@ -69,7 +69,8 @@ fn serves_health_and_exits_cleanly_on_sigterm() {
     assert!(ready.starts_with("HTTP/1.1 200"), "{ready}");
     assert!(get(&addr, "/health").unwrap().starts_with("HTTP/1.1 200"));
     let models = get(&addr, "/v1/models").unwrap();
-    assert!(models.contains("\"trained\":false"), "{models}");
+    // With no flags the binary serves the trained model compiled into it.
+    assert!(models.contains("\"trained\":true") && models.contains("mambatalk-stream-beat2-sample"), "{models}");
     let index = get(&addr, "/").unwrap();
     assert!(index.starts_with("HTTP/1.1 200") && index.contains("<html"), "web client at /");
     terminate(child);

@@ -16,8 +16,9 @@
 //!   and, from 10 s of digital silence, the mean speed against twice the ground truth's
 //!   silent-frame mean, with every value finite.
 //!
-//! Speech frames are those whose envelope exceeds 10 % of the take's 95th-percentile
-//! envelope (about -20 dB); the rest are silence.
+//! Silence frames are runs of at least 0.5 s whose envelope stays at or below 10 % of the
+//! take's 95th-percentile envelope (about -20 dB); everything else (pauses between words
+//! included) is speech.
 
 use std::path::PathBuf;
 
@@ -34,15 +35,21 @@ use serde::Serialize;
 
 use crate::{MODEL_FILE, build, list_ids};
 
+
 /// `mambatalk-train eval`: held-out figures of a checkpoint.
 #[derive(Clone, Debug, Parser)]
 pub struct EvalArgs {
     /// BEAT2-layout dataset root.
     #[arg(long)]
     pub data: PathBuf,
-    /// Checkpoint directory (model.safetensors + model.safetensors.json).
+    /// Checkpoint directory (model.safetensors + model.safetensors.json); the report goes
+    /// here too.
     #[arg(long)]
     pub out: PathBuf,
+    /// Evaluate this weights file instead (e.g. the exported f16 default model; its config
+    /// is FILE.json).
+    #[arg(long)]
+    pub model: Option<PathBuf>,
     /// Takes to evaluate (default: every take in smplxflame_30/ with a WAV).
     #[arg(long, value_delimiter = ',')]
     pub ids: Vec<String>,
@@ -87,6 +94,9 @@ pub struct Generation {
     /// Upper-body mean speed (m/s) over speech and silence frames.
     pub upper_speed_speech: f64,
     pub upper_speed_silence: Option<f64>,
+    /// The same for the ground truth.
+    pub upper_speed_speech_gt: f64,
+    pub upper_speed_silence_gt: Option<f64>,
     /// Longest run of speech frames below 1 % of the ground-truth mean speed (s; target <= 2).
     pub longest_frozen_speech_s: f64,
 }
@@ -96,6 +106,8 @@ pub struct Generation {
 pub struct Silence {
     pub seconds: f64,
     pub mean_speed: f64,
+    /// Upper-body mean speed (m/s): compare with the generation's `upper_speed_speech`.
+    pub upper_speed: f64,
     /// Ground-truth mean speed over silent frames of the takes (m/s).
     pub gt_silent_mean_speed: f64,
     /// `mean_speed < 2 * gt_silent_mean_speed`.
@@ -122,18 +134,19 @@ impl Report {
             let e = r.expression_mse.map_or("".into(), |e| format!("{e:.4}"));
             s.push_str(&format!("| {} | {:.2} | {e} | {} |\n", r.part, r.rotation_error_deg, r.codes_used));
         }
-        s.push_str("\n| take | jaw-envelope r (GT r) | mean speed m/s (GT) | ratio | upper speed speech / silence | longest frozen speech |\n| --- | --- | --- | --- | --- | --- |\n");
+        s.push_str("\n| take | frames (speech) | jaw-envelope r (GT r) | mean speed m/s (GT) | ratio | upper speed speech / silence (GT) | longest frozen speech |\n| --- | --- | --- | --- | --- | --- | --- |\n");
         for g in &self.generation {
             let silence = g.upper_speed_silence.map_or("n/a".into(), |v| format!("{v:.3}"));
+            let silence_gt = g.upper_speed_silence_gt.map_or("n/a".into(), |v| format!("{v:.3}"));
             s.push_str(&format!(
-                "| {} | {:.2} ({:.2}) | {:.3} ({:.3}) | {:.2} | {:.3} / {silence} | {:.2} s |\n",
-                g.id, g.jaw_envelope_r, g.jaw_envelope_r_gt, g.mean_speed, g.mean_speed_gt, g.speed_ratio, g.upper_speed_speech, g.longest_frozen_speech_s
+                "| {} | {} ({}) | {:.2} ({:.2}) | {:.3} ({:.3}) | {:.2} | {:.3} / {silence} ({:.3} / {silence_gt}) | {:.2} s |\n",
+                g.id, g.frames, g.speech_frames, g.jaw_envelope_r, g.jaw_envelope_r_gt, g.mean_speed, g.mean_speed_gt, g.speed_ratio, g.upper_speed_speech, g.upper_speed_speech_gt, g.longest_frozen_speech_s
             ));
         }
         let q = &self.silence;
         s.push_str(&format!(
-            "\nSilence ({} s of zeros): mean speed {:.4} m/s, GT silent-frame mean {:.4} m/s, calm (< 2x): {}, finite: {}\n",
-            q.seconds, q.mean_speed, q.gt_silent_mean_speed, q.calm, q.finite
+            "\nSilence ({} s of zeros): mean speed {:.4} m/s (upper body {:.4}), GT silent-frame mean {:.4} m/s, calm (< 2x): {}, finite: {}\n",
+            q.seconds, q.mean_speed, q.upper_speed, q.gt_silent_mean_speed, q.calm, q.finite
         ));
         s
     }
@@ -142,14 +155,13 @@ impl Report {
 /// Runs the evaluation and writes the JSON report.
 pub fn run_eval(args: &EvalArgs) -> Result<Report> {
     let dev = Device::Cpu;
-    let cfg_path = args.out.join(format!("{MODEL_FILE}.json"));
+    let model_path = args.model.clone().unwrap_or_else(|| args.out.join(MODEL_FILE));
+    let cfg_path = crate::json_beside(&model_path);
     let cfg: StreamModelConfig =
         serde_json::from_str(&std::fs::read_to_string(&cfg_path).with_context(|| format!("reading {}", cfg_path.display()))?).with_context(|| format!("parsing {}", cfg_path.display()))?;
     let varmap = VarMap::new();
     build(&cfg, &varmap, &dev)?;
-    let mut varmap = varmap;
-    let model_path = args.out.join(MODEL_FILE);
-    varmap.load(&model_path).with_context(|| format!("loading {}", model_path.display()))?;
+    crate::load_into(&varmap, &model_path)?;
     let nets = build(&cfg, &varmap, &dev)?;
 
     let ds = Beat2::new(&args.data);
@@ -211,8 +223,9 @@ pub fn run_eval(args: &EvalArgs) -> Result<Report> {
         let env_all = envelope(&seq.audio, n);
         let threshold = 0.1 * percentile(&env_all, 0.95);
         let gt_speed_all = joint_speeds(&skeleton, &seq.poses_aa, 0..n, None)?;
+        let speech_all = sustained_speech(&env_all, threshold);
         for t in 1..n {
-            if env_all[t] <= threshold {
+            if !speech_all[t] {
                 silent_speeds.push(gt_speed_all[t]);
             }
         }
@@ -226,12 +239,13 @@ pub fn run_eval(args: &EvalArgs) -> Result<Report> {
         }
         let poses: Vec<f32> = frames[..t].iter().flat_map(|f| f.poses.iter().copied()).collect();
         let env = &env_all[start..start + t];
-        let speech: Vec<bool> = env.iter().map(|&e| e > threshold).collect();
+        let speech = sustained_speech(env, threshold);
         let jaw = |p: &[f32]| -> Vec<f64> { p.chunks_exact(POSE_AA_DIMS).map(|f| norm3(&f[3 * JAW..3 * JAW + 3])).collect() };
         let gt_poses = &seq.poses_aa[start * POSE_AA_DIMS..(start + t) * POSE_AA_DIMS];
         let speed = joint_speeds(&skeleton, &poses, 0..t, None)?;
         let speed_gt = joint_speeds(&skeleton, gt_poses, 0..t, None)?;
         let upper = joint_speeds(&skeleton, &poses, 0..t, Some(&UPPER_JOINTS))?;
+        let upper_gt = joint_speeds(&skeleton, gt_poses, 0..t, Some(&UPPER_JOINTS))?;
         let mean_gt = mean(&speed_gt[1..]);
         let (mut run, mut longest) = (0usize, 0usize);
         for i in 1..t {
@@ -244,6 +258,7 @@ pub fn run_eval(args: &EvalArgs) -> Result<Report> {
         }
         let pick = |v: &[f64], want: bool| -> Vec<f64> { (1..t).filter(|&i| speech[i] == want).map(|i| v[i]).collect() };
         let silence_upper = pick(&upper, false);
+        let silence_upper_gt = pick(&upper_gt, false);
         generation.push(Generation {
             id: seq.id.clone(),
             frames: t,
@@ -255,6 +270,8 @@ pub fn run_eval(args: &EvalArgs) -> Result<Report> {
             speed_ratio: mean(&speed[1..]) / mean_gt.max(1e-9),
             upper_speed_speech: mean(&pick(&upper, true)),
             upper_speed_silence: (silence_upper.len() >= 15).then(|| mean(&silence_upper)),
+            upper_speed_speech_gt: mean(&pick(&upper_gt, true)),
+            upper_speed_silence_gt: (silence_upper_gt.len() >= 15).then(|| mean(&silence_upper_gt)),
             longest_frozen_speech_s: longest as f64 / 30.0,
         });
     }
@@ -266,8 +283,10 @@ pub fn run_eval(args: &EvalArgs) -> Result<Report> {
     let finite = frames.iter().all(|f| f.poses.iter().chain(&f.expressions).chain(&f.trans).all(|x| x.is_finite()));
     let speed = joint_speeds(&skeleton, &poses, 0..frames.len(), None)?;
     let mean_speed = if speed.len() > 1 { mean(&speed[1..]) } else { 0.0 };
+    let upper = joint_speeds(&skeleton, &poses, 0..frames.len(), Some(&UPPER_JOINTS))?;
+    let upper_speed = if upper.len() > 1 { mean(&upper[1..]) } else { 0.0 };
     let gt_silent = mean(&silent_speeds);
-    let silence = Silence { seconds: args.silence_seconds, mean_speed, gt_silent_mean_speed: gt_silent, calm: mean_speed < 2.0 * gt_silent, finite };
+    let silence = Silence { seconds: args.silence_seconds, mean_speed, upper_speed, gt_silent_mean_speed: gt_silent, calm: mean_speed < 2.0 * gt_silent, finite };
 
     let report = Report { val_seconds: args.val_seconds, reconstruction, generation, silence };
     let path = args.report.clone().unwrap_or_else(|| args.out.join("eval.json"));
@@ -327,6 +346,30 @@ fn pearson(a: &[f64], b: &[f64]) -> f64 {
     if saa <= 0.0 || sbb <= 0.0 { 0.0 } else { sab / (saa * sbb).sqrt() }
 }
 
+/// Speech per frame: silence is a run of at least [`MIN_SILENCE_FRAMES`] frames whose
+/// envelope stays at or below `threshold` (shorter gaps between words count as speech).
+fn sustained_speech(env: &[f64], threshold: f64) -> Vec<bool> {
+    let mut speech = vec![true; env.len()];
+    let mut i = 0;
+    while i < env.len() {
+        if env[i] > threshold {
+            i += 1;
+            continue;
+        }
+        let start = i;
+        while i < env.len() && env[i] <= threshold {
+            i += 1;
+        }
+        if i - start >= MIN_SILENCE_FRAMES {
+            speech[start..i].iter_mut().for_each(|s| *s = false);
+        }
+    }
+    speech
+}
+
+/// Shortest silence (frames): 0.5 s.
+const MIN_SILENCE_FRAMES: usize = 15;
+
 /// RMS of the 16 kHz `audio` over each 30 fps frame (`frames` values, zero past the end).
 fn envelope(audio: &[f32], frames: usize) -> Vec<f64> {
     (0..frames)
@@ -379,6 +422,17 @@ mod tests {
         let a = axis_angle_to_matrix([0.0, 0.0, 0.5]);
         let b = axis_angle_to_matrix([0.0, 0.0, 0.0]);
         assert!((geodesic_deg(&a, &b) - 0.5f64.to_degrees()).abs() < 1e-3);
+    }
+
+    #[test]
+    fn only_long_quiet_runs_are_silence() {
+        let mut env = vec![1.0; 60];
+        env[10..14].iter_mut().for_each(|e| *e = 0.0); // 4 frames: a pause between words
+        env[30..50].iter_mut().for_each(|e| *e = 0.0); // 20 frames: silence
+        let s = sustained_speech(&env, 0.5);
+        assert!(s[..30].iter().all(|&x| x));
+        assert!(s[30..50].iter().all(|&x| !x));
+        assert!(s[50..].iter().all(|&x| x));
     }
 
     #[test]

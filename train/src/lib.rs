@@ -248,6 +248,74 @@ pub(crate) fn build(cfg: &StreamModelConfig, varmap: &VarMap, dev: &Device) -> R
     Ok(Nets { model, vq })
 }
 
+/// `PATH.json` beside a weights file `PATH` (the config the server reads).
+pub(crate) fn json_beside(path: &Path) -> PathBuf {
+    let mut s = path.as_os_str().to_owned();
+    s.push(".json");
+    PathBuf::from(s)
+}
+
+/// Sets every variable of `varmap` from a safetensors file of any float dtype (strict: a
+/// missing or extra tensor, or a shape mismatch, is an error).
+pub(crate) fn load_into(varmap: &VarMap, path: &Path) -> Result<()> {
+    let tensors = candle_core::safetensors::load(path, &Device::Cpu).with_context(|| format!("loading {}", path.display()))?;
+    let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("poisoned var map"))?;
+    for (name, var) in data.iter() {
+        let t = tensors.get(name).with_context(|| format!("{}: no tensor `{name}`", path.display()))?;
+        var.set(&t.to_dtype(var.dtype())?).with_context(|| format!("{}: tensor `{name}`", path.display()))?;
+    }
+    if let Some(extra) = tensors.keys().find(|k| !data.contains_key(*k)) {
+        bail!("{}: unexpected tensor `{extra}`", path.display());
+    }
+    Ok(())
+}
+
+/// `mambatalk-train export`: a checkpoint as the server's model file.
+#[derive(Clone, Debug, Parser)]
+pub struct ExportArgs {
+    /// Checkpoint directory (model.safetensors + model.safetensors.json).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Destination weights file; its config is written beside it as FILE.json.
+    #[arg(long)]
+    pub to: PathBuf,
+    /// Keep f32 storage (default: f16, half the size; the server computes in f32).
+    #[arg(long)]
+    pub f32: bool,
+    /// Output smoothing of the exported model (`StreamOptions::smoothing`, 0 = off).
+    #[arg(long)]
+    pub smoothing: Option<f32>,
+}
+
+/// Writes the checkpoint's networks (every tensor the stream model loads) in f16 or f32
+/// and its config beside them, after checking that the model builds from the result.
+pub fn export(args: &ExportArgs) -> Result<u64> {
+    let src = args.out.join(MODEL_FILE);
+    let cfg_text = std::fs::read_to_string(json_beside(&src)).with_context(|| format!("reading {}", json_beside(&src).display()))?;
+    let mut cfg: StreamModelConfig = serde_json::from_str(&cfg_text)?;
+    if let Some(a) = args.smoothing {
+        if !(0.0..1.0).contains(&a) {
+            bail!("--smoothing {a} must be within 0..1");
+        }
+        match cfg.generator.stream.as_mut() {
+            Some(s) => s.smoothing = a,
+            None => bail!("--smoothing needs a stream model"),
+        }
+    }
+    let tensors = candle_core::safetensors::load(&src, &Device::Cpu).with_context(|| format!("loading {}", src.display()))?;
+    let dtype = if args.f32 { DType::F32 } else { DType::F16 };
+    let converted: std::collections::HashMap<String, Tensor> = tensors.into_iter().map(|(k, v)| Ok((k, v.to_dtype(dtype)?))).collect::<Result<_>>()?;
+    if let Some(dir) = args.to.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir)?;
+    }
+    candle_core::safetensors::save(&converted, &args.to)?;
+    std::fs::write(json_beside(&args.to), serde_json::to_string_pretty(&cfg)?)?;
+    // The server's loader must accept it.
+    let weights = mambatalk_model::weights::Weights::from_file(&args.to, &Device::Cpu)?;
+    StreamModel::from_weights(cfg, &weights, &Device::Cpu).with_context(|| format!("{} does not load as a stream model", args.to.display()))?;
+    Ok(std::fs::metadata(&args.to)?.len())
+}
+
 /// Training data: clips and windows.
 struct Data {
     clips: Vec<Clip>,
@@ -611,6 +679,7 @@ fn run_stage(ctx: &Ctx, stage: u8, varmap: &VarMap, nets: &Nets, resume: Option<
                     line.push_str(&format!(", {} {}/{} codes (ppl {:.1})", x.part, x.used, x.used + x.dead, x.perplexity));
                 }
                 val_losses.push((step + 1, val));
+                writeln!(hist, "{}", serde_json::json!({ "stage": stage, "step": step, "epoch": epoch, "val_loss": val }))?;
                 state.val_loss = Some(val);
                 usage = u;
             }

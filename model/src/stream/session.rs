@@ -19,7 +19,7 @@ use candle_core::{D, DType, Device, Tensor};
 
 use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
-use crate::generator::{Generator, GeneratorState, NUM_SPEAKERS, StepInput};
+use crate::generator::{CodeChoice, Generator, GeneratorState, NUM_SPEAKERS, StepInput};
 use crate::pipeline::{Integrator, Seed, global_input_row};
 use crate::rotation as rot;
 use crate::skeleton::{HAND_JOINTS, JAW, LOWER_JOINTS, MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, POSE_AA_DIMS, UPPER_JOINTS, scatter_joints};
@@ -98,6 +98,16 @@ impl StreamModel {
     /// can be emitted once samples up to `frame_centre(i + frames) + samples` have arrived.
     pub fn latency(&self) -> (usize, usize) {
         (self.generator.audio_lookahead(), self.front_end.config().lookahead_samples())
+    }
+
+    /// Output smoothing ([`crate::generator::StreamOptions::smoothing`]).
+    pub fn smoothing(&self) -> f32 {
+        self.cfg.generator.stream.as_ref().map_or(0.0, |s| s.smoothing.clamp(0.0, 0.99))
+    }
+
+    /// How body-part codes are chosen ([`CodeChoice`]).
+    pub fn body_codes(&self) -> CodeChoice {
+        self.cfg.generator.stream.as_ref().map_or_else(CodeChoice::default, |s| s.body_codes)
     }
 
     /// The declared latency in milliseconds.
@@ -225,7 +235,7 @@ impl<'m> StreamSession<'m> {
             words_until: None,
             words_released: false,
             next_frame: 0,
-            motion: MotionState::new([seed.trans[0], seed.trans[1], seed.trans[2]]),
+            motion: MotionState::new([seed.trans[0], seed.trans[1], seed.trans[2]], model.smoothing()),
             finished: false,
             cfg,
         })
@@ -450,13 +460,21 @@ fn core_step(model: &StreamModel, sessions: &mut [&mut StreamSession], idx: &[us
     let out = model.generator.step(&inputs, &mut states)?;
     let n = idx.len();
 
-    // Codes -> latents (face: nearest code of the regressed latent; others: argmax).
+    // Codes -> latents (face: nearest code of the regressed latent; others: argmax, or the
+    // nearest code of their latent too, per the configuration).
     let face_idx = model.face.quantizer().map2index(&out.rec_face)?;
     let face_z = model.face.quantizer().get_codebook_entry(&face_idx)?;
-    let latent = |vq: &VqVae, cls: &Tensor| -> Result<Vec<f32>> { Ok(vq.quantizer().get_codebook_entry(&cls.argmax(D::Minus1)?)?.flatten_all()?.to_vec1::<f32>()?) };
-    let up_z = latent(&model.upper, &out.cls_upper)?;
-    let hd_z = latent(&model.hands, &out.cls_hands)?;
-    let lo_z = latent(&model.lower, &out.cls_lower)?;
+    let choice = model.body_codes();
+    let latent = |vq: &VqVae, cls: &Tensor, rec: &Tensor| -> Result<Vec<f32>> {
+        let idx = match choice {
+            CodeChoice::Classifier => cls.argmax(D::Minus1)?,
+            CodeChoice::Latent => vq.quantizer().map2index(rec)?,
+        };
+        Ok(vq.quantizer().get_codebook_entry(&idx)?.flatten_all()?.to_vec1::<f32>()?)
+    };
+    let up_z = latent(&model.upper, &out.cls_upper, &out.rec_upper)?;
+    let hd_z = latent(&model.hands, &out.cls_hands, &out.rec_hands)?;
+    let lo_z = latent(&model.lower, &out.cls_lower, &out.rec_lower)?;
     let face_z = face_z.flatten_all()?.to_vec1::<f32>()?;
     let decode = |vq: &VqVae, z: &[f32], part: usize, sessions: &mut [&mut StreamSession]| -> Result<Vec<f32>> {
         let mut st = select(sessions, idx, |s| &mut s.decoders[part]);
@@ -504,14 +522,39 @@ struct Decoded<'a> {
 struct MotionState {
     integrator: Integrator,
     interrupt: Option<Interrupt>,
+    /// [`crate::generator::StreamOptions::smoothing`] and its state: the low-passed upper,
+    /// hands, leg 6D and face vectors (empty before the first frame).
+    smoothing: f32,
+    smoothed: Vec<f32>,
 }
 
 impl MotionState {
-    fn new(init: [f32; 3]) -> Self {
-        Self { integrator: Integrator::new(init), interrupt: None }
+    fn new(init: [f32; 3], smoothing: f32) -> Self {
+        Self { integrator: Integrator::new(init), interrupt: None, smoothing, smoothed: Vec::new() }
     }
 
-    fn frame(&mut self, index: u64, p: &Decoded, intensity: f32) -> Frame {
+    /// The low-passed part vectors of `p` (a copy of `p` when smoothing is off).
+    fn smooth(&mut self, p: &Decoded) -> Vec<f32> {
+        let x: Vec<f32> = p.upper.iter().chain(p.hands).chain(&p.lower[..54]).chain(p.face).copied().collect();
+        let a = self.smoothing;
+        if a > 0.0 && self.smoothed.len() == x.len() {
+            for (s, v) in self.smoothed.iter_mut().zip(&x) {
+                *s = a * *s + (1.0 - a) * v;
+            }
+        } else {
+            self.smoothed = x;
+        }
+        self.smoothed.clone()
+    }
+
+    fn frame(&mut self, index: u64, raw: &Decoded, intensity: f32) -> Frame {
+        let sm = self.smooth(raw);
+        let (upper, rest) = sm.split_at(78);
+        let (hands, rest) = rest.split_at(180);
+        let (legs, face) = rest.split_at(54);
+        let mut lower = legs.to_vec();
+        lower.extend_from_slice(&raw.lower[54..]);
+        let p = &Decoded { upper, hands, lower: &lower, face, global: raw.global };
         let mut poses = vec![0f32; POSE_AA_DIMS];
         for (joints, six6) in [(&UPPER_JOINTS[..], p.upper), (&HAND_JOINTS[..], p.hands), (&LOWER_JOINTS[..], &p.lower[..54])] {
             let aa: Vec<f32> = six6.chunks_exact(6).flat_map(|d| rot::rot6d_to_axis_angle_stable(six(d))).collect();
@@ -585,10 +628,17 @@ impl StreamModel {
         let out = self.generator.forward(&crate::generator::GeneratorInput { audio: &audio, words: &words, speakers: &speakers, motion: &motion, mask: &mask })?;
         let face_z = self.face.quantizer().get_codebook_entry(&self.face.quantizer().map2index(&out.rec_face)?)?;
         let face = self.face.decode_latent(&face_z)?.flatten_all()?.to_vec1::<f32>()?;
-        let dec = |vq: &VqVae, cls: &Tensor| -> Result<Vec<f32>> { Ok(vq.decode(&cls.argmax(D::Minus1)?)?.flatten_all()?.to_vec1::<f32>()?) };
-        let up = dec(&self.upper, &out.cls_upper)?;
-        let hd = dec(&self.hands, &out.cls_hands)?;
-        let lo = dec(&self.lower, &out.cls_lower)?;
+        let choice = self.body_codes();
+        let dec = |vq: &VqVae, cls: &Tensor, rec: &Tensor| -> Result<Vec<f32>> {
+            let idx = match choice {
+                CodeChoice::Classifier => cls.argmax(D::Minus1)?,
+                CodeChoice::Latent => vq.quantizer().map2index(rec)?,
+            };
+            Ok(vq.decode(&idx)?.flatten_all()?.to_vec1::<f32>()?)
+        };
+        let up = dec(&self.upper, &out.cls_upper, &out.rec_upper)?;
+        let hd = dec(&self.hands, &out.cls_hands, &out.rec_hands)?;
+        let lo = dec(&self.lower, &out.cls_lower, &out.rec_lower)?;
         let mut g_in = Vec::with_capacity(t * 61);
         for k in 0..t {
             global_input_row(&lo[k * 61..(k + 1) * 61], &mut g_in);
