@@ -35,8 +35,7 @@ use mambatalk_model::data::textgrid::{TextGrid, TierKind};
 use mambatalk_model::kinematics::Skeleton;
 use mambatalk_model::stream::session::{Frame, SessionConfig, StreamModel, StreamSession, Word as ModelWord};
 use mambatalk_protocol::{
-    ChannelGroup, ChannelSet, ClientMessage, FrameBatch, FrameLayout, MAX_INTENSITY, MAX_SPEAKER_ID, MotionFrame, NUM_EXPRESSIONS,
-    NUM_JOINTS, QUATERNION_ORDER, RotationFormat, Word, downmix, frame_count,
+    ChannelGroup, ChannelSet, ClientMessage, FrameBatch, FrameLayout, MAX_INTENSITY, MAX_SPEAKER_ID, MotionFrame, QUATERNION_ORDER, RotationFormat, Word, downmix, frame_count,
 };
 use serde::Serialize;
 use serde_json::json;
@@ -586,30 +585,9 @@ fn too_long(samples: u64, rate: u32, max_seconds: u32) -> ApiError {
     ))
 }
 
-/// A model frame as the protocol's [`MotionFrame`] (joint positions only with a skeleton).
-/// The same conversion as the websocket's.
-fn motion_frame(f: &Frame, skeleton: Option<&Skeleton>) -> MotionFrame {
-    let mut out = MotionFrame::default();
-    if f.poses.len() == 3 * NUM_JOINTS {
-        for (j, aa) in f.poses.chunks_exact(3).enumerate() {
-            out.pose[j] = [aa[0], aa[1], aa[2]];
-        }
-        if let Some(s) = skeleton {
-            for (dst, p) in out.joint_positions.iter_mut().zip(s.forward(&f.poses, f.trans)) {
-                *dst = p;
-            }
-        }
-    }
-    let n = f.expressions.len().min(NUM_EXPRESSIONS);
-    out.expression[..n].copy_from_slice(&f.expressions[..n]);
-    out.trans = f.trans;
-    out.contacts = f.contacts;
-    out
-}
-
 /// Encodes frames `first..` as one websocket `frames` batch.
 fn encode_batch(first: u64, frames: &[Frame], layout: FrameLayout, rate: u32, skeleton: Option<&Skeleton>) -> Result<FrameBatch, ApiError> {
-    let motion: Vec<MotionFrame> = frames.iter().map(|f| motion_frame(f, skeleton)).collect();
+    let motion: Vec<MotionFrame> = frames.iter().map(|f| crate::ws::motion_frame(f, skeleton)).collect();
     FrameBatch::from_motion(first, layout, rate, &motion).map_err(|e| ApiError::Internal(format!("frame encoding: {e}")))
 }
 

@@ -21,7 +21,7 @@ use std::time::Duration;
 
 use axum::extract::State;
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
-use axum::http::{HeaderMap, StatusCode, header};
+use axum::http::{HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use mambatalk_model::kinematics::Skeleton;
 use mambatalk_model::stream::session::{Frame, SessionConfig, Word as ModelWord};
@@ -35,6 +35,7 @@ use tokio_util::sync::CancellationToken;
 use tracing::{Instrument, debug, info, info_span, warn};
 
 use crate::AppState;
+use crate::http::{bearer_token, check_token, origin_allowed};
 use crate::metrics as m;
 use crate::pool::{Event, SessionHandle};
 use crate::resume::Take;
@@ -78,26 +79,6 @@ pub async fn stream_handler(State(state): State<AppState>, headers: HeaderMap, w
         let span = info_span!("session", id = tracing::field::Empty);
         tasks.track_future(run(socket, state, header_token).instrument(span))
     })
-}
-
-/// `Origin` check against the allow-list (empty list or no header: allowed).
-fn origin_allowed(allowed: &[String], headers: &HeaderMap) -> bool {
-    if allowed.is_empty() {
-        return true;
-    }
-    match headers.get(header::ORIGIN) {
-        None => true,
-        Some(o) => o.to_str().is_ok_and(|o| allowed.iter().any(|a| a == o || a == "*")),
-    }
-}
-
-/// The token of an `Authorization` header; a header that is not `Bearer <token>` yields an
-/// empty (never valid) token.
-fn bearer_token(headers: &HeaderMap) -> Option<String> {
-    let value = headers.get(header::AUTHORIZATION)?;
-    let text = value.to_str().unwrap_or("");
-    let token = text.strip_prefix("Bearer ").or_else(|| text.strip_prefix("bearer ")).unwrap_or("");
-    Some(token.trim().to_owned())
 }
 
 /// How long a resume waits for the session's old connection to hand it over.
@@ -487,13 +468,7 @@ async fn on_binary(bytes: &[u8], state: &AppState, active: &mut Option<Active>, 
 
 /// The bearer-token check of a `start` (header first, then `start.token`).
 fn authorize(start: &Start, state: &AppState, header_token: Option<&str>) -> Result<(), Failure> {
-    if let Some(expected) = state.config.token.as_deref() {
-        let presented = header_token.or(start.token.as_deref());
-        if !presented.is_some_and(|t| constant_time_eq(t.as_bytes(), expected.as_bytes())) {
-            return Err(Failure::new(ErrorCode::Unauthorized, if presented.is_some() { "invalid token" } else { "missing token" }));
-        }
-    }
-    Ok(())
+    check_token(state.config.token.as_deref(), header_token.or(start.token.as_deref())).map_err(|e| Failure::new(ErrorCode::Unauthorized, e.to_string()))
 }
 
 /// Claims a parked session for a `start` with `resume`: returns it and the first frame to
@@ -573,10 +548,6 @@ async fn open(start: Start, state: &AppState, header_token: Option<&str>) -> Res
         _permit: permit,
         _active: ActiveGauge::new(),
     })
-}
-
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 impl Active {
@@ -682,8 +653,9 @@ impl Active {
     }
 }
 
-/// A model frame as the protocol's [`MotionFrame`] (joint positions only when asked for).
-fn motion_frame(f: &Frame, skeleton: Option<&Skeleton>) -> MotionFrame {
+/// A model frame as the protocol's [`MotionFrame`] (joint positions only when asked for);
+/// the websocket and `POST /v1/generate` share it.
+pub(crate) fn motion_frame(f: &Frame, skeleton: Option<&Skeleton>) -> MotionFrame {
     let mut out = MotionFrame::default();
     if f.poses.len() == 3 * NUM_JOINTS {
         for (j, aa) in f.poses.chunks_exact(3).enumerate() {
