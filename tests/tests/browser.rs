@@ -127,7 +127,9 @@ async fn web_client_in_chromium() {
 
     let web_root = root.join("web_client");
     assert!(web_root.join("index.html").is_file(), "web_client/index.html is missing");
+    // The page against the trained default model (what a user sees, and the screenshot).
     let mut open = test_config();
+    open.model = mambatalk_server::ModelSource::Embedded;
     open.web_root = Some(web_root.clone());
     let mut guarded = test_config();
     guarded.web_root = Some(web_root);
