@@ -73,6 +73,31 @@ fn both_stages_learn_and_the_checkpoint_streams() {
     }
     let state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("state.json")).unwrap()).unwrap();
     assert_eq!((state["stage"].as_u64(), state["step"].as_u64()), (Some(2), Some(20)));
+
+    // `export` writes the f16 server model (it checks the loader itself); `eval` measures it.
+    let exported = dir.join("server").join("default.safetensors");
+    let bytes = mambatalk_train::export(&mambatalk_train::ExportArgs { out: out.clone(), to: exported.clone(), f32: false, smoothing: Some(0.5) }).unwrap();
+    let f32_bytes = std::fs::metadata(out.join("model.safetensors")).unwrap().len();
+    // Half the tensor bytes, plus the same JSON header.
+    assert!((bytes as f64) < 0.6 * f32_bytes as f64, "f16 export {bytes} B vs f32 checkpoint {f32_bytes} B");
+    let exported_cfg: StreamModelConfig = serde_json::from_str(&std::fs::read_to_string(dir.join("server").join("default.safetensors.json")).unwrap()).unwrap();
+    assert_eq!(exported_cfg.generator.stream.as_ref().map(|s| s.smoothing), Some(0.5));
+    let report = mambatalk_train::run_eval(&mambatalk_train::EvalArgs {
+        data: data.clone(),
+        out: out.clone(),
+        model: Some(exported),
+        ids: vec![],
+        val_seconds: 4.0,
+        silence_seconds: 2.0,
+        report: Some(dir.join("eval.json")),
+    })
+    .unwrap();
+    assert_eq!(report.reconstruction.len(), 4);
+    assert!(report.reconstruction.iter().all(|r| r.rotation_error_deg.is_finite() && r.codes_used > 0));
+    let g = &report.generation[0];
+    assert!(g.frames >= 100 && g.jaw_envelope_r.is_finite() && g.speed_ratio.is_finite() && g.speed_ratio > 0.0, "{g:?}");
+    assert!(report.silence.finite);
+    assert!(dir.join("eval.json").exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
 
