@@ -10,7 +10,7 @@
 //! Flow control: every session has an output budget (`output_queue_frames`). The worker adds
 //! the frames it sends, the websocket task subtracts the frames it has written to the socket.
 //! Audio waits in a per-session backlog and is fed to the model only as far as the budget
-//! allows (about 533 samples per frame), so a client may send a whole utterance at once and
+//! allows (about 533 samples per frame), and at most 4 frames' worth per round, so a client may send a whole utterance at once and
 //! still never has more than the budget queued. When the backlog exceeds the budget's worth of
 //! audio the websocket task stops reading the client (TCP back-pressure) until the worker
 //! catches up. A client that does not read at all fills the socket and hits the write timeout
@@ -345,6 +345,9 @@ impl Slot<'_> {
 /// 16 kHz samples per output frame, rounded down.
 const SAMPLES_PER_FRAME: usize = 533;
 
+/// Most 16 kHz samples fed to one session per worker round: 4 frames.
+const FEED_PER_ROUND: usize = 4 * SAMPLES_PER_FRAME;
+
 /// How long a worker with several sessions gathers input before a batched step.
 const BATCH_WINDOW: std::time::Duration = std::time::Duration::from_millis(10);
 
@@ -384,10 +387,12 @@ fn worker_loop(model: &StreamModel, mut rx: mpsc::Receiver<Command>, index: usiz
             }
         }
         slots.retain(|_, s| !s.shared.closed.load(Ordering::Acquire));
-        // Feed each session as much audio as its output budget allows.
+        // Feed each session as much audio as its output budget allows, at most a few frames'
+        // worth per round: frames leave after every round, so a client that sends a whole
+        // utterance at once gets its first frames after one round, not after all of them.
         let mut failed = Vec::new();
         for (id, slot) in slots.iter_mut() {
-            let budget = slot.room().saturating_mul(SAMPLES_PER_FRAME).max(if slot.room() > 0 { 1 } else { 0 });
+            let budget = slot.room().saturating_mul(SAMPLES_PER_FRAME).max(if slot.room() > 0 { 1 } else { 0 }).min(FEED_PER_ROUND);
             match slot.feed(budget) {
                 Ok(true) => {
                     dirty.insert(*id);

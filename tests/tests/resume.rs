@@ -143,6 +143,8 @@ async fn a_resume_takes_the_session_over_from_a_stale_connection() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_resume_after_end_gets_the_remaining_frames_and_done() {
     let server = TestServer::start(resumable_config(Duration::from_secs(30))).await;
+    // The worker generates a few frames per round, so the session is still running when
+    // the client drops after 5 frames (one that already sent `status` is not resumable).
     let audio = beat2_16k(3.0);
     let start = start(RATE, 1, AudioEncoding::PcmS16le);
     let bytes = start.audio.encode(&audio);
