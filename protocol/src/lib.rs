@@ -55,7 +55,7 @@ pub use clock::{FPS, frame_count, time_code};
 pub use error::{CloseCode, ErrorCode, ProtocolError};
 pub use frames::{ChannelGroup, ChannelSet, FRAME_MAGIC, FrameBatch, FrameLayout};
 pub use rotation::{QUATERNION_ORDER, RotationFormat};
-pub use server::{Done, ErrorMessage, Limits, Ready, ServerMessage, Status};
+pub use server::{Done, ErrorMessage, LayoutWire, Limits, Ready, ServerMessage, Status};
 pub use skeleton::{
     CONTACT_NAMES, JOINT_NAMES, JOINT_PARENTS, MotionFrame, NUM_EXPRESSIONS, NUM_JOINTS,
     expression_names,

@@ -192,9 +192,10 @@ struct ReadyWire {
     received_samples: u64,
 }
 
-/// `ready.layout`: where each channel group sits in a frame.
+/// `ready.layout` (and the `layout` of `POST /v1/generate`'s metadata): where each channel
+/// group sits in a frame.
 #[derive(Debug, PartialEq, Serialize, Deserialize)]
-struct LayoutWire {
+pub struct LayoutWire {
     floats_per_frame: usize,
     groups: Vec<GroupWire>,
 }
@@ -211,7 +212,8 @@ struct GroupWire {
 }
 
 impl LayoutWire {
-    fn describe(layout: &FrameLayout) -> Self {
+    /// The description of `layout`.
+    pub fn describe(layout: &FrameLayout) -> Self {
         let groups = layout
             .channels
             .groups()

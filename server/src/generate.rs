@@ -591,40 +591,6 @@ fn encode_batch(first: u64, frames: &[Frame], layout: FrameLayout, rate: u32, sk
     FrameBatch::from_motion(first, layout, rate, &motion).map_err(|e| ApiError::Internal(format!("frame encoding: {e}")))
 }
 
-/// `layout` of the metadata: the same description as `ready.layout`.
-#[derive(Debug, Serialize)]
-struct LayoutJson {
-    floats_per_frame: usize,
-    groups: Vec<GroupJson>,
-}
-
-#[derive(Debug, Serialize)]
-struct GroupJson {
-    name: &'static str,
-    offset: usize,
-    len: usize,
-    items: usize,
-    components: usize,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    first_joint: Option<usize>,
-}
-
-fn layout_json(layout: &FrameLayout) -> LayoutJson {
-    let groups = layout
-        .channels
-        .groups()
-        .map(|g| GroupJson {
-            name: g.name(),
-            offset: layout.range(g).map_or(0, |r| r.start),
-            len: g.len(layout.rotation),
-            items: g.items(),
-            components: g.components(layout.rotation),
-            first_joint: g.first_joint(),
-        })
-        .collect();
-    LayoutJson { floats_per_frame: layout.floats_per_frame(), groups }
-}
-
 /// An NDJSON line: `{"type": kind, ..fields of body}`.
 #[derive(Serialize)]
 struct Line<'a, T: Serialize> {
@@ -664,7 +630,7 @@ struct Metadata {
     words: usize,
     rotation: RotationFormat,
     quaternion_order: &'static str,
-    layout: LayoutJson,
+    layout: mambatalk_protocol::LayoutWire,
     joint_names: Vec<String>,
     expression_names: Vec<String>,
     contact_names: Vec<String>,
@@ -869,7 +835,7 @@ async fn handle(state: AppState, jobs: Jobs, request: Request, started: Instant)
         words: words.len(),
         rotation: params.rotation,
         quaternion_order: QUATERNION_ORDER,
-        layout: layout_json(&params.layout()),
+        layout: mambatalk_protocol::LayoutWire::describe(&params.layout()),
         joint_names: mambatalk_protocol::skeleton::joint_names(),
         expression_names: mambatalk_protocol::expression_names(),
         contact_names: mambatalk_protocol::skeleton::contact_names(),
@@ -1239,30 +1205,21 @@ mod tests {
         parse_query(q).unwrap()
     }
 
-    /// A WAV file of interleaved samples (PCM16, or 32-bit float when `float`).
+    /// A WAV file of interleaved samples (written with hound): PCM16 quantised as the
+    /// protocol's `pcm_s16le` encoder does, or 32-bit float when `float`.
     fn wav(samples: &[f32], rate: u32, channels: u16, float: bool) -> Bytes {
-        let bits: u16 = if float { 32 } else { 16 };
-        let data: Vec<u8> = if float {
-            samples.iter().flat_map(|s| s.to_le_bytes()).collect()
+        let format = if float { hound::SampleFormat::Float } else { hound::SampleFormat::Int };
+        let spec = hound::WavSpec { channels, sample_rate: rate, bits_per_sample: if float { 32 } else { 16 }, sample_format: format };
+        let mut out = std::io::Cursor::new(Vec::new());
+        let mut w = hound::WavWriter::new(&mut out, spec).unwrap();
+        if float {
+            samples.iter().for_each(|&s| w.write_sample(s).unwrap());
         } else {
-            mambatalk_protocol::encode_pcm(samples, mambatalk_protocol::AudioEncoding::PcmS16le)
-        };
-        let block = channels * bits / 8;
-        let mut out = Vec::new();
-        out.extend_from_slice(b"RIFF");
-        out.extend_from_slice(&(36 + data.len() as u32).to_le_bytes());
-        out.extend_from_slice(b"WAVEfmt ");
-        out.extend_from_slice(&16u32.to_le_bytes());
-        out.extend_from_slice(&(if float { 3u16 } else { 1u16 }).to_le_bytes());
-        out.extend_from_slice(&channels.to_le_bytes());
-        out.extend_from_slice(&rate.to_le_bytes());
-        out.extend_from_slice(&(rate * u32::from(block)).to_le_bytes());
-        out.extend_from_slice(&block.to_le_bytes());
-        out.extend_from_slice(&bits.to_le_bytes());
-        out.extend_from_slice(b"data");
-        out.extend_from_slice(&(data.len() as u32).to_le_bytes());
-        out.extend_from_slice(&data);
-        Bytes::from(out)
+            let pcm = mambatalk_protocol::encode_pcm(samples, mambatalk_protocol::AudioEncoding::PcmS16le);
+            pcm.chunks_exact(2).for_each(|b| w.write_sample(i16::from_le_bytes([b[0], b[1]])).unwrap());
+        }
+        w.finalize().unwrap();
+        Bytes::from(out.into_inner())
     }
 
     fn tone(n: usize, rate: u32) -> Vec<f32> {

@@ -387,6 +387,16 @@ pub async fn stream_session(url: &str, start: &Start, bytes: &[u8], chunk_bytes:
     t
 }
 
+/// A minimal HTTP/1.1 GET: the whole response (status line, headers, body) as text.
+pub async fn http_get(addr: &SocketAddr, path: &str) -> String {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = TcpStream::connect(addr).await.unwrap();
+    s.write_all(format!("GET {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n").as_bytes()).await.unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).await.unwrap();
+    out
+}
+
 /// A short valid session (0.5 s of 16 kHz audio) completes: the server still serves.
 pub async fn assert_serves(url: &str) {
     let audio = beat2_16k(0.5);

@@ -247,16 +247,6 @@ async fn ping_gets_pong_and_http_endpoints_answer() {
     server.shutdown().await.unwrap();
 }
 
-/// A minimal HTTP/1.1 GET (no client crate needed).
-async fn http_get(addr: &std::net::SocketAddr, path: &str) -> String {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
-    s.write_all(format!("GET {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n").as_bytes()).await.unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).await.unwrap();
-    out
-}
-
 #[tokio::test]
 async fn disallowed_origin_is_refused_before_the_upgrade() {
     let mut config = test_config();

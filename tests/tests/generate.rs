@@ -16,34 +16,23 @@ use mambatalk_tests::*;
 use reqwest::multipart::{Form, Part};
 use serde_json::Value;
 
-/// A WAV file of interleaved samples: PCM of `bits` 16/24/32, or 32-bit float when `float`.
+/// A WAV file of interleaved samples (written with hound): PCM of `bits` 16/24/32, quantised
+/// by rounding `s * 2^(bits-1)`, or 32-bit float when `float`.
 fn wav_file(samples: &[f32], rate: u32, channels: u16, bits: u16, float: bool) -> Vec<u8> {
-    let mut data = Vec::with_capacity(samples.len() * usize::from(bits / 8));
+    let format = if float { hound::SampleFormat::Float } else { hound::SampleFormat::Int };
+    let spec = hound::WavSpec { channels, sample_rate: rate, bits_per_sample: bits, sample_format: format };
+    let mut out = Cursor::new(Vec::new());
+    let mut w = hound::WavWriter::new(&mut out, spec).unwrap();
+    let full = f64::from(1u32 << (bits - 1));
     for &s in samples {
         if float {
-            data.extend_from_slice(&s.to_le_bytes());
+            w.write_sample(s).unwrap();
         } else {
-            let v = (f64::from(s.clamp(-1.0, 1.0)) * f64::from(1u32 << (bits - 1))).round();
-            let v = v.clamp(-(f64::from(1u32 << (bits - 1))), f64::from(1u32 << (bits - 1)) - 1.0) as i64;
-            data.extend_from_slice(&v.to_le_bytes()[..usize::from(bits / 8)]);
+            w.write_sample((f64::from(s.clamp(-1.0, 1.0)) * full).round().clamp(-full, full - 1.0) as i32).unwrap();
         }
     }
-    let block = channels * bits / 8;
-    let mut out = Vec::new();
-    out.extend_from_slice(b"RIFF");
-    out.extend_from_slice(&(36 + data.len() as u32).to_le_bytes());
-    out.extend_from_slice(b"WAVEfmt ");
-    out.extend_from_slice(&16u32.to_le_bytes());
-    out.extend_from_slice(&(if float { 3u16 } else { 1u16 }).to_le_bytes());
-    out.extend_from_slice(&channels.to_le_bytes());
-    out.extend_from_slice(&rate.to_le_bytes());
-    out.extend_from_slice(&(rate * u32::from(block)).to_le_bytes());
-    out.extend_from_slice(&block.to_le_bytes());
-    out.extend_from_slice(&bits.to_le_bytes());
-    out.extend_from_slice(b"data");
-    out.extend_from_slice(&(data.len() as u32).to_le_bytes());
-    out.extend_from_slice(&data);
-    out
+    w.finalize().unwrap();
+    out.into_inner()
 }
 
 /// A PCM16 WAV of exactly the samples `AudioFormat::encode` turns `samples` into.

@@ -180,12 +180,3 @@ async fn a_client_that_does_not_read_is_a_slow_consumer() {
     server.shutdown().await.unwrap();
 }
 
-/// A minimal HTTP/1.1 GET.
-async fn http_get(addr: &std::net::SocketAddr, path: &str) -> String {
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
-    s.write_all(format!("GET {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n").as_bytes()).await.unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).await.unwrap();
-    out
-}

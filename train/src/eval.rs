@@ -243,10 +243,11 @@ pub fn run_eval(args: &EvalArgs) -> Result<Report> {
         let jaw = |p: &[f32]| -> Vec<f64> { p.chunks_exact(POSE_AA_DIMS).map(|f| norm3(&f[3 * JAW..3 * JAW + 3])).collect() };
         let gt_poses = &seq.poses_aa[start * POSE_AA_DIMS..(start + t) * POSE_AA_DIMS];
         let speed = joint_speeds(&skeleton, &poses, 0..t, None)?;
-        let speed_gt = joint_speeds(&skeleton, gt_poses, 0..t, None)?;
         let upper = joint_speeds(&skeleton, &poses, 0..t, Some(&UPPER_JOINTS))?;
         let upper_gt = joint_speeds(&skeleton, gt_poses, 0..t, Some(&UPPER_JOINTS))?;
-        let mean_gt = mean(&speed_gt[1..]);
+        // Frame speeds of the whole take, held-out span (its first frame's speed looks back
+        // into the training span, so it is left out like the generated one's).
+        let mean_gt = mean(&gt_speed_all[start + 1..start + t]);
         let (mut run, mut longest) = (0usize, 0usize);
         for i in 1..t {
             if speech[i] && speed[i] < 0.01 * mean_gt {

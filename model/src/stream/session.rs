@@ -466,11 +466,7 @@ fn core_step(model: &StreamModel, sessions: &mut [&mut StreamSession], idx: &[us
     let face_z = model.face.quantizer().get_codebook_entry(&face_idx)?;
     let choice = model.body_codes();
     let latent = |vq: &VqVae, cls: &Tensor, rec: &Tensor| -> Result<Vec<f32>> {
-        let idx = match choice {
-            CodeChoice::Classifier => cls.argmax(D::Minus1)?,
-            CodeChoice::Latent => vq.quantizer().map2index(rec)?,
-        };
-        Ok(vq.quantizer().get_codebook_entry(&idx)?.flatten_all()?.to_vec1::<f32>()?)
+        Ok(vq.quantizer().get_codebook_entry(&body_code(choice, vq, cls, rec)?)?.flatten_all()?.to_vec1::<f32>()?)
     };
     let up_z = latent(&model.upper, &out.cls_upper, &out.rec_upper)?;
     let hd_z = latent(&model.hands, &out.cls_hands, &out.rec_hands)?;
@@ -528,43 +524,50 @@ struct MotionState {
     smoothed: Vec<f32>,
 }
 
+/// A body part's codes from the generator's outputs for it (`cls`, `rec` `[.., codes]` /
+/// `[.., width]`), as [`CodeChoice`] says.
+fn body_code(choice: CodeChoice, vq: &VqVae, cls: &Tensor, rec: &Tensor) -> Result<Tensor> {
+    Ok(match choice {
+        CodeChoice::Classifier => cls.argmax(D::Minus1)?,
+        CodeChoice::Latent => vq.quantizer().map2index(rec)?,
+    })
+}
+
 impl MotionState {
     fn new(init: [f32; 3], smoothing: f32) -> Self {
         Self { integrator: Integrator::new(init), interrupt: None, smoothing, smoothed: Vec::new() }
     }
 
-    /// The low-passed part vectors of `p` (a copy of `p` when smoothing is off).
-    fn smooth(&mut self, p: &Decoded) -> Vec<f32> {
-        let x: Vec<f32> = p.upper.iter().chain(p.hands).chain(&p.lower[..54]).chain(p.face).copied().collect();
+    /// Low-passes `p`'s rotation and face vectors into `self.smoothed` (upper, hands, leg 6D,
+    /// face; a plain copy when smoothing is off or on the first frame).
+    fn smooth(&mut self, p: &Decoded) {
+        let x = p.upper.iter().chain(p.hands).chain(&p.lower[..54]).chain(p.face);
         let a = self.smoothing;
-        if a > 0.0 && self.smoothed.len() == x.len() {
-            for (s, v) in self.smoothed.iter_mut().zip(&x) {
+        if a > 0.0 && !self.smoothed.is_empty() {
+            for (s, v) in self.smoothed.iter_mut().zip(x) {
                 *s = a * *s + (1.0 - a) * v;
             }
         } else {
-            self.smoothed = x;
+            self.smoothed.clear();
+            self.smoothed.extend(x);
         }
-        self.smoothed.clone()
     }
 
     fn frame(&mut self, index: u64, raw: &Decoded, intensity: f32) -> Frame {
-        let sm = self.smooth(raw);
-        let (upper, rest) = sm.split_at(78);
+        self.smooth(raw);
+        let (upper, rest) = self.smoothed.split_at(78);
         let (hands, rest) = rest.split_at(180);
         let (legs, face) = rest.split_at(54);
-        let mut lower = legs.to_vec();
-        lower.extend_from_slice(&raw.lower[54..]);
-        let p = &Decoded { upper, hands, lower: &lower, face, global: raw.global };
         let mut poses = vec![0f32; POSE_AA_DIMS];
-        for (joints, six6) in [(&UPPER_JOINTS[..], p.upper), (&HAND_JOINTS[..], p.hands), (&LOWER_JOINTS[..], &p.lower[..54])] {
+        for (joints, six6) in [(&UPPER_JOINTS[..], upper), (&HAND_JOINTS[..], hands), (&LOWER_JOINTS[..], legs)] {
             let aa: Vec<f32> = six6.chunks_exact(6).flat_map(|d| rot::rot6d_to_axis_angle_stable(six(d))).collect();
             scatter_joints(&mut poses, joints, 3, &aa);
         }
-        poses[3 * JAW..3 * JAW + 3].copy_from_slice(&rot::rot6d_to_axis_angle_stable(six(&p.face[0..6])));
-        let mut expressions = p.face[6..6 + NUM_EXPRESSIONS].to_vec();
-        let contacts = [p.lower[57], p.lower[58], p.lower[59], p.lower[60]];
+        poses[3 * JAW..3 * JAW + 3].copy_from_slice(&rot::rot6d_to_axis_angle_stable(six(&face[0..6])));
+        let mut expressions = face[6..6 + NUM_EXPRESSIONS].to_vec();
+        let contacts = [raw.lower[57], raw.lower[58], raw.lower[59], raw.lower[60]];
         // Translation: forward Euler with the previous frame's velocity (x, z), height as is.
-        let trans = self.integrator.next(p.global);
+        let trans = self.integrator.next(raw.global);
         // Intensity and interrupt blending scale rotations (towards identity along the
         // geodesic: axis-angle scaled) and expressions.
         let scale = intensity * (1.0 - self.interrupt_weight(index));
@@ -629,13 +632,7 @@ impl StreamModel {
         let face_z = self.face.quantizer().get_codebook_entry(&self.face.quantizer().map2index(&out.rec_face)?)?;
         let face = self.face.decode_latent(&face_z)?.flatten_all()?.to_vec1::<f32>()?;
         let choice = self.body_codes();
-        let dec = |vq: &VqVae, cls: &Tensor, rec: &Tensor| -> Result<Vec<f32>> {
-            let idx = match choice {
-                CodeChoice::Classifier => cls.argmax(D::Minus1)?,
-                CodeChoice::Latent => vq.quantizer().map2index(rec)?,
-            };
-            Ok(vq.decode(&idx)?.flatten_all()?.to_vec1::<f32>()?)
-        };
+        let dec = |vq: &VqVae, cls: &Tensor, rec: &Tensor| -> Result<Vec<f32>> { Ok(vq.decode(&body_code(choice, vq, cls, rec)?)?.flatten_all()?.to_vec1::<f32>()?) };
         let up = dec(&self.upper, &out.cls_upper, &out.rec_upper)?;
         let hd = dec(&self.hands, &out.cls_hands, &out.rec_hands)?;
         let lo = dec(&self.lower, &out.cls_lower, &out.rec_lower)?;
