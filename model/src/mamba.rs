@@ -395,6 +395,9 @@ struct ScanIo<'a> {
 /// Channels per parallel task of the scan (and per tile of the SSM state).
 const SCAN_BLOCK: usize = 64;
 
+/// f32 lanes of one AVX-512 register: the scan's inner loops run over chunks of this many.
+const LANES: usize = 16;
+
 /// One sequence's tiled state -> `[d_inner, d_state]`.
 fn tiled_to_standard(tiled: &[f32], di: usize, n: usize) -> Vec<f32> {
     let mut out = vec![0f32; di * n];
@@ -486,7 +489,20 @@ fn scan_block(io: &ScanIo, a_t: &[f32], d_skip: &[f32], bi: usize, c0: usize, st
             let (bk, ck) = (bm[k], cm[k]);
             let ak = &a_t[k * di + c0..k * di + c0 + width];
             let sk = &mut st[k * width..(k + 1) * width];
-            for j in 0..width {
+            // Fixed 16-lane chunks: the compiler keeps these in vector registers (a plain
+            // loop over the slices fell back to scalar code behind its overlap checks).
+            let mut lanes = out.chunks_exact_mut(LANES).zip(sk.chunks_exact_mut(LANES)).zip(ak.chunks_exact(LANES)).zip(delta.chunks_exact(LANES).zip(du.chunks_exact(LANES)));
+            for (((o, s), a), (d, u)) in &mut lanes {
+                let (o, s): (&mut [f32; LANES], &mut [f32; LANES]) = (o.try_into().expect("lane chunk"), s.try_into().expect("lane chunk"));
+                let (a, d, u): (&[f32; LANES], &[f32; LANES], &[f32; LANES]) = (a.try_into().expect("lane chunk"), d.try_into().expect("lane chunk"), u.try_into().expect("lane chunk"));
+                for j in 0..LANES {
+                    let v = fast_exp(d[j] * a[j]) * s[j] + u[j] * bk;
+                    s[j] = v;
+                    o[j] += v * ck;
+                }
+            }
+            let done = width - width % LANES;
+            for j in done..width {
                 let v = fast_exp(delta[j] * ak[j]) * sk[j] + du[j] * bk;
                 sk[j] = v;
                 out[j] += v * ck;

@@ -511,7 +511,7 @@ impl<'m> OfficialSession<'m> {
         if self.finished {
             return Err(ModelError::Input("features after finish".into()));
         }
-        if rows.len() % 3 != 0 {
+        if !rows.len().is_multiple_of(3) {
             return Err(ModelError::Input(format!("{} feature values are not rows of 3", rows.len())));
         }
         if let Some(bad) = rows.iter().position(|v| !v.is_finite()) {

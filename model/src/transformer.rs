@@ -109,13 +109,12 @@ impl MultiheadAttention {
 
     fn step_attend<'a>(&self, caches: &mut [&mut KvCache], rows: impl Fn(usize) -> (&'a [f32], &'a [f32], &'a [f32])) -> Result<Vec<f32>> {
         let d = self.d;
-        let mut out = Vec::with_capacity(caches.len() * d);
+        let mut out = vec![0f32; caches.len() * d];
+        let mut scores = Vec::new();
         for (i, cache) in caches.iter_mut().enumerate() {
             let (q, k, v) = rows(i);
             cache.push(k, v)?;
-            let len = cache.len();
-            let o = attention_raw(&Heads { q, k: &cache.k, v: &cache.v, q_rs: d, kv_rs: d, b: 1, tq: 1, tk: len, h: self.n_head, dh: d / self.n_head }, None)?;
-            out.extend_from_slice(&o);
+            attend_one(q, cache.keys(), cache.values(), self.n_head, &mut scores, &mut out[i * d..(i + 1) * d]);
         }
         Ok(out)
     }
@@ -164,20 +163,25 @@ impl AttentionSpan {
     }
 }
 
-/// The keys and values of the last `window` frames of one attention layer of one stream,
-/// oldest first (`[len, d]` each).
+/// The keys and values of the last `window` frames of one attention layer of one stream
+/// (`[len, d]` each). Rows are kept in a ring: once the window is full, a new frame
+/// overwrites the oldest, so a push copies one row instead of moving the window. Attention
+/// does not depend on the order of its keys (positions are added before the projections),
+/// so [`Self::keys`] and [`Self::values`] hand out the rows in storage order.
 #[derive(Clone, Debug, PartialEq)]
 pub struct KvCache {
     window: usize,
     d: usize,
     k: Vec<f32>,
     v: Vec<f32>,
+    /// Row the next push writes once the window is full (the oldest row).
+    next: usize,
 }
 
 impl KvCache {
     /// An empty cache of `window` frames of width `d`.
     pub fn new(window: usize, d: usize) -> Self {
-        Self { window: window.max(1), d, k: Vec::with_capacity(window * d), v: Vec::with_capacity(window * d) }
+        Self { window: window.max(1), d, k: Vec::with_capacity(window * d), v: Vec::with_capacity(window * d), next: 0 }
     }
 
     /// Frames held.
@@ -195,18 +199,81 @@ impl KvCache {
         (self.k.capacity() + self.v.capacity()) * std::mem::size_of::<f32>()
     }
 
-    /// Appends one frame's key and value, dropping the oldest beyond the window.
+    /// The keys held, `[len, d]`, in storage (not time) order.
+    pub fn keys(&self) -> &[f32] {
+        &self.k
+    }
+
+    /// The values held, `[len, d]`, in the order of [`Self::keys`].
+    pub fn values(&self) -> &[f32] {
+        &self.v
+    }
+
+    /// Appends one frame's key and value, replacing the oldest beyond the window.
     pub fn push(&mut self, k: &[f32], v: &[f32]) -> Result<()> {
         if k.len() != self.d || v.len() != self.d {
             candle_core::bail!("kv cache of width {} got rows of {} and {}", self.d, k.len(), v.len());
         }
-        if self.len() == self.window {
-            self.k.drain(..self.d);
-            self.v.drain(..self.d);
+        if self.len() < self.window {
+            self.k.extend_from_slice(k);
+            self.v.extend_from_slice(v);
+        } else {
+            let row = self.next * self.d..(self.next + 1) * self.d;
+            self.k[row.clone()].copy_from_slice(k);
+            self.v[row].copy_from_slice(v);
+            self.next = (self.next + 1) % self.window;
         }
-        self.k.extend_from_slice(k);
-        self.v.extend_from_slice(v);
         Ok(())
+    }
+}
+
+/// Attention of one query row over `len` cached rows, all heads: `q [d]`, `k, v [len, d]`
+/// (`d = h * dh`), written into `out [d]`. `scores` is scratch space. The loops run along
+/// `d` (every head at once), so they vectorise whatever the head width.
+fn attend_one(q: &[f32], k: &[f32], v: &[f32], h: usize, scores: &mut Vec<f32>, out: &mut [f32]) {
+    let d = q.len();
+    let len = k.len() / d.max(1);
+    let dh = d / h.max(1);
+    let scale = 1.0 / (dh as f32).sqrt();
+    // scores[t * h + hh] = q_hh . k_t,hh
+    scores.clear();
+    scores.resize(len * h, 0.0);
+    let mut prod = vec![0f32; d];
+    for (t, kt) in k.chunks_exact(d).enumerate() {
+        for ((p, &a), &b) in prod.iter_mut().zip(q).zip(kt) {
+            *p = a * b;
+        }
+        for (hh, seg) in prod.chunks_exact(dh).enumerate() {
+            scores[t * h + hh] = seg.iter().sum::<f32>() * scale;
+        }
+    }
+    // Softmax over t for each head.
+    let mut max = vec![f32::NEG_INFINITY; h];
+    for row in scores.chunks_exact(h) {
+        for (m, &x) in max.iter_mut().zip(row) {
+            *m = m.max(x);
+        }
+    }
+    let mut sum = vec![0f32; h];
+    for row in scores.chunks_exact_mut(h) {
+        for ((x, &m), s) in row.iter_mut().zip(&max).zip(sum.iter_mut()) {
+            *x = (*x - m).exp();
+            *s += *x;
+        }
+    }
+    for s in sum.iter_mut() {
+        *s = 1.0 / *s;
+    }
+    // out_hh = sum_t p_t,hh v_t,hh; the weight of each element is its head's.
+    out.fill(0.0);
+    let mut w = vec![0f32; d];
+    for (row, vt) in scores.chunks_exact(h).zip(v.chunks_exact(d)) {
+        for (hh, seg) in w.chunks_exact_mut(dh).enumerate() {
+            seg.fill(row[hh] * sum[hh]);
+        }
+        for ((o, &wv), &x) in out.iter_mut().zip(&w).zip(vt) {
+            *o += wv * x;
+        }
     }
 }
 

@@ -525,3 +525,20 @@ mod session {
         assert!(!released.is_empty());
     }
 }
+
+#[test]
+fn kv_cache_keeps_exactly_the_last_window_rows() {
+    let mut cache = KvCache::new(3, 2);
+    let bytes = cache.size_bytes();
+    for i in 0..7 {
+        let (k, v) = ([i as f32, 0.5], [10.0 + i as f32, -1.0]);
+        cache.push(&k, &v).expect("push");
+        assert_eq!(cache.len(), (i + 1).min(3));
+    }
+    // Rows 4, 5, 6 remain (in ring order), each key still paired with its value.
+    let mut rows: Vec<(f32, f32)> = cache.keys().chunks_exact(2).zip(cache.values().chunks_exact(2)).map(|(k, v)| (k[0], v[0])).collect();
+    rows.sort_by(|a, b| a.0.total_cmp(&b.0));
+    assert_eq!(rows, vec![(4.0, 14.0), (5.0, 15.0), (6.0, 16.0)]);
+    assert_eq!(cache.size_bytes(), bytes, "the ring never grows");
+    assert!(cache.push(&[1.0], &[1.0, 2.0]).is_err(), "rows of the wrong width are refused");
+}

@@ -147,6 +147,9 @@ pub struct Config {
     pub allowed_origins: Vec<String>,
     /// Inference worker threads.
     pub workers: usize,
+    /// How long a worker with several sessions gathers input before a batched step
+    /// (latency against batching efficiency; 0 = step as soon as anything arrives).
+    pub batch_window: Duration,
     /// Directory served at `/` (the web client), if any.
     pub web_root: Option<PathBuf>,
     /// Largest `POST /v1/generate` request body in bytes (`body_too_large`, 413).
@@ -171,6 +174,7 @@ impl Default for Config {
             token: None,
             allowed_origins: Vec::new(),
             workers: default_workers(),
+            batch_window: Duration::from_millis(DEFAULT_BATCH_WINDOW_MS),
             web_root: Some(default_web_root()),
             max_body_bytes: DEFAULT_MAX_BODY_BYTES,
             max_audio_seconds: DEFAULT_MAX_AUDIO_SECONDS,
@@ -185,6 +189,9 @@ pub const DEFAULT_MAX_BODY_BYTES: usize = 100 << 20;
 pub const DEFAULT_MAX_AUDIO_SECONDS: u32 = 600;
 /// Default of [`Config::max_jobs`].
 pub const DEFAULT_MAX_JOBS: usize = 2;
+
+/// Default of [`Config::batch_window`], milliseconds.
+pub const DEFAULT_BATCH_WINDOW_MS: u64 = 10;
 
 /// Default of [`Config::resume_grace`], seconds.
 pub const DEFAULT_RESUME_GRACE_SECONDS: u64 = 30;
@@ -256,6 +263,9 @@ pub struct Cli {
     /// Inference worker threads (default: number of cores).
     #[arg(long, env = "MAMBATALK_WORKERS")]
     pub workers: Option<usize>,
+    /// Milliseconds a worker gathers input from its sessions before a batched step (0 = none).
+    #[arg(long, env = "MAMBATALK_BATCH_WINDOW_MS", default_value_t = DEFAULT_BATCH_WINDOW_MS)]
+    pub batch_window_ms: u64,
     /// Directory served at `/` (default: the repository's web_client).
     #[arg(long, env = "MAMBATALK_WEB_ROOT")]
     pub web_root: Option<PathBuf>,
@@ -292,6 +302,7 @@ impl Cli {
             token: self.token.clone().filter(|t| !t.is_empty()),
             allowed_origins: self.allowed_origins.iter().map(|o| o.trim().to_owned()).filter(|o| !o.is_empty()).collect(),
             workers: self.workers.unwrap_or_else(default_workers).max(1),
+            batch_window: Duration::from_millis(self.batch_window_ms.min(1000)),
             web_root: Some(self.web_root.clone().unwrap_or_else(default_web_root)),
             max_body_bytes: self.max_body_bytes,
             max_audio_seconds: self.max_audio_seconds,

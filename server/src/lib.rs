@@ -80,7 +80,7 @@ pub async fn serve(
             .await
             .map_err(|e| ServerError::Internal(format!("model loader panicked: {e}")))??
     };
-    let pool = Arc::new(pool::Pool::start(model, config.workers.max(1), config.output_queue_frames)?);
+    let pool = Arc::new(pool::Pool::start(model, config.workers.max(1), config.output_queue_frames, config.batch_window)?);
     let model_info = Arc::new(pool.model_info(&config.model));
     let token = CancellationToken::new();
     let state = AppState {

@@ -136,7 +136,7 @@ pub struct Pool {
 
 impl Pool {
     /// Starts `workers` threads serving `model`.
-    pub fn start(model: Arc<StreamModel>, workers: usize, queue_frames: usize) -> Result<Self, ServerError> {
+    pub fn start(model: Arc<StreamModel>, workers: usize, queue_frames: usize, batch_window: std::time::Duration) -> Result<Self, ServerError> {
         let mut list = Vec::with_capacity(workers);
         for index in 0..workers.max(1) {
             let (tx, rx) = mpsc::channel(COMMAND_QUEUE);
@@ -148,7 +148,7 @@ impl Pool {
             let model = model.clone();
             std::thread::Builder::new()
                 .name(format!("mambatalk-infer-{index}"))
-                .spawn(move || pool.install(move || worker_loop(&model, rx, index)))
+                .spawn(move || pool.install(move || worker_loop(&model, rx, index, batch_window)))
                 .map_err(|e| ServerError::Worker(e.to_string()))?;
             list.push(Worker { tx, load: Arc::new(AtomicUsize::new(0)) });
         }
@@ -348,13 +348,11 @@ const SAMPLES_PER_FRAME: usize = 533;
 /// Most 16 kHz samples fed to one session per worker round: 4 frames.
 const FEED_PER_ROUND: usize = 4 * SAMPLES_PER_FRAME;
 
-/// How long a worker with several sessions gathers input before a batched step.
-const BATCH_WINDOW: std::time::Duration = std::time::Duration::from_millis(10);
-
 /// The body of one worker thread.
-fn worker_loop(model: &StreamModel, mut rx: mpsc::Receiver<Command>, index: usize) {
+fn worker_loop(model: &StreamModel, mut rx: mpsc::Receiver<Command>, index: usize, batch_window: std::time::Duration) {
     let mut slots: HashMap<u64, Slot<'_>> = HashMap::new();
     let mut dirty: HashSet<u64> = HashSet::new();
+    let mut last_round = Instant::now();
     debug!(worker = index, "inference worker started");
     loop {
         // Block for commands only when no session can make progress by itself.
@@ -371,21 +369,26 @@ fn worker_loop(model: &StreamModel, mut rx: mpsc::Receiver<Command>, index: usiz
             }
         };
         if let Some(cmd) = first {
-            // With several sessions, gather input for a short window before stepping, so that
-            // one batched step serves many sessions (a frame is due only every 33 ms, and a
-            // lone session costs as much per step as dozens batched).
-            let window_end = std::time::Instant::now() + if slots.len() > 1 { BATCH_WINDOW } else { std::time::Duration::ZERO };
+            // With several sessions, rounds start at most every `batch_window`: input that
+            // arrives sooner waits for the rest of the window, so that one batched step
+            // serves many sessions (a lone session costs almost as much per step as dozens
+            // batched). Under load a step outlasts the window and the next round starts at
+            // once with everything that arrived meanwhile.
+            let now = Instant::now();
+            let window_end = if slots.len() > 1 { (last_round + batch_window).max(now) } else { now };
             handle(model, &mut slots, &mut dirty, cmd);
             loop {
                 while let Ok(cmd) = rx.try_recv() {
                     handle(model, &mut slots, &mut dirty, cmd);
                 }
-                if std::time::Instant::now() >= window_end {
+                let now = Instant::now();
+                if now >= window_end {
                     break;
                 }
-                std::thread::sleep(std::time::Duration::from_micros(500));
+                std::thread::sleep((window_end - now).min(std::time::Duration::from_micros(500)));
             }
         }
+        last_round = Instant::now();
         slots.retain(|_, s| !s.shared.closed.load(Ordering::Acquire));
         // Feed each session as much audio as its output budget allows, at most a few frames'
         // worth per round: frames leave after every round, so a client that sends a whole

@@ -52,6 +52,7 @@ pub fn test_config() -> Config {
         token: None,
         allowed_origins: Vec::new(),
         workers: 1,
+        batch_window: Duration::from_millis(mambatalk_server::config::DEFAULT_BATCH_WINDOW_MS),
         web_root: None,
         max_body_bytes: 32 << 20,
         max_audio_seconds: 120,
