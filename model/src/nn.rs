@@ -136,6 +136,10 @@ pub(crate) unsafe fn sgemm(g: &Gemm) -> Result<()> {
 /// # Safety
 /// As [`sgemm`].
 pub(crate) unsafe fn sgemm_scaled(g: &Gemm, scale: f32) -> Result<()> {
+    // SAFETY: forwarded from the caller.
+    if unsafe { small::try_run(g, scale) } {
+        return Ok(());
+    }
     if g.m == 1 && g.n > 1 {
         // gemm takes a matrix-vector path for one row, with another summation order than its
         // matrix kernels: compute two identical rows instead, so that a row's result never
@@ -207,6 +211,135 @@ pub(crate) unsafe fn sgemm_scaled(g: &Gemm, scale: f32) -> Result<()> {
         }
     });
     Ok(())
+}
+
+/// Products of a few rows (the batched streaming steps: one row per session) by a row-major
+/// weight, without packing.
+///
+/// gemm packs its operands on every call; for a handful of rows that costs about as much as
+/// the product, and the weight has to come from memory anyway (the model's weights do not fit
+/// in the core's caches). This kernel reads the weight in place, 48 columns (three AVX-512
+/// registers) at a time, against up to 8 rows (24 accumulators), summing over `k` in order.
+/// Every row is computed the same way whatever the number of rows, so a session stepped
+/// alone and stepped with others get identical results.
+mod small {
+    use super::Gemm;
+
+    /// Most rows handled here; taller products go to gemm.
+    pub const MAX_ROWS: usize = 48;
+    /// Columns per tile (three 16-lane registers).
+    const COLS: usize = 48;
+    /// Rows per tile.
+    const ROWS: usize = 8;
+    /// Rows of the weight prefetched ahead of the one in use.
+    const PREFETCH: usize = 8;
+
+    /// Runs `g` here if it qualifies (few rows, unit-stride operands, AVX-512); returns false
+    /// otherwise, and then has done nothing.
+    ///
+    /// # Safety
+    /// As [`super::sgemm`].
+    pub unsafe fn try_run(g: &Gemm, scale: f32) -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if g.m == 0 || g.m > MAX_ROWS || g.n == 0 || g.k == 0 || g.rhs_cs != 1 || g.rhs_rs < g.n as isize {
+                return false;
+            }
+            if !std::arch::is_x86_feature_detected!("avx512f") {
+                return false;
+            }
+            // SAFETY: the CPU has AVX-512F; the caller guarantees the memory.
+            unsafe { run_avx512(g, scale) };
+            true
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = (g, scale);
+            false
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn run_avx512(g: &Gemm, scale: f32) {
+        let mut j0 = 0;
+        while j0 < g.n {
+            let w = (g.n - j0).min(COLS);
+            let mut i0 = 0;
+            while i0 < g.m {
+                let r = (g.m - i0).min(ROWS);
+                // SAFETY: the tile [i0, i0 + r) x [j0, j0 + w) lies inside the product.
+                unsafe {
+                    match r {
+                        1 => tile::<1>(g, scale, i0, j0, w),
+                        2 => tile::<2>(g, scale, i0, j0, w),
+                        3 => tile::<3>(g, scale, i0, j0, w),
+                        4 => tile::<4>(g, scale, i0, j0, w),
+                        5 => tile::<5>(g, scale, i0, j0, w),
+                        6 => tile::<6>(g, scale, i0, j0, w),
+                        7 => tile::<7>(g, scale, i0, j0, w),
+                        _ => tile::<8>(g, scale, i0, j0, w),
+                    }
+                }
+                i0 += r;
+            }
+            j0 += w;
+        }
+    }
+
+    /// `R` rows from `i0` times columns `[j0, j0 + w)` (`w <= 48`; masked beyond).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn tile<const R: usize>(g: &Gemm, scale: f32, i0: usize, j0: usize, w: usize) {
+        use std::arch::x86_64::*;
+        let mask = |v: usize| -> __mmask16 {
+            let lanes = w.saturating_sub(16 * v).min(16);
+            if lanes == 16 { 0xffff } else { ((1u32 << lanes) - 1) as __mmask16 }
+        };
+        let (m0, m1, m2) = (mask(0), mask(1), mask(2));
+        let mut acc = [[_mm512_setzero_ps(); 3]; R];
+        // SAFETY (whole body): rows i0..i0+R of lhs hold k values each; rhs rows hold n
+        // values at stride rhs_rs and the masked loads stay within columns j0..j0+w; dst
+        // rows i0..i0+R hold n values at stride dst_rs.
+        unsafe {
+            let lhs: [*const f32; R] = std::array::from_fn(|i| g.lhs.add((i0 + i) * g.lhs_rs));
+            let mut wrow = g.rhs.add(j0);
+            for kk in 0..g.k {
+                // The weight comes from beyond the core's caches, one strided row per step
+                // of k: ask for the row PREFETCH steps ahead (the hardware prefetcher does
+                // not follow this pattern well).
+                if kk + PREFETCH < g.k {
+                    let ahead = wrow.offset(PREFETCH as isize * g.rhs_rs) as *const i8;
+                    _mm_prefetch::<_MM_HINT_T0>(ahead);
+                    _mm_prefetch::<_MM_HINT_T0>(ahead.add(64));
+                    _mm_prefetch::<_MM_HINT_T0>(ahead.add(128));
+                }
+                let w0 = _mm512_maskz_loadu_ps(m0, wrow);
+                let w1 = _mm512_maskz_loadu_ps(m1, wrow.add(16));
+                let w2 = _mm512_maskz_loadu_ps(m2, wrow.add(32));
+                for i in 0..R {
+                    let x = _mm512_set1_ps(*lhs[i].add(kk));
+                    acc[i][0] = _mm512_fmadd_ps(x, w0, acc[i][0]);
+                    acc[i][1] = _mm512_fmadd_ps(x, w1, acc[i][1]);
+                    acc[i][2] = _mm512_fmadd_ps(x, w2, acc[i][2]);
+                }
+                wrow = wrow.offset(g.rhs_rs);
+            }
+            let sv = _mm512_set1_ps(scale);
+            for (i, a) in acc.iter().enumerate() {
+                let d = g.dst.add((i0 + i) * g.dst_rs + j0);
+                for (v, (&av, m)) in a.iter().zip([m0, m1, m2]).enumerate() {
+                    if m == 0 {
+                        continue;
+                    }
+                    let p = d.add(16 * v);
+                    let y = if g.accumulate { _mm512_fmadd_ps(sv, av, _mm512_maskz_loadu_ps(m, p)) } else { _mm512_mul_ps(sv, av) };
+                    _mm512_mask_storeu_ps(p, m, y);
+                }
+            }
+        }
+    }
 }
 
 impl Module for Linear {
@@ -651,4 +784,73 @@ pub fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
 /// A new CPU tensor from owned f32 data.
 pub fn tensor_from_vec(data: Vec<f32>, shape: &[usize], device: &Device) -> Result<Tensor> {
     Tensor::from_vec(data, shape, device)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Gemm, sgemm_scaled};
+
+    /// `dst (+)= scale * lhs * rhs` in f64, as the reference.
+    fn naive(m: usize, n: usize, k: usize, lhs: &[f32], lhs_rs: usize, rhs: &[f32], rhs_rs: usize, dst: &mut [f32], dst_rs: usize, accumulate: bool, scale: f32) {
+        for i in 0..m {
+            for j in 0..n {
+                let s: f64 = (0..k).map(|kk| lhs[i * lhs_rs + kk] as f64 * rhs[kk * rhs_rs + j] as f64).sum();
+                let d = &mut dst[i * dst_rs + j];
+                *d = if accumulate { *d + (scale as f64 * s) as f32 } else { (scale as f64 * s) as f32 };
+            }
+        }
+    }
+
+    fn small_kernel_available() -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            std::arch::is_x86_feature_detected!("avx512f")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    }
+
+    fn values(len: usize, seed: u32) -> Vec<f32> {
+        (0..len).map(|i| (((i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed) >> 8) % 1000) as f32 / 500.0 - 1.0).collect()
+    }
+
+    /// Few-row products (the streaming path, any tile remainder, padded strides) and taller
+    /// ones (gemm) both match the reference; a row's result does not depend on the row count.
+    #[test]
+    fn products_of_every_shape_match_the_reference() {
+        for &(m, n, k) in &[(1, 1, 1), (1, 61, 7), (3, 16, 128), (8, 48, 64), (9, 100, 33), (17, 384, 128), (48, 40, 256), (49, 130, 20), (64, 512, 128)] {
+            for accumulate in [false, true] {
+                let (lhs_rs, rhs_rs, dst_rs) = (k + 3, n + 5, n + 2);
+                let lhs = values(m * lhs_rs, 1);
+                let rhs = values(k * rhs_rs, 2);
+                let init = values(m * dst_rs, 3);
+                let (mut got, mut want) = (init.clone(), init.clone());
+                let scale = 0.75;
+                let g = Gemm { m, n, k, dst: got.as_mut_ptr(), dst_rs, lhs: lhs.as_ptr(), lhs_rs, rhs: rhs.as_ptr(), rhs_rs: rhs_rs as isize, rhs_cs: 1, accumulate };
+                // SAFETY: every buffer holds the rows and strides described.
+                unsafe { sgemm_scaled(&g, scale).expect("product") };
+                naive(m, n, k, &lhs, lhs_rs, &rhs, rhs_rs, &mut want, dst_rs, accumulate, scale);
+                for i in 0..m {
+                    for j in 0..dst_rs {
+                        let (a, b) = (got[i * dst_rs + j], want[i * dst_rs + j]);
+                        if j >= n {
+                            assert_eq!(a, init[i * dst_rs + j], "padding column {j} of row {i} was written ({m}x{n}x{k})");
+                        } else {
+                            assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{m}x{n}x{k} acc={accumulate}: [{i},{j}] {a} vs {b}");
+                        }
+                    }
+                }
+                // Row 0 alone equals row 0 of the batch, bit for bit (the few-row kernel).
+                if m <= super::small::MAX_ROWS && small_kernel_available() {
+                    let mut one = init[..dst_rs].to_vec();
+                    let g1 = Gemm { m: 1, dst: one.as_mut_ptr(), ..g };
+                    // SAFETY: as above, one row.
+                    unsafe { sgemm_scaled(&g1, scale).expect("product") };
+                    assert_eq!(&one[..n], &got[..n], "{m}x{n}x{k}: a row alone differs from the same row in a batch");
+                }
+            }
+        }
+    }
 }

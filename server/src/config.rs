@@ -191,7 +191,7 @@ pub const DEFAULT_MAX_AUDIO_SECONDS: u32 = 600;
 pub const DEFAULT_MAX_JOBS: usize = 2;
 
 /// Default of [`Config::batch_window`], milliseconds.
-pub const DEFAULT_BATCH_WINDOW_MS: u64 = 10;
+pub const DEFAULT_BATCH_WINDOW_MS: u64 = 5;
 
 /// Default of [`Config::resume_grace`], seconds.
 pub const DEFAULT_RESUME_GRACE_SECONDS: u64 = 30;
