@@ -1,9 +1,10 @@
 //! Times batched one-frame streaming steps on one thread, the way a server worker runs them:
 //! `n` warmed-up sessions each get one frame of audio (533 or 534 samples), then one
 //! `advance_sessions` call steps them together. Prints the median and 10th-percentile step
-//! time over 300 steps. Random (seeded) weights of the default stream architecture.
+//! time over 300 steps. Random (seeded) weights of the default stream architecture, or a
+//! checkpoint (config in `PATH.json`) as the second argument.
 //!
-//! `cargo run --release -p mambatalk-model --example stream_step_timing -- 32`
+//! `cargo run --release -p mambatalk-model --example stream_step_timing -- 32 [server/model/default.safetensors]`
 
 use candle_core::{DType, Device};
 use mambatalk_model::stream::session::{SessionConfig, StreamModel, StreamModelConfig, StreamSession, advance_sessions};
@@ -11,7 +12,13 @@ use mambatalk_model::weights::seeded_var_builder;
 
 fn main() -> anyhow::Result<()> {
     let dev = Device::Cpu;
-    let model = StreamModel::from_var_builder(StreamModelConfig::default_stream(), seeded_var_builder(7, DType::F32, &dev))?;
+    let model = match std::env::args().nth(2) {
+        Some(path) => {
+            let cfg: StreamModelConfig = serde_json::from_str(&std::fs::read_to_string(format!("{path}.json"))?)?;
+            StreamModel::from_weights(cfg, &mambatalk_model::weights::Weights::from_safetensors(&path, &dev)?, &dev)?
+        }
+        None => StreamModel::from_var_builder(StreamModelConfig::default_stream(), seeded_var_builder(7, DType::F32, &dev))?,
+    };
     let pcm: Vec<f32> = (0..16000 * 20).map(|i| ((i as f32 * 0.031).sin() * (i as f32 * 0.0011).sin() + 0.05 * (i as f32 * 1.3).cos()) * 0.3).collect();
     let n: usize = match std::env::args().nth(1) {
         Some(s) => s.parse()?,

@@ -17,6 +17,8 @@ pub struct Linear {
     weight: Tensor,
     bias: Option<Tensor>,
     transposed: bool,
+    /// The `[in, out]` weight as f16 when that is exact (built on first use).
+    half: std::sync::Arc<std::sync::OnceLock<Option<small::HalfWeight>>>,
 }
 
 impl Linear {
@@ -35,9 +37,9 @@ impl Linear {
     /// Wraps existing tensors (`weight [out, in]`).
     pub fn from_tensors(weight: Tensor, bias: Option<Tensor>) -> Result<Self> {
         if weight.track_op() || !weight.device().is_cpu() || weight.dtype() != DType::F32 {
-            return Ok(Self { weight, bias, transposed: false });
+            return Ok(Self { weight, bias, transposed: false, half: Default::default() });
         }
-        Ok(Self { weight: weight.t()?.contiguous()?, bias, transposed: true })
+        Ok(Self { weight: weight.t()?.contiguous()?, bias, transposed: true, half: Default::default() })
     }
 
     /// `weight [out, in]` (a view when stored transposed).
@@ -69,6 +71,13 @@ impl Linear {
             })?;
         }
         let accumulate = self.bias.is_some();
+        if let Some(hw) = half_weight(&self.half, &self.weight, m <= small::MAX_ROWS) {
+            // SAFETY: out is m x n, xs is m x k (row-major), the weight is k x n.
+            let done = with_f32(x, |xs| unsafe { small::run_half(m, xs.as_ptr(), k, hw, out.as_mut_ptr(), n, accumulate) })?;
+            if done {
+                return Tensor::from_vec(out, (m, n), x.device());
+            }
+        }
         with_f32(x, |xs| {
             with_f32(&self.weight, |w| {
                 // SAFETY: out is m x n, xs is m x k, w is k x n, all row-major.
@@ -91,6 +100,19 @@ impl Linear {
         })???;
         Tensor::from_vec(out, (m, n), x.device())
     }
+}
+
+/// The f16 copy of a row-major `[k, n]` f32 weight kept in `cell` (built on the first call
+/// that `wanted` it), if the weight is exactly representable in f16.
+fn half_weight<'a>(cell: &'a std::sync::OnceLock<Option<small::HalfWeight>>, weight: &Tensor, wanted: bool) -> Option<&'a small::HalfWeight> {
+    if !wanted && cell.get().is_none() {
+        return None;
+    }
+    cell.get_or_init(|| {
+        let (k, n) = weight.dims2().ok()?;
+        with_f32(weight, |w| small::HalfWeight::exact(w, k, n)).ok().flatten()
+    })
+    .as_ref()
 }
 
 /// One f32 matrix product `dst[m, n] (+)= lhs[m, k] * rhs[k, n]`; `lhs` has unit column
@@ -256,6 +278,172 @@ mod small {
         {
             let _ = (g, scale);
             false
+        }
+    }
+
+    /// A row-major weight `[k, n]` held as f16, rows padded to a multiple of 16 columns, for
+    /// weights that are exactly representable in f16 (a model stored in f16, as the default
+    /// one is). The few-row kernel then reads half the bytes and computes exactly the same
+    /// products as with the f32 copy.
+    #[derive(Clone, Debug)]
+    pub struct HalfWeight {
+        data: Vec<u16>,
+        k: usize,
+        n: usize,
+        stride: usize,
+    }
+
+    impl HalfWeight {
+        /// The f16 copy of `w [k, n]` (row-major), if every value converts exactly and the
+        /// CPU has the kernel; None otherwise.
+        pub fn exact(w: &[f32], k: usize, n: usize) -> Option<Self> {
+            if w.len() != k * n || k == 0 || n == 0 || !available() {
+                return None;
+            }
+            let stride = n.div_ceil(16) * 16;
+            let mut data = vec![0u16; k * stride];
+            for (row, src) in data.chunks_exact_mut(stride).zip(w.chunks_exact(n)) {
+                for (d, &v) in row.iter_mut().zip(src) {
+                    let h = half::f16::from_f32(v);
+                    if h.to_f32() != v {
+                        return None;
+                    }
+                    *d = h.to_bits();
+                }
+            }
+            Some(Self { data, k, n, stride })
+        }
+    }
+
+    fn available() -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            std::arch::is_x86_feature_detected!("avx512f")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    }
+
+    /// `dst[m, n] (+)= lhs[m, k] * w` for `m <= MAX_ROWS` (`lhs` row stride `lhs_rs`, `dst`
+    /// row stride `dst_rs`); false (nothing done) for taller products.
+    ///
+    /// # Safety
+    /// `lhs` and `dst` must hold the rows described; `dst` must not overlap `lhs`.
+    pub unsafe fn run_half(m: usize, lhs: *const f32, lhs_rs: usize, w: &HalfWeight, dst: *mut f32, dst_rs: usize, accumulate: bool) -> bool {
+        if m == 0 || m > MAX_ROWS {
+            return false;
+        }
+        #[cfg(target_arch = "x86_64")]
+        {
+            // SAFETY: HalfWeight only exists where AVX-512F is available; memory per the caller.
+            unsafe { run_half_avx512(m, lhs, lhs_rs, w, dst, dst_rs, accumulate) };
+            true
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = (lhs, lhs_rs, w, dst, dst_rs, accumulate);
+            false
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn run_half_avx512(m: usize, lhs: *const f32, lhs_rs: usize, w: &HalfWeight, dst: *mut f32, dst_rs: usize, accumulate: bool) {
+        let mut j0 = 0;
+        while j0 < w.n {
+            let cols = (w.n - j0).min(COLS);
+            let mut i0 = 0;
+            while i0 < m {
+                let r = (m - i0).min(ROWS);
+                let t = HalfTile { lhs, lhs_rs, w, dst, dst_rs, accumulate, i0, j0, cols };
+                // SAFETY: the tile lies inside the product; vectors read stay within the
+                // padded row (its stride is a multiple of 16).
+                unsafe {
+                    match cols.div_ceil(16) {
+                        1 => half_rows::<1>(&t, r),
+                        2 => half_rows::<2>(&t, r),
+                        _ => half_rows::<3>(&t, r),
+                    }
+                }
+                i0 += r;
+            }
+            j0 += cols;
+        }
+    }
+
+    /// One tile of [`run_half`]: rows `[i0, i0 + R)`, columns `[j0, j0 + cols)`.
+    struct HalfTile<'a> {
+        lhs: *const f32,
+        lhs_rs: usize,
+        w: &'a HalfWeight,
+        dst: *mut f32,
+        dst_rs: usize,
+        accumulate: bool,
+        i0: usize,
+        j0: usize,
+        cols: usize,
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn half_rows<const V: usize>(t: &HalfTile, r: usize) {
+        // SAFETY: forwarded.
+        unsafe {
+            match r {
+                1 => half_tile::<1, V>(t),
+                2 => half_tile::<2, V>(t),
+                3 => half_tile::<3, V>(t),
+                4 => half_tile::<4, V>(t),
+                5 => half_tile::<5, V>(t),
+                6 => half_tile::<6, V>(t),
+                7 => half_tile::<7, V>(t),
+                _ => half_tile::<8, V>(t),
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn half_tile<const R: usize, const V: usize>(t: &HalfTile) {
+        use std::arch::x86_64::*;
+        let mut acc = [[_mm512_setzero_ps(); V]; R];
+        // SAFETY (whole body): lhs rows i0..i0+R hold k values; each weight row holds
+        // `stride` (a multiple of 16, >= j0 + 16 V) f16 values; dst rows hold n values and
+        // the stores are masked to columns below n.
+        unsafe {
+            let w = t.w;
+            let lhs: [*const f32; R] = std::array::from_fn(|i| t.lhs.add((t.i0 + i) * t.lhs_rs));
+            let mut wrow = w.data.as_ptr().add(t.j0);
+            for kk in 0..w.k {
+                if kk + PREFETCH < w.k {
+                    let ahead = wrow.add(PREFETCH * w.stride) as *const i8;
+                    _mm_prefetch::<_MM_HINT_T0>(ahead);
+                    _mm_prefetch::<_MM_HINT_T0>(ahead.add(64));
+                }
+                let wv: [__m512; V] = std::array::from_fn(|v| _mm512_cvtph_ps(_mm256_loadu_si256(wrow.add(16 * v) as *const __m256i)));
+                for i in 0..R {
+                    let x = _mm512_set1_ps(*lhs[i].add(kk));
+                    for v in 0..V {
+                        acc[i][v] = _mm512_fmadd_ps(x, wv[v], acc[i][v]);
+                    }
+                }
+                wrow = wrow.add(w.stride);
+            }
+            let one = _mm512_set1_ps(1.0);
+            for (i, a) in acc.iter().enumerate() {
+                let d = t.dst.add((t.i0 + i) * t.dst_rs + t.j0);
+                for (v, &av) in a.iter().enumerate() {
+                    let lanes = t.cols.saturating_sub(16 * v).min(16);
+                    let m: __mmask16 = if lanes == 16 { 0xffff } else { ((1u32 << lanes) - 1) as __mmask16 };
+                    let p = d.add(16 * v);
+                    // The same rounding as the f32 kernel with scale 1.
+                    let y = if t.accumulate { _mm512_fmadd_ps(one, av, _mm512_maskz_loadu_ps(m, p)) } else { _mm512_mul_ps(one, av) };
+                    _mm512_mask_storeu_ps(p, m, y);
+                }
+            }
         }
     }
 
@@ -462,6 +650,8 @@ pub struct Conv1d {
     pad_right: usize,
     /// `[k * in, out]`: row `j * in + i`, column `o` holds `weight[o, i, j]` (built on first use).
     packed: std::sync::Arc<std::sync::OnceLock<(Vec<f32>, Vec<f32>)>>,
+    /// The packed weight as f16 when that is exact (built on the first streaming step).
+    half: std::sync::Arc<std::sync::OnceLock<Option<small::HalfWeight>>>,
 }
 
 impl Conv1d {
@@ -470,7 +660,7 @@ impl Conv1d {
         let bound = 1.0 / ((in_c * k) as f64).sqrt();
         let weight = vb.get_with_hints((out_c, in_c, k), "weight", Init::Uniform { lo: -bound, up: bound })?;
         let bias = vb.get_with_hints(out_c, "bias", Init::Uniform { lo: -bound, up: bound })?;
-        Ok(Self { weight, bias, stride, pad_left: padding, pad_right: padding, packed: Default::default() })
+        Ok(Self { weight, bias, stride, pad_left: padding, pad_right: padding, packed: Default::default(), half: Default::default() })
     }
 
     /// The same conv with `left` zeros before and `right` after the input instead (e.g.
@@ -487,12 +677,12 @@ impl Conv1d {
         let scale = bn.scale()?;
         let weight = self.weight.broadcast_mul(&scale.reshape((scale.elem_count(), 1, 1))?)?;
         let bias = ((&self.bias - &bn.running_mean)? * &scale)?.add(&bn.bias)?;
-        Ok(Self { weight, bias, stride: self.stride, pad_left: self.pad_left, pad_right: self.pad_right, packed: Default::default() })
+        Ok(Self { weight, bias, stride: self.stride, pad_left: self.pad_left, pad_right: self.pad_right, packed: Default::default(), half: Default::default() })
     }
 
     /// Wraps existing tensors: `weight [out, in, k]`, `bias [out]`.
     pub fn from_parts(weight: Tensor, bias: Tensor, stride: usize, padding: usize) -> Self {
-        Self { weight, bias, stride, pad_left: padding, pad_right: padding, packed: Default::default() }
+        Self { weight, bias, stride, pad_left: padding, pad_right: padding, packed: Default::default(), half: Default::default() }
     }
 
     /// Output channels.
@@ -668,9 +858,18 @@ impl Conv1d {
         for _ in 0..n {
             out.extend_from_slice(bias);
         }
+        let half = if n <= small::MAX_ROWS {
+            self.half.get_or_init(|| small::HalfWeight::exact(w, kin, out_c)).as_ref()
+        } else {
+            None
+        };
         // SAFETY: out is n x out_c, cols is n x (k*in_c), w is (k*in_c) x out_c, row-major.
-        unsafe {
-            sgemm(&Gemm { m: n, n: out_c, k: kin, dst: out.as_mut_ptr(), dst_rs: out_c, lhs: cols.as_ptr(), lhs_rs: kin, rhs: w.as_ptr(), rhs_rs: out_c as isize, rhs_cs: 1, accumulate: true })?;
+        let done = half.is_some_and(|hw| unsafe { small::run_half(n, cols.as_ptr(), kin, hw, out.as_mut_ptr(), out_c, true) });
+        if !done {
+            // SAFETY: as above.
+            unsafe {
+                sgemm(&Gemm { m: n, n: out_c, k: kin, dst: out.as_mut_ptr(), dst_rs: out_c, lhs: cols.as_ptr(), lhs_rs: kin, rhs: w.as_ptr(), rhs_rs: out_c as isize, rhs_cs: 1, accumulate: true })?;
+            }
         }
         let ready = states
             .iter_mut()
@@ -791,6 +990,7 @@ mod tests {
     use super::{Gemm, sgemm_scaled};
 
     /// `dst (+)= scale * lhs * rhs` in f64, as the reference.
+    #[allow(clippy::too_many_arguments)]
     fn naive(m: usize, n: usize, k: usize, lhs: &[f32], lhs_rs: usize, rhs: &[f32], rhs_rs: usize, dst: &mut [f32], dst_rs: usize, accumulate: bool, scale: f32) {
         for i in 0..m {
             for j in 0..n {
@@ -799,6 +999,33 @@ mod tests {
                 *d = if accumulate { *d + (scale as f64 * s) as f32 } else { (scale as f64 * s) as f32 };
             }
         }
+    }
+
+    /// A weight exactly representable in f16 runs through the f16 copy and gives the same
+    /// bits as the f32 kernel; one that is not representable gets no f16 copy.
+    #[test]
+    fn f16_weights_give_the_f32_results_bit_for_bit() {
+        for &(m, n, k) in &[(1, 7, 5), (5, 61, 96), (8, 128, 128), (13, 384, 128), (48, 40, 256)] {
+            let w: Vec<f32> = values(k * n, 9).iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
+            let Some(hw) = super::small::HalfWeight::exact(&w, k, n) else {
+                assert!(!small_kernel_available(), "an f16-exact weight got no f16 copy");
+                return;
+            };
+            let lhs = values(m * k, 4);
+            for accumulate in [false, true] {
+                let init = values(m * n, 5);
+                let (mut a, mut b) = (init.clone(), init.clone());
+                // SAFETY: lhs is m x k, the outputs m x n, w k x n, all row-major.
+                assert!(unsafe { super::small::run_half(m, lhs.as_ptr(), k, &hw, a.as_mut_ptr(), n, accumulate) });
+                let g = Gemm { m, n, k, dst: b.as_mut_ptr(), dst_rs: n, lhs: lhs.as_ptr(), lhs_rs: k, rhs: w.as_ptr(), rhs_rs: n as isize, rhs_cs: 1, accumulate };
+                // SAFETY: as above.
+                unsafe { sgemm_scaled(&g, 1.0).expect("product") };
+                assert_eq!(a, b, "{m}x{n}x{k} accumulate={accumulate}");
+            }
+        }
+        let mut w = vec![0.5f32; 16];
+        w[3] = 0.1; // not an f16 value
+        assert!(super::small::HalfWeight::exact(&w, 4, 4).is_none());
     }
 
     fn small_kernel_available() -> bool {

@@ -406,6 +406,36 @@ mod session {
         }
     }
 
+    /// The shipped default model is stored in f16, so its few-row products run on f16
+    /// copies of the weights: chunked sessions still equal the offline run, and batched
+    /// sessions their solo runs.
+    #[test]
+    fn the_shipped_f16_model_keeps_both_equalities() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../server/model/default.safetensors");
+        let cfg: StreamModelConfig = serde_json::from_str(&std::fs::read_to_string(format!("{path}.json")).expect("config")).expect("config json");
+        let model = StreamModel::from_weights(cfg, &mambatalk_model::weights::Weights::from_safetensors(path, &Device::Cpu).expect("weights"), &Device::Cpu).expect("model");
+        let pcm = speech()[16000 * 5..16000 * 17].to_vec();
+        let whole = model.offline(&pcm, &SessionConfig { speaker: 1, ..Default::default() }).expect("offline");
+        for chunk in [320usize, 1601] {
+            let frames = run(&model, &pcm, &mut std::iter::repeat(chunk));
+            let d = frame_diff(&frames, &whole);
+            assert!(d < 1e-4, "chunks of {chunk}: max diff {d}");
+        }
+        let solo = run(&model, &pcm, &mut std::iter::repeat(533));
+        let mut sessions: Vec<StreamSession> = (0..5).map(|i| StreamSession::new(&model, SessionConfig { speaker: 1 + u32::from(i > 0), ..Default::default() }).expect("session")).collect();
+        let mut first = vec![];
+        for c in pcm.chunks(533) {
+            for (i, s) in sessions.iter_mut().enumerate() {
+                let off = (i * 16000) % (pcm.len() - 533);
+                s.feed_pcm(if i == 0 { c } else { &pcm[off..off + c.len()] }).expect("feed");
+            }
+            let mut refs: Vec<&mut StreamSession> = sessions.iter_mut().collect();
+            first.extend(advance_sessions(&model, &mut refs).expect("advance").swap_remove(0));
+        }
+        first.extend(sessions[0].finish().expect("finish"));
+        assert_eq!(frame_diff(&first, &solo), 0.0, "a session batched with others differs from its solo run");
+    }
+
     #[test]
     fn state_size_does_not_grow_and_outputs_stay_finite() {
         let cfg = StreamModelConfig {
