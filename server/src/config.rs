@@ -310,3 +310,24 @@ impl Cli {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(args: &[&str]) -> Config {
+        let mut argv = vec!["mambatalk-server"];
+        argv.extend_from_slice(args);
+        Cli::try_parse_from(argv).expect("arguments").to_config()
+    }
+
+    #[test]
+    fn batch_window_defaults_parses_and_is_bounded() {
+        assert_eq!(parse(&[]).batch_window, Duration::from_millis(DEFAULT_BATCH_WINDOW_MS));
+        assert_eq!(parse(&["--batch-window-ms", "0"]).batch_window, Duration::ZERO);
+        assert_eq!(parse(&["--batch-window-ms", "12"]).batch_window, Duration::from_millis(12));
+        assert_eq!(parse(&["--batch-window-ms", "999999"]).batch_window, Duration::from_secs(1));
+        assert!(Cli::try_parse_from(["mambatalk-server", "--batch-window-ms", "-1"]).is_err());
+        assert_eq!(parse(&["--workers", "3"]).workers, 3);
+    }
+}

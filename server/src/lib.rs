@@ -76,9 +76,13 @@ pub async fn serve(
     let config = Arc::new(config);
     let model = {
         let source = config.model.clone();
-        tokio::task::spawn_blocking(move || source.load())
-            .await
-            .map_err(|e| ServerError::Internal(format!("model loader panicked: {e}")))??
+        tokio::task::spawn_blocking(move || {
+            let model = source.load()?;
+            warm_up(&model)?;
+            Ok::<_, ServerError>(model)
+        })
+        .await
+        .map_err(|e| ServerError::Internal(format!("model loader panicked: {e}")))??
     };
     let pool = Arc::new(pool::Pool::start(model, config.workers.max(1), config.output_queue_frames, config.batch_window)?);
     let model_info = Arc::new(pool.model_info(&config.model));
@@ -116,5 +120,18 @@ pub async fn serve(
     tasks.close();
     tasks.wait().await;
     info!("all sessions finished");
+    Ok(())
+}
+
+/// Runs one short silent session, so that the weight copies the streaming step prepares on
+/// first use (packed convolution weights, f16 copies) exist before the first client arrives
+/// instead of delaying its first frames.
+fn warm_up(model: &mambatalk_model::stream::session::StreamModel) -> Result<(), ServerError> {
+    use mambatalk_model::stream::session::{SessionConfig, StreamSession};
+    let started = std::time::Instant::now();
+    let mut session = StreamSession::new(model, SessionConfig::default())?;
+    session.push_pcm(&[0.0; 8000])?;
+    session.finish()?;
+    tracing::debug!(ms = started.elapsed().as_secs_f64() * 1e3, "model warmed up");
     Ok(())
 }
