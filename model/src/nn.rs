@@ -5,6 +5,8 @@
 //! `weight [out, in, k]` and acts on `[batch, channels, time]`.
 
 use candle_core::{CpuStorage, D, DType, Device, Module, Result, Storage, Tensor};
+
+mod small;
 use candle_nn::{Init, VarBuilder};
 
 /// A PyTorch `nn.Linear`: `y = x W^T + b`, `weight [out, in]`, optional `bias [out]`.
@@ -71,7 +73,7 @@ impl Linear {
             })?;
         }
         let accumulate = self.bias.is_some();
-        if let Some(hw) = half_weight(&self.half, &self.weight, m <= small::MAX_ROWS) {
+        if let Some(hw) = half_weight(&self.half, &self.weight, m <= small::max_rows()) {
             // SAFETY: out is m x n, xs is m x k (row-major), the weight is k x n.
             let done = with_f32(x, |xs| unsafe { small::run_half(m, xs.as_ptr(), k, hw, out.as_mut_ptr(), n, accumulate) })?;
             if done {
@@ -100,6 +102,13 @@ impl Linear {
         })???;
         Tensor::from_vec(out, (m, n), x.device())
     }
+}
+
+/// Rows up to which products run through the few-row kernel of this CPU (0 when it has none,
+/// or `MAMBATALK_FEW_ROW_KERNEL=off`): up to that many sessions per step, a session's frames
+/// do not depend, bit for bit, on which other sessions it is stepped with.
+pub fn few_row_kernel_rows() -> usize {
+    small::max_rows()
 }
 
 /// The f16 copy of a row-major `[k, n]` f32 weight kept in `cell` (built on the first call
@@ -233,301 +242,6 @@ pub(crate) unsafe fn sgemm_scaled(g: &Gemm, scale: f32) -> Result<()> {
         }
     });
     Ok(())
-}
-
-/// Products of a few rows (the batched streaming steps: one row per session) by a row-major
-/// weight, without packing.
-///
-/// gemm packs its operands on every call; for a handful of rows that costs about as much as
-/// the product, and the weight has to come from memory anyway (the model's weights do not fit
-/// in the core's caches). This kernel reads the weight in place, 48 columns (three AVX-512
-/// registers) at a time, against up to 8 rows (24 accumulators), summing over `k` in order.
-/// Every row is computed the same way whatever the number of rows, so a session stepped
-/// alone and stepped with others get identical results.
-mod small {
-    use super::Gemm;
-
-    /// Most rows handled here; taller products go to gemm.
-    pub const MAX_ROWS: usize = 48;
-    /// Columns per tile (three 16-lane registers).
-    const COLS: usize = 48;
-    /// Rows per tile.
-    const ROWS: usize = 8;
-    /// Rows of the weight prefetched ahead of the one in use.
-    const PREFETCH: usize = 8;
-
-    /// Runs `g` here if it qualifies (few rows, unit-stride operands, AVX-512); returns false
-    /// otherwise, and then has done nothing.
-    ///
-    /// # Safety
-    /// As [`super::sgemm`].
-    pub unsafe fn try_run(g: &Gemm, scale: f32) -> bool {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if g.m == 0 || g.m > MAX_ROWS || g.n == 0 || g.k == 0 || g.rhs_cs != 1 || g.rhs_rs < g.n as isize {
-                return false;
-            }
-            if !std::arch::is_x86_feature_detected!("avx512f") {
-                return false;
-            }
-            // SAFETY: the CPU has AVX-512F; the caller guarantees the memory.
-            unsafe { run_avx512(g, scale) };
-            true
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            let _ = (g, scale);
-            false
-        }
-    }
-
-    /// A row-major weight `[k, n]` held as f16, rows padded to a multiple of 16 columns, for
-    /// weights that are exactly representable in f16 (a model stored in f16, as the default
-    /// one is). The few-row kernel then reads half the bytes and computes exactly the same
-    /// products as with the f32 copy.
-    #[derive(Clone, Debug)]
-    pub struct HalfWeight {
-        data: Vec<u16>,
-        k: usize,
-        n: usize,
-        stride: usize,
-    }
-
-    impl HalfWeight {
-        /// The f16 copy of `w [k, n]` (row-major), if every value converts exactly and the
-        /// CPU has the kernel; None otherwise.
-        pub fn exact(w: &[f32], k: usize, n: usize) -> Option<Self> {
-            if w.len() != k * n || k == 0 || n == 0 || !available() {
-                return None;
-            }
-            let stride = n.div_ceil(16) * 16;
-            let mut data = vec![0u16; k * stride];
-            for (row, src) in data.chunks_exact_mut(stride).zip(w.chunks_exact(n)) {
-                for (d, &v) in row.iter_mut().zip(src) {
-                    let h = half::f16::from_f32(v);
-                    if h.to_f32() != v {
-                        return None;
-                    }
-                    *d = h.to_bits();
-                }
-            }
-            Some(Self { data, k, n, stride })
-        }
-    }
-
-    fn available() -> bool {
-        #[cfg(target_arch = "x86_64")]
-        {
-            std::arch::is_x86_feature_detected!("avx512f")
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            false
-        }
-    }
-
-    /// `dst[m, n] (+)= lhs[m, k] * w` for `m <= MAX_ROWS` (`lhs` row stride `lhs_rs`, `dst`
-    /// row stride `dst_rs`); false (nothing done) for taller products.
-    ///
-    /// # Safety
-    /// `lhs` and `dst` must hold the rows described; `dst` must not overlap `lhs`.
-    pub unsafe fn run_half(m: usize, lhs: *const f32, lhs_rs: usize, w: &HalfWeight, dst: *mut f32, dst_rs: usize, accumulate: bool) -> bool {
-        if m == 0 || m > MAX_ROWS {
-            return false;
-        }
-        #[cfg(target_arch = "x86_64")]
-        {
-            // SAFETY: HalfWeight only exists where AVX-512F is available; memory per the caller.
-            unsafe { run_half_avx512(m, lhs, lhs_rs, w, dst, dst_rs, accumulate) };
-            true
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            let _ = (lhs, lhs_rs, w, dst, dst_rs, accumulate);
-            false
-        }
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn run_half_avx512(m: usize, lhs: *const f32, lhs_rs: usize, w: &HalfWeight, dst: *mut f32, dst_rs: usize, accumulate: bool) {
-        let mut j0 = 0;
-        while j0 < w.n {
-            let cols = (w.n - j0).min(COLS);
-            let mut i0 = 0;
-            while i0 < m {
-                let r = (m - i0).min(ROWS);
-                let t = HalfTile { lhs, lhs_rs, w, dst, dst_rs, accumulate, i0, j0, cols };
-                // SAFETY: the tile lies inside the product; vectors read stay within the
-                // padded row (its stride is a multiple of 16).
-                unsafe {
-                    match cols.div_ceil(16) {
-                        1 => half_rows::<1>(&t, r),
-                        2 => half_rows::<2>(&t, r),
-                        _ => half_rows::<3>(&t, r),
-                    }
-                }
-                i0 += r;
-            }
-            j0 += cols;
-        }
-    }
-
-    /// One tile of [`run_half`]: rows `[i0, i0 + R)`, columns `[j0, j0 + cols)`.
-    struct HalfTile<'a> {
-        lhs: *const f32,
-        lhs_rs: usize,
-        w: &'a HalfWeight,
-        dst: *mut f32,
-        dst_rs: usize,
-        accumulate: bool,
-        i0: usize,
-        j0: usize,
-        cols: usize,
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn half_rows<const V: usize>(t: &HalfTile, r: usize) {
-        // SAFETY: forwarded.
-        unsafe {
-            match r {
-                1 => half_tile::<1, V>(t),
-                2 => half_tile::<2, V>(t),
-                3 => half_tile::<3, V>(t),
-                4 => half_tile::<4, V>(t),
-                5 => half_tile::<5, V>(t),
-                6 => half_tile::<6, V>(t),
-                7 => half_tile::<7, V>(t),
-                _ => half_tile::<8, V>(t),
-            }
-        }
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    #[inline]
-    unsafe fn half_tile<const R: usize, const V: usize>(t: &HalfTile) {
-        use std::arch::x86_64::*;
-        let mut acc = [[_mm512_setzero_ps(); V]; R];
-        // SAFETY (whole body): lhs rows i0..i0+R hold k values; each weight row holds
-        // `stride` (a multiple of 16, >= j0 + 16 V) f16 values; dst rows hold n values and
-        // the stores are masked to columns below n.
-        unsafe {
-            let w = t.w;
-            let lhs: [*const f32; R] = std::array::from_fn(|i| t.lhs.add((t.i0 + i) * t.lhs_rs));
-            let mut wrow = w.data.as_ptr().add(t.j0);
-            for kk in 0..w.k {
-                if kk + PREFETCH < w.k {
-                    let ahead = wrow.add(PREFETCH * w.stride) as *const i8;
-                    _mm_prefetch::<_MM_HINT_T0>(ahead);
-                    _mm_prefetch::<_MM_HINT_T0>(ahead.add(64));
-                }
-                let wv: [__m512; V] = std::array::from_fn(|v| _mm512_cvtph_ps(_mm256_loadu_si256(wrow.add(16 * v) as *const __m256i)));
-                for i in 0..R {
-                    let x = _mm512_set1_ps(*lhs[i].add(kk));
-                    for v in 0..V {
-                        acc[i][v] = _mm512_fmadd_ps(x, wv[v], acc[i][v]);
-                    }
-                }
-                wrow = wrow.add(w.stride);
-            }
-            let one = _mm512_set1_ps(1.0);
-            for (i, a) in acc.iter().enumerate() {
-                let d = t.dst.add((t.i0 + i) * t.dst_rs + t.j0);
-                for (v, &av) in a.iter().enumerate() {
-                    let lanes = t.cols.saturating_sub(16 * v).min(16);
-                    let m: __mmask16 = if lanes == 16 { 0xffff } else { ((1u32 << lanes) - 1) as __mmask16 };
-                    let p = d.add(16 * v);
-                    // The same rounding as the f32 kernel with scale 1.
-                    let y = if t.accumulate { _mm512_fmadd_ps(one, av, _mm512_maskz_loadu_ps(m, p)) } else { _mm512_mul_ps(one, av) };
-                    _mm512_mask_storeu_ps(p, m, y);
-                }
-            }
-        }
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn run_avx512(g: &Gemm, scale: f32) {
-        let mut j0 = 0;
-        while j0 < g.n {
-            let w = (g.n - j0).min(COLS);
-            let mut i0 = 0;
-            while i0 < g.m {
-                let r = (g.m - i0).min(ROWS);
-                // SAFETY: the tile [i0, i0 + r) x [j0, j0 + w) lies inside the product.
-                unsafe {
-                    match r {
-                        1 => tile::<1>(g, scale, i0, j0, w),
-                        2 => tile::<2>(g, scale, i0, j0, w),
-                        3 => tile::<3>(g, scale, i0, j0, w),
-                        4 => tile::<4>(g, scale, i0, j0, w),
-                        5 => tile::<5>(g, scale, i0, j0, w),
-                        6 => tile::<6>(g, scale, i0, j0, w),
-                        7 => tile::<7>(g, scale, i0, j0, w),
-                        _ => tile::<8>(g, scale, i0, j0, w),
-                    }
-                }
-                i0 += r;
-            }
-            j0 += w;
-        }
-    }
-
-    /// `R` rows from `i0` times columns `[j0, j0 + w)` (`w <= 48`; masked beyond).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    #[inline]
-    unsafe fn tile<const R: usize>(g: &Gemm, scale: f32, i0: usize, j0: usize, w: usize) {
-        use std::arch::x86_64::*;
-        let mask = |v: usize| -> __mmask16 {
-            let lanes = w.saturating_sub(16 * v).min(16);
-            if lanes == 16 { 0xffff } else { ((1u32 << lanes) - 1) as __mmask16 }
-        };
-        let (m0, m1, m2) = (mask(0), mask(1), mask(2));
-        let mut acc = [[_mm512_setzero_ps(); 3]; R];
-        // SAFETY (whole body): rows i0..i0+R of lhs hold k values each; rhs rows hold n
-        // values at stride rhs_rs and the masked loads stay within columns j0..j0+w; dst
-        // rows i0..i0+R hold n values at stride dst_rs.
-        unsafe {
-            let lhs: [*const f32; R] = std::array::from_fn(|i| g.lhs.add((i0 + i) * g.lhs_rs));
-            let mut wrow = g.rhs.add(j0);
-            for kk in 0..g.k {
-                // The weight comes from beyond the core's caches, one strided row per step
-                // of k: ask for the row PREFETCH steps ahead (the hardware prefetcher does
-                // not follow this pattern well).
-                if kk + PREFETCH < g.k {
-                    let ahead = wrow.offset(PREFETCH as isize * g.rhs_rs) as *const i8;
-                    _mm_prefetch::<_MM_HINT_T0>(ahead);
-                    _mm_prefetch::<_MM_HINT_T0>(ahead.add(64));
-                    _mm_prefetch::<_MM_HINT_T0>(ahead.add(128));
-                }
-                let w0 = _mm512_maskz_loadu_ps(m0, wrow);
-                let w1 = _mm512_maskz_loadu_ps(m1, wrow.add(16));
-                let w2 = _mm512_maskz_loadu_ps(m2, wrow.add(32));
-                for i in 0..R {
-                    let x = _mm512_set1_ps(*lhs[i].add(kk));
-                    acc[i][0] = _mm512_fmadd_ps(x, w0, acc[i][0]);
-                    acc[i][1] = _mm512_fmadd_ps(x, w1, acc[i][1]);
-                    acc[i][2] = _mm512_fmadd_ps(x, w2, acc[i][2]);
-                }
-                wrow = wrow.offset(g.rhs_rs);
-            }
-            let sv = _mm512_set1_ps(scale);
-            for (i, a) in acc.iter().enumerate() {
-                let d = g.dst.add((i0 + i) * g.dst_rs + j0);
-                for (v, (&av, m)) in a.iter().zip([m0, m1, m2]).enumerate() {
-                    if m == 0 {
-                        continue;
-                    }
-                    let p = d.add(16 * v);
-                    let y = if g.accumulate { _mm512_fmadd_ps(sv, av, _mm512_maskz_loadu_ps(m, p)) } else { _mm512_mul_ps(sv, av) };
-                    _mm512_mask_storeu_ps(p, m, y);
-                }
-            }
-        }
-    }
 }
 
 impl Module for Linear {
@@ -858,7 +572,7 @@ impl Conv1d {
         for _ in 0..n {
             out.extend_from_slice(bias);
         }
-        let half = if n <= small::MAX_ROWS {
+        let half = if n <= small::max_rows() {
             self.half.get_or_init(|| small::HalfWeight::exact(w, kin, out_c)).as_ref()
         } else {
             None
@@ -987,6 +701,7 @@ pub fn tensor_from_vec(data: Vec<f32>, shape: &[usize], device: &Device) -> Resu
 
 #[cfg(test)]
 mod tests {
+    use super::small::{self, Isa};
     use super::{Gemm, sgemm_scaled};
 
     /// `dst (+)= scale * lhs * rhs` in f64, as the reference.
@@ -1002,41 +717,38 @@ mod tests {
     }
 
     /// A weight exactly representable in f16 runs through the f16 copy and gives the same
-    /// bits as the f32 kernel; one that is not representable gets no f16 copy.
+    /// bits as the f32 kernel, with every kernel this CPU runs; one that is not representable
+    /// gets no f16 copy.
     #[test]
     fn f16_weights_give_the_f32_results_bit_for_bit() {
-        for &(m, n, k) in &[(1, 7, 5), (5, 61, 96), (8, 128, 128), (13, 384, 128), (48, 40, 256)] {
+        for &(m, n, k) in &[(1, 7, 5), (5, 61, 96), (8, 128, 128), (13, 384, 128), (48, 40, 256), (3, 106, 17)] {
             let w: Vec<f32> = values(k * n, 9).iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
-            let Some(hw) = super::small::HalfWeight::exact(&w, k, n) else {
+            let Some(hw) = small::HalfWeight::exact(&w, k, n) else {
                 assert!(!small_kernel_available(), "an f16-exact weight got no f16 copy");
                 return;
             };
             let lhs = values(m * k, 4);
-            for accumulate in [false, true] {
-                let init = values(m * n, 5);
-                let (mut a, mut b) = (init.clone(), init.clone());
-                // SAFETY: lhs is m x k, the outputs m x n, w k x n, all row-major.
-                assert!(unsafe { super::small::run_half(m, lhs.as_ptr(), k, &hw, a.as_mut_ptr(), n, accumulate) });
-                let g = Gemm { m, n, k, dst: b.as_mut_ptr(), dst_rs: n, lhs: lhs.as_ptr(), lhs_rs: k, rhs: w.as_ptr(), rhs_rs: n as isize, rhs_cs: 1, accumulate };
-                // SAFETY: as above.
-                unsafe { sgemm_scaled(&g, 1.0).expect("product") };
-                assert_eq!(a, b, "{m}x{n}x{k} accumulate={accumulate}");
+            for isa in Isa::available().into_iter().filter(|i| m <= i.max_rows()) {
+                for accumulate in [false, true] {
+                    let init = values(m * n, 5);
+                    let (mut a, mut b) = (init.clone(), init.clone());
+                    let g = Gemm { m, n, k, dst: b.as_mut_ptr(), dst_rs: n, lhs: lhs.as_ptr(), lhs_rs: k, rhs: w.as_ptr(), rhs_rs: n as isize, rhs_cs: 1, accumulate };
+                    // SAFETY: lhs is m x k, the outputs m x n, w k x n, all row-major; `isa` is available.
+                    unsafe {
+                        assert!(small::run_half_with(isa, m, lhs.as_ptr(), k, &hw, a.as_mut_ptr(), n, accumulate));
+                        assert!(small::try_run_with(isa, &g, 1.0));
+                    }
+                    assert_eq!(a, b, "{isa:?} {m}x{n}x{k} accumulate={accumulate}");
+                }
             }
         }
         let mut w = vec![0.5f32; 16];
         w[3] = 0.1; // not an f16 value
-        assert!(super::small::HalfWeight::exact(&w, 4, 4).is_none());
+        assert!(small::HalfWeight::exact(&w, 4, 4).is_none());
     }
 
     fn small_kernel_available() -> bool {
-        #[cfg(target_arch = "x86_64")]
-        {
-            std::arch::is_x86_feature_detected!("avx512f")
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            false
-        }
+        Isa::best().is_some()
     }
 
     fn values(len: usize, seed: u32) -> Vec<f32> {
@@ -1044,38 +756,51 @@ mod tests {
     }
 
     /// Few-row products (the streaming path, any tile remainder, padded strides) and taller
-    /// ones (gemm) both match the reference; a row's result does not depend on the row count.
+    /// ones (gemm) both match the reference, through the default dispatch and through every
+    /// few-row kernel this CPU runs; a row's result does not depend on the row count.
     #[test]
     fn products_of_every_shape_match_the_reference() {
-        for &(m, n, k) in &[(1, 1, 1), (1, 61, 7), (3, 16, 128), (8, 48, 64), (9, 100, 33), (17, 384, 128), (48, 40, 256), (49, 130, 20), (64, 512, 128)] {
+        let kernels: Vec<Option<Isa>> = std::iter::once(None).chain(Isa::available().into_iter().map(Some)).collect();
+        for &(m, n, k) in &[(1, 1, 1), (1, 61, 7), (3, 16, 128), (5, 106, 9), (8, 48, 64), (9, 100, 33), (17, 384, 128), (48, 40, 256), (49, 130, 20), (64, 512, 128)] {
             for accumulate in [false, true] {
-                let (lhs_rs, rhs_rs, dst_rs) = (k + 3, n + 5, n + 2);
-                let lhs = values(m * lhs_rs, 1);
-                let rhs = values(k * rhs_rs, 2);
-                let init = values(m * dst_rs, 3);
-                let (mut got, mut want) = (init.clone(), init.clone());
-                let scale = 0.75;
-                let g = Gemm { m, n, k, dst: got.as_mut_ptr(), dst_rs, lhs: lhs.as_ptr(), lhs_rs, rhs: rhs.as_ptr(), rhs_rs: rhs_rs as isize, rhs_cs: 1, accumulate };
-                // SAFETY: every buffer holds the rows and strides described.
-                unsafe { sgemm_scaled(&g, scale).expect("product") };
-                naive(m, n, k, &lhs, lhs_rs, &rhs, rhs_rs, &mut want, dst_rs, accumulate, scale);
-                for i in 0..m {
-                    for j in 0..dst_rs {
-                        let (a, b) = (got[i * dst_rs + j], want[i * dst_rs + j]);
-                        if j >= n {
-                            assert_eq!(a, init[i * dst_rs + j], "padding column {j} of row {i} was written ({m}x{n}x{k})");
-                        } else {
-                            assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{m}x{n}x{k} acc={accumulate}: [{i},{j}] {a} vs {b}");
+                for &isa in &kernels {
+                    if isa.is_some_and(|i| m > i.max_rows()) {
+                        continue;
+                    }
+                    let (lhs_rs, rhs_rs, dst_rs) = (k + 3, n + 5, n + 2);
+                    let lhs = values(m * lhs_rs, 1);
+                    let rhs = values(k * rhs_rs, 2);
+                    let init = values(m * dst_rs, 3);
+                    let (mut got, mut want) = (init.clone(), init.clone());
+                    let scale = 0.75;
+                    let g = Gemm { m, n, k, dst: got.as_mut_ptr(), dst_rs, lhs: lhs.as_ptr(), lhs_rs, rhs: rhs.as_ptr(), rhs_rs: rhs_rs as isize, rhs_cs: 1, accumulate };
+                    let product = |g: &Gemm| {
+                        // SAFETY: every buffer holds the rows and strides described; `isa` is available.
+                        unsafe {
+                            match isa {
+                                None => sgemm_scaled(g, scale).expect("product"),
+                                Some(isa) => assert!(small::try_run_with(isa, g, scale), "{isa:?} refused {m}x{n}x{k}"),
+                            }
+                        }
+                    };
+                    product(&g);
+                    naive(m, n, k, &lhs, lhs_rs, &rhs, rhs_rs, &mut want, dst_rs, accumulate, scale);
+                    for i in 0..m {
+                        for j in 0..dst_rs {
+                            let (a, b) = (got[i * dst_rs + j], want[i * dst_rs + j]);
+                            if j >= n {
+                                assert_eq!(a, init[i * dst_rs + j], "{isa:?}: padding column {j} of row {i} was written ({m}x{n}x{k})");
+                            } else {
+                                assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{isa:?} {m}x{n}x{k} acc={accumulate}: [{i},{j}] {a} vs {b}");
+                            }
                         }
                     }
-                }
-                // Row 0 alone equals row 0 of the batch, bit for bit (the few-row kernel).
-                if m <= super::small::MAX_ROWS && small_kernel_available() {
-                    let mut one = init[..dst_rs].to_vec();
-                    let g1 = Gemm { m: 1, dst: one.as_mut_ptr(), ..g };
-                    // SAFETY: as above, one row.
-                    unsafe { sgemm_scaled(&g1, scale).expect("product") };
-                    assert_eq!(&one[..n], &got[..n], "{m}x{n}x{k}: a row alone differs from the same row in a batch");
+                    // Row 0 alone equals row 0 of the batch, bit for bit (the few-row kernels).
+                    if isa.map_or(m <= small::max_rows(), |i| m <= i.max_rows()) {
+                        let mut one = init[..dst_rs].to_vec();
+                        product(&Gemm { m: 1, dst: one.as_mut_ptr(), ..g });
+                        assert_eq!(&one[..n], &got[..n], "{isa:?} {m}x{n}x{k}: a row alone differs from the same row in a batch");
+                    }
                 }
             }
         }

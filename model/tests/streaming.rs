@@ -433,7 +433,12 @@ mod session {
             first.extend(advance_sessions(&model, &mut refs).expect("advance").swap_remove(0));
         }
         first.extend(sessions[0].finish().expect("finish"));
-        assert_eq!(frame_diff(&first, &solo), 0.0, "a session batched with others differs from its solo run");
+        let d = frame_diff(&first, &solo);
+        if mambatalk_model::nn::few_row_kernel_rows() >= sessions.len() {
+            assert_eq!(d, 0.0, "a session batched with others differs from its solo run");
+        } else {
+            assert!(d < 1e-5, "a session batched with others differs from its solo run by {d}");
+        }
     }
 
     #[test]
