@@ -132,7 +132,7 @@ async fn session(url: String, pcm: std::sync::Arc<Vec<f32>>, realtime: bool, del
         };
         if let Some(b) = batch {
             let now = t0.elapsed().as_secs_f64();
-            for (idx, tc) in b.indices().into_iter().zip(b.time_codes().iter()) {
+            for (idx, tc) in b.indices().zip(b.time_codes().iter()) {
                 in_order &= idx == next;
                 next = idx + 1;
                 res.frames += 1;
