@@ -73,18 +73,11 @@ impl Linear {
             })?;
         }
         let accumulate = self.bias.is_some();
-        if let Some(hw) = half_weight(&self.half, &self.weight, m <= small::max_rows()) {
-            // SAFETY: out is m x n, xs is m x k (row-major), the weight is k x n.
-            let done = with_f32(x, |xs| unsafe { small::run_half(m, xs.as_ptr(), k, hw, out.as_mut_ptr(), n, accumulate) })?;
-            if done {
-                return Tensor::from_vec(out, (m, n), x.device());
-            }
-        }
         with_f32(x, |xs| {
             with_f32(&self.weight, |w| {
                 // SAFETY: out is m x n, xs is m x k, w is k x n, all row-major.
                 unsafe {
-                    sgemm(&Gemm {
+                    let g = Gemm {
                         m,
                         n,
                         k,
@@ -96,7 +89,8 @@ impl Linear {
                         rhs_rs: n as isize,
                         rhs_cs: 1,
                         accumulate,
-                    })
+                    };
+                    sgemm_weight(&g, &self.half)
                 }
             })
         })???;
@@ -111,17 +105,25 @@ pub fn few_row_kernel_rows() -> usize {
     small::max_rows()
 }
 
-/// The f16 copy of a row-major `[k, n]` f32 weight kept in `cell` (built on the first call
-/// that `wanted` it), if the weight is exactly representable in f16.
-fn half_weight<'a>(cell: &'a std::sync::OnceLock<Option<small::HalfWeight>>, weight: &Tensor, wanted: bool) -> Option<&'a small::HalfWeight> {
-    if !wanted && cell.get().is_none() {
-        return None;
+/// Runs `g`, whose rhs is a layer's own row-major weight `[k, n]`, through the weight's f16
+/// copy in `half` when the product is small enough for the few-row kernel and the weight is
+/// exactly representable in f16 (the copy is built on the first such call), else as [`sgemm`].
+///
+/// # Safety
+/// As [`sgemm`]; `half` must belong to this weight.
+unsafe fn sgemm_weight(g: &Gemm, half: &std::sync::OnceLock<Option<small::HalfWeight>>) -> Result<()> {
+    if g.m <= small::max_rows() && g.rhs_cs == 1 && g.rhs_rs == g.n as isize {
+        // SAFETY: a row-major k x n rhs with row stride n holds k n values.
+        let w = unsafe { std::slice::from_raw_parts(g.rhs, g.k * g.n) };
+        if let Some(hw) = half.get_or_init(|| small::HalfWeight::exact(w, g.k, g.n)) {
+            // SAFETY: forwarded from the caller.
+            if unsafe { small::run_half(g.m, g.lhs, g.lhs_rs, hw, g.dst, g.dst_rs, g.accumulate) } {
+                return Ok(());
+            }
+        }
     }
-    cell.get_or_init(|| {
-        let (k, n) = weight.dims2().ok()?;
-        with_f32(weight, |w| small::HalfWeight::exact(w, k, n)).ok().flatten()
-    })
-    .as_ref()
+    // SAFETY: forwarded from the caller.
+    unsafe { sgemm(g) }
 }
 
 /// One f32 matrix product `dst[m, n] (+)= lhs[m, k] * rhs[k, n]`; `lhs` has unit column
@@ -572,18 +574,10 @@ impl Conv1d {
         for _ in 0..n {
             out.extend_from_slice(bias);
         }
-        let half = if n <= small::max_rows() {
-            self.half.get_or_init(|| small::HalfWeight::exact(w, kin, out_c)).as_ref()
-        } else {
-            None
-        };
         // SAFETY: out is n x out_c, cols is n x (k*in_c), w is (k*in_c) x out_c, row-major.
-        let done = half.is_some_and(|hw| unsafe { small::run_half(n, cols.as_ptr(), kin, hw, out.as_mut_ptr(), out_c, true) });
-        if !done {
-            // SAFETY: as above.
-            unsafe {
-                sgemm(&Gemm { m: n, n: out_c, k: kin, dst: out.as_mut_ptr(), dst_rs: out_c, lhs: cols.as_ptr(), lhs_rs: kin, rhs: w.as_ptr(), rhs_rs: out_c as isize, rhs_cs: 1, accumulate: true })?;
-            }
+        unsafe {
+            let g = Gemm { m: n, n: out_c, k: kin, dst: out.as_mut_ptr(), dst_rs: out_c, lhs: cols.as_ptr(), lhs_rs: kin, rhs: w.as_ptr(), rhs_rs: out_c as isize, rhs_cs: 1, accumulate: true };
+            sgemm_weight(&g, &self.half)?;
         }
         let ready = states
             .iter_mut()

@@ -110,11 +110,11 @@ impl MultiheadAttention {
     fn step_attend<'a>(&self, caches: &mut [&mut KvCache], rows: impl Fn(usize) -> (&'a [f32], &'a [f32], &'a [f32])) -> Result<Vec<f32>> {
         let d = self.d;
         let mut out = vec![0f32; caches.len() * d];
-        let mut scores = Vec::new();
+        let mut scratch = Vec::new();
         for (i, cache) in caches.iter_mut().enumerate() {
             let (q, k, v) = rows(i);
             cache.push(k, v)?;
-            attend_one(q, cache.keys(), cache.values(), self.n_head, &mut scores, &mut out[i * d..(i + 1) * d]);
+            attend_one(q, cache.keys(), cache.values(), self.n_head, &mut scratch, &mut out[i * d..(i + 1) * d]);
         }
         Ok(out)
     }
@@ -228,17 +228,21 @@ impl KvCache {
 }
 
 /// Attention of one query row over `len` cached rows, all heads: `q [d]`, `k, v [len, d]`
-/// (`d = h * dh`), written into `out [d]`. `scores` is scratch space. The loops run along
-/// `d` (every head at once), so they vectorise whatever the head width.
-fn attend_one(q: &[f32], k: &[f32], v: &[f32], h: usize, scores: &mut Vec<f32>, out: &mut [f32]) {
+/// (`d = h * dh`), written into `out [d]`. `scratch` holds the scores and the per-element
+/// buffers, reused across calls. The loops run along `d` (every head at once), so they
+/// vectorise whatever the head width.
+fn attend_one(q: &[f32], k: &[f32], v: &[f32], h: usize, scratch: &mut Vec<f32>, out: &mut [f32]) {
     let d = q.len();
     let len = k.len() / d.max(1);
     let dh = d / h.max(1);
     let scale = 1.0 / (dh as f32).sqrt();
+    scratch.clear();
+    scratch.resize(len * h + 2 * d + 2 * h, 0.0);
+    let (scores, rest) = scratch.split_at_mut(len * h);
+    let (prod, rest) = rest.split_at_mut(d);
+    let (w, rest) = rest.split_at_mut(d);
+    let (max, sum) = rest.split_at_mut(h);
     // scores[t * h + hh] = q_hh . k_t,hh
-    scores.clear();
-    scores.resize(len * h, 0.0);
-    let mut prod = vec![0f32; d];
     for (t, kt) in k.chunks_exact(d).enumerate() {
         for ((p, &a), &b) in prod.iter_mut().zip(q).zip(kt) {
             *p = a * b;
@@ -248,15 +252,14 @@ fn attend_one(q: &[f32], k: &[f32], v: &[f32], h: usize, scores: &mut Vec<f32>, 
         }
     }
     // Softmax over t for each head.
-    let mut max = vec![f32::NEG_INFINITY; h];
+    max.fill(f32::NEG_INFINITY);
     for row in scores.chunks_exact(h) {
         for (m, &x) in max.iter_mut().zip(row) {
             *m = m.max(x);
         }
     }
-    let mut sum = vec![0f32; h];
     for row in scores.chunks_exact_mut(h) {
-        for ((x, &m), s) in row.iter_mut().zip(&max).zip(sum.iter_mut()) {
+        for ((x, &m), s) in row.iter_mut().zip(&*max).zip(sum.iter_mut()) {
             *x = (*x - m).exp();
             *s += *x;
         }
@@ -266,12 +269,11 @@ fn attend_one(q: &[f32], k: &[f32], v: &[f32], h: usize, scores: &mut Vec<f32>, 
     }
     // out_hh = sum_t p_t,hh v_t,hh; the weight of each element is its head's.
     out.fill(0.0);
-    let mut w = vec![0f32; d];
     for (row, vt) in scores.chunks_exact(h).zip(v.chunks_exact(d)) {
         for (hh, seg) in w.chunks_exact_mut(dh).enumerate() {
             seg.fill(row[hh] * sum[hh]);
         }
-        for ((o, &wv), &x) in out.iter_mut().zip(&w).zip(vt) {
+        for ((o, &wv), &x) in out.iter_mut().zip(&*w).zip(vt) {
             *o += wv * x;
         }
     }

@@ -96,7 +96,7 @@ pub unsafe fn try_run_with(isa: Isa, g: &Gemm, scale: f32) -> bool {
         return false;
     }
     let p = Product { m: g.m, n: g.n, k: g.k, lhs: g.lhs, lhs_rs: g.lhs_rs, dst: g.dst, dst_rs: g.dst_rs, accumulate: g.accumulate, scale };
-    let w = Weight::F32 { ptr: g.rhs, stride: g.rhs_rs as usize };
+    let w = Weight { ptr: g.rhs as *const u8, stride: g.rhs_rs as usize, half: false };
     // SAFETY: forwarded.
     unsafe { run(isa, &p, w) };
     true
@@ -157,7 +157,7 @@ pub unsafe fn run_half_with(isa: Isa, m: usize, lhs: *const f32, lhs_rs: usize, 
     }
     let p = Product { m, n: w.n, k: w.k, lhs, lhs_rs, dst, dst_rs, accumulate, scale: 1.0 };
     // SAFETY: forwarded; the f16 rows hold `stride >= n` values.
-    unsafe { run(isa, &p, Weight::F16 { ptr: w.data.as_ptr(), stride: w.stride }) };
+    unsafe { run(isa, &p, Weight { ptr: w.data.as_ptr() as *const u8, stride: w.stride, half: true }) };
     true
 }
 
@@ -174,27 +174,29 @@ struct Product {
     scale: f32,
 }
 
-/// The weight `[k, n]`, row-major with row stride `stride` (in elements).
+/// The weight `[k, n]`, row-major with row stride `stride` (in elements): f32 values, or f16
+/// bits (`half`; then `stride` is a multiple of 16, so whole vectors never leave a row).
 #[derive(Clone, Copy)]
-enum Weight {
-    F32 { ptr: *const f32, stride: usize },
-    /// f16 bits; `stride` is a multiple of 16, so whole vectors never leave a row.
-    F16 { ptr: *const u16, stride: usize },
+struct Weight {
+    ptr: *const u8,
+    stride: usize,
+    half: bool,
 }
 
 impl Weight {
+    /// Bytes per element.
+    fn elem(&self) -> usize {
+        if self.half { 2 } else { 4 }
+    }
+
     /// Element `(kk, j)` as f32 (for the scalar column tail).
     ///
     /// # Safety
     /// `(kk, j)` must be inside the weight.
     unsafe fn at(&self, kk: usize, j: usize) -> f32 {
+        let i = kk * self.stride + j;
         // SAFETY: forwarded.
-        unsafe {
-            match *self {
-                Weight::F32 { ptr, stride } => *ptr.add(kk * stride + j),
-                Weight::F16 { ptr, stride } => half::f16::from_bits(*ptr.add(kk * stride + j)).to_f32(),
-            }
-        }
+        unsafe { if self.half { half::f16::from_bits(*(self.ptr as *const u16).add(i)).to_f32() } else { *(self.ptr as *const f32).add(i) } }
     }
 }
 
@@ -307,45 +309,44 @@ mod x86 {
     #[target_feature(enable = "avx512f")]
     #[inline]
     unsafe fn tile512<const R: usize, const V: usize>(p: &Product, w: Weight, i0: usize, j0: usize, cols: usize) {
+        // SAFETY: forwarded.
+        unsafe {
+            if w.half { tile512_of::<R, V, true>(p, w, i0, j0, cols) } else { tile512_of::<R, V, false>(p, w, i0, j0, cols) }
+        }
+    }
+
+    /// [`tile512`] for f16 (`HALF`) or f32 weights.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    unsafe fn tile512_of<const R: usize, const V: usize, const HALF: bool>(p: &Product, w: Weight, i0: usize, j0: usize, cols: usize) {
         let masks: [__mmask16; V] = std::array::from_fn(|v| {
             let lanes = cols.saturating_sub(16 * v).min(16);
             if lanes == 16 { 0xffff } else { ((1u32 << lanes) - 1) as __mmask16 }
         });
+        let elem = w.elem();
         let mut acc = [[_mm512_setzero_ps(); V]; R];
         // SAFETY (whole body): lhs rows i0..i0+R hold k values; the weight rows hold the
         // columns read (masked for f32, padded for f16); dst rows hold n values and the
         // stores are masked to the tile's columns.
         unsafe {
             let lhs: [*const f32; R] = std::array::from_fn(|i| p.lhs.add((i0 + i) * p.lhs_rs));
-            match w {
-                Weight::F32 { ptr, stride } => {
-                    let mut row = ptr.add(j0);
-                    for kk in 0..p.k {
-                        prefetch(row as *const u8, stride * 4, kk, p.k, cols * 4);
-                        let wv: [__m512; V] = std::array::from_fn(|v| _mm512_maskz_loadu_ps(masks[v], row.add(16 * v)));
-                        for i in 0..R {
-                            let x = _mm512_set1_ps(*lhs[i].add(kk));
-                            for v in 0..V {
-                                acc[i][v] = _mm512_fmadd_ps(x, wv[v], acc[i][v]);
-                            }
-                        }
-                        row = row.add(stride);
+            let mut row = w.ptr.add(j0 * elem);
+            for kk in 0..p.k {
+                prefetch(row, w.stride * elem, kk, p.k, cols * elem);
+                let wv: [__m512; V] = std::array::from_fn(|v| {
+                    if HALF {
+                        _mm512_cvtph_ps(_mm256_loadu_si256(row.add(32 * v) as *const __m256i))
+                    } else {
+                        _mm512_maskz_loadu_ps(masks[v], row.add(64 * v) as *const f32)
+                    }
+                });
+                for i in 0..R {
+                    let x = _mm512_set1_ps(*lhs[i].add(kk));
+                    for v in 0..V {
+                        acc[i][v] = _mm512_fmadd_ps(x, wv[v], acc[i][v]);
                     }
                 }
-                Weight::F16 { ptr, stride } => {
-                    let mut row = ptr.add(j0);
-                    for kk in 0..p.k {
-                        prefetch(row as *const u8, stride * 2, kk, p.k, cols * 2);
-                        let wv: [__m512; V] = std::array::from_fn(|v| _mm512_cvtph_ps(_mm256_loadu_si256(row.add(16 * v) as *const __m256i)));
-                        for i in 0..R {
-                            let x = _mm512_set1_ps(*lhs[i].add(kk));
-                            for v in 0..V {
-                                acc[i][v] = _mm512_fmadd_ps(x, wv[v], acc[i][v]);
-                            }
-                        }
-                        row = row.add(stride);
-                    }
-                }
+                row = row.add(w.stride * elem);
             }
             let sv = _mm512_set1_ps(p.scale);
             for (i, a) in acc.iter().enumerate() {
@@ -404,40 +405,39 @@ mod x86 {
     #[target_feature(enable = "avx2,fma,f16c")]
     #[inline]
     unsafe fn tile256<const R: usize, const V: usize>(p: &Product, w: Weight, i0: usize, j0: usize) {
+        // SAFETY: forwarded.
+        unsafe {
+            if w.half { tile256_of::<R, V, true>(p, w, i0, j0) } else { tile256_of::<R, V, false>(p, w, i0, j0) }
+        }
+    }
+
+    /// [`tile256`] for f16 (`HALF`) or f32 weights.
+    #[target_feature(enable = "avx2,fma,f16c")]
+    #[inline]
+    unsafe fn tile256_of<const R: usize, const V: usize, const HALF: bool>(p: &Product, w: Weight, i0: usize, j0: usize) {
+        let elem = w.elem();
         let mut acc = [[_mm256_setzero_ps(); V]; R];
         // SAFETY (whole body): lhs rows i0..i0+R hold k values; the 8 V columns from j0
         // lie inside every weight row and every dst row.
         unsafe {
             let lhs: [*const f32; R] = std::array::from_fn(|i| p.lhs.add((i0 + i) * p.lhs_rs));
-            match w {
-                Weight::F32 { ptr, stride } => {
-                    let mut row = ptr.add(j0);
-                    for kk in 0..p.k {
-                        prefetch(row as *const u8, stride * 4, kk, p.k, 32 * V);
-                        let wv: [__m256; V] = std::array::from_fn(|v| _mm256_loadu_ps(row.add(8 * v)));
-                        for i in 0..R {
-                            let x = _mm256_set1_ps(*lhs[i].add(kk));
-                            for v in 0..V {
-                                acc[i][v] = _mm256_fmadd_ps(x, wv[v], acc[i][v]);
-                            }
-                        }
-                        row = row.add(stride);
+            let mut row = w.ptr.add(j0 * elem);
+            for kk in 0..p.k {
+                prefetch(row, w.stride * elem, kk, p.k, 8 * V * elem);
+                let wv: [__m256; V] = std::array::from_fn(|v| {
+                    if HALF {
+                        _mm256_cvtph_ps(_mm_loadu_si128(row.add(16 * v) as *const __m128i))
+                    } else {
+                        _mm256_loadu_ps(row.add(32 * v) as *const f32)
+                    }
+                });
+                for i in 0..R {
+                    let x = _mm256_set1_ps(*lhs[i].add(kk));
+                    for v in 0..V {
+                        acc[i][v] = _mm256_fmadd_ps(x, wv[v], acc[i][v]);
                     }
                 }
-                Weight::F16 { ptr, stride } => {
-                    let mut row = ptr.add(j0);
-                    for kk in 0..p.k {
-                        prefetch(row as *const u8, stride * 2, kk, p.k, 16 * V);
-                        let wv: [__m256; V] = std::array::from_fn(|v| _mm256_cvtph_ps(_mm_loadu_si128(row.add(8 * v) as *const __m128i)));
-                        for i in 0..R {
-                            let x = _mm256_set1_ps(*lhs[i].add(kk));
-                            for v in 0..V {
-                                acc[i][v] = _mm256_fmadd_ps(x, wv[v], acc[i][v]);
-                            }
-                        }
-                        row = row.add(stride);
-                    }
-                }
+                row = row.add(w.stride * elem);
             }
             let sv = _mm256_set1_ps(p.scale);
             for (i, a) in acc.iter().enumerate() {
