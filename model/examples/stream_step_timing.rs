@@ -13,10 +13,7 @@ use mambatalk_model::weights::seeded_var_builder;
 fn main() -> anyhow::Result<()> {
     let dev = Device::Cpu;
     let model = match std::env::args().nth(2) {
-        Some(path) => {
-            let cfg: StreamModelConfig = serde_json::from_str(&std::fs::read_to_string(format!("{path}.json"))?)?;
-            StreamModel::from_weights(cfg, &mambatalk_model::weights::Weights::from_safetensors(&path, &dev)?, &dev)?
-        }
+        Some(path) => StreamModel::from_checkpoint(path.as_ref(), &dev)?,
         None => StreamModel::from_var_builder(StreamModelConfig::default_stream(), seeded_var_builder(7, DType::F32, &dev))?,
     };
     let pcm: Vec<f32> = (0..16000 * 20).map(|i| ((i as f32 * 0.031).sin() * (i as f32 * 0.0011).sin() + 0.05 * (i as f32 * 1.3).cos()) * 0.3).collect();

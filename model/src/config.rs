@@ -2,6 +2,8 @@
 //! sizes the official model ([`ModelConfig::official`]) and the streaming one
 //! ([`ModelConfig::default_stream`]); checkpoints carry it as a JSON sidecar.
 
+use std::path::{Path, PathBuf};
+
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
@@ -21,6 +23,20 @@ pub struct ModelConfig {
 }
 
 impl ModelConfig {
+    /// `PATH.json`: the sidecar holding the configuration of the checkpoint `PATH`.
+    pub fn sidecar_path(weights: &Path) -> PathBuf {
+        let mut s = weights.as_os_str().to_owned();
+        s.push(".json");
+        PathBuf::from(s)
+    }
+
+    /// Reads the configuration sidecar of the checkpoint `weights`.
+    pub fn read_sidecar(weights: &Path) -> Result<Self> {
+        let path = Self::sidecar_path(weights);
+        let text = std::fs::read_to_string(&path).map_err(|e| ModelError::file(&path, e))?;
+        serde_json::from_str(&text).map_err(|e| ModelError::file(&path, e))
+    }
+
     /// The published configuration (`configs/mambatalk.yaml` and the `cnn_vqvae_*_30.yaml`).
     pub fn official() -> Self {
         Self::with_vqs(GeneratorConfig::official(), false)

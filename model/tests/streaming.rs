@@ -412,8 +412,7 @@ mod session {
     #[test]
     fn the_shipped_f16_model_keeps_both_equalities() {
         let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../server/model/default.safetensors");
-        let cfg: StreamModelConfig = serde_json::from_str(&std::fs::read_to_string(format!("{path}.json")).expect("config")).expect("config json");
-        let model = StreamModel::from_weights(cfg, &mambatalk_model::weights::Weights::from_safetensors(path, &Device::Cpu).expect("weights"), &Device::Cpu).expect("model");
+        let model = StreamModel::from_checkpoint(path.as_ref(), &Device::Cpu).expect("model");
         let pcm = speech()[16000 * 5..16000 * 17].to_vec();
         let whole = model.offline(&pcm, &SessionConfig { speaker: 1, ..Default::default() }).expect("offline");
         for chunk in [320usize, 1601] {

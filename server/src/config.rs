@@ -61,19 +61,7 @@ impl ModelSource {
         match self {
             ModelSource::Embedded => Ok(Arc::new(default_model()?)),
             ModelSource::Seeded(seed) => Ok(Arc::new(seeded_model(*seed)?)),
-            ModelSource::File(path) => {
-                let cfg_path = config_path(path);
-                let text = std::fs::read_to_string(&cfg_path).map_err(|e| ServerError::ModelConfig {
-                    path: cfg_path.display().to_string(),
-                    reason: e.to_string(),
-                })?;
-                let cfg: StreamModelConfig = serde_json::from_str(&text).map_err(|e| ServerError::ModelConfig {
-                    path: cfg_path.display().to_string(),
-                    reason: e.to_string(),
-                })?;
-                let weights = mambatalk_model::weights::Weights::from_file(path, &dev)?;
-                Ok(Arc::new(StreamModel::from_weights(cfg, &weights, &dev)?))
-            }
+            ModelSource::File(path) => Ok(Arc::new(StreamModel::from_checkpoint(path, &dev)?)),
             ModelSource::Loaded { model, .. } => Ok(model.clone()),
         }
     }
@@ -113,13 +101,6 @@ pub fn default_model() -> Result<StreamModel, ServerError> {
 pub fn seeded_model(seed: u64) -> Result<StreamModel, ServerError> {
     let vb = mambatalk_model::weights::seeded_var_builder(seed, DType::F32, &Device::Cpu);
     Ok(StreamModel::from_var_builder(StreamModelConfig::default_stream(), vb)?)
-}
-
-/// `PATH.json` beside a checkpoint `PATH`.
-fn config_path(path: &std::path::Path) -> PathBuf {
-    let mut s = path.as_os_str().to_owned();
-    s.push(".json");
-    PathBuf::from(s)
 }
 
 /// Everything [`crate::serve`] needs.

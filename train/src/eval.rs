@@ -156,9 +156,7 @@ impl Report {
 pub fn run_eval(args: &EvalArgs) -> Result<Report> {
     let dev = Device::Cpu;
     let model_path = args.model.clone().unwrap_or_else(|| args.out.join(MODEL_FILE));
-    let cfg_path = crate::json_beside(&model_path);
-    let cfg: StreamModelConfig =
-        serde_json::from_str(&std::fs::read_to_string(&cfg_path).with_context(|| format!("reading {}", cfg_path.display()))?).with_context(|| format!("parsing {}", cfg_path.display()))?;
+    let cfg = StreamModelConfig::read_sidecar(&model_path)?;
     let varmap = VarMap::new();
     build(&cfg, &varmap, &dev)?;
     crate::load_into(&varmap, &model_path)?;

@@ -248,13 +248,6 @@ pub(crate) fn build(cfg: &StreamModelConfig, varmap: &VarMap, dev: &Device) -> R
     Ok(Nets { model, vq })
 }
 
-/// `PATH.json` beside a weights file `PATH` (the config the server reads).
-pub(crate) fn json_beside(path: &Path) -> PathBuf {
-    let mut s = path.as_os_str().to_owned();
-    s.push(".json");
-    PathBuf::from(s)
-}
-
 /// Sets every variable of `varmap` from a safetensors file of any float dtype (strict: a
 /// missing or extra tensor, or a shape mismatch, is an error).
 pub(crate) fn load_into(varmap: &VarMap, path: &Path) -> Result<()> {
@@ -291,8 +284,7 @@ pub struct ExportArgs {
 /// and its config beside them, after checking that the model builds from the result.
 pub fn export(args: &ExportArgs) -> Result<u64> {
     let src = args.out.join(MODEL_FILE);
-    let cfg_text = std::fs::read_to_string(json_beside(&src)).with_context(|| format!("reading {}", json_beside(&src).display()))?;
-    let mut cfg: StreamModelConfig = serde_json::from_str(&cfg_text)?;
+    let mut cfg = StreamModelConfig::read_sidecar(&src)?;
     if let Some(a) = args.smoothing {
         if !(0.0..1.0).contains(&a) {
             bail!("--smoothing {a} must be within 0..1");
@@ -309,10 +301,9 @@ pub fn export(args: &ExportArgs) -> Result<u64> {
         std::fs::create_dir_all(dir)?;
     }
     candle_core::safetensors::save(&converted, &args.to)?;
-    std::fs::write(json_beside(&args.to), serde_json::to_string_pretty(&cfg)?)?;
+    std::fs::write(StreamModelConfig::sidecar_path(&args.to), serde_json::to_string_pretty(&cfg)?)?;
     // The server's loader must accept it.
-    let weights = mambatalk_model::weights::Weights::from_file(&args.to, &Device::Cpu)?;
-    StreamModel::from_weights(cfg, &weights, &Device::Cpu).with_context(|| format!("{} does not load as a stream model", args.to.display()))?;
+    StreamModel::from_checkpoint(&args.to, &Device::Cpu).with_context(|| format!("{} does not load as a stream model", args.to.display()))?;
     Ok(std::fs::metadata(&args.to)?.len())
 }
 
@@ -413,7 +404,7 @@ fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<
 
 fn save_checkpoint(out: &Path, varmap: &VarMap, cfg: &StreamModelConfig, adam: &Adam, state: &State) -> Result<()> {
     write_atomic(&out.join(MODEL_FILE), |p| Ok(varmap.save(p)?))?;
-    write_atomic(&out.join(format!("{MODEL_FILE}.json")), |p| Ok(std::fs::write(p, serde_json::to_string_pretty(cfg)?)?))?;
+    write_atomic(&StreamModelConfig::sidecar_path(&out.join(MODEL_FILE)), |p| Ok(std::fs::write(p, serde_json::to_string_pretty(cfg)?)?))?;
     write_atomic(&out.join(OPTIMIZER_FILE), |p| Ok(adam.save(p)?))?;
     write_atomic(&out.join(STATE_FILE), |p| Ok(std::fs::write(p, serde_json::to_string_pretty(state)?)?))?;
     Ok(())
@@ -710,10 +701,11 @@ pub fn run(args: &Args) -> Result<Summary> {
     if args.resume && state.is_none() {
         bail!("--resume: no {STATE_FILE} in {}", args.out.display());
     }
-    let ckpt_cfg = args.out.join(format!("{MODEL_FILE}.json"));
+    let ckpt = args.out.join(MODEL_FILE);
+    let ckpt_cfg = StreamModelConfig::sidecar_path(&ckpt);
     let stage2_only = args.stage == StageArg::Stage2;
     let cfg: StreamModelConfig = if (args.resume || stage2_only) && ckpt_cfg.exists() {
-        let c: StreamModelConfig = serde_json::from_str(&std::fs::read_to_string(&ckpt_cfg)?)?;
+        let c = StreamModelConfig::read_sidecar(&ckpt)?;
         if let Some(path) = &args.config {
             let given: StreamModelConfig = serde_json::from_str(&std::fs::read_to_string(path)?)?;
             if given != c {

@@ -79,6 +79,13 @@ impl StreamModel {
         weights.build(DType::F32, device, |vb| Self::from_var_builder(cfg, vb).map_err(|e| candle_core::Error::Msg(e.to_string())))
     }
 
+    /// Loads a checkpoint file (safetensors or PyTorch) strictly, with its configuration
+    /// from the JSON sidecar beside it ([`ModelConfig::sidecar_path`]).
+    pub fn from_checkpoint(path: &std::path::Path, device: &Device) -> Result<Self> {
+        let cfg = ModelConfig::read_sidecar(path)?;
+        Self::from_weights(cfg, &Weights::from_file(path, device)?, device)
+    }
+
     /// The configuration.
     pub fn config(&self) -> &StreamModelConfig {
         &self.cfg
