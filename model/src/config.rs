@@ -20,6 +20,10 @@ pub struct ModelConfig {
     pub lower: VqConfig,
     /// The global-motion autoencoder (`codebook` 0).
     pub global: VqConfig,
+    /// The word vocabulary of a word-conditioned model, in id order from id 4 (ids 0..4
+    /// are PAD, SOS, EOS, UNK); empty for an audio-only model, whose every word is PAD.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub words: Vec<String>,
 }
 
 impl ModelConfig {
@@ -28,6 +32,16 @@ impl ModelConfig {
         let mut s = weights.as_os_str().to_owned();
         s.push(".json");
         PathBuf::from(s)
+    }
+
+    /// True when the model was trained with words ([`Self::words`] is not empty).
+    pub fn uses_words(&self) -> bool {
+        !self.words.is_empty()
+    }
+
+    /// Word -> id of [`Self::words`] (ids from 4; empty for an audio-only model).
+    pub fn vocab_map(&self) -> std::collections::HashMap<String, u32> {
+        self.words.iter().enumerate().map(|(i, w)| (w.clone(), i as u32 + 4)).collect()
     }
 
     /// Reads the configuration sidecar of the checkpoint `weights`.
@@ -52,7 +66,7 @@ impl ModelConfig {
     pub fn with_vqs(generator: GeneratorConfig, causal: bool) -> Self {
         let k = generator.vae_codebook_size;
         let vq = |layers, dims, codebook| VqConfig { layers, width: k, dims, codebook, beta: 1.0, causal };
-        Self { face: vq(2, 106, k), upper: vq(2, 78, k), hands: vq(2, 180, k), lower: vq(4, 61, k), global: VqConfig { beta: 0.0, ..vq(4, 61, 0) }, generator }
+        Self { face: vq(2, 106, k), upper: vq(2, 78, k), hands: vq(2, 180, k), lower: vq(4, 61, k), global: VqConfig { beta: 0.0, ..vq(4, 61, 0) }, generator, words: Vec::new() }
     }
 
     /// True for the causal streaming configuration.

@@ -73,6 +73,47 @@ pub struct StreamOptions {
     /// the session (0 = off; 0.5 lags the motion by about one frame).
     #[serde(default)]
     pub smoothing: f32,
+    /// How the face latent is chosen at inference ([`FaceChoice`]).
+    #[serde(default)]
+    pub face_codes: FaceChoice,
+    /// [`CodeChoice::Soft`]: temperature of the softmax over the classifier's logits.
+    #[serde(default = "one")]
+    pub temperature: f32,
+    /// [`CodeChoice::Soft`]: standard deviation of the seeded, slowly varying noise added to
+    /// the logits before the softmax (0 = the deterministic expected code).
+    #[serde(default)]
+    pub noise: f32,
+    /// [`CodeChoice::Soft`]: frames between the noise's independent values (it is smoothly
+    /// interpolated in between).
+    #[serde(default = "eight")]
+    pub noise_frames: u32,
+    /// Whether the face branch's text encoder sees the words (the reference's) or always PAD:
+    /// then words drive the body only and the face follows the audio alone.
+    #[serde(default = "yes")]
+    pub face_words: bool,
+}
+
+fn yes() -> bool {
+    true
+}
+
+fn one() -> f32 {
+    1.0
+}
+
+fn eight() -> u32 {
+    8
+}
+
+/// How a streaming session turns the generator's face output into a latent.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FaceChoice {
+    /// The nearest code of the regressed latent (the reference's inference).
+    #[default]
+    Nearest,
+    /// The regressed latent itself, unquantised.
+    Continuous,
 }
 
 /// How a streaming session turns the generator's outputs into body-part codes.
@@ -85,6 +126,12 @@ pub enum CodeChoice {
     /// The nearest code of the regressed latent (`rec_*`), as the reference does for the
     /// face: steadier when the classifier is unsure (small training sets).
     Latent,
+    /// The regressed latent itself, unquantised: a continuous function of the input.
+    Continuous,
+    /// The classifier's expected code: `softmax((logits + noise) / temperature)` weights the
+    /// codebook rows ([`StreamOptions::temperature`], [`StreamOptions::noise`]): continuous in
+    /// the input, and with noise a seeded, reproducible sample of the classifier's choices.
+    Soft,
 }
 
 impl GeneratorConfig {
@@ -118,7 +165,19 @@ impl GeneratorConfig {
             pose_dims: 330,
             word_index_num: 4,
             word_dims: 64,
-            stream: Some(StreamOptions { front_end: FrontEndConfig::default(), window: 32, audio_layers: 3, audio_lookahead: 3, body_codes: CodeChoice::Classifier, smoothing: 0.0 }),
+            stream: Some(StreamOptions {
+                front_end: FrontEndConfig { level: Some(crate::stream::frontend::LevelConfig::default()), ..FrontEndConfig::default() },
+                window: 32,
+                audio_layers: 3,
+                audio_lookahead: 3,
+                body_codes: CodeChoice::Continuous,
+                smoothing: 0.0,
+                face_codes: FaceChoice::Continuous,
+                temperature: 1.0,
+                noise: 0.0,
+                noise_frames: 8,
+                face_words: true,
+            }),
         }
     }
 
@@ -494,6 +553,12 @@ impl Generator {
         &self.cfg
     }
 
+    /// Whether the face branch sees the words ([`StreamOptions::face_words`]; always for the
+    /// official model).
+    pub fn face_words(&self) -> bool {
+        self.cfg.stream.as_ref().is_none_or(|s| s.face_words)
+    }
+
     /// One forward pass (eval mode). See [`GeneratorInput`] for shapes.
     pub fn forward(&self, input: &GeneratorInput) -> Result<GeneratorOutput> {
         self.forward_traced(input, None)
@@ -522,7 +587,8 @@ impl Generator {
 
     fn encode_speech_traced(&self, audio: &Tensor, words: &Tensor, trace: &mut Trace) -> Result<Speech> {
         let t = words.dim(1)?;
-        let word_face = self.text_encoder_face.forward(&self.text_pre_encoder_face.forward(words)?)?;
+        let face_words = if self.face_words() { words.clone() } else { words.zeros_like()? };
+        let word_face = self.text_encoder_face.forward(&self.text_pre_encoder_face.forward(&face_words)?)?;
         let word_body = self.text_encoder_body.forward(&self.text_pre_encoder_body.forward(words)?)?;
         record(trace, "text_encoder_face.output", &word_face);
         record(trace, "text_encoder_body.output", &word_body);
@@ -725,7 +791,8 @@ impl Generator {
         };
         let audio_face = rows(true, af)?;
         let audio_body = rows(false, af)?;
-        let word_face = self.text_encoder_face.forward(&self.text_pre_encoder_face.forward(&words)?)?;
+        let face_words = if self.face_words() { words.clone() } else { words.zeros_like()? };
+        let word_face = self.text_encoder_face.forward(&self.text_pre_encoder_face.forward(&face_words)?)?;
         let word_body = self.text_encoder_body.forward(&self.text_pre_encoder_body.forward(&words)?)?;
         let mut no_trace: Trace = None;
         let fusion_face = fuse(&self.at_attn_face, &word_face, &audio_face, &mut no_trace, "")?;

@@ -28,6 +28,7 @@ pub mod kinematics;
 pub mod mamba;
 pub mod nn;
 pub mod pipeline;
+pub mod quality;
 pub mod rotation;
 pub mod skeleton;
 pub mod stream;

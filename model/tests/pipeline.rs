@@ -17,6 +17,7 @@ fn small_config() -> OfficialConfig {
         hands: vq(2, 180, k),
         lower: vq(4, 61, k),
         global: vq(4, 61, 0),
+        words: Vec::new(),
     }
 }
 

@@ -163,7 +163,7 @@ mod generator {
             vae_codebook_size: 16,
             word_index_num: 12,
             word_dims: 8,
-            stream: Some(StreamOptions { front_end: FrontEndConfig { n_fft: 256, n_mels: 10, ..FrontEndConfig::default() }, window: 8, audio_layers: 2, audio_lookahead: 2, body_codes: Default::default(), smoothing: 0.0 }),
+            stream: Some(StreamOptions { front_end: FrontEndConfig { n_fft: 256, n_mels: 10, ..FrontEndConfig::default() }, window: 8, audio_layers: 2, audio_lookahead: 2, ..GeneratorConfig::stream_default().stream.expect("stream options") }),
             ..GeneratorConfig::stream_default()
         }
     }
@@ -325,6 +325,53 @@ mod session {
         let rough = raw.offline(pcm, &SessionConfig { speaker: 1, ..Default::default() }).expect("offline");
         let jitter = |f: &[Frame]| -> f32 { f.windows(2).map(|w| w[0].expressions.iter().zip(&w[1].expressions).map(|(a, b)| (a - b).abs()).sum::<f32>()).sum() };
         assert!(jitter(&whole) < 0.8 * jitter(&rough), "smoothed {} vs raw {}", jitter(&whole), jitter(&rough));
+    }
+
+    /// The code sampler (soft codes with seeded noise) depends on nothing but the input, the
+    /// noise seed and the frame index: chunked equals offline, a session batched with another
+    /// equals its solo run, the same seed repeats, and another seed gives other motion.
+    #[test]
+    fn sampled_codes_keep_chunking_and_batching_invariance() {
+        use mambatalk_model::generator::CodeChoice;
+        use mambatalk_model::stream::session::advance_sessions;
+        let pcm = speech();
+        let pcm = &pcm[..16000 * 6];
+        let mut cfg = StreamModelConfig::default_stream();
+        let opts = cfg.generator.stream.as_mut().expect("stream options");
+        opts.body_codes = CodeChoice::Soft;
+        opts.noise = 1.5;
+        opts.temperature = 0.5;
+        opts.noise_frames = 12;
+        let model = StreamModel::from_var_builder(cfg, seeded_var_builder(31, DType::F32, &Device::Cpu)).expect("model");
+        let seeded = |seed: u64| SessionConfig { speaker: 1, noise_seed: seed, ..Default::default() };
+        let whole = model.offline(pcm, &seeded(5)).expect("offline");
+        for chunk in [1usize, 333, 1600] {
+            let mut s = StreamSession::new(&model, seeded(5)).expect("session");
+            let mut frames = vec![];
+            for c in pcm.chunks(chunk) {
+                frames.extend(s.push_pcm(c).expect("push"));
+            }
+            frames.extend(s.finish().expect("finish"));
+            let d = frame_diff(&frames, &whole);
+            assert!(d < 1e-4, "chunks of {chunk}: max diff {d}");
+        }
+        let other = model.offline(pcm, &seeded(6)).expect("offline");
+        assert!(frame_diff(&other, &whole) > 1e-2, "another noise seed gives other motion");
+        // Two sessions (seeds 5 and 6) advanced together equal their solo runs.
+        let mut a = StreamSession::new(&model, seeded(5)).expect("session");
+        let mut b = StreamSession::new(&model, seeded(6)).expect("session");
+        let (mut fa, mut fb) = (vec![], vec![]);
+        for c in pcm.chunks(1600) {
+            a.feed_pcm(c).expect("feed");
+            b.feed_pcm(c).expect("feed");
+            let mut out = advance_sessions(&model, &mut [&mut a, &mut b]).expect("advance");
+            fb.extend(out.pop().unwrap_or_default());
+            fa.extend(out.pop().unwrap_or_default());
+        }
+        fa.extend(a.finish().expect("finish"));
+        fb.extend(b.finish().expect("finish"));
+        assert!(frame_diff(&fa, &whole) < 1e-4);
+        assert!(frame_diff(&fb, &other) < 1e-4);
     }
 
     #[test]

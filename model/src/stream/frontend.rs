@@ -35,11 +35,47 @@ pub struct FrontEndConfig {
     pub f_min: f32,
     /// Highest mel filter edge (Hz), at most 8000.
     pub f_max: f32,
+    /// Causal loudness normalisation of the features (absent: raw levels).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub level: Option<LevelConfig>,
 }
 
 impl Default for FrontEndConfig {
     fn default() -> Self {
-        Self { n_fft: 512, n_mels: 40, f_min: 40.0, f_max: 7600.0 }
+        Self { n_fft: 512, n_mels: 40, f_min: 40.0, f_max: 7600.0, level: None }
+    }
+}
+
+/// Causal loudness normalisation: a peak follower of each frame's mean power (instant
+/// attack, `release_db_per_s` decay, never below `floor_db`) sets a gain that brings the
+/// followed level to `target_db`, at most `max_gain_db`. The log mel energies and the log
+/// energy move by the gain, the peak amplitude by its square root: a voice recorded 20 dB
+/// quieter gives the same features once its first syllable has been heard. All levels are
+/// dB of mean power relative to a full-scale square wave.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LevelConfig {
+    pub release_db_per_s: f32,
+    pub floor_db: f32,
+    pub target_db: f32,
+    pub max_gain_db: f32,
+}
+
+impl Default for LevelConfig {
+    fn default() -> Self {
+        Self { release_db_per_s: 6.0, floor_db: -70.0, target_db: -20.0, max_gain_db: 30.0 }
+    }
+}
+
+impl LevelConfig {
+    /// The gain (natural log of a power ratio) for a frame of log mean power `log_power`,
+    /// updating the followed level `level` (natural log; `None` before the first frame).
+    pub fn gain(&self, level: &mut Option<f32>, log_power: f32) -> f32 {
+        let db = 10.0 / std::f32::consts::LN_10;
+        let floor = self.floor_db / db;
+        let release = self.release_db_per_s / FPS as f32 / db;
+        let l = level.map_or(log_power, |l| (l - release).max(log_power)).max(floor);
+        *level = Some(l);
+        (self.target_db / db - l).min(self.max_gain_db / db)
     }
 }
 
@@ -175,6 +211,8 @@ pub struct FrontEndState {
     received: u64,
     next_frame: u64,
     finished: bool,
+    /// [`LevelConfig`]: the followed level (natural log of mean power).
+    level: Option<f32>,
 }
 
 impl FrontEndState {
@@ -264,7 +302,17 @@ impl FrontEndState {
                     *w = v;
                 }
         }
+        let at = out.len();
         fe.features(&window, out);
+        if let Some(lc) = &fe.cfg.level {
+            let dims = fe.cfg.dims();
+            let f = &mut out[at..at + dims];
+            let g = lc.gain(&mut self.level, f[dims - 2]);
+            for v in &mut f[..dims - 1] {
+                *v += g;
+            }
+            f[dims - 1] *= (0.5 * g).exp();
+        }
         self.next_frame += 1;
         // Drop samples no later window needs.
         let keep_from = frame_centre(self.next_frame).saturating_sub(half);
@@ -318,6 +366,32 @@ mod tests {
             assert_eq!(out, whole, "chunk {chunk}");
             assert!(st.size_bytes() < 64 * 1024);
         }
+    }
+
+    #[test]
+    fn level_normalisation_removes_a_gain_and_keeps_chunking_invariance() {
+        let fe = FrontEnd::new(FrontEndConfig { level: Some(LevelConfig::default()), ..FrontEndConfig::default() }).expect("front-end");
+        let x = speechy(16000 * 3);
+        let quiet: Vec<f32> = x.iter().map(|v| v * 0.1).collect();
+        let (a, b) = (fe.clip_features(&x), fe.clip_features(&quiet));
+        let dims = fe.config().dims();
+        // After the first frames the two agree (the peak follower saw the same shape), but
+        // for bands so weak that the log's 1e-8 floor matters in the quiet copy.
+        for (fa, fb) in a.chunks_exact(dims).zip(b.chunks_exact(dims)).skip(10) {
+            for (u, v) in fa.iter().zip(fb).filter(|(u, _)| **u > -9.0) {
+                assert!((u - v).abs() < 1e-3 * (1.0 + u.abs()), "{u} vs {v}");
+            }
+        }
+        let mut st = FrontEndState::default();
+        let mut out = Vec::new();
+        for c in x.chunks(777) {
+            st.push(&fe, c, &mut out);
+        }
+        st.finish(&fe, &mut out);
+        assert_eq!(out, a);
+        // Digital silence is lifted by at most max_gain_db and stays finite.
+        let z = fe.clip_features(&vec![0.0; 16000]);
+        assert!(z.iter().all(|v| v.is_finite()));
     }
 
     #[test]

@@ -19,7 +19,7 @@ use candle_core::{D, DType, Device, Tensor};
 
 use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
-use crate::generator::{CodeChoice, Generator, GeneratorState, NUM_SPEAKERS, StepInput};
+use crate::generator::{CodeChoice, FaceChoice, Generator, GeneratorConfig, GeneratorState, NUM_SPEAKERS, StepInput};
 use crate::pipeline::{Integrator, Seed, global_input_row};
 use crate::rotation as rot;
 use crate::skeleton::{HAND_JOINTS, JAW, LOWER_JOINTS, MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, POSE_AA_DIMS, UPPER_JOINTS, scatter_joints};
@@ -147,11 +147,14 @@ pub struct SessionConfig {
     pub vocab: std::collections::HashMap<String, u32>,
     /// Motion of the first frames (rest pose by default).
     pub seed: Option<Seed>,
+    /// Seed of the code sampler's noise ([`CodeChoice::Soft`] with noise); the same seed and
+    /// input give the same motion.
+    pub noise_seed: u64,
 }
 
 impl Default for SessionConfig {
     fn default() -> Self {
-        Self { speaker: 0, intensity: 1.0, word_wait_ms: 0, vocab: Default::default(), seed: None }
+        Self { speaker: 0, intensity: 1.0, word_wait_ms: 0, vocab: Default::default(), seed: None, noise_seed: 0 }
     }
 }
 
@@ -467,18 +470,9 @@ fn core_step(model: &StreamModel, sessions: &mut [&mut StreamSession], idx: &[us
     let out = model.generator.step(&inputs, &mut states)?;
     let n = idx.len();
 
-    // Codes -> latents (face: nearest code of the regressed latent; others: argmax, or the
-    // nearest code of their latent too, per the configuration).
-    let face_idx = model.face.quantizer().map2index(&out.rec_face)?;
-    let face_z = model.face.quantizer().get_codebook_entry(&face_idx)?;
-    let choice = model.body_codes();
-    let latent = |vq: &VqVae, cls: &Tensor, rec: &Tensor| -> Result<Vec<f32>> {
-        Ok(vq.quantizer().get_codebook_entry(&body_code(choice, vq, cls, rec)?)?.flatten_all()?.to_vec1::<f32>()?)
-    };
-    let up_z = latent(&model.upper, &out.cls_upper, &out.rec_upper)?;
-    let hd_z = latent(&model.hands, &out.cls_hands, &out.rec_hands)?;
-    let lo_z = latent(&model.lower, &out.cls_lower, &out.rec_lower)?;
-    let face_z = face_z.flatten_all()?.to_vec1::<f32>()?;
+    // Codes -> latents (StreamOptions: face and body code choice, the sampler's noise).
+    let rows: Vec<(u64, u64)> = idx.iter().map(|&i| (sessions[i].cfg.noise_seed, sessions[i].next_frame)).collect();
+    let [face_z, up_z, hd_z, lo_z] = model.part_latents(&out, &rows)?;
     let decode = |vq: &VqVae, z: &[f32], part: usize, sessions: &mut [&mut StreamSession]| -> Result<Vec<f32>> {
         let mut st = select(sessions, idx, |s| &mut s.decoders[part]);
         Ok(vq.decoder().step_multi(z, &mut st)?)
@@ -531,13 +525,82 @@ struct MotionState {
     smoothed: Vec<f32>,
 }
 
-/// A body part's codes from the generator's outputs for it (`cls`, `rec` `[.., codes]` /
-/// `[.., width]`), as [`CodeChoice`] says.
-fn body_code(choice: CodeChoice, vq: &VqVae, cls: &Tensor, rec: &Tensor) -> Result<Tensor> {
-    Ok(match choice {
-        CodeChoice::Classifier => cls.argmax(D::Minus1)?,
-        CodeChoice::Latent => vq.quantizer().map2index(rec)?,
-    })
+impl StreamModel {
+    /// Latents `[rows * width]` of the face, upper body, hands and lower body from the
+    /// generator's outputs (`[.., codes]` / `[.., width]` tensors with `rows` rows in all),
+    /// chosen as the [`crate::generator::StreamOptions`] say. `rows` gives each row's
+    /// `(noise seed, frame index)`: the sampler's noise is a function of these alone, so a
+    /// row's latent does not depend on the batch or the chunking.
+    fn part_latents(&self, out: &crate::generator::GeneratorOutput, rows: &[(u64, u64)]) -> Result<[Vec<f32>; 4]> {
+        let opts = self.cfg.generator.stream.clone().unwrap_or_else(|| GeneratorConfig::stream_default().stream.unwrap_or_else(|| unreachable!()));
+        let flat = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
+        let nearest = |vq: &VqVae, rec: &Tensor| -> Result<Vec<f32>> { flat(&vq.quantizer().get_codebook_entry(&vq.quantizer().map2index(rec)?)?) };
+        let face = match opts.face_codes {
+            FaceChoice::Nearest => nearest(&self.face, &out.rec_face)?,
+            FaceChoice::Continuous => flat(&out.rec_face)?,
+        };
+        let body = |part: u64, vq: &VqVae, cls: &Tensor, rec: &Tensor| -> Result<Vec<f32>> {
+            match opts.body_codes {
+                CodeChoice::Classifier => flat(&vq.quantizer().get_codebook_entry(&cls.argmax(D::Minus1)?)?),
+                CodeChoice::Latent => nearest(vq, rec),
+                CodeChoice::Continuous => flat(rec),
+                CodeChoice::Soft => soft_latents(vq, &flat(cls)?, rows, part, &opts),
+            }
+        };
+        Ok([
+            face,
+            body(1, &self.upper, &out.cls_upper, &out.rec_upper)?,
+            body(2, &self.hands, &out.cls_hands, &out.rec_hands)?,
+            body(3, &self.lower, &out.cls_lower, &out.rec_lower)?,
+        ])
+    }
+}
+
+/// [`CodeChoice::Soft`]: per row, `softmax((logits + noise) / temperature)` times the
+/// codebook. `logits` is `[rows, codes]` row-major.
+fn soft_latents(vq: &VqVae, logits: &[f32], rows: &[(u64, u64)], part: u64, opts: &crate::generator::StreamOptions) -> Result<Vec<f32>> {
+    let book = vq.quantizer().codebook().to_vec2::<f32>()?;
+    let k = book.len();
+    let w = book.first().map_or(0, Vec::len);
+    let temp = opts.temperature.max(1e-3);
+    let mut out = vec![0f32; rows.len() * w];
+    let mut p = vec![0f32; k];
+    for (r, &(seed, frame)) in rows.iter().enumerate() {
+        let l = &logits[r * k..(r + 1) * k];
+        for (c, pc) in p.iter_mut().enumerate() {
+            let n = if opts.noise > 0.0 { opts.noise * smooth_noise(seed, part, c as u64, frame, opts.noise_frames) } else { 0.0 };
+            *pc = (l[c] + n) / temp;
+        }
+        let m = p.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0f32;
+        for pc in p.iter_mut() {
+            *pc = (*pc - m).exp();
+            sum += *pc;
+        }
+        let z = &mut out[r * w..(r + 1) * w];
+        for (pc, row) in p.iter().zip(&book) {
+            let a = pc / sum;
+            if a > 1e-6 {
+                for (zi, e) in z.iter_mut().zip(row) {
+                    *zi += a * e;
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// A smooth, unit-variance-at-the-knots random function of the frame index: independent
+/// normal values every `period` frames (a function of `(seed, part, code, knot)` only),
+/// joined by smoothstep interpolation.
+fn smooth_noise(seed: u64, part: u64, code: u64, frame: u64, period: u32) -> f32 {
+    let period = period.max(1) as u64;
+    let (knot, off) = (frame / period, frame % period);
+    let value = |j: u64| crate::train::batch::Rng::derive(seed, &[part, code, j]).normal() as f32;
+    let s = off as f32 / period as f32;
+    let s = s * s * (3.0 - 2.0 * s);
+    let a = value(knot);
+    if off == 0 { a } else { a + (value(knot + 1) - a) * s }
 }
 
 impl MotionState {
@@ -572,7 +635,8 @@ impl MotionState {
         }
         poses[3 * JAW..3 * JAW + 3].copy_from_slice(&rot::rot6d_to_axis_angle_stable(six(&face[0..6])));
         let mut expressions = face[6..6 + NUM_EXPRESSIONS].to_vec();
-        let contacts = [raw.lower[57], raw.lower[58], raw.lower[59], raw.lower[60]];
+        // Contacts are probabilities: the regressed values are clamped to 0..=1.
+        let contacts = [raw.lower[57], raw.lower[58], raw.lower[59], raw.lower[60]].map(|c| if c.is_nan() { c } else { c.clamp(0.0, 1.0) });
         // Translation: forward Euler with the previous frame's velocity (x, z), height as is.
         let trans = self.integrator.next(raw.global);
         // Intensity and interrupt blending scale rotations (towards identity along the
@@ -636,13 +700,16 @@ impl StreamModel {
         let motion = Tensor::from_vec(motion, (1, t, MOTION_DIMS), dev)?;
         let mask = Tensor::from_vec(mask, (1, t, MOTION_DIMS), dev)?;
         let out = self.generator.forward(&crate::generator::GeneratorInput { audio: &audio, words: &words, speakers: &speakers, motion: &motion, mask: &mask })?;
-        let face_z = self.face.quantizer().get_codebook_entry(&self.face.quantizer().map2index(&out.rec_face)?)?;
-        let face = self.face.decode_latent(&face_z)?.flatten_all()?.to_vec1::<f32>()?;
-        let choice = self.body_codes();
-        let dec = |vq: &VqVae, cls: &Tensor, rec: &Tensor| -> Result<Vec<f32>> { Ok(vq.decode(&body_code(choice, vq, cls, rec)?)?.flatten_all()?.to_vec1::<f32>()?) };
-        let up = dec(&self.upper, &out.cls_upper, &out.rec_upper)?;
-        let hd = dec(&self.hands, &out.cls_hands, &out.rec_hands)?;
-        let lo = dec(&self.lower, &out.cls_lower, &out.rec_lower)?;
+        let rows: Vec<(u64, u64)> = (0..t as u64).map(|k| (cfg.noise_seed, k)).collect();
+        let [face_z, up_z, hd_z, lo_z] = self.part_latents(&out, &rows)?;
+        let dec = |vq: &VqVae, z: Vec<f32>| -> Result<Vec<f32>> {
+            let w = vq.quantizer().codebook().dim(1)?;
+            Ok(vq.decode_latent(&Tensor::from_vec(z, (1, t, w), dev)?)?.flatten_all()?.to_vec1::<f32>()?)
+        };
+        let face = dec(&self.face, face_z)?;
+        let up = dec(&self.upper, up_z)?;
+        let hd = dec(&self.hands, hd_z)?;
+        let lo = dec(&self.lower, lo_z)?;
         let mut g_in = Vec::with_capacity(t * 61);
         for k in 0..t {
             global_input_row(&lo[k * 61..(k + 1) * 61], &mut g_in);
