@@ -62,6 +62,26 @@ pub struct EvalArgs {
     /// Write the report as JSON here (default: OUT/eval.json).
     #[arg(long)]
     pub report: Option<PathBuf>,
+    /// Seconds at the end of each take for the motion-quality figures (the test span of
+    /// `--test-seconds` in training), with and without the take's words where it has a
+    /// TextGrid.
+    #[arg(long, default_value_t = 10.0)]
+    pub test_seconds: f64,
+    /// Also report the figures of every 16 kHz WAV in this folder (other voices, no ground
+    /// truth).
+    #[arg(long)]
+    pub voices: Option<PathBuf>,
+}
+
+/// The motion-quality figures of one clip ([`mambatalk_model::quality`]).
+#[derive(Clone, Debug, Serialize)]
+pub struct FigureRow {
+    pub clip: String,
+    /// Generated with the clip's words.
+    pub words: bool,
+    pub figures: mambatalk_model::quality::Figures,
+    /// The ground truth's figures on the same span (takes only).
+    pub ground_truth: Option<mambatalk_model::quality::Figures>,
 }
 
 /// Reconstruction figures of one part.
@@ -122,6 +142,8 @@ pub struct Report {
     pub reconstruction: Vec<Reconstruction>,
     pub generation: Vec<Generation>,
     pub silence: Silence,
+    pub test_seconds: f64,
+    pub figures: Vec<FigureRow>,
 }
 
 impl Report {
@@ -142,6 +164,17 @@ impl Report {
                 "| {} | {} ({}) | {:.2} ({:.2}) | {:.3} ({:.3}) | {:.2} | {:.3} / {silence} ({:.3} / {silence_gt}) | {:.2} s |\n",
                 g.id, g.frames, g.speech_frames, g.jaw_envelope_r, g.jaw_envelope_r_gt, g.mean_speed, g.mean_speed_gt, g.speed_ratio, g.upper_speed_speech, g.upper_speed_speech_gt, g.longest_frozen_speech_s
             ));
+        }
+        s.push_str(&format!("\nMotion-quality figures (takes: the last {} s; voices: whole clips):\n\n", self.test_seconds));
+        s.push_str("| clip | words | jaw_r | frozen | snap | upper_speed | jaw_std | expr_std |\n| --- | --- | --- | --- | --- | --- | --- | --- |\n");
+        let row = |s: &mut String, clip: &str, words: &str, f: &mambatalk_model::quality::Figures| {
+            s.push_str(&format!("| {clip} | {words} | {:.3} | {:.3} | {:.3} | {:.3} | {:.4} | {:.3} |\n", f.jaw_r, f.frozen, f.snap, f.upper_speed, f.jaw_std, f.expr_std));
+        };
+        for r in &self.figures {
+            if let Some(gt) = r.ground_truth.as_ref().filter(|_| !r.words) {
+                row(&mut s, &r.clip, "ground truth", gt);
+            }
+            row(&mut s, &r.clip, if r.words { "yes" } else { "no" }, &r.figures);
         }
         let q = &self.silence;
         s.push_str(&format!(
@@ -287,10 +320,49 @@ pub fn run_eval(args: &EvalArgs) -> Result<Report> {
     let gt_silent = mean(&silent_speeds);
     let silence = Silence { seconds: args.silence_seconds, mean_speed, upper_speed, gt_silent_mean_speed: gt_silent, calm: mean_speed < 2.0 * gt_silent, finite };
 
-    let report = Report { val_seconds: args.val_seconds, reconstruction, generation, silence };
+    let figures = figure_rows(args, &nets, &loaded.sequences, &ds)?;
+    let report = Report { val_seconds: args.val_seconds, reconstruction, generation, silence, test_seconds: args.test_seconds, figures };
     let path = args.report.clone().unwrap_or_else(|| args.out.join("eval.json"));
     std::fs::write(&path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
     Ok(report)
+}
+
+/// The motion-quality figures: the last `test_seconds` of each take (with its words too,
+/// where `textgrid/<id>.TextGrid` exists), its ground truth, and every voice.
+fn figure_rows(args: &EvalArgs, nets: &crate::Nets, sequences: &[mambatalk_model::data::beat2::Sequence], ds: &Beat2) -> Result<Vec<FigureRow>> {
+    use crate::figures::{frame_figures, generate as generate_with, textgrid_words};
+    use mambatalk_model::data::textgrid::TextGrid;
+    use mambatalk_model::quality::figures;
+    let vocab = nets.model.config().vocab_map();
+    let mut rows = Vec::new();
+    let frames = (args.test_seconds * 30.0).round() as usize;
+    for seq in sequences {
+        let n = seq.frames();
+        let start = n.saturating_sub(frames);
+        let (a0, a1) = ((start as u64 * 1600 / 3) as usize, ((n as u64 * 1600 / 3) as usize).min(seq.audio.len()));
+        let audio = &seq.audio[a0.min(a1)..a1];
+        let gt = figures(&seq.poses_aa[start * POSE_AA_DIMS..n * POSE_AA_DIMS], &seq.expressions[start * NUM_EXPRESSIONS..n * NUM_EXPRESSIONS], audio);
+        let mut runs = vec![(false, Vec::new())];
+        let tg = ds.textgrid_path(&seq.id);
+        if tg.exists() {
+            runs.push((true, textgrid_words(&TextGrid::read(&tg)?, a0 as f64 / 16000.0, a1 as f64 / 16000.0)));
+        }
+        for (words, w) in runs {
+            let out = generate_with(&nets.model, &vocab, audio, &w)?;
+            rows.push(FigureRow { clip: seq.id.clone(), words, figures: frame_figures(&out, audio), ground_truth: Some(gt.clone()) });
+        }
+    }
+    if let Some(dir) = &args.voices {
+        let mut wavs: Vec<PathBuf> = std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "wav")).collect();
+        wavs.sort();
+        for wav in wavs {
+            let audio = mambatalk_model::data::wav::read_wav_16k_mono(&wav)?;
+            let out = generate_with(&nets.model, &vocab, &audio, &[])?;
+            let clip = wav.file_stem().and_then(|s| s.to_str()).unwrap_or("voice").to_string();
+            rows.push(FigureRow { clip, words: false, figures: frame_figures(&out, &audio), ground_truth: None });
+        }
+    }
+    Ok(rows)
 }
 
 /// A fresh session over `audio` (16 kHz), finished: every frame.

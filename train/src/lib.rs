@@ -43,6 +43,7 @@ use mambatalk_model::train::{Stage1Options, Stage2Options, VqNets, init, part_ta
 use serde::{Deserialize, Serialize};
 
 pub mod eval;
+pub mod figures;
 pub use eval::{EvalArgs, Report, run_eval};
 
 /// Which stages to run.
@@ -129,6 +130,38 @@ pub struct Args {
     /// data mean (mean pose, mean height and contact rate).
     #[arg(long)]
     pub no_data_init: bool,
+    /// Train a word-conditioned model: the vocabulary is every word of the training spans of
+    /// the TextGrids (`textgrid/<id>.TextGrid`), stored in the model config; silence is PAD.
+    #[arg(long)]
+    pub words: bool,
+    /// Stage-2 word dropout: probability that one word (all its frames) becomes UNK, so
+    /// words outside the vocabulary are in distribution.
+    #[arg(long, default_value_t = 0.3)]
+    pub word_unk: f64,
+    /// Stage-2 word dropout: probability that a window has no words at all (every frame PAD,
+    /// as a client that sends none).
+    #[arg(long, default_value_t = 0.3)]
+    pub word_none: f64,
+    /// Seconds held out at the very end of each take from training and validation alike
+    /// (a test span for figures nothing was selected on); the validation span precedes it.
+    #[arg(long, default_value_t = 0.0)]
+    pub test_seconds: f64,
+    /// Weight of the stage-2 masked pass (the reference's two passes: 2; 0 = only the seeded
+    /// pass, which is what streaming inference runs).
+    #[arg(long, default_value_t = 2.0)]
+    pub masked_weight: f64,
+    /// Weight of the stage-2 decoded-face term (`Stage2Options::face_motion_weight`; 0 = the
+    /// reference's latent and code terms only).
+    #[arg(long, default_value_t = 0.0)]
+    pub face_motion_weight: f64,
+    /// Stage 2 from a fresh generator on the stage-1 networks of this model file (e.g. an
+    /// exported model) instead of the checkpoint in --out.
+    #[arg(long)]
+    pub init_from: Option<PathBuf>,
+    /// Also keep the weights of every N-th step as OUT/steps/step_<N>.safetensors (+ config),
+    /// for choosing a checkpoint on the validation span.
+    #[arg(long)]
+    pub save_every: Option<usize>,
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -219,6 +252,7 @@ const RNG_ORDER: u64 = 1;
 const RNG_MASK: u64 = 2;
 const RNG_VAL_MASK: u64 = 3;
 const RNG_REVIVE: u64 = 4;
+const RNG_WORDS: u64 = 5;
 
 /// Variables no optimiser touches: the audio encoders' fixed feature statistics.
 fn is_fixed(name: &str) -> bool {
@@ -259,6 +293,18 @@ pub(crate) fn load_into(varmap: &VarMap, path: &Path) -> Result<()> {
     }
     if let Some(extra) = tensors.keys().find(|k| !data.contains_key(*k)) {
         bail!("{}: unexpected tensor `{extra}`", path.display());
+    }
+    Ok(())
+}
+
+/// Sets every stage-1 variable (the part VQ-VAEs and the global-motion autoencoder) of
+/// `varmap` from the model file `path` (any float dtype; shapes must match).
+fn copy_stage1(varmap: &VarMap, path: &Path) -> Result<()> {
+    let tensors = candle_core::safetensors::load(path, &Device::Cpu).with_context(|| format!("loading {}", path.display()))?;
+    let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("poisoned var map"))?;
+    for (name, var) in data.iter().filter(|(n, _)| stage_vars(1, n)) {
+        let t = tensors.get(name).with_context(|| format!("{}: no tensor `{name}`", path.display()))?;
+        var.set(&t.to_dtype(var.dtype())?).with_context(|| format!("{}: tensor `{name}`", path.display()))?;
     }
     Ok(())
 }
@@ -315,6 +361,8 @@ struct Data {
     val_len: usize,
     /// Training frames, for the feature statistics.
     train_ranges: Vec<(usize, Range<usize>)>,
+    /// `--words`: the vocabulary (ids from 4), from the training spans' TextGrids.
+    vocab: Vec<String>,
 }
 
 pub(crate) fn list_ids(ds: &Beat2) -> Result<Vec<String>> {
@@ -329,7 +377,7 @@ pub(crate) fn list_ids(ds: &Beat2) -> Result<Vec<String>> {
     Ok(ids)
 }
 
-fn load_data(args: &Args, front_end: &FrontEnd, window: usize, stride: usize, log: &dyn Fn(String)) -> Result<Data> {
+fn load_data(args: &Args, front_end: &FrontEnd, window: usize, stride: usize, known_words: &[String], log: &dyn Fn(String)) -> Result<Data> {
     let ds = Beat2::new(&args.data);
     let split = ds.split_path().exists().then(|| ds.split()).transpose()?;
     let exists = |id: &String| ds.npz_path(id).exists() && ds.wav_path(id).exists();
@@ -362,9 +410,10 @@ fn load_data(args: &Args, front_end: &FrontEnd, window: usize, stride: usize, lo
     }
     let hold_out = val_ids.is_empty();
     let val_frames = (args.val_seconds.max(0.0) * 30.0).round() as usize;
+    let test_frames = (args.test_seconds.max(0.0) * 30.0).round() as usize;
     for seq in loaded.sequences {
         let clip = Clip::new(seq, front_end, max_frames);
-        let n = clip.frames;
+        let n = clip.frames.saturating_sub(test_frames);
         let idx = clips.len();
         if hold_out && val_frames > 0 && n >= val_frames + window {
             train_ranges.push((idx, 0..n - val_frames));
@@ -385,6 +434,7 @@ fn load_data(args: &Args, front_end: &FrontEnd, window: usize, stride: usize, lo
             clips.push(clip);
         }
     }
+    let vocab = if args.words { word_ids(&ds, &mut clips, &train_ranges, known_words)? } else { Vec::new() };
     let train: Vec<WindowRef> = train_ranges.iter().flat_map(|(c, r)| window_starts(r.clone(), window, stride).into_iter().map(|start| WindowRef { clip: *c, start })).collect();
     if train.is_empty() {
         bail!("no training window of {window} frames fits the training takes");
@@ -392,7 +442,80 @@ fn load_data(args: &Args, front_end: &FrontEnd, window: usize, stride: usize, lo
     let val_len = val_ranges.iter().map(|(_, r)| r.len()).filter(|&l| l >= 8).min().unwrap_or(0).min(window);
     let val: Vec<WindowRef> =
         if val_len == 0 { vec![] } else { val_ranges.iter().flat_map(|(c, r)| window_starts(r.clone(), val_len, val_len).into_iter().map(|start| WindowRef { clip: *c, start })).collect() };
-    Ok(Data { clips, train, val, val_len, train_ranges })
+    Ok(Data { clips, train, val, val_len, train_ranges, vocab })
+}
+
+/// `--words`: builds the vocabulary from the words of the training spans (in order of first
+/// appearance; `known` instead when resuming a word model) and sets every clip's per-frame
+/// ids: the first interval holding the frame's instant gives its word, silence and frames
+/// outside every interval are PAD, words outside the vocabulary UNK.
+fn word_ids(ds: &Beat2, clips: &mut [Clip], train_ranges: &[(usize, Range<usize>)], known: &[String]) -> Result<Vec<String>> {
+    use mambatalk_model::data::textgrid::TextGrid;
+    use mambatalk_model::data::vocab::{PAD, UNK};
+    let fps = 30.0;
+    let mut grids = Vec::with_capacity(clips.len());
+    for clip in clips.iter() {
+        let path = ds.textgrid_path(&clip.seq.id);
+        grids.push(if path.exists() { Some(TextGrid::read(&path)?) } else { None });
+    }
+    let mut vocab: Vec<String> = known.to_vec();
+    if vocab.is_empty() {
+        for (c, r) in train_ranges {
+            let Some(tier) = grids[*c].as_ref().and_then(|g| g.tiers.first()) else { continue };
+            for iv in &tier.intervals {
+                let w = iv.text.trim().to_lowercase();
+                if !w.is_empty() && iv.xmax > r.start as f64 / fps && iv.xmin < r.end as f64 / fps && !vocab.contains(&w) {
+                    vocab.push(w);
+                }
+            }
+        }
+    }
+    if vocab.is_empty() {
+        bail!("--words: no words in the training spans (no textgrid/<id>.TextGrid?)");
+    }
+    let index: std::collections::HashMap<&str, u32> = vocab.iter().enumerate().map(|(i, w)| (w.as_str(), i as u32 + 4)).collect();
+    for (clip, grid) in clips.iter_mut().zip(&grids) {
+        let tier = grid.as_ref().and_then(|g| g.tiers.first());
+        clip.seq.words = (0..clip.seq.words.len())
+            .map(|i| {
+                let t = i as f64 / fps;
+                match tier.and_then(|tier| tier.intervals.iter().find(|iv| iv.xmin <= t && t <= iv.xmax)) {
+                    Some(iv) if iv.text.trim().is_empty() => PAD,
+                    Some(iv) => index.get(iv.text.trim().to_lowercase().as_str()).copied().unwrap_or(UNK),
+                    None => PAD,
+                }
+            })
+            .collect();
+    }
+    Ok(vocab)
+}
+
+/// Stage-2 word dropout on `words [b, t]` (u32): with probability `none` a window loses
+/// every word (PAD), otherwise each word (a run of equal non-PAD ids) becomes UNK with
+/// probability `unk`.
+fn drop_words(words: &Tensor, unk: f64, none: f64, rng: &mut Rng) -> Result<Tensor> {
+    use mambatalk_model::data::vocab::{PAD, UNK};
+    let (b, t) = words.dims2()?;
+    let mut w = words.flatten_all()?.to_vec1::<u32>()?;
+    for row in w.chunks_exact_mut(t) {
+        if rng.uniform_f64() < none {
+            row.fill(PAD);
+            continue;
+        }
+        let mut i = 0;
+        while i < t {
+            let id = row[i];
+            let mut j = i + 1;
+            while j < t && row[j] == id {
+                j += 1;
+            }
+            if id != PAD && rng.uniform_f64() < unk {
+                row[i..j].fill(UNK);
+            }
+            i = j;
+        }
+    }
+    Ok(Tensor::from_vec(w, (b, t), words.device())?)
 }
 
 fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
@@ -520,7 +643,7 @@ impl Ctx<'_> {
 }
 
 fn stage2_options(ctx: &Ctx, epoch: usize) -> Stage2Options {
-    Stage2Options { mask_ratio: mask_ratio(epoch, ctx.args.mask_epochs), ..Default::default() }
+    Stage2Options { mask_ratio: mask_ratio(epoch, ctx.args.mask_epochs), masked_passes: ctx.args.masked_weight, face_motion_weight: ctx.args.face_motion_weight, ..Default::default() }
 }
 
 /// One step's loss terms.
@@ -535,7 +658,7 @@ fn step_loss(ctx: &Ctx, nets: &Nets, stage: u8, batch: &Batch, epoch: usize, mas
         Ok(out.terms)
     } else {
         let targets = part_targets(&nets.vq, batch)?;
-        Ok(stage2_loss(nets.model.generator(), &targets, batch, &stage2_options(ctx, epoch), mask_rng)?)
+        Ok(stage2_loss(nets.model.generator(), Some(nets.vq.part(Part::Face)), &targets, batch, &stage2_options(ctx, epoch), mask_rng)?)
     }
 }
 
@@ -636,7 +759,11 @@ fn run_stage(ctx: &Ctx, stage: u8, varmap: &VarMap, nets: &Nets, resume: Option<
         let epoch = step / spe;
         adam.set_lr(if args.lr_decay_epoch.is_some_and(|d| epoch >= d) { lr * 0.1 } else { lr });
         let windows = ctx.step_windows(stage, step, &mut perm);
-        let batch = ctx.batch(&windows, ctx.window)?;
+        let mut batch = ctx.batch(&windows, ctx.window)?;
+        if stage == 2 && args.words {
+            let mut wr = Rng::derive(args.seed, &[stage as u64, RNG_WORDS, step as u64]);
+            batch.words = drop_words(&batch.words, args.word_unk, args.word_none, &mut wr)?;
+        }
         let mut rng = Rng::derive(args.seed, &[stage as u64, RNG_MASK, step as u64]);
         let terms = step_loss(ctx, nets, stage, &batch, epoch, &mut rng, None)?;
         let loss = terms.total()?;
@@ -656,6 +783,13 @@ fn run_stage(ctx: &Ctx, stage: u8, varmap: &VarMap, nets: &Nets, resume: Option<
         pb.set_message(format!("epoch {} loss {loss_value:.4}", epoch + 1));
         state.step = step + 1;
         state.epoch = (step + 1) / spe;
+        if args.save_every.is_some_and(|k| k > 0 && (step + 1) % k == 0) {
+            let dir = args.out.join("steps");
+            std::fs::create_dir_all(&dir)?;
+            let path = dir.join(format!("step_{}.safetensors", step + 1));
+            varmap.save(&path)?;
+            std::fs::write(StreamModelConfig::sidecar_path(&path), serde_json::to_string_pretty(ctx.cfg)?)?;
+        }
         let epoch_end = (step + 1) % spe == 0;
         if epoch_end || step + 1 == total {
             let mut line = format!("stage {stage} epoch {} step {}: train {:.4}", epoch + 1, step + 1, epoch_loss.0 / epoch_loss.1.max(1) as f64);
@@ -704,7 +838,8 @@ pub fn run(args: &Args) -> Result<Summary> {
     let ckpt = args.out.join(MODEL_FILE);
     let ckpt_cfg = StreamModelConfig::sidecar_path(&ckpt);
     let stage2_only = args.stage == StageArg::Stage2;
-    let cfg: StreamModelConfig = if (args.resume || stage2_only) && ckpt_cfg.exists() {
+    let from_ckpt = args.resume || (stage2_only && args.init_from.is_none());
+    let mut cfg: StreamModelConfig = if from_ckpt && ckpt_cfg.exists() {
         let c = StreamModelConfig::read_sidecar(&ckpt)?;
         if let Some(path) = &args.config {
             let given: StreamModelConfig = serde_json::from_str(&std::fs::read_to_string(path)?)?;
@@ -726,7 +861,13 @@ pub fn run(args: &Args) -> Result<Summary> {
         bail!("--resume with batch {} window {window} stride {stride} seed {}, the checkpoint has {} {} {} {}", args.batch, args.seed, s.batch, s.window, s.stride, s.seed);
     }
     let front = FrontEnd::new(cfg.generator.stream.as_ref().map(|s| s.front_end.clone()).unwrap_or_default())?;
-    let data = load_data(args, &front, window, stride, &log)?;
+    let known = if state.is_some() { cfg.words.clone() } else { Vec::new() };
+    let data = load_data(args, &front, window, stride, &known, &log)?;
+    if args.words {
+        cfg.words = data.vocab.clone();
+        cfg.generator.word_index_num = 4 + cfg.words.len();
+        log(format!("words: a vocabulary of {} words from the training spans", cfg.words.len()));
+    }
     log(format!("data: {} takes, {} training windows of {window} frames, {} validation windows of {}", data.clips.len(), data.train.len(), data.val.len(), data.val_len));
 
     let mut varmap = VarMap::new();
@@ -737,7 +878,7 @@ pub fn run(args: &Args) -> Result<Summary> {
         StageArg::Stage2 => vec![2],
         StageArg::All => vec![1, 2],
     };
-    if state.is_some() || stage2_only {
+    if state.is_some() || (stage2_only && args.init_from.is_none()) {
         if !model_path.exists() {
             bail!("{} is missing (stage 2 needs the stage-1 networks: run stage1 first)", model_path.display());
         }
@@ -748,6 +889,10 @@ pub fn run(args: &Args) -> Result<Summary> {
         if !args.no_data_init {
             set_decoder_biases(&mut varmap, &cfg, &data, &dev)?;
         }
+    }
+    if let Some(src) = args.init_from.as_ref().filter(|_| state.is_none()) {
+        copy_stage1(&varmap, src)?;
+        log(format!("stage-1 networks from {}", src.display()));
     }
     let mut nets = build(&cfg, &varmap, &dev)?;
     // Feature rows past a take's end: the model's feature mean (zeros once normalised).

@@ -13,6 +13,13 @@ fn main() -> anyhow::Result<()> {
         println!("{}", report.markdown());
         return Ok(());
     }
+    if argv.get(1).is_some_and(|a| a == "figures") {
+        let args = mambatalk_train::figures::FiguresArgs::parse_from(std::iter::once(argv[0].clone()).chain(argv[2..].iter().cloned()));
+        for c in mambatalk_train::figures::run_figures(&args)? {
+            println!("{}", serde_json::to_string(&c)?);
+        }
+        return Ok(());
+    }
     if argv.get(1).is_some_and(|a| a == "export") {
         let args = mambatalk_train::ExportArgs::parse_from(std::iter::once(argv[0].clone()).chain(argv[2..].iter().cloned()));
         let bytes = mambatalk_train::export(&args)?;

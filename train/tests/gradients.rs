@@ -60,7 +60,7 @@ fn every_used_parameter_gets_a_gradient() {
     assert!(missing.is_empty(), "stage 1: no gradient for {missing:?}");
 
     let targets = part_targets(&nets, &batch).unwrap();
-    let terms = stage2_loss(model.generator(), &targets, &batch, &Stage2Options { mask_ratio: 0.3, ..Default::default() }, &mut Rng::new(1)).unwrap();
+    let terms = stage2_loss(model.generator(), None, &targets, &batch, &Stage2Options { mask_ratio: 0.3, ..Default::default() }, &mut Rng::new(1)).unwrap();
     let grads = terms.total().unwrap().backward().unwrap();
     let missing = without_gradient(&varmap, &grads, &["generator."]);
     let unexpected: Vec<&String> = missing.iter().filter(|n| !unused(n)).collect();

@@ -90,14 +90,54 @@ fn both_stages_learn_and_the_checkpoint_streams() {
         val_seconds: 4.0,
         silence_seconds: 2.0,
         report: Some(dir.join("eval.json")),
+        test_seconds: 4.0,
+        voices: None,
     })
     .unwrap();
+    // The motion-quality figures of the held-out span, generated and ground truth.
+    let f = &report.figures[0];
+    assert!(f.figures.frames >= 100 && f.figures.finite && f.figures.upper_speed.is_finite(), "{f:?}");
+    assert!(f.ground_truth.as_ref().is_some_and(|g| g.frozen == 0.0 && g.upper_speed > 0.3), "{f:?}");
     assert_eq!(report.reconstruction.len(), 4);
     assert!(report.reconstruction.iter().all(|r| r.rotation_error_deg.is_finite() && r.codes_used > 0));
     let g = &report.generation[0];
     assert!(g.frames >= 100 && g.jaw_envelope_r.is_finite() && g.speed_ratio.is_finite() && g.speed_ratio > 0.0, "{g:?}");
     assert!(report.silence.finite);
     assert!(dir.join("eval.json").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `--words` trains a word-conditioned generator on the stage-1 networks of a model file
+/// (`--init-from`): the vocabulary holds exactly the words of the training span (none of
+/// the test span's own words), the config carries it, step checkpoints are kept, and the
+/// model maps a session's words through it.
+#[test]
+fn word_conditioned_stage2_from_a_model_file() {
+    let dir = temp_dir("words");
+    let (data, cfg, out) = (dataset(&dir), config_file(&dir), dir.join("one"));
+    mambatalk_train::run(&args(&line("stage1", s(&data), s(&cfg), s(&out), "3e-4", "2"))).unwrap();
+    let init = out.join("model.safetensors");
+    let two = dir.join("two");
+    let mut l = line("stage2", s(&data), s(&cfg), s(&two), "1e-3", "3");
+    l.extend(["--words", "--test-seconds", "2", "--masked-weight", "0", "--save-every", "3", "--init-from", s(&init)]);
+    let summary = mambatalk_train::run(&args(&l)).unwrap();
+    assert_eq!(summary.stages[0].losses.len(), 3);
+    let trained: StreamModelConfig = serde_json::from_str(&std::fs::read_to_string(two.join("model.safetensors.json")).unwrap()).unwrap();
+    assert!(trained.uses_words() && trained.words.len() > 10, "{:?}", trained.words);
+    assert_eq!(trained.generator.word_index_num, 4 + trained.words.len());
+    // The training span is the first 14 - 4 - 2 = 8 s: its words only.
+    let grid = mambatalk_model::data::textgrid::TextGrid::read(data.join("textgrid").join(format!("{ID}.TextGrid"))).unwrap();
+    let spoken: Vec<String> = grid.tiers[0].intervals.iter().filter(|i| i.xmin < 8.0 && !i.text.trim().is_empty()).map(|i| i.text.trim().to_lowercase()).collect();
+    assert!(trained.words.iter().all(|w| spoken.contains(w)), "{:?}", trained.words);
+    assert!(two.join("steps").join("step_3.safetensors").exists());
+    let dev = Device::Cpu;
+    let model = StreamModel::from_weights(trained.clone(), &Weights::from_file(two.join("model.safetensors"), &dev).unwrap(), &dev).unwrap();
+    let vocab = trained.vocab_map();
+    assert_eq!(vocab.get(&trained.words[0]), Some(&4));
+    let mut session = StreamSession::new(&model, SessionConfig { vocab, ..Default::default() }).unwrap();
+    let w = mambatalk_model::stream::session::Word { word: trained.words[0].clone(), start: 0.0, end: 0.5 };
+    session.push_words(&[w]).unwrap();
+    assert!(!session.push_pcm(&vec![0.01; 16_000]).unwrap().is_empty());
     let _ = std::fs::remove_dir_all(&dir);
 }
 

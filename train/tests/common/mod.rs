@@ -37,6 +37,8 @@ pub fn dataset(dir: &Path) -> PathBuf {
     link(&Path::new(SAMPLE_DIR).join(format!("{ID}.npz")), &root.join("smplxflame_30").join(format!("{ID}.npz")));
     link(&Path::new(SAMPLE_DIR).join(format!("{ID}.wav")), &root.join("wave16k").join(format!("{ID}.wav")));
     std::fs::write(root.join("train_test_split.csv"), format!("id,type\n{ID},train\n")).unwrap();
+    std::fs::create_dir_all(root.join("textgrid")).unwrap();
+    link(&Path::new(SAMPLE_DIR).join(format!("{ID}.TextGrid")), &root.join("textgrid").join(format!("{ID}.TextGrid")));
     root
 }
 

@@ -1,0 +1,78 @@
+#!/usr/bin/env python3
+"""Chooses a stage-2 checkpoint and its decoding settings on the VALIDATION span only, with
+the rule docs/TRAINING.md states (the test span and the other voices are never looked at).
+
+usage: select_checkpoint.py TRAIN_BIN RUN_DIR WAV TEXTGRID_DIR START END
+
+1. Every saved step (RUN_DIR/steps/step_N.safetensors) with the default sampler settings of
+   its config: figures on WAV[START, END) without and with the TextGrid's words.
+2. At the best step, a grid of sampler noise x noise period x output smoothing.
+
+Score of one setting: the number of issue-11 targets met (jaw_r >= 0.25, frozen <= 0.05,
+snap <= 0.01, upper_speed in 0.33..0.98, jaw_std >= 0.0068, expr_std >= 0.225, each without
+and with words, plus "words no worse": with-words jaw_r and expr_std at least the no-words
+ones minus 0.02 / 0.01); ties go to the larger min(jaw_r) + min(expr_std). Prints every line
+and the choice as JSON.
+"""
+import glob
+import json
+import os
+import re
+import subprocess
+import sys
+
+
+def figures(train, model, wav, tg, start, end, extra):
+    cmd = [train, "figures", "--model", model, "--wav", wav, "--start", start, "--end", end, "--textgrids", tg] + extra
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    rows = [json.loads(l) for l in out.splitlines() if l.strip()]
+    return {r["words"]: r["figures"] for r in rows}
+
+
+def score(f):
+    s = 0
+    for w in (False, True):
+        x = f[w]
+        s += x["jaw_r"] >= 0.25
+        s += x["frozen"] <= 0.05
+        s += x["snap"] <= 0.01
+        s += 0.33 <= x["upper_speed"] <= 0.98
+        s += x["jaw_std"] >= 0.0068
+        s += x["expr_std"] >= 0.225
+    s += f[True]["jaw_r"] >= f[False]["jaw_r"] - 0.02
+    s += f[True]["expr_std"] >= f[False]["expr_std"] - 0.01
+    tie = min(f[False]["jaw_r"], f[True]["jaw_r"]) + min(f[False]["expr_std"], f[True]["expr_std"])
+    return (s, tie)
+
+
+def show(name, f, sc):
+    a, b = f[False], f[True]
+    print(f"{name:40} score {sc[0]:2d} tie {sc[1]:.3f} | jaw_r {a['jaw_r']:.3f}/{b['jaw_r']:.3f} frozen {a['frozen']:.3f} snap {a['snap']:.3f} "
+          f"speed {a['upper_speed']:.3f} jaw_std {a['jaw_std']:.4f} expr_std {a['expr_std']:.3f}/{b['expr_std']:.3f}", flush=True)
+
+
+def main():
+    train, run, wav, tg, start, end = sys.argv[1:7]
+    steps = sorted(glob.glob(os.path.join(run, "steps", "step_*.safetensors")), key=lambda p: int(re.findall(r"step_(\d+)", p)[0]))
+    best = None
+    for m in steps:
+        f = figures(train, m, wav, tg, start, end, [])
+        sc = score(f)
+        show(os.path.basename(m), f, sc)
+        if best is None or sc > best[0]:
+            best = (sc, m, [])
+    model = best[1]
+    for noise in ("1.0", "1.5", "2.0"):
+        for period in ("8", "12", "16"):
+            for smoothing in ("0", "0.3"):
+                extra = ["--noise", noise, "--noise-frames", period, "--smoothing", smoothing]
+                f = figures(train, model, wav, tg, start, end, extra)
+                sc = score(f)
+                show(f"noise {noise} period {period} smoothing {smoothing}", f, sc)
+                if sc > best[0]:
+                    best = (sc, model, extra)
+    print(json.dumps({"model": best[1], "settings": best[2], "score": best[0][0], "tie": best[0][1]}))
+
+
+if __name__ == "__main__":
+    main()
