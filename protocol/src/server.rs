@@ -83,6 +83,9 @@ pub struct Ready {
     /// Sample frames of audio the server has received in this session; a resuming
     /// client continues sending audio from this sample (0 for a new session).
     pub received_samples: u64,
+    /// Whether the served model was trained with words: `words` messages change its motion
+    /// (false: an audio-only model, which ignores them).
+    pub uses_words: bool,
 }
 
 impl Ready {
@@ -111,6 +114,7 @@ impl Ready {
             resumed: false,
             next_frame: 0,
             received_samples: 0,
+            uses_words: false,
         }
     }
 
@@ -134,6 +138,7 @@ impl Ready {
             resumed: self.resumed,
             next_frame: self.next_frame,
             received_samples: self.received_samples,
+            uses_words: self.uses_words,
         }
     }
 
@@ -166,6 +171,7 @@ impl Ready {
             resumed: w.resumed,
             next_frame: w.next_frame,
             received_samples: w.received_samples,
+            uses_words: w.uses_words,
         })
     }
 }
@@ -190,6 +196,8 @@ struct ReadyWire {
     resumed: bool,
     next_frame: u64,
     received_samples: u64,
+    #[serde(default)]
+    uses_words: bool,
 }
 
 /// `ready.layout` (and the `layout` of `POST /v1/generate`'s metadata): where each channel

@@ -525,6 +525,7 @@ async fn open(start: Start, state: &AppState, header_token: Option<&str>) -> Res
         speaker,
         intensity: start.intensity.unwrap_or(1.0),
         word_wait_ms: start.word_wait_ms.unwrap_or(0),
+        vocab: (*state.model_info.vocab).clone(),
         ..SessionConfig::default()
     };
     let resampler = StreamResampler::new(start.audio.sample_rate)?;
@@ -563,14 +564,16 @@ impl Active {
         let latency_frames = frames as u64 + (extra * 30).div_ceil(u64::from(MODEL_RATE));
         let latency_ms = latency_frames as f64 * 1000.0 / 30.0 + f64::from(self.start.word_wait_ms.unwrap_or(0)) + COMPUTE_MARGIN_MS;
         info!(rate = self.start.audio.sample_rate, format = self.start.output.format.as_str(), "session started");
-        Ready::new(
+        let mut ready = Ready::new(
             session_id,
             info.id.clone(),
             &self.start,
             u32::try_from(latency_frames).unwrap_or(u32::MAX),
             latency_ms.ceil() as u32,
             state.config.limits(),
-        )
+        );
+        ready.uses_words = info.uses_words;
+        ready
     }
 
     /// `end` (or a shutdown): flush the resampler and ask the worker for the rest.
