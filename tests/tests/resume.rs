@@ -87,7 +87,9 @@ fn check_whole_stream(first: &[FrameBatch], last: u64, resumed: &Transcript, aud
     assert_eq!(done.total_samples, audio.len() as u64);
     assert!(resumed.status.as_ref().is_some_and(|s| s.ok), "status {:?}", resumed.status);
     assert_eq!(resumed.close, Some(1000));
-    let expected = expected_frames(audio, RATE, SessionConfig::default());
+    // What the server decoded: the PCM16 samples of `audio`.
+    let pcm = mambatalk_protocol::decode_pcm(&mambatalk_protocol::encode_pcm(audio, AudioEncoding::PcmS16le), AudioEncoding::PcmS16le, 1).unwrap();
+    let expected = expected_frames(&pcm, RATE, SessionConfig::default());
     let diff = max_diff(&values, &expected);
     assert!(diff < 1e-5, "resumed stream differs from a direct session by {diff}");
 }
