@@ -208,6 +208,7 @@ pub struct StreamSession<'m> {
     words_released: bool,
     next_frame: u64,
     motion: MotionState,
+    noise: SamplerNoise,
     finished: bool,
 }
 
@@ -246,6 +247,7 @@ impl<'m> StreamSession<'m> {
             words_released: false,
             next_frame: 0,
             motion: MotionState::new([seed.trans[0], seed.trans[1], seed.trans[2]], model.smoothing()),
+            noise: SamplerNoise::default(),
             finished: false,
             cfg,
         })
@@ -276,6 +278,7 @@ impl<'m> StreamSession<'m> {
             + self.global_decoder.size_bytes()
             + (queued + self.seed_rows.len()) * std::mem::size_of::<f32>()
             + self.words.len() * std::mem::size_of::<(u32, f64, f64)>()
+            + self.noise.values.len() * std::mem::size_of::<f32>()
     }
 
     /// Feeds 16 kHz mono PCM without computing anything (for [`advance_sessions`]).
@@ -471,8 +474,14 @@ fn core_step(model: &StreamModel, sessions: &mut [&mut StreamSession], idx: &[us
     let n = idx.len();
 
     // Codes -> latents (StreamOptions: face and body code choice, the sampler's noise).
-    let rows: Vec<(u64, u64)> = idx.iter().map(|&i| (sessions[i].cfg.noise_seed, sessions[i].next_frame)).collect();
-    let [face_z, up_z, hd_z, lo_z] = model.part_latents(&out, &rows)?;
+    let noise: Vec<Vec<f32>> = idx
+        .iter()
+        .map(|&i| {
+            let s = &mut *sessions[i];
+            s.noise.at(model, s.cfg.noise_seed, s.next_frame)
+        })
+        .collect();
+    let [face_z, up_z, hd_z, lo_z] = model.part_latents(&out, &noise)?;
     let decode = |vq: &VqVae, z: &[f32], part: usize, sessions: &mut [&mut StreamSession]| -> Result<Vec<f32>> {
         let mut st = select(sessions, idx, |s| &mut s.decoders[part]);
         Ok(vq.decoder().step_multi(z, &mut st)?)
@@ -528,48 +537,58 @@ struct MotionState {
 impl StreamModel {
     /// Latents `[rows * width]` of the face, upper body, hands and lower body from the
     /// generator's outputs (`[.., codes]` / `[.., width]` tensors with `rows` rows in all),
-    /// chosen as the [`crate::generator::StreamOptions`] say. `rows` gives each row's
-    /// `(noise seed, frame index)`: the sampler's noise is a function of these alone, so a
-    /// row's latent does not depend on the batch or the chunking.
-    fn part_latents(&self, out: &crate::generator::GeneratorOutput, rows: &[(u64, u64)]) -> Result<[Vec<f32>; 4]> {
-        let opts = self.cfg.generator.stream.clone().unwrap_or_else(|| GeneratorConfig::stream_default().stream.unwrap_or_else(|| unreachable!()));
+    /// chosen as the [`crate::generator::StreamOptions`] say. `noise` gives each row's
+    /// sampler noise ([`SamplerNoise::at`]: `[3 * codes]`, or empty without noise); it is a
+    /// function of the row's noise seed and frame index alone, so a row's latent does not
+    /// depend on the batch or the chunking.
+    fn part_latents(&self, out: &crate::generator::GeneratorOutput, noise: &[Vec<f32>]) -> Result<[Vec<f32>; 4]> {
+        let opts = self.stream_options();
         let flat = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
         let nearest = |vq: &VqVae, rec: &Tensor| -> Result<Vec<f32>> { flat(&vq.quantizer().get_codebook_entry(&vq.quantizer().map2index(rec)?)?) };
         let face = match opts.face_codes {
             FaceChoice::Nearest => nearest(&self.face, &out.rec_face)?,
             FaceChoice::Continuous => flat(&out.rec_face)?,
         };
-        let body = |part: u64, vq: &VqVae, cls: &Tensor, rec: &Tensor| -> Result<Vec<f32>> {
+        let body = |part: usize, vq: &VqVae, cls: &Tensor, rec: &Tensor| -> Result<Vec<f32>> {
             match opts.body_codes {
                 CodeChoice::Classifier => flat(&vq.quantizer().get_codebook_entry(&cls.argmax(D::Minus1)?)?),
                 CodeChoice::Latent => nearest(vq, rec),
                 CodeChoice::Continuous => flat(rec),
-                CodeChoice::Soft => soft_latents(vq, &flat(cls)?, rows, part, &opts),
+                CodeChoice::Soft => soft_latents(vq, &flat(cls)?, noise, part, opts.temperature),
             }
         };
         Ok([
             face,
-            body(1, &self.upper, &out.cls_upper, &out.rec_upper)?,
-            body(2, &self.hands, &out.cls_hands, &out.rec_hands)?,
-            body(3, &self.lower, &out.cls_lower, &out.rec_lower)?,
+            body(0, &self.upper, &out.cls_upper, &out.rec_upper)?,
+            body(1, &self.hands, &out.cls_hands, &out.rec_hands)?,
+            body(2, &self.lower, &out.cls_lower, &out.rec_lower)?,
         ])
+    }
+
+    /// The stream options (the default configuration's for a model without them).
+    fn stream_options(&self) -> std::borrow::Cow<'_, crate::generator::StreamOptions> {
+        match &self.cfg.generator.stream {
+            Some(o) => std::borrow::Cow::Borrowed(o),
+            None => std::borrow::Cow::Owned(GeneratorConfig::stream_default().stream.unwrap_or_else(|| unreachable!("the default is a stream config"))),
+        }
     }
 }
 
 /// [`CodeChoice::Soft`]: per row, `softmax((logits + noise) / temperature)` times the
-/// codebook. `logits` is `[rows, codes]` row-major.
-fn soft_latents(vq: &VqVae, logits: &[f32], rows: &[(u64, u64)], part: u64, opts: &crate::generator::StreamOptions) -> Result<Vec<f32>> {
-    let book = vq.quantizer().codebook().to_vec2::<f32>()?;
-    let k = book.len();
-    let w = book.first().map_or(0, Vec::len);
-    let temp = opts.temperature.max(1e-3);
-    let mut out = vec![0f32; rows.len() * w];
+/// codebook of body part `part` (0 upper, 1 hands, 2 lower). `logits` is `[rows, codes]`
+/// row-major; `noise[row]` is `[3 * codes]` (empty: none).
+fn soft_latents(vq: &VqVae, logits: &[f32], noise: &[Vec<f32>], part: usize, temperature: f32) -> Result<Vec<f32>> {
+    let book = vq.quantizer().codebook().flatten_all()?.to_vec1::<f32>()?;
+    let k = vq.quantizer().codebook().dim(0)?;
+    let w = book.len() / k.max(1);
+    let temp = temperature.max(1e-3);
+    let mut out = vec![0f32; noise.len() * w];
     let mut p = vec![0f32; k];
-    for (r, &(seed, frame)) in rows.iter().enumerate() {
+    for (r, n) in noise.iter().enumerate() {
         let l = &logits[r * k..(r + 1) * k];
+        let n = n.get(part * k..(part + 1) * k);
         for (c, pc) in p.iter_mut().enumerate() {
-            let n = if opts.noise > 0.0 { opts.noise * smooth_noise(seed, part, c as u64, frame, opts.noise_frames) } else { 0.0 };
-            *pc = (l[c] + n) / temp;
+            *pc = (l[c] + n.map_or(0.0, |n| n[c])) / temp;
         }
         let m = p.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         let mut sum = 0f32;
@@ -578,7 +597,7 @@ fn soft_latents(vq: &VqVae, logits: &[f32], rows: &[(u64, u64)], part: u64, opts
             sum += *pc;
         }
         let z = &mut out[r * w..(r + 1) * w];
-        for (pc, row) in p.iter().zip(&book) {
+        for (pc, row) in p.iter().zip(book.chunks_exact(w)) {
             let a = pc / sum;
             if a > 1e-6 {
                 for (zi, e) in z.iter_mut().zip(row) {
@@ -590,17 +609,52 @@ fn soft_latents(vq: &VqVae, logits: &[f32], rows: &[(u64, u64)], part: u64, opts
     Ok(out)
 }
 
-/// A smooth, unit-variance-at-the-knots random function of the frame index: independent
-/// normal values every `period` frames (a function of `(seed, part, code, knot)` only),
-/// joined by smoothstep interpolation.
-fn smooth_noise(seed: u64, part: u64, code: u64, frame: u64, period: u32) -> f32 {
-    let period = period.max(1) as u64;
-    let (knot, off) = (frame / period, frame % period);
-    let value = |j: u64| crate::train::batch::Rng::derive(seed, &[part, code, j]).normal() as f32;
-    let s = off as f32 / period as f32;
-    let s = s * s * (3.0 - 2.0 * s);
-    let a = value(knot);
-    if off == 0 { a } else { a + (value(knot + 1) - a) * s }
+/// The sampler noise of one session ([`CodeChoice::Soft`]): for every body part and code, a
+/// smooth random function of the frame index with unit variance at its knots — independent
+/// normal values every `noise_frames` frames (each a function of `(seed, part, code, knot)`
+/// only), joined by smoothstep interpolation — times `noise`. The knot values in use are kept
+/// so that each is drawn once; the result depends on nothing but the seed and the frame.
+#[derive(Clone, Debug, Default)]
+struct SamplerNoise {
+    /// The knot `j` whose values (and `j + 1`'s) `values` holds.
+    knot: Option<u64>,
+    /// `[2][3 * codes]`: knot `j`, then knot `j + 1`.
+    values: Vec<f32>,
+}
+
+impl SamplerNoise {
+    /// The noise of frame `frame` (`[3 * codes]`, empty when the model has no sampler noise).
+    fn at(&mut self, model: &StreamModel, seed: u64, frame: u64) -> Vec<f32> {
+        let opts = model.stream_options();
+        if opts.body_codes != CodeChoice::Soft || opts.noise <= 0.0 {
+            return Vec::new();
+        }
+        let codes = model.cfg.generator.vae_codebook_size;
+        let period = u64::from(opts.noise_frames.max(1));
+        let (knot, off) = (frame / period, frame % period);
+        let draw = |j: u64, out: &mut [f32]| {
+            for (i, v) in out.iter_mut().enumerate() {
+                let (part, code) = ((i / codes) as u64, (i % codes) as u64);
+                *v = crate::train::batch::Rng::derive(seed, &[part + 1, code, j]).normal() as f32;
+            }
+        };
+        let n = 3 * codes;
+        if self.knot != Some(knot) {
+            let mut values = vec![0f32; 2 * n];
+            if self.knot == Some(knot.wrapping_sub(1)) && self.values.len() == 2 * n {
+                values[..n].copy_from_slice(&self.values[n..]);
+            } else {
+                draw(knot, &mut values[..n]);
+            }
+            draw(knot + 1, &mut values[n..]);
+            self.values = values;
+            self.knot = Some(knot);
+        }
+        let s = off as f32 / period as f32;
+        let s = s * s * (3.0 - 2.0 * s);
+        let (a, b) = self.values.split_at(n);
+        a.iter().zip(b).map(|(a, b)| opts.noise * (a + (b - a) * s)).collect()
+    }
 }
 
 impl MotionState {
@@ -700,8 +754,9 @@ impl StreamModel {
         let motion = Tensor::from_vec(motion, (1, t, MOTION_DIMS), dev)?;
         let mask = Tensor::from_vec(mask, (1, t, MOTION_DIMS), dev)?;
         let out = self.generator.forward(&crate::generator::GeneratorInput { audio: &audio, words: &words, speakers: &speakers, motion: &motion, mask: &mask })?;
-        let rows: Vec<(u64, u64)> = (0..t as u64).map(|k| (cfg.noise_seed, k)).collect();
-        let [face_z, up_z, hd_z, lo_z] = self.part_latents(&out, &rows)?;
+        let mut cache = SamplerNoise::default();
+        let noise: Vec<Vec<f32>> = (0..t as u64).map(|k| cache.at(self, cfg.noise_seed, k)).collect();
+        let [face_z, up_z, hd_z, lo_z] = self.part_latents(&out, &noise)?;
         let dec = |vq: &VqVae, z: Vec<f32>| -> Result<Vec<f32>> {
             let w = vq.quantizer().codebook().dim(1)?;
             Ok(vq.decode_latent(&Tensor::from_vec(z, (1, t, w), dev)?)?.flatten_all()?.to_vec1::<f32>()?)
