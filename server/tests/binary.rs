@@ -130,3 +130,19 @@ fn the_binary_starts_with_the_containers_entrypoint_command_and_environment() {
     assert!(metrics.starts_with("HTTP/1.1 200"), "{metrics}");
     terminate(child);
 }
+
+/// `--model` naming a file that does not exist: the binary exits non-zero and its error names
+/// that file, not the `.json` sidecar it would read next.
+#[test]
+fn a_missing_model_file_is_named_in_the_error() {
+    let dir = std::env::temp_dir().join(format!("mambatalk-missing-model-{}", std::process::id()));
+    let missing = dir.join("missing.safetensors");
+    let out = Command::new(env!("CARGO_BIN_EXE_mambatalk-server"))
+        .args(["--bind", &free_addr(), "--model", missing.to_str().unwrap()])
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("missing.safetensors") && !stderr.contains("missing.safetensors.json"), "stderr: {stderr}");
+}

@@ -82,6 +82,10 @@ impl StreamModel {
     /// Loads a checkpoint file (safetensors or PyTorch) strictly, with its configuration
     /// from the JSON sidecar beside it ([`ModelConfig::sidecar_path`]).
     pub fn from_checkpoint(path: &std::path::Path, device: &Device) -> Result<Self> {
+        // A missing weights file is reported as such, not as its missing sidecar.
+        if let Err(e) = std::fs::metadata(path) {
+            return Err(ModelError::file(path, e));
+        }
         let cfg = ModelConfig::read_sidecar(path)?;
         Self::from_weights(cfg, &Weights::from_file(path, device)?, device)
     }
