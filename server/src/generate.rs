@@ -86,7 +86,13 @@ struct Jobs(Arc<Semaphore>);
 pub fn routes(state: &AppState) -> Router<AppState> {
     m::describe_generate();
     let jobs = Jobs(Arc::new(Semaphore::new(state.config.max_jobs.max(1))));
-    Router::new().route(GENERATE_PATH, post(generate)).layer(Extension(jobs)).layer(DefaultBodyLimit::disable())
+    Router::new().route(GENERATE_PATH, post(generate).fallback(wrong_method)).layer(Extension(jobs)).layer(DefaultBodyLimit::disable())
+}
+
+/// Any method but POST on the generate path: 405 with a JSON body and `Allow: POST`.
+async fn wrong_method(method: axum::http::Method) -> ApiError {
+    record("method_not_allowed");
+    ApiError::MethodNotAllowed(format!("{method} is not allowed on {GENERATE_PATH}: use POST"))
 }
 
 /// A refusal or failure of a request: an HTTP status and a JSON body
@@ -138,6 +144,9 @@ pub enum ApiError {
     /// A server-side failure (500 `internal`).
     #[error("{0}")]
     Internal(String),
+    /// A method other than POST (405 `method_not_allowed`, `Allow: POST`).
+    #[error("{0}")]
+    MethodNotAllowed(String),
 }
 
 impl ApiError {
@@ -159,6 +168,7 @@ impl ApiError {
             ApiError::Busy(_) => "busy",
             ApiError::ShuttingDown(_) => "shutting_down",
             ApiError::Internal(_) => "internal",
+            ApiError::MethodNotAllowed(_) => "method_not_allowed",
         }
     }
 
@@ -179,6 +189,7 @@ impl ApiError {
             ApiError::Busy(_) => StatusCode::TOO_MANY_REQUESTS,
             ApiError::ShuttingDown(_) => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+            ApiError::MethodNotAllowed(_) => StatusCode::METHOD_NOT_ALLOWED,
         }
     }
 
@@ -201,6 +212,9 @@ impl IntoResponse for ApiError {
             }
             ApiError::BodyTooLarge(_) => {
                 headers.insert(header::CONNECTION, HeaderValue::from_static("close"));
+            }
+            ApiError::MethodNotAllowed(_) => {
+                headers.insert(header::ALLOW, HeaderValue::from_static("POST"));
             }
             _ => {}
         }

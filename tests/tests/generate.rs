@@ -437,6 +437,20 @@ async fn multipart_with_words_textgrid_and_parameters() {
     server.shutdown().await.unwrap();
 }
 
+/// Every refusal has a JSON body: a GET (or PUT) on the generate path is a 405 with
+/// `Allow: POST`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn other_methods_get_a_405_json() {
+    let server = TestServer::start(test_config()).await;
+    for method in [reqwest::Method::GET, reqwest::Method::PUT, reqwest::Method::DELETE] {
+        let response = client().request(method.clone(), server.http("/v1/generate")).send().await.unwrap();
+        assert_eq!(response.headers().get("allow").map(|v| v.to_str().unwrap().to_owned()), Some("POST".to_owned()), "{method}");
+        let message = expect_error(response, 405, "method_not_allowed").await;
+        assert!(message.contains(method.as_str()), "{message}");
+    }
+    server.shutdown().await.unwrap();
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn oversized_bodies_get_a_413_json() {
     let mut config = test_config();
