@@ -29,6 +29,11 @@ pub enum ModelError {
     #[error("invalid input: {0}")]
     Input(String),
 
+    /// A session holds [`crate::stream::session::MAX_PENDING_WORDS`] words that can still
+    /// affect a frame; more were sent (nothing of the message was taken).
+    #[error("too many pending words: at most {limit} words that end after the current frame may be held")]
+    TooManyWords { limit: usize },
+
     /// An error inside candle (shape errors in model code end up here).
     #[error(transparent)]
     Candle(#[from] candle_core::Error),

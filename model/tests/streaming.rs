@@ -605,6 +605,54 @@ mod session {
         let released = s.end_utterance().expect("end utterance");
         assert!(!released.is_empty());
     }
+
+    /// Held words are bounded: duplicates are ignored, words that ended are dropped as frames
+    /// pass (so the memory is released), more than MAX_PENDING_WORDS is a clear error that
+    /// takes nothing, and re-sending a message does not change the motion.
+    #[test]
+    fn words_are_deduplicated_bounded_and_released() {
+        use mambatalk_model::ModelError;
+        use mambatalk_model::stream::session::{MAX_PENDING_WORDS, Word};
+        let mut cfg = StreamModelConfig::default_stream();
+        cfg.generator.word_index_num = 8;
+        cfg.words = vec!["hello".into(), "world".into(), "again".into(), "more".into()];
+        let vocab = cfg.vocab_map();
+        let model = StreamModel::from_var_builder(cfg, seeded_var_builder(3, DType::F32, &Device::Cpu)).expect("model");
+        let pcm = speech();
+        let words: Vec<Word> = (0..40).map(|k| Word { word: ["hello", "world", "again", "zzz"][k % 4].into(), start: k as f64 * 0.1, end: k as f64 * 0.1 + 0.08 }).collect();
+        let run = |repeats: usize| -> (Vec<Frame>, usize) {
+            let mut s = StreamSession::new(&model, SessionConfig { vocab: vocab.clone(), ..Default::default() }).expect("session");
+            for _ in 0..repeats {
+                s.push_words(&words).expect("words");
+            }
+            let held = s.pending_words();
+            let mut f = s.push_pcm(&pcm[..16000 * 5]).expect("push");
+            f.extend(s.finish().expect("finish"));
+            (f, held)
+        };
+        let (once, held_once) = run(1);
+        let (thrice, held_thrice) = run(3);
+        assert_eq!((held_once, held_thrice), (40, 40), "duplicates are not stored");
+        assert_eq!(once, thrice, "re-sent words change nothing");
+        // The cap: a message that would exceed it is refused whole.
+        let mut s = StreamSession::new(&model, SessionConfig { vocab: vocab.clone(), ..Default::default() }).expect("session");
+        let many: Vec<Word> = (0..MAX_PENDING_WORDS).map(|k| Word { word: "more".into(), start: 100.0 + k as f64 * 0.01, end: 100.0 + k as f64 * 0.01 + 0.005 }).collect();
+        s.push_words(&many).expect("up to the cap");
+        let one_more = [Word { word: "more".into(), start: 500.0, end: 501.0 }];
+        assert!(matches!(s.push_words(&one_more), Err(ModelError::TooManyWords { limit: MAX_PENDING_WORDS })));
+        assert_eq!(s.pending_words(), MAX_PENDING_WORDS, "nothing taken");
+        s.push_words(&many[..10]).expect("duplicates at the cap are still ignored");
+        // A word that ended before the next frame has no effect and is not held.
+        let mut t = StreamSession::new(&model, SessionConfig { vocab: vocab.clone(), ..Default::default() }).expect("session");
+        t.push_pcm(&pcm[..16000 * 2]).expect("push");
+        t.push_words(&[Word { word: "hello".into(), start: 0.0, end: 0.5 }]).expect("past word");
+        assert_eq!(t.pending_words(), 0);
+        // Words are released as frames pass them.
+        let mut u = StreamSession::new(&model, SessionConfig { vocab, ..Default::default() }).expect("session");
+        u.push_words(&words).expect("words");
+        u.push_pcm(&pcm[..16000 * 6]).expect("push");
+        assert_eq!(u.pending_words(), 0, "ended words are dropped");
+    }
 }
 
 #[test]

@@ -1048,8 +1048,10 @@ async fn read_multipart(request: Request, mut pairs: Vec<(String, String)>) -> R
     let bad = |e: &dyn std::fmt::Display| ApiError::BadMultipart(format!("invalid multipart body: {e}"));
     let mut multipart = Multipart::from_request(request, &()).await.map_err(|e| bad(&e))?;
     let mut audio: Option<(Bytes, Vec<String>, Option<String>)> = None;
-    let mut words: Option<Vec<Word>> = None;
-    let mut textgrid: Option<Vec<Word>> = None;
+    // Raw `words` / `textgrid` parts: parsed once the whole body is read, so that both
+    // together are `bad_multipart` whatever their content.
+    let mut words: Option<Bytes> = None;
+    let mut textgrid: Option<Bytes> = None;
     while let Some(field) = multipart.next_field().await.map_err(|e| bad(&e))? {
         let name = field.name().unwrap_or("").to_owned();
         let file_name = field.file_name().map(str::to_owned);
@@ -1074,14 +1076,13 @@ async fn read_multipart(request: Request, mut pairs: Vec<(String, String)>) -> R
                 if words.is_some() {
                     return Err(repeated());
                 }
-                let text = std::str::from_utf8(&data).map_err(|_| ApiError::BadWords("invalid `words`: not UTF-8".into()))?;
-                words = Some(parse_words_part(text)?);
+                words = Some(data);
             }
             "textgrid" => {
                 if textgrid.is_some() {
                     return Err(repeated());
                 }
-                textgrid = Some(parse_textgrid_part(&data)?);
+                textgrid = Some(data);
             }
             param if PARAMETERS.contains(&param) => {
                 let value = String::from_utf8(data.to_vec()).map_err(|_| ApiError::BadParameter(format!("parameter `{param}` is not UTF-8")))?;
@@ -1099,10 +1100,21 @@ async fn read_multipart(request: Request, mut pairs: Vec<(String, String)>) -> R
     let (audio, hints, file_stem) = audio.ok_or_else(|| ApiError::EmptyAudio("the multipart body has no `audio` part".into()))?;
     let words = match (words, textgrid) {
         (Some(_), Some(_)) => return Err(ApiError::BadMultipart("give `words` or `textgrid`, not both".into())),
-        (Some(w), None) | (None, Some(w)) => w,
+        (Some(w), None) => parse_words_part(std::str::from_utf8(&w).map_err(|_| ApiError::BadWords("invalid `words`: not UTF-8".into()))?)?,
+        (None, Some(t)) => parse_textgrid_part(&t)?,
         (None, None) => Vec::new(),
     };
+    check_word_count(&words)?;
     Ok(Input { audio, hints, file_stem, params, words })
+}
+
+/// At most [`MAX_PENDING_WORDS`] words per request (a live session holds no more either).
+fn check_word_count(words: &[Word]) -> Result<(), ApiError> {
+    use mambatalk_model::stream::session::MAX_PENDING_WORDS;
+    if words.len() > MAX_PENDING_WORDS {
+        return Err(ApiError::BadWords(format!("{} words: at most {MAX_PENDING_WORDS} per request", words.len())));
+    }
+    Ok(())
 }
 
 /// The JSON body: the metadata with the frames as one websocket `frames` batch under `batch`.

@@ -74,6 +74,9 @@ pub enum Event {
     Finished,
     /// The session failed inside the model (the worker has dropped it).
     Failed(String),
+    /// The client's words were refused (more than the model's pending-word limit); the
+    /// worker has dropped the session.
+    WordsRefused(String),
 }
 
 /// State shared between a session task and its worker.
@@ -474,7 +477,15 @@ fn handle<'m>(model: &'m StreamModel, slots: &mut HashMap<u64, Slot<'m>>, dirty:
         }
         Command::Words(id, words) => {
             let Some(slot) = slots.get_mut(&id) else { return };
-            (id, slot.session.push_words(&words))
+            match slot.session.push_words(&words) {
+                Err(e @ mambatalk_model::ModelError::TooManyWords { .. }) => {
+                    let _ = slot.events.try_send(Event::WordsRefused(e.to_string()));
+                    slots.remove(&id);
+                    dirty.remove(&id);
+                    return;
+                }
+                result => (id, result),
+            }
         }
         Command::Control(id, speaker, intensity) => {
             let Some(slot) = slots.get_mut(&id) else { return };

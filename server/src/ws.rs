@@ -229,6 +229,7 @@ async fn run(mut socket: WebSocket, state: AppState, header_token: Option<String
                         Ok(()) => Outcome::Completed,
                         Err(f) => Outcome::Failed(f),
                     },
+                    Some(Event::WordsRefused(message)) => break Outcome::Failed(Failure::new(ErrorCode::BadWords, message)),
                     Some(Event::Failed(message)) => {
                         warn!("model failure: {message}");
                         break Outcome::Failed(Failure::new(ErrorCode::Internal, format!("model failure: {message}")));

@@ -117,6 +117,21 @@ async fn words_with_end_before_start() {
     rejects(test_config(), vec![text(start16()), text(words)], "bad_words", 4400).await;
 }
 
+/// Words are bounded per session: re-sending a message is harmless (duplicates are
+/// ignored), but more than MAX_PENDING_WORDS distinct words that are still ahead is
+/// `bad_words` (4400), and the server goes on serving others.
+#[tokio::test]
+async fn too_many_pending_words() {
+    use mambatalk_model::stream::session::MAX_PENDING_WORDS;
+    let message = |from: usize, n: usize| {
+        let words: Vec<String> = (from..from + n).map(|k| format!(r#"{{"word":"w","start":{}.0,"end":{}.5}}"#, 100 + k, 100 + k)).collect();
+        format!(r#"{{"type":"words","words":[{}]}}"#, words.join(","))
+    };
+    let half = MAX_PENDING_WORDS / 2;
+    let msgs = vec![text(start16()), text(message(0, half)), text(message(0, half)), text(message(half, half)), text(message(0, half)), text(message(2 * half, 1))];
+    rejects(test_config(), msgs, "bad_words", 4400).await;
+}
+
 #[tokio::test]
 async fn binary_after_end() {
     let audio = vec![0u8; 32_000 * 3];

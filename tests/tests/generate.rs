@@ -437,6 +437,27 @@ async fn multipart_with_words_textgrid_and_parameters() {
     server.shutdown().await.unwrap();
 }
 
+/// `words` and `textgrid` together are `bad_multipart` whatever they hold (an invalid
+/// TextGrid included), and more than MAX_PENDING_WORDS words is `bad_words`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn words_and_textgrid_together_and_too_many_words() {
+    use mambatalk_model::stream::session::MAX_PENDING_WORDS;
+    let server = TestServer::start(test_config()).await;
+    let (_, wav) = short_wav(1.0);
+    let form = Form::new()
+        .part("audio", Part::bytes(wav.clone()).file_name("a.wav"))
+        .part("words", Part::text(r#"[{"word":"hi","start":0.1,"end":0.4}]"#))
+        .part("textgrid", Part::text("not a textgrid"));
+    let r = client().post(server.http("/v1/generate")).multipart(form).send().await.unwrap();
+    expect_error(r, 400, "bad_multipart").await;
+    let many: Vec<String> = (0..=MAX_PENDING_WORDS).map(|k| format!(r#"{{"word":"w","start":{k}.0,"end":{k}.5}}"#)).collect();
+    let form = Form::new().part("audio", Part::bytes(wav).file_name("a.wav")).part("words", Part::text(format!("[{}]", many.join(","))));
+    let r = client().post(server.http("/v1/generate")).multipart(form).send().await.unwrap();
+    let message = expect_error(r, 400, "bad_words").await;
+    assert!(message.contains(&MAX_PENDING_WORDS.to_string()), "{message}");
+    server.shutdown().await.unwrap();
+}
+
 /// Every refusal has a JSON body: a GET (or PUT) on the generate path is a 405 with
 /// `Allow: POST`.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

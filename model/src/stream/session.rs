@@ -27,6 +27,10 @@ use crate::stream::frontend::{FPS, FrontEnd, FrontEndState, SAMPLE_RATE, frame_c
 use crate::vq::{ConvStackState, Vae, VqVae};
 use crate::weights::Weights;
 
+/// Most words a session holds that can still affect a frame (ending at or after the next
+/// frame's instant); a `push_words` beyond it is [`ModelError::TooManyWords`].
+pub const MAX_PENDING_WORDS: usize = 10_000;
+
 /// Frames an [`StreamSession::interrupt`] takes to reach the rest pose (and, afterwards, to
 /// blend back into live motion): 10 frames = 333 ms.
 pub const INTERRUPT_FRAMES: usize = 10;
@@ -206,7 +210,9 @@ pub struct StreamSession<'m> {
     global_encoder: ConvStackState,
     global_decoder: ConvStackState,
     seed_rows: Vec<f32>,
-    words: Vec<(u32, f64, f64)>,
+    /// Words `(id, start, end)` that can still affect a frame, sorted by start (ties in
+    /// arrival order); words that ended before the next frame are dropped as frames pass.
+    words: VecDeque<(u32, f64, f64)>,
     /// Words are known up to this time (seconds), once any arrived.
     words_until: Option<f64>,
     words_released: bool,
@@ -246,7 +252,7 @@ impl<'m> StreamSession<'m> {
             global_encoder: model.global.encoder().stream_state()?,
             global_decoder: model.global.decoder().stream_state()?,
             seed_rows,
-            words: Vec::new(),
+            words: VecDeque::new(),
             words_until: None,
             words_released: false,
             next_frame: 0,
@@ -270,6 +276,11 @@ impl<'m> StreamSession<'m> {
     /// True after [`Self::finish`] once every frame has been emitted.
     pub fn is_done(&self) -> bool {
         self.finished && self.features.is_empty() && self.flush == 0 && self.encoded.is_empty()
+    }
+
+    /// Words held that can still affect a frame (at most [`MAX_PENDING_WORDS`]).
+    pub fn pending_words(&self) -> usize {
+        self.words.len()
     }
 
     /// Bytes of mutable state held (bounded; independent of the stream length).
@@ -309,21 +320,38 @@ impl<'m> StreamSession<'m> {
         self.advance()
     }
 
-    /// Adds word timings (seconds on the audio clock). Frames already emitted keep theirs.
+    /// Adds word timings (seconds on the audio clock). Frames already emitted keep theirs; a
+    /// word identical to one held (same id, start and end) is ignored, and so is one that ends
+    /// before the next frame's instant. More than [`MAX_PENDING_WORDS`] held words is
+    /// [`ModelError::TooManyWords`], and then none of `words` is taken.
     pub fn push_words(&mut self, words: &[Word]) -> Result<Vec<Frame>> {
         for w in words {
             if !(w.start.is_finite() && w.end.is_finite()) || w.start < 0.0 || w.end < w.start {
                 return Err(ModelError::Input(format!("word `{}` has invalid times {}..{}", w.word, w.start, w.end)));
             }
         }
+        // UNK (3) only exists in vocabularies of more than the special tokens.
+        let unk = if self.model.cfg.generator.word_index_num > 3 { 3 } else { 0 };
+        let now = self.next_frame as f64 / FPS as f64;
+        let mut held = self.words.clone();
+        let mut until = self.words_until;
         for w in words {
-            // UNK (3) only exists in vocabularies of more than the special tokens.
-            let unk = if self.model.cfg.generator.word_index_num > 3 { 3 } else { 0 };
             let id = if w.word == " " { 0 } else { self.cfg.vocab.get(&w.word).copied().unwrap_or(unk) };
-            self.words.push((id, w.start, w.end));
-            self.words_until = Some(self.words_until.map_or(w.end, |u| u.max(w.end)));
+            until = Some(until.map_or(w.end, |u: f64| u.max(w.end)));
+            if w.end < now {
+                continue;
+            }
+            let at = held.partition_point(|h| h.1 <= w.start);
+            let duplicate = held.range(..at).rev().take_while(|h| h.1 == w.start).any(|h| h.0 == id && h.2 == w.end);
+            if !duplicate {
+                if held.len() == MAX_PENDING_WORDS {
+                    return Err(ModelError::TooManyWords { limit: MAX_PENDING_WORDS });
+                }
+                held.insert(at, (id, w.start, w.end));
+            }
         }
-        self.words.sort_by(|a, b| a.1.total_cmp(&b.1));
+        self.words = held;
+        self.words_until = until;
         self.advance()
     }
 
@@ -396,9 +424,15 @@ impl<'m> StreamSession<'m> {
         self.front.received() >= needed
     }
 
-    fn word_at(&self, frame: u64) -> u32 {
+    /// The word id of `frame` (frames come in increasing order): the first held word, in
+    /// start order, with `start <= t <= end` at `t = frame / 30`, PAD if none. Words that end
+    /// before `t` are dropped first, so the scan only passes words that overlap `t`.
+    fn word_at(&mut self, frame: u64) -> u32 {
         let t = frame as f64 / FPS as f64;
-        self.words.iter().find(|(_, s, e)| *s <= t && t <= *e).map_or(0, |w| w.0)
+        while self.words.front().is_some_and(|w| w.2 < t) {
+            self.words.pop_front();
+        }
+        self.words.iter().take_while(|(_, s, _)| *s <= t).find(|(_, _, e)| t <= *e).map_or(0, |w| w.0)
     }
 }
 
@@ -460,7 +494,10 @@ pub fn advance_sessions(model: &StreamModel, sessions: &mut [&mut StreamSession]
 fn core_step(model: &StreamModel, sessions: &mut [&mut StreamSession], idx: &[usize]) -> Result<Vec<Frame>> {
     let pre = model.cfg.generator.pre_frames as u64;
     let encoded: Vec<(Vec<f32>, Vec<f32>)> = idx.iter().map(|&i| sessions[i].encoded.pop_front().unwrap_or_default()).collect();
-    let words: Vec<u32> = idx.iter().map(|&i| sessions[i].word_at(sessions[i].next_frame)).collect();
+    let words: Vec<u32> = idx.iter().map(|&i| {
+        let s = &mut *sessions[i];
+        s.word_at(s.next_frame)
+    }).collect();
     // Copies of what the step reads from the sessions, so their states can be borrowed.
     let seeds: Vec<Option<Vec<f32>>> = idx
         .iter()
