@@ -35,14 +35,14 @@ pub struct Limits {
 }
 
 impl Default for Limits {
-    /// 1 MiB messages, 10 min sessions, 30 s idle timeout, 30 s of queued frames, 30 s
-    /// resume grace period.
+    /// The reference server's defaults (PROTOCOL §10): 1 MiB messages, 1 h sessions, 30 s
+    /// idle timeout, 300 queued frames (10 s), 30 s resume grace period.
     fn default() -> Self {
         Limits {
             max_message_bytes: 1 << 20,
-            max_session_seconds: 600,
+            max_session_seconds: 3600,
             idle_timeout_seconds: 30,
-            output_queue_frames: 30 * FPS,
+            output_queue_frames: 10 * FPS,
             resume_grace_seconds: 30,
         }
     }

@@ -311,4 +311,12 @@ mod tests {
         assert!(Cli::try_parse_from(["mambatalk-server", "--batch-window-ms", "-1"]).is_err());
         assert_eq!(parse(&["--workers", "3"]).workers, 3);
     }
+
+    /// The protocol crate's default limits (PROTOCOL §10) are this server's: the command
+    /// line's defaults and `Config::default` announce exactly them.
+    #[test]
+    fn default_limits_are_the_protocol_defaults() {
+        assert_eq!(parse(&[]).limits(), mambatalk_protocol::Limits::default());
+        assert_eq!(Config::default().limits(), mambatalk_protocol::Limits::default());
+    }
 }
