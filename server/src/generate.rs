@@ -507,6 +507,12 @@ fn decode_inner(bytes: Bytes, hints: &[&str], max_seconds: u32) -> Result<Decode
     let Some(CodecParameters::Audio(params)) = track.codec_params.clone() else {
         return Err(ApiError::UnsupportedMedia("the audio track has no codec parameters".into()));
     };
+    // A sample rate outside the accepted range is unsupported media, whatever the length.
+    if let Some(rate) = params.sample_rate
+        && !(MIN_INPUT_RATE..=MAX_INPUT_RATE).contains(&rate)
+    {
+        return Err(ApiError::UnsupportedMedia(format!("unsupported sample rate {rate} Hz (accepted: {MIN_INPUT_RATE}..={MAX_INPUT_RATE})")));
+    }
     // Refuse an over-long file before decoding it when the container states its length.
     if let (Some(frames), Some(rate)) = (track.num_frames, params.sample_rate)
         && rate > 0

@@ -437,6 +437,20 @@ async fn multipart_with_words_textgrid_and_parameters() {
     server.shutdown().await.unwrap();
 }
 
+/// A WAV whose header declares a sample rate outside 4000..=384000 Hz is unsupported media
+/// (415), even when its sample count would be "too long" at that rate.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_1_hz_wav_is_unsupported_media() {
+    let server = TestServer::start(test_config()).await;
+    for rate in [1u32, 3999, 400_000] {
+        let wav = wav_file(&vec![0.1f32; 48_000], rate, 1, 16, false);
+        let r = post_raw(&server, "", "audio/wav", wav).await;
+        let message = expect_error(r, 415, "unsupported_media").await;
+        assert!(message.contains(&format!("{rate} Hz")), "{message}");
+    }
+    server.shutdown().await.unwrap();
+}
+
 /// `words` and `textgrid` together are `bad_multipart` whatever they hold (an invalid
 /// TextGrid included), and more than MAX_PENDING_WORDS words is `bad_words`.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
