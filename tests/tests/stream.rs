@@ -151,3 +151,29 @@ async fn words_control_interrupt_and_ping_mid_stream() {
     assert_eq!(t.close, Some(1000));
     server.shutdown().await.unwrap();
 }
+
+/// A `ping` before `start` is answered at once (PROTOCOL §3.2: its `pong` is the one message
+/// that may precede `ready`); after `start`, `ready` comes first and pings are answered in
+/// order.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_ping_before_start_gets_its_pong_before_ready() {
+    use mambatalk_protocol::{ClientMessage, ServerMessage};
+    let server = TestServer::start(test_config()).await;
+    let mut ws = connect(&server.url()).await;
+    send_text(&mut ws, r#"{"type":"ping","id":7}"#).await;
+    match recv(&mut ws).await {
+        Received::Msg(ServerMessage::Pong { id }) => assert_eq!(id, Some(7)),
+        other => panic!("expected pong, got {other:?}"),
+    }
+    send_msg(&mut ws, &ClientMessage::Start(start(16_000, 1, AudioEncoding::PcmS16le))).await;
+    send_text(&mut ws, r#"{"type":"ping","id":8}"#).await;
+    match recv(&mut ws).await {
+        Received::Msg(ServerMessage::Ready(_)) => {}
+        other => panic!("expected ready, got {other:?}"),
+    }
+    match recv(&mut ws).await {
+        Received::Msg(ServerMessage::Pong { id }) => assert_eq!(id, Some(8)),
+        other => panic!("expected pong, got {other:?}"),
+    }
+    server.shutdown().await.unwrap();
+}
