@@ -15,14 +15,17 @@ use tokio_util::sync::CancellationToken;
 enum Entry<T> {
     /// Run by a connection; cancelling the token asks it to park the session.
     Attached(CancellationToken),
-    /// Waiting for a resume; the number tells the grace timer which parking it belongs to.
-    Parked(Box<T>, u64),
+    /// Waiting for a resume until the deadline; the number tells the grace timer which
+    /// parking it belongs to.
+    Parked(Box<T>, u64, tokio::time::Instant),
 }
 
 /// What [`Registry::take`] found.
 pub enum Take<T> {
-    /// The parked session: now owned by the caller (and attached to nothing).
-    Parked(Box<T>),
+    /// The parked session, now owned by the caller (and attached to nothing), and the end
+    /// of its grace period (a failed resume parks it again until then:
+    /// [`Registry::park_until`]).
+    Parked(Box<T>, tokio::time::Instant),
     /// Still attached to a connection, which has been asked to hand it over: retry shortly.
     Attached,
     /// No such session (unknown, expired, finished or abandoned).
@@ -60,21 +63,27 @@ impl<T: Send + 'static> Registry<T> {
     /// Parks `session` under `id` for `grace`; it is dropped (and its worker session closed)
     /// if no [`Self::take`] claims it by then. Needs a tokio runtime.
     pub fn park(&self, id: &str, session: T, grace: Duration) {
+        self.park_until(id, session, tokio::time::Instant::now() + grace);
+    }
+
+    /// Parks `session` under `id` until `deadline` (the grace period runs from the
+    /// disconnect, whatever resumes fail in between).
+    pub fn park_until(&self, id: &str, session: T, deadline: tokio::time::Instant) {
         let parking = {
             let mut inner = self.lock();
             inner.parkings += 1;
             let n = inner.parkings;
-            inner.entries.insert(id.to_owned(), Entry::Parked(Box::new(session), n));
+            inner.entries.insert(id.to_owned(), Entry::Parked(Box::new(session), n, deadline));
             n
         };
         let inner = self.inner.clone();
         let id = id.to_owned();
         tokio::spawn(async move {
-            tokio::time::sleep(grace).await;
+            tokio::time::sleep_until(deadline).await;
             let expired = {
                 let mut inner = inner.lock().unwrap_or_else(PoisonError::into_inner);
                 match inner.entries.get(&id) {
-                    Some(Entry::Parked(_, n)) if *n == parking => inner.entries.remove(&id),
+                    Some(Entry::Parked(_, n, _)) if *n == parking => inner.entries.remove(&id),
                     _ => None,
                 }
             };
@@ -95,7 +104,7 @@ impl<T: Send + 'static> Registry<T> {
                 Take::Attached
             }
             Some(Entry::Parked(..)) => match inner.entries.remove(id) {
-                Some(Entry::Parked(session, _)) => Take::Parked(session),
+                Some(Entry::Parked(session, _, deadline)) => Take::Parked(session, deadline),
                 _ => Take::Unknown,
             },
         }
@@ -128,11 +137,27 @@ impl<T: Send + 'static> Registry<T> {
 mod tests {
     use super::*;
 
+    /// Taken and parked again until its deadline (a failed resume), a session still expires
+    /// when the first grace period ends.
+    #[tokio::test(start_paused = true)]
+    async fn a_failed_resume_does_not_extend_the_grace_period() {
+        let r: Registry<u32> = Registry::default();
+        r.park("a", 1, Duration::from_secs(10));
+        for _ in 0..3 {
+            tokio::time::sleep(Duration::from_secs(3)).await;
+            let Take::Parked(v, deadline) = r.take("a") else { panic!("parked") };
+            r.park_until("a", *v, deadline);
+        }
+        tokio::time::sleep(Duration::from_millis(1500)).await;
+        tokio::task::yield_now().await;
+        assert!(matches!(r.take("a"), Take::Unknown), "expired 10 s after the first parking");
+    }
+
     #[tokio::test(start_paused = true)]
     async fn parked_sessions_are_taken_once_or_expire() {
         let r: Registry<u32> = Registry::default();
         r.park("a", 1, Duration::from_secs(5));
-        assert!(matches!(r.take("a"), Take::Parked(v) if *v == 1));
+        assert!(matches!(r.take("a"), Take::Parked(v, _) if *v == 1));
         assert!(matches!(r.take("a"), Take::Unknown));
         r.park("b", 2, Duration::from_secs(5));
         tokio::time::sleep(Duration::from_secs(6)).await;
@@ -146,11 +171,11 @@ mod tests {
         let r: Registry<u32> = Registry::default();
         r.park("a", 1, Duration::from_secs(5));
         tokio::time::sleep(Duration::from_secs(4)).await;
-        assert!(matches!(r.take("a"), Take::Parked(_)));
+        assert!(matches!(r.take("a"), Take::Parked(..)));
         r.park("a", 2, Duration::from_secs(5));
         tokio::time::sleep(Duration::from_secs(2)).await; // the first timer fires here
         tokio::task::yield_now().await;
-        assert!(matches!(r.take("a"), Take::Parked(v) if *v == 2));
+        assert!(matches!(r.take("a"), Take::Parked(v, _) if *v == 2));
     }
 
     #[tokio::test]

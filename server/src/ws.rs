@@ -485,9 +485,9 @@ async fn resume(start: Start, state: &AppState, header_token: Option<&str>) -> R
         return Err(unknown());
     }
     let give_up = Instant::now() + TAKEOVER_WAIT;
-    let a = loop {
+    let (a, deadline) = loop {
         match state.resumable.take(&request.session_id) {
-            Take::Parked(a) => break *a,
+            Take::Parked(a, deadline) => break (*a, deadline),
             Take::Unknown => return Err(unknown()),
             Take::Attached if Instant::now() < give_up => tokio::time::sleep(Duration::from_millis(20)).await,
             Take::Attached => return Err(Failure::new(ErrorCode::BadResume, "the session is still attached to another connection")),
@@ -504,8 +504,9 @@ async fn resume(start: Start, state: &AppState, header_token: Option<&str>) -> R
         None
     };
     if let Some(message) = problem {
+        // Back to waiting, until the end of the grace period that began at the disconnect.
         let id = a.session_id.clone();
-        state.resumable.park(&id, a, state.config.resume_grace);
+        state.resumable.park_until(&id, a, deadline);
         return Err(Failure::new(ErrorCode::BadResume, message));
     }
     tracing::Span::current().record("id", a.session_id.as_str());

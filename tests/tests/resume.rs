@@ -202,6 +202,36 @@ async fn bad_resumes_are_refused_and_leave_the_session_resumable() {
     expect_error(&mut ws, "unknown_session", 4400).await;
 }
 
+/// The grace period runs from the disconnect: failed resumes in between do not restart it
+/// (PROTOCOL §11), so a correct resume after it has passed finds no session.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn failed_resumes_do_not_extend_the_grace_period() {
+    let grace = Duration::from_millis(2000);
+    let server = TestServer::start(resumable_config(grace)).await;
+    let audio = beat2_16k(2.0);
+    let start = start(RATE, 1, AudioEncoding::PcmS16le);
+    let bytes = start.audio.encode(&audio);
+    let (mut ws1, ready) = open_and_send(&server.url(), &start, &bytes[..bytes.len() / 2]).await;
+    let first = read_frames(&mut ws1, 5).await;
+    let last = first.iter().flat_map(|b| b.indices()).max().expect("frames");
+    drop(ws1);
+    let dropped = std::time::Instant::now();
+    // Bad resumes every 400 ms during the first 1.6 s of the grace period (each used to
+    // restart it: the last one would have kept the session until 3.6 s).
+    for k in 1..=4u32 {
+        tokio::time::sleep_until(tokio::time::Instant::from_std(dropped + Duration::from_millis(400) * k)).await;
+        let mut ws = connect(&server.url()).await;
+        send_msg(&mut ws, &ClientMessage::Start(resume_start(&start, &ready.session_id, Some(1_000_000)))).await;
+        expect_error(&mut ws, "bad_resume", 4400).await;
+    }
+    // 2.6 s after the disconnect the grace period is over: a correct resume finds nothing.
+    tokio::time::sleep_until(tokio::time::Instant::from_std(dropped + grace + Duration::from_millis(600))).await;
+    let mut ws2 = connect(&server.url()).await;
+    send_msg(&mut ws2, &ClientMessage::Start(resume_start(&start, &ready.session_id, Some(last)))).await;
+    expect_error(&mut ws2, "unknown_session", 4400).await;
+    assert_serves(&server.url()).await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_close_1000_abandons_and_an_expired_grace_frees_the_slot() {
     let config = mambatalk_server::Config { max_sessions: 1, ..resumable_config(Duration::from_millis(1500)) };
