@@ -5,7 +5,9 @@
 //! its inference worker ([`crate::pool`]), and writes the frames the worker sends back as
 //! JSON or binary batches. Every failure becomes `error` + `status` + the documented close
 //! code. On server shutdown a streaming session is ended as if the client had sent `end`:
-//! its remaining frames, `done` and `status` are sent, then the socket closes with 1001.
+//! its remaining frames and `done` are sent, then `error` and `status` `shutting_down` and
+//! close 1001 (a session whose client had sent `end` completes as usual: `status` completed,
+//! 1000).
 //!
 //! Resume (PROTOCOL §11): when a connection drops before `status` (and the client did not
 //! close with 1000), the task parks its [`Active`] session in the [`crate::resume::Registry`]
@@ -123,6 +125,9 @@ enum Outcome {
     Abandoned,
     /// A resume on another connection claimed the session: close this one with 1001.
     TakenOver,
+    /// Shutdown ended the stream before the client's `end`: every frame of the received
+    /// audio and `done` were sent; `error`/`status` `shutting_down`, close 1001.
+    Drained,
 }
 
 /// Counts open connections and active sessions for the metrics and the connection cap.
@@ -188,6 +193,8 @@ async fn run(mut socket: WebSocket, state: AppState, header_token: Option<String
     let mut overflow: Option<CancellationToken> = None;
     let mut shared: Option<Arc<crate::pool::SessionShared>> = None;
     let mut draining = false;
+    // The server ended the stream (shutdown) before the client sent `end`.
+    let mut forced_end = false;
     let shutdown = state.shutdown.clone();
     let takeover = CancellationToken::new();
 
@@ -207,6 +214,7 @@ async fn run(mut socket: WebSocket, state: AppState, header_token: Option<String
                     None => break Outcome::Failed(Failure::new(ErrorCode::ShuttingDown, "the server is shutting down")),
                     Some(a) => {
                         info!("shutdown: finishing the session");
+                        forced_end = !a.ended;
                         if let Err(f) = a.end().await {
                             break Outcome::Failed(f);
                         }
@@ -296,7 +304,12 @@ async fn run(mut socket: WebSocket, state: AppState, header_token: Option<String
         }
     }
     drop(events);
-    finish(socket, outcome, draining, state.config.write_timeout).await;
+    // A stream the server cut short is not a completed session (PROTOCOL §9).
+    let outcome = match outcome {
+        Outcome::Completed if forced_end => Outcome::Drained,
+        other => other,
+    };
+    finish(socket, outcome, state.config.write_timeout).await;
 }
 
 /// Resolves when the token (if any) is cancelled.
@@ -324,7 +337,7 @@ async fn recv_event(events: &mut Option<tokio::sync::mpsc::Receiver<Event>>) -> 
 }
 
 /// Sends the closing messages of an outcome and closes the socket.
-async fn finish(mut socket: WebSocket, outcome: Outcome, draining: bool, write_timeout: Duration) {
+async fn finish(mut socket: WebSocket, outcome: Outcome, write_timeout: Duration) {
     let write_timeout = write_timeout.max(FINAL_WRITE_TIMEOUT);
     let (code, reason) = match outcome {
         Outcome::Gone => {
@@ -335,7 +348,15 @@ async fn finish(mut socket: WebSocket, outcome: Outcome, draining: bool, write_t
         Outcome::TakenOver => (1001, "session resumed on another connection"),
         Outcome::Completed => {
             let _ = send_text(&mut socket, ServerMessage::Status(Status::completed()).to_json(), write_timeout).await;
-            if draining { (1001, "server shutting down") } else { (1000, "completed") }
+            (1000, "completed")
+        }
+        Outcome::Drained => {
+            let code = ErrorCode::ShuttingDown;
+            m::rejected(code.as_str());
+            let message = "the server is shutting down: every frame of the audio received was sent, the session cannot continue";
+            let _ = send_text(&mut socket, ServerMessage::Error(ErrorMessage::new(code, message)).to_json(), write_timeout).await;
+            let _ = send_text(&mut socket, ServerMessage::Status(Status::failed(code)).to_json(), write_timeout).await;
+            (code.close_code().as_u16(), code.as_str())
         }
         Outcome::Failed(f) => {
             m::rejected(f.code.as_str());

@@ -322,6 +322,27 @@ pub fn max_diff(received: &[Vec<f32>], expected: &[Frame]) -> f32 {
 /// totals, `status ok`, close 1000.
 pub fn check_completed(t: &Transcript, samples: u64, rate: u32) {
     assert!(t.error.is_none(), "unexpected error: {:?}", t.error);
+    check_frames_and_done(t, samples, rate);
+    let status = t.status.as_ref().expect("no status");
+    assert!(status.ok, "status {status:?}");
+    assert_eq!(status.reason, "completed");
+    assert_eq!(t.after_status, 0);
+}
+
+/// Checks a session the server's shutdown ended before the client's `end` (PROTOCOL §9):
+/// every frame of the `samples` received and `done`, then `error` and `status`
+/// `shutting_down`, close 1001.
+pub fn check_drained(t: &Transcript, samples: u64, rate: u32) {
+    check_frames_and_done(t, samples, rate);
+    assert_eq!(t.error.as_ref().map(|e| e.code.as_str()), Some("shutting_down"), "error {:?}", t.error);
+    let status = t.status.as_ref().expect("no status");
+    assert!(!status.ok && status.reason == "shutting_down", "status {status:?}");
+    assert_eq!(t.after_status, 0);
+    assert_eq!(t.close, Some(1001));
+}
+
+/// Exactly `frame_count` frames, indices 0.., time codes on the clock, `done` with the totals.
+fn check_frames_and_done(t: &Transcript, samples: u64, rate: u32) {
     let total = frame_count(samples, rate);
     let indices = t.indices();
     assert_eq!(indices.len() as u64, total, "frame count");
@@ -335,10 +356,6 @@ pub fn check_completed(t: &Transcript, samples: u64, rate: u32) {
     let done = t.done.as_ref().expect("no done");
     assert_eq!(done.total_frames, total);
     assert_eq!(done.total_samples, samples);
-    let status = t.status.as_ref().expect("no status");
-    assert!(status.ok, "status {status:?}");
-    assert_eq!(status.reason, "completed");
-    assert_eq!(t.after_status, 0);
 }
 
 /// Streams `bytes` (already encoded client audio) in messages of `chunk_bytes`, then `end`,

@@ -89,10 +89,11 @@ async fn shutdown_drains_two_live_sessions() {
         .collect();
     // Like SIGTERM: serve returns Ok once both sessions have drained.
     server.shutdown().await.unwrap();
+    // Neither client sent `end`: each gets every frame and `done`, then `shutting_down`
+    // (not a completed session) and 1001.
     for r in readers {
         let (t, n, rate) = r.await.unwrap();
-        check_completed(&t, n, rate);
-        assert_eq!(t.close, Some(1001), "going away after a drained session");
+        check_drained(&t, n, rate);
     }
 }
 
