@@ -19,7 +19,10 @@ use mambatalk_model::weights::seeded_var_builder;
 const WINDOW_FLOP: u64 = 41_500_000_000;
 
 fn pool(threads: usize) -> rayon::ThreadPool {
-    rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("rayon pool")
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .expect("rayon pool")
 }
 
 fn window_inputs(batch: usize, dev: &Device) -> [Tensor; 5] {
@@ -29,24 +32,39 @@ fn window_inputs(batch: usize, dev: &Device) -> [Tensor; 5] {
     let motion = Tensor::randn(0f32, 1.0, (batch, 64, 337), dev).expect("motion");
     let mut m = vec![1f32; 64 * 337];
     m[..4 * 337].fill(0.0);
-    let mask = Tensor::from_vec(m, (1, 64, 337), dev).expect("mask").repeat((batch, 1, 1)).expect("repeat");
+    let mask = Tensor::from_vec(m, (1, 64, 337), dev)
+        .expect("mask")
+        .repeat((batch, 1, 1))
+        .expect("repeat");
     [audio, words, speakers, motion, mask]
 }
 
 fn generator_window(c: &mut Criterion) {
     let dev = Device::Cpu;
-    let g = Generator::new(GeneratorConfig::official(), seeded_var_builder(1, DType::F32, &dev)).expect("generator");
+    let g = Generator::new(
+        GeneratorConfig::official(),
+        seeded_var_builder(1, DType::F32, &dev),
+    )
+    .expect("generator");
     let mut group = c.benchmark_group("generator_window_official");
     group.sample_size(10);
     for batch in [1usize, 8] {
         let [audio, words, speakers, motion, mask] = window_inputs(batch, &dev);
-        let input = GeneratorInput { audio: &audio, words: &words, speakers: &speakers, motion: &motion, mask: &mask };
+        let input = GeneratorInput {
+            audio: &audio,
+            words: &words,
+            speakers: &speakers,
+            motion: &motion,
+            mask: &mask,
+        };
         group.throughput(Throughput::Elements(WINDOW_FLOP * batch as u64));
         for threads in [1usize, 2] {
             let p = pool(threads);
-            group.bench_with_input(BenchmarkId::new(format!("batch{batch}"), format!("{threads}threads")), &input, |b, input| {
-                p.install(|| b.iter(|| black_box(g.forward(input).expect("forward"))))
-            });
+            group.bench_with_input(
+                BenchmarkId::new(format!("batch{batch}"), format!("{threads}threads")),
+                &input,
+                |b, input| p.install(|| b.iter(|| black_box(g.forward(input).expect("forward")))),
+            );
         }
     }
     group.finish();
@@ -57,17 +75,27 @@ fn mamba_step(c: &mut Criterion) {
     let mut group = c.benchmark_group("mamba_step");
     for d in [256usize, 768] {
         let cfg = MambaConfig::new(d);
-        let mixer = MambaMixer::new(cfg, seeded_var_builder(2, DType::F32, &dev).pp("m")).expect("mixer");
+        let mixer =
+            MambaMixer::new(cfg, seeded_var_builder(2, DType::F32, &dev).pp("m")).expect("mixer");
         let (di, r, n) = (cfg.d_inner(), cfg.dt_rank, cfg.d_state);
         // in_proj + x_proj + dt_proj + out_proj multiply-adds, x2.
-        group.throughput(Throughput::Elements((2 * (d * 2 * di + di * (r + 2 * n) + r * di + di * d)) as u64));
+        group.throughput(Throughput::Elements(
+            (2 * (d * 2 * di + di * (r + 2 * n) + r * di + di * d)) as u64,
+        ));
         for threads in [1usize, 2] {
             let p = pool(threads);
             let x = Tensor::randn(0f32, 1.0, (1, 1, d), &dev).expect("x");
             let mut state = MambaState::zeros(&cfg, 1);
-            group.bench_function(BenchmarkId::new(format!("d{d}"), format!("{threads}threads")), |b| {
-                p.install(|| b.iter(|| black_box(mixer.forward_with_state(&x, &mut state).expect("step"))))
-            });
+            group.bench_function(
+                BenchmarkId::new(format!("d{d}"), format!("{threads}threads")),
+                |b| {
+                    p.install(|| {
+                        b.iter(|| {
+                            black_box(mixer.forward_with_state(&x, &mut state).expect("step"))
+                        })
+                    })
+                },
+            );
         }
     }
     group.finish();
@@ -79,14 +107,23 @@ fn vq_decode(c: &mut Criterion) {
     let frames = 1800;
     let mut group = c.benchmark_group("vq_decode_1800_frames");
     group.sample_size(10);
-    for (name, vq_cfg, mflop_per_frame) in [("upper", cfg.upper, 2.12), ("hands", cfg.hands, 2.44), ("face", cfg.face, 2.20), ("lower", cfg.lower, 2.87)] {
+    for (name, vq_cfg, mflop_per_frame) in [
+        ("upper", cfg.upper, 2.12),
+        ("hands", cfg.hands, 2.44),
+        ("face", cfg.face, 2.20),
+        ("lower", cfg.lower, 2.87),
+    ] {
         let vq = VqVae::new(vq_cfg, seeded_var_builder(3, DType::F32, &dev)).expect("vq");
         let idx: Vec<u32> = (0..frames as u32).map(|i| (i * 37) % 256).collect();
         let idx = Tensor::from_vec(idx, (1, frames), &dev).expect("indices");
-        group.throughput(Throughput::Elements((mflop_per_frame * 1e6 * frames as f64) as u64));
+        group.throughput(Throughput::Elements(
+            (mflop_per_frame * 1e6 * frames as f64) as u64,
+        ));
         for threads in [1usize, 2] {
             let p = pool(threads);
-            group.bench_function(BenchmarkId::new(name, format!("{threads}threads")), |b| p.install(|| b.iter(|| black_box(vq.decode(&idx).expect("decode")))));
+            group.bench_function(BenchmarkId::new(name, format!("{threads}threads")), |b| {
+                p.install(|| b.iter(|| black_box(vq.decode(&idx).expect("decode"))))
+            });
         }
     }
     group.finish();
@@ -95,19 +132,30 @@ fn vq_decode(c: &mut Criterion) {
 fn official_pipeline(c: &mut Criterion) {
     let dev = Device::Cpu;
     let vbs = std::array::from_fn(|i| seeded_var_builder(10 + i as u64, DType::F32, &dev));
-    let model = OfficialModel::from_var_builders(OfficialConfig::official(), vbs).expect("official model");
+    let model =
+        OfficialModel::from_var_builders(OfficialConfig::official(), vbs).expect("official model");
     let seconds = 60;
-    let x: Vec<f32> = (0..16000 * seconds).map(|i| ((i as f32) * 0.07).sin() * (1.0 + ((i as f32) * 1e-4).sin()) * 0.2).collect();
+    let x: Vec<f32> = (0..16000 * seconds)
+        .map(|i| ((i as f32) * 0.07).sin() * (1.0 + ((i as f32) * 1e-4).sin()) * 0.2)
+        .collect();
     let features = official_features(&x, None).expect("features");
     let seed = Seed::rest(4);
-    let input = OfficialInput { audio: &features, frames: 30 * seconds, words: None, speaker: 1, seed: &seed };
+    let input = OfficialInput {
+        audio: &features,
+        frames: 30 * seconds,
+        words: None,
+        speaker: 1,
+        seed: &seed,
+    };
     let mut group = c.benchmark_group("official_pipeline_60s");
     group.sample_size(10);
     // Elements = seconds of motion produced, so criterion's elem/s is the real-time factor.
     let out_frames = mambatalk_model::pipeline::official_output_frames(30 * seconds, 64, 4);
     group.throughput(Throughput::Elements(out_frames as u64 / 30));
     let p = pool(2);
-    group.bench_function("2threads", |b| p.install(|| b.iter(|| black_box(model.infer(&input).expect("infer")))));
+    group.bench_function("2threads", |b| {
+        p.install(|| b.iter(|| black_box(model.infer(&input).expect("infer"))))
+    });
     group.finish();
 }
 
@@ -119,7 +167,9 @@ fn matmul_reference(c: &mut Criterion) {
     group.throughput(Throughput::Elements(2 * 512 * 512 * 512));
     for threads in [1usize, 2] {
         let p = pool(threads);
-        group.bench_function(format!("{threads}threads"), |b| p.install(|| b.iter(|| black_box(a.matmul(&b2).expect("matmul")))));
+        group.bench_function(format!("{threads}threads"), |b| {
+            p.install(|| b.iter(|| black_box(a.matmul(&b2).expect("matmul"))))
+        });
     }
     group.finish();
 }
@@ -129,8 +179,17 @@ fn matmul_reference(c: &mut Criterion) {
 fn stream_sessions(c: &mut Criterion) {
     use mambatalk_model::stream::session::{StreamModel, StreamModelConfig, StreamSession};
     let dev = Device::Cpu;
-    let model = StreamModel::from_var_builder(StreamModelConfig::default_stream(), seeded_var_builder(7, DType::F32, &dev)).expect("stream model");
-    let pcm: Vec<f32> = (0..16000 * 20).map(|i| ((i as f32 * 0.031).sin() * (i as f32 * 0.0011).sin() + 0.05 * (i as f32 * 1.3).cos()) * 0.3).collect();
+    let model = StreamModel::from_var_builder(
+        StreamModelConfig::default_stream(),
+        seeded_var_builder(7, DType::F32, &dev),
+    )
+    .expect("stream model");
+    let pcm: Vec<f32> = (0..16000 * 20)
+        .map(|i| {
+            ((i as f32 * 0.031).sin() * (i as f32 * 0.0011).sin() + 0.05 * (i as f32 * 1.3).cos())
+                * 0.3
+        })
+        .collect();
     let mut group = c.benchmark_group("stream_sessions_default");
     group.sample_size(20);
     for n in [1usize, 8, 32, 64] {
@@ -138,9 +197,10 @@ fn stream_sessions(c: &mut Criterion) {
         for threads in [1usize, 2] {
             let p = pool(threads);
             let (mut sessions, mut at) = warm_sessions(&model, &pcm, n, 0);
-            group.bench_function(BenchmarkId::new(format!("{n}sessions"), format!("{threads}threads")), |b| {
-                p.install(|| b.iter(|| step_sessions(&model, &pcm, &mut sessions, &mut at)))
-            });
+            group.bench_function(
+                BenchmarkId::new(format!("{n}sessions"), format!("{threads}threads")),
+                |b| p.install(|| b.iter(|| step_sessions(&model, &pcm, &mut sessions, &mut at))),
+            );
         }
     }
     // Two workers (one thread each, as the server's inference pool runs), each batching half
@@ -148,7 +208,9 @@ fn stream_sessions(c: &mut Criterion) {
     for n in [32usize, 64, 96] {
         group.throughput(Throughput::Elements(3 * n as u64));
         let pools = [pool(1), pool(1)];
-        let mut halves: Vec<(Vec<StreamSession>, Vec<usize>)> = (0..2).map(|h| warm_sessions(&model, &pcm, n / 2, h * n / 2)).collect();
+        let mut halves: Vec<(Vec<StreamSession>, Vec<usize>)> = (0..2)
+            .map(|h| warm_sessions(&model, &pcm, n / 2, h * n / 2))
+            .collect();
         group.bench_function(BenchmarkId::new(format!("{n}sessions"), "2workers"), |b| {
             b.iter(|| {
                 std::thread::scope(|scope| {
@@ -165,9 +227,19 @@ fn stream_sessions(c: &mut Criterion) {
 
 /// `n` sessions warmed up past the look-ahead with 1 s of audio each, at staggered positions
 /// (`first` offsets the stagger); returns them and their positions in `pcm`.
-fn warm_sessions<'m>(model: &'m mambatalk_model::stream::session::StreamModel, pcm: &[f32], n: usize, first: usize) -> (Vec<mambatalk_model::stream::session::StreamSession<'m>>, Vec<usize>) {
+fn warm_sessions<'m>(
+    model: &'m mambatalk_model::stream::session::StreamModel,
+    pcm: &[f32],
+    n: usize,
+    first: usize,
+) -> (
+    Vec<mambatalk_model::stream::session::StreamSession<'m>>,
+    Vec<usize>,
+) {
     use mambatalk_model::stream::session::{SessionConfig, StreamSession};
-    let mut sessions: Vec<StreamSession> = (0..n).map(|_| StreamSession::new(model, SessionConfig::default()).expect("session")).collect();
+    let mut sessions: Vec<StreamSession> = (0..n)
+        .map(|_| StreamSession::new(model, SessionConfig::default()).expect("session"))
+        .collect();
     let mut at = vec![0usize; n];
     for (i, s) in sessions.iter_mut().enumerate() {
         at[i] = ((first + i) * 4801) % (pcm.len() - 16000);
@@ -178,7 +250,12 @@ fn warm_sessions<'m>(model: &'m mambatalk_model::stream::session::StreamModel, p
 }
 
 /// Feeds every session 1600 samples (looping over `pcm`) and advances them together.
-fn step_sessions(model: &mambatalk_model::stream::session::StreamModel, pcm: &[f32], sessions: &mut [mambatalk_model::stream::session::StreamSession], at: &mut [usize]) {
+fn step_sessions(
+    model: &mambatalk_model::stream::session::StreamModel,
+    pcm: &[f32],
+    sessions: &mut [mambatalk_model::stream::session::StreamSession],
+    at: &mut [usize],
+) {
     for (i, s) in sessions.iter_mut().enumerate() {
         if at[i] + 1600 > pcm.len() {
             at[i] = 0;
@@ -186,9 +263,20 @@ fn step_sessions(model: &mambatalk_model::stream::session::StreamModel, pcm: &[f
         s.feed_pcm(&pcm[at[i]..at[i] + 1600]).expect("feed");
         at[i] += 1600;
     }
-    let mut refs: Vec<&mut mambatalk_model::stream::session::StreamSession> = sessions.iter_mut().collect();
-    black_box(mambatalk_model::stream::session::advance_sessions(model, &mut refs).expect("advance"));
+    let mut refs: Vec<&mut mambatalk_model::stream::session::StreamSession> =
+        sessions.iter_mut().collect();
+    black_box(
+        mambatalk_model::stream::session::advance_sessions(model, &mut refs).expect("advance"),
+    );
 }
 
-criterion_group!(benches, matmul_reference, generator_window, mamba_step, vq_decode, official_pipeline, stream_sessions);
+criterion_group!(
+    benches,
+    matmul_reference,
+    generator_window,
+    mamba_step,
+    vq_decode,
+    official_pipeline,
+    stream_sessions
+);
 criterion_main!(benches);

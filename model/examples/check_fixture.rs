@@ -35,9 +35,20 @@ fn main() -> anyhow::Result<ExitCode> {
     for r in &results {
         let verdict = if r.passed() { "ok" } else { "FAIL" };
         let kind = if r.relative { "rel" } else { "abs" };
-        println!("{verdict:>4}  {:<62} {kind} {:>10.3e}  tol {:.0e}", r.name, r.diff, r.tolerance);
+        println!(
+            "{verdict:>4}  {:<62} {kind} {:>10.3e}  tol {:.0e}",
+            r.name, r.diff, r.tolerance
+        );
         failed += usize::from(!r.passed());
     }
-    println!("{} of {} outputs within tolerance", results.len() - failed, results.len());
-    Ok(if failed == 0 { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+    println!(
+        "{} of {} outputs within tolerance",
+        results.len() - failed,
+        results.len()
+    );
+    Ok(if failed == 0 {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
 }

@@ -15,7 +15,11 @@ fn time<F: FnMut() -> anyhow::Result<()>>(name: &str, gflop: f64, mut f: F) -> a
         f()?;
         dt = dt.min(t.elapsed().as_secs_f64());
     }
-    println!("{name:<28} {:>8.2} ms  {:>6.1} GFLOP/s", dt * 1e3, gflop / dt);
+    println!(
+        "{name:<28} {:>8.2} ms  {:>6.1} GFLOP/s",
+        dt * 1e3,
+        gflop / dt
+    );
     Ok(())
 }
 
@@ -28,7 +32,9 @@ fn main() -> anyhow::Result<()> {
         wav.forward(&audio)?;
         Ok(())
     })?;
-    let dec: Vec<TransformerDecoderLayer> = (0..8).map(|i| TransformerDecoderLayer::new(768, 4, 768, vb.pp(format!("dec{i}")))).collect::<Result<_, _>>()?;
+    let dec: Vec<TransformerDecoderLayer> = (0..8)
+        .map(|i| TransformerDecoderLayer::new(768, 4, 768, vb.pp(format!("dec{i}"))))
+        .collect::<Result<_, _>>()?;
     let x = Tensor::randn(0f32, 1.0, (1, 64, 768), &dev)?;
     time("cross-attn decoder x8", 6.24, || {
         let mut q = x.clone();

@@ -15,6 +15,10 @@ fn main() -> anyhow::Result<()> {
         wav.forward(&audio)?;
         best = best.min(t.elapsed().as_secs_f64());
     }
-    println!("wav encoder: best {:.2} ms ({:.0} GFLOP/s)", best * 1e3, 12.43 / best);
+    println!(
+        "wav encoder: best {:.2} ms ({:.0} GFLOP/s)",
+        best * 1e3,
+        12.43 / best
+    );
     Ok(())
 }

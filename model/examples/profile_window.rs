@@ -8,7 +8,11 @@ use mambatalk_model::generator::{Generator, GeneratorConfig, GeneratorInput};
 use mambatalk_model::weights::seeded_var_builder;
 
 fn main() -> anyhow::Result<()> {
-    let batch: usize = std::env::args().nth(1).map(|s| s.parse()).transpose()?.unwrap_or(1);
+    let batch: usize = std::env::args()
+        .nth(1)
+        .map(|s| s.parse())
+        .transpose()?
+        .unwrap_or(1);
     let dev = Device::Cpu;
     let cfg = GeneratorConfig::official();
     let t0 = Instant::now();
@@ -21,7 +25,13 @@ fn main() -> anyhow::Result<()> {
     let mut m = vec![1f32; 64 * 337];
     m[..4 * 337].fill(0.0);
     let mask = Tensor::from_vec(m, (1, 64, 337), &dev)?.repeat((batch, 1, 1))?;
-    let input = GeneratorInput { audio: &audio, words: &words, speakers: &speakers, motion: &motion, mask: &mask };
+    let input = GeneratorInput {
+        audio: &audio,
+        words: &words,
+        speakers: &speakers,
+        motion: &motion,
+        mask: &mask,
+    };
     for _ in 0..2 {
         g.forward(&input)?;
     }
@@ -31,6 +41,10 @@ fn main() -> anyhow::Result<()> {
         g.forward(&input)?;
         dt = dt.min(t.elapsed().as_secs_f64());
     }
-    println!("batch {batch}: best {:.1} ms per window, {:.1} GFLOP/s", dt * 1e3, 41.5 * batch as f64 / dt);
+    println!(
+        "batch {batch}: best {:.1} ms per window, {:.1} GFLOP/s",
+        dt * 1e3,
+        41.5 * batch as f64 / dt
+    );
     Ok(())
 }

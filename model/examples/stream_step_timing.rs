@@ -7,23 +7,35 @@
 //! `cargo run --release -p mambatalk-model --example stream_step_timing -- 32 [server/model/default.safetensors]`
 
 use candle_core::{DType, Device};
-use mambatalk_model::stream::session::{SessionConfig, StreamModel, StreamModelConfig, StreamSession, advance_sessions};
+use mambatalk_model::stream::session::{
+    SessionConfig, StreamModel, StreamModelConfig, StreamSession, advance_sessions,
+};
 use mambatalk_model::weights::seeded_var_builder;
 
 fn main() -> anyhow::Result<()> {
     let dev = Device::Cpu;
     let model = match std::env::args().nth(2) {
         Some(path) => StreamModel::from_checkpoint(path.as_ref(), &dev)?,
-        None => StreamModel::from_var_builder(StreamModelConfig::default_stream(), seeded_var_builder(7, DType::F32, &dev))?,
+        None => StreamModel::from_var_builder(
+            StreamModelConfig::default_stream(),
+            seeded_var_builder(7, DType::F32, &dev),
+        )?,
     };
-    let pcm: Vec<f32> = (0..16000 * 20).map(|i| ((i as f32 * 0.031).sin() * (i as f32 * 0.0011).sin() + 0.05 * (i as f32 * 1.3).cos()) * 0.3).collect();
+    let pcm: Vec<f32> = (0..16000 * 20)
+        .map(|i| {
+            ((i as f32 * 0.031).sin() * (i as f32 * 0.0011).sin() + 0.05 * (i as f32 * 1.3).cos())
+                * 0.3
+        })
+        .collect();
     let n: usize = match std::env::args().nth(1) {
         Some(s) => s.parse()?,
         None => 32,
     };
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     pool.install(|| -> anyhow::Result<()> {
-        let mut sessions: Vec<StreamSession> = (0..n).map(|_| StreamSession::new(&model, SessionConfig::default())).collect::<Result<_, _>>()?;
+        let mut sessions: Vec<StreamSession> = (0..n)
+            .map(|_| StreamSession::new(&model, SessionConfig::default()))
+            .collect::<Result<_, _>>()?;
         let mut at = vec![0usize; n];
         for (i, s) in sessions.iter_mut().enumerate() {
             at[i] = (i * 4801) % (pcm.len() - 48000);
@@ -47,7 +59,12 @@ fn main() -> anyhow::Result<()> {
             times.push(t.elapsed().as_secs_f64() * 1e3);
         }
         times.sort_by(f64::total_cmp);
-        println!("{n} sessions: median {:.2} ms per step, p10 {:.2} ms, {:.0} us per session-frame", times[150], times[30], times[150] * 1e3 / n as f64);
+        println!(
+            "{n} sessions: median {:.2} ms per step, p10 {:.2} ms, {:.0} us per session-frame",
+            times[150],
+            times[30],
+            times[150] * 1e3 / n as f64
+        );
         Ok(())
     })
 }

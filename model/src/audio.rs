@@ -34,9 +34,18 @@ pub struct BasicBlock {
 
 impl BasicBlock {
     /// Loads `conv1`, `bn1`, `conv2`, `bn2` and optionally `downsample.{0,1}` under `vb`.
-    pub fn new(in_c: usize, out_c: usize, stride: usize, pad: usize, downsample: bool, vb: VarBuilder) -> Result<Self> {
-        let conv1 = Conv1d::new(in_c, out_c, KERNEL, stride, pad, vb.pp("conv1"))?.fold_batch_norm(&BatchNorm::new(out_c, BN_EPS, vb.pp("bn1"))?)?;
-        let conv2 = Conv1d::new(out_c, out_c, KERNEL, 1, KERNEL / 2, vb.pp("conv2"))?.fold_batch_norm(&BatchNorm::new(out_c, BN_EPS, vb.pp("bn2"))?)?;
+    pub fn new(
+        in_c: usize,
+        out_c: usize,
+        stride: usize,
+        pad: usize,
+        downsample: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let conv1 = Conv1d::new(in_c, out_c, KERNEL, stride, pad, vb.pp("conv1"))?
+            .fold_batch_norm(&BatchNorm::new(out_c, BN_EPS, vb.pp("bn1"))?)?;
+        let conv2 = Conv1d::new(out_c, out_c, KERNEL, 1, KERNEL / 2, vb.pp("conv2"))?
+            .fold_batch_norm(&BatchNorm::new(out_c, BN_EPS, vb.pp("bn2"))?)?;
         let conv1 = if downsample {
             let ds = Conv1d::new(in_c, out_c, KERNEL, stride, pad, vb.pp("downsample.0"))?
                 .fold_batch_norm(&BatchNorm::new(out_c, BN_EPS, vb.pp("downsample.1"))?)?;
@@ -44,7 +53,12 @@ impl BasicBlock {
         } else {
             conv1
         };
-        Ok(Self { conv1, conv2, out_c, has_downsample: downsample })
+        Ok(Self {
+            conv1,
+            conv2,
+            out_c,
+            has_downsample: downsample,
+        })
     }
 }
 
@@ -62,14 +76,20 @@ impl BasicBlock {
     fn forward_raw(&self, x: &[f32], t: usize) -> Result<(Vec<f32>, usize)> {
         let c = self.out_c;
         let in_c = x.len() / t.max(1);
-        let (y, t1) = self.conv1.run_raw(x, t, in_c, |_, row, bias| row.copy_from_slice(bias))?;
+        let (y, t1) = self
+            .conv1
+            .run_raw(x, t, in_c, |_, row, bias| row.copy_from_slice(bias))?;
         let width = if self.has_downsample { 2 * c } else { c };
         let mut main = Vec::with_capacity(t1 * c);
         for row in y.chunks_exact(width) {
             main.extend(row[..c].iter().map(|&v| lrelu(v)));
         }
         let shortcut: &[f32] = if self.has_downsample { &y } else { x };
-        let (s_width, s_off) = if self.has_downsample { (2 * c, c) } else { (c, 0) };
+        let (s_width, s_off) = if self.has_downsample {
+            (2 * c, c)
+        } else {
+            (c, 0)
+        };
         if !self.has_downsample && (t1 != t || in_c != c) {
             candle_core::bail!("identity shortcut needs matching shapes");
         }
@@ -111,11 +131,16 @@ impl Module for BasicBlock {
         }
         let y = self.conv1.forward_time_major(x)?;
         let (main, shortcut) = if self.has_downsample {
-            (y.narrow(2, 0, self.out_c)?, y.narrow(2, self.out_c, self.out_c)?)
+            (
+                y.narrow(2, 0, self.out_c)?,
+                y.narrow(2, self.out_c, self.out_c)?,
+            )
         } else {
             (y, x.clone())
         };
-        let main = self.conv2.forward_time_major(&leaky_relu(&main, BLOCK_SLOPE)?)?;
+        let main = self
+            .conv2
+            .forward_time_major(&leaky_relu(&main, BLOCK_SLOPE)?)?;
         leaky_relu(&(main + shortcut)?, BLOCK_SLOPE)
     }
 }
@@ -144,10 +169,18 @@ impl WavEncoder {
             BasicBlock::new(h, o, 3, 0, true, fe.pp("5"))?,
         ];
         let ms = vb.pp("multi_scale");
-        let multi_scale0 = vec![BasicBlock::new(q, h, 6, 0, true, ms.pp("0.0"))?, BasicBlock::new(h, o, 3, 0, true, ms.pp("0.1"))?];
+        let multi_scale0 = vec![
+            BasicBlock::new(q, h, 6, 0, true, ms.pp("0.0"))?,
+            BasicBlock::new(h, o, 3, 0, true, ms.pp("0.1"))?,
+        ];
         let multi_scale1 = BasicBlock::new(h, o, 3, 0, true, ms.pp("1.0"))?;
         let out = Linear::new(3 * out_dim, out_dim, true, vb.pp("out"))?;
-        Ok(Self { feat_extractor, multi_scale0, multi_scale1, out })
+        Ok(Self {
+            feat_extractor,
+            multi_scale0,
+            multi_scale1,
+            out,
+        })
     }
 
     /// Number of feature frames for `samples` input samples:
@@ -226,7 +259,9 @@ pub fn normalize_waveform(x: &[f32]) -> Vec<f32> {
     let mean = x.iter().map(|&v| v as f64).sum::<f64>() / n;
     let var = x.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
     let inv = 1.0 / (var + 1e-7).sqrt();
-    x.iter().map(|&v| ((v as f64 - mean) * inv) as f32).collect()
+    x.iter()
+        .map(|&v| ((v as f64 - mean) * inv) as f32)
+        .collect()
 }
 
 /// The official audio features `[samples, 3] = [envelope, ctc_id, normalised wave]` of 16 kHz
@@ -234,9 +269,14 @@ pub fn normalize_waveform(x: &[f32]) -> Vec<f32> {
 /// the same length as `x`; `None` fills the channel with zeros (the CTC blank id).
 pub fn official_features(x: &[f32], ctc_ids: Option<&[f32]>) -> crate::Result<Vec<f32>> {
     if let Some(c) = ctc_ids
-        && c.len() != x.len() {
-            return Err(crate::ModelError::Input(format!("CTC channel has {} samples, audio has {}", c.len(), x.len())));
-        }
+        && c.len() != x.len()
+    {
+        return Err(crate::ModelError::Input(format!(
+            "CTC channel has {} samples, audio has {}",
+            c.len(),
+            x.len()
+        )));
+    }
     let env = amplitude_envelope(x);
     let wave = normalize_waveform(x);
     let mut out = Vec::with_capacity(3 * x.len());
@@ -280,16 +320,40 @@ const FRAME_SLOPE: f32 = 0.2;
 
 impl FrameEncoder {
     /// Loads `norm.{mean,std}`, `conv0`, `convs.{i}`, `out` under `vb`.
-    pub fn new(features: usize, out_dim: usize, layers: usize, lookahead: usize, vb: VarBuilder) -> Result<Self> {
-        let mean = vb.pp("norm").get_with_hints(features, "mean", candle_nn::Init::Const(0.0))?.to_vec1::<f32>()?;
-        let std = vb.pp("norm").get_with_hints(features, "std", candle_nn::Init::Const(1.0))?.to_vec1::<f32>()?;
+    pub fn new(
+        features: usize,
+        out_dim: usize,
+        layers: usize,
+        lookahead: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let mean = vb
+            .pp("norm")
+            .get_with_hints(features, "mean", candle_nn::Init::Const(0.0))?
+            .to_vec1::<f32>()?;
+        let std = vb
+            .pp("norm")
+            .get_with_hints(features, "std", candle_nn::Init::Const(1.0))?
+            .to_vec1::<f32>()?;
         let inv_std = std.iter().map(|s| 1.0 / s.max(1e-6)).collect();
-        let conv0 = Conv1d::new(features, out_dim, lookahead + 3, 1, 0, vb.pp("conv0"))?.with_padding(2, lookahead);
+        let conv0 = Conv1d::new(features, out_dim, lookahead + 3, 1, 0, vb.pp("conv0"))?
+            .with_padding(2, lookahead);
         let convs = (0..layers.saturating_sub(1))
-            .map(|i| Ok(Conv1d::new(out_dim, out_dim, 3, 1, 0, vb.pp(format!("convs.{i}")))?.with_padding(2, 0)))
+            .map(|i| {
+                Ok(
+                    Conv1d::new(out_dim, out_dim, 3, 1, 0, vb.pp(format!("convs.{i}")))?
+                        .with_padding(2, 0),
+                )
+            })
             .collect::<Result<_>>()?;
         let out = Linear::new(out_dim, out_dim, true, vb.pp("out"))?;
-        Ok(Self { mean, inv_std, conv0, convs, out })
+        Ok(Self {
+            mean,
+            inv_std,
+            conv0,
+            convs,
+            out,
+        })
     }
 
     /// Frames of look-ahead (the output lags the input by this much when streaming).
@@ -310,9 +374,14 @@ impl FrameEncoder {
     /// past the end stand in for the look-ahead of the last frames).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (b, t, f) = x.dims3()?;
-        let mut v = x.flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?;
+        let mut v = x
+            .flatten_all()?
+            .to_dtype(candle_core::DType::F32)?
+            .to_vec1::<f32>()?;
         self.normalise(&mut v);
-        let mut h = self.conv0.forward_time_major(&Tensor::from_vec(v, (b, t, f), x.device())?)?;
+        let mut h = self
+            .conv0
+            .forward_time_major(&Tensor::from_vec(v, (b, t, f), x.device())?)?;
         h = leaky_relu(&h, FRAME_SLOPE as f64)?;
         for c in &self.convs {
             h = (&h + leaky_relu(&c.forward_time_major(&h)?, FRAME_SLOPE as f64)?)?;
@@ -322,7 +391,10 @@ impl FrameEncoder {
 
     /// A fresh streaming state.
     pub fn stream_state(&self) -> Result<FrameEncoderState> {
-        let convs = std::iter::once(&self.conv0).chain(&self.convs).map(|c| c.stream_state()).collect::<Result<_>>()?;
+        let convs = std::iter::once(&self.conv0)
+            .chain(&self.convs)
+            .map(|c| c.stream_state())
+            .collect::<Result<_>>()?;
         Ok(FrameEncoderState { convs })
     }
 
@@ -331,7 +403,12 @@ impl FrameEncoder {
     /// Returns the encodings `[m, out_dim]` of the streams whose output became ready, and
     /// their indices: stream `i`'s output is its frame `lookahead()` steps back, and nothing
     /// comes out during its first `lookahead()` steps.
-    pub fn step_multi(&self, x: Option<&[f32]>, states: &mut [&mut FrameEncoderState], device: &candle_core::Device) -> Result<(Tensor, Vec<usize>)> {
+    pub fn step_multi(
+        &self,
+        x: Option<&[f32]>,
+        states: &mut [&mut FrameEncoderState],
+        device: &candle_core::Device,
+    ) -> Result<(Tensor, Vec<usize>)> {
         let n = states.len();
         let f = self.mean.len();
         let v = match x {
@@ -343,11 +420,19 @@ impl FrameEncoder {
             // Zeros in the normalised domain, as the whole-sequence padding.
             None => vec![0.0; n * f],
         };
-        let mut cs: Vec<&mut crate::nn::ConvState> = states.iter_mut().map(|s| &mut s.convs[0]).collect();
+        let mut cs: Vec<&mut crate::nn::ConvState> =
+            states.iter_mut().map(|s| &mut s.convs[0]).collect();
         let (h, ready) = self.conv0.step_multi(&v, &mut cs)?;
         let c = self.conv0.out_channels();
         let idx: Vec<usize> = (0..n).filter(|&i| ready[i]).collect();
-        let mut h: Vec<f32> = idx.iter().flat_map(|&i| h[i * c..(i + 1) * c].iter().map(|&v| if v < 0.0 { v * FRAME_SLOPE } else { v })).collect();
+        let mut h: Vec<f32> = idx
+            .iter()
+            .flat_map(|&i| {
+                h[i * c..(i + 1) * c]
+                    .iter()
+                    .map(|&v| if v < 0.0 { v * FRAME_SLOPE } else { v })
+            })
+            .collect();
         for (j, conv) in self.convs.iter().enumerate() {
             let mut cs: Vec<&mut crate::nn::ConvState> = Vec::with_capacity(idx.len());
             for (i, s) in states.iter_mut().enumerate() {
@@ -361,7 +446,9 @@ impl FrameEncoder {
             }
             h = y;
         }
-        let out = self.out.forward(&Tensor::from_vec(h, (idx.len(), c), device)?)?;
+        let out = self
+            .out
+            .forward(&Tensor::from_vec(h, (idx.len(), c), device)?)?;
         Ok((out, idx))
     }
 }

@@ -41,7 +41,11 @@ impl ModelConfig {
 
     /// Word -> id of [`Self::words`] (ids from 4; empty for an audio-only model).
     pub fn vocab_map(&self) -> std::collections::HashMap<String, u32> {
-        self.words.iter().enumerate().map(|(i, w)| (w.clone(), i as u32 + 4)).collect()
+        self.words
+            .iter()
+            .enumerate()
+            .map(|(i, w)| (w.clone(), i as u32 + 4))
+            .collect()
     }
 
     /// Reads the configuration sidecar of the checkpoint `weights`.
@@ -65,8 +69,26 @@ impl ModelConfig {
     /// upper, hands; 4 for lower and global), width and codebook `vae_codebook_size`.
     pub fn with_vqs(generator: GeneratorConfig, causal: bool) -> Self {
         let k = generator.vae_codebook_size;
-        let vq = |layers, dims, codebook| VqConfig { layers, width: k, dims, codebook, beta: 1.0, causal };
-        Self { face: vq(2, 106, k), upper: vq(2, 78, k), hands: vq(2, 180, k), lower: vq(4, 61, k), global: VqConfig { beta: 0.0, ..vq(4, 61, 0) }, generator, words: Vec::new() }
+        let vq = |layers, dims, codebook| VqConfig {
+            layers,
+            width: k,
+            dims,
+            codebook,
+            beta: 1.0,
+            causal,
+        };
+        Self {
+            face: vq(2, 106, k),
+            upper: vq(2, 78, k),
+            hands: vq(2, 180, k),
+            lower: vq(4, 61, k),
+            global: VqConfig {
+                beta: 0.0,
+                ..vq(4, 61, 0)
+            },
+            generator,
+            words: Vec::new(),
+        }
     }
 
     /// True for the causal streaming configuration.
@@ -80,15 +102,30 @@ impl ModelConfig {
         self.generator.validate().map_err(ModelError::Config)?;
         let k = self.generator.vae_codebook_size;
         let causal = self.is_stream();
-        for (name, vq, dims) in [("face", &self.face, 106), ("upper", &self.upper, 78), ("hands", &self.hands, 180), ("lower", &self.lower, 61), ("global", &self.global, 61)] {
+        for (name, vq, dims) in [
+            ("face", &self.face, 106),
+            ("upper", &self.upper, 78),
+            ("hands", &self.hands, 180),
+            ("lower", &self.lower, 61),
+            ("global", &self.global, 61),
+        ] {
             if vq.dims != dims {
-                return Err(ModelError::Config(format!("{name} VQ network has {} input dims, the layout needs {dims}", vq.dims)));
+                return Err(ModelError::Config(format!(
+                    "{name} VQ network has {} input dims, the layout needs {dims}",
+                    vq.dims
+                )));
             }
             if vq.causal != causal {
-                return Err(ModelError::Config(format!("{name} VQ network must be {} like the generator", if causal { "causal" } else { "symmetric" })));
+                return Err(ModelError::Config(format!(
+                    "{name} VQ network must be {} like the generator",
+                    if causal { "causal" } else { "symmetric" }
+                )));
             }
             if name != "global" && (vq.codebook != k || vq.width != k) {
-                return Err(ModelError::Config(format!("{name} VQ-VAE codebook {}x{} must match the generator's vae_codebook_size {k}", vq.codebook, vq.width)));
+                return Err(ModelError::Config(format!(
+                    "{name} VQ-VAE codebook {}x{} must match the generator's vae_codebook_size {k}",
+                    vq.codebook, vq.width
+                )));
             }
         }
         Ok(())

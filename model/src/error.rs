@@ -11,7 +11,11 @@ pub enum ModelError {
 
     /// A weight exists but its shape is not the one the configuration implies.
     #[error("weight `{name}` has shape {found:?}, expected {expected:?}")]
-    ShapeMismatch { name: String, expected: Vec<usize>, found: Vec<usize> },
+    ShapeMismatch {
+        name: String,
+        expected: Vec<usize>,
+        found: Vec<usize>,
+    },
 
     /// The checkpoint holds tensors the module does not use (listed, sorted; at most 20 shown).
     #[error("checkpoint has {count} unexpected weight(s): {}", shown.join(", "))]
@@ -31,7 +35,9 @@ pub enum ModelError {
 
     /// A session holds [`crate::stream::session::MAX_PENDING_WORDS`] words that can still
     /// affect a frame; more were sent (nothing of the message was taken).
-    #[error("too many pending words: at most {limit} words that end after the current frame may be held")]
+    #[error(
+        "too many pending words: at most {limit} words that end after the current frame may be held"
+    )]
     TooManyWords { limit: usize },
 
     /// An error inside candle (shape errors in model code end up here).
@@ -48,6 +54,9 @@ pub type Result<T> = std::result::Result<T, ModelError>;
 
 impl ModelError {
     pub(crate) fn file(path: impl Into<PathBuf>, reason: impl ToString) -> Self {
-        ModelError::File { path: path.into(), reason: reason.to_string() }
+        ModelError::File {
+            path: path.into(),
+            reason: reason.to_string(),
+        }
     }
 }

@@ -52,8 +52,13 @@ impl Fixture {
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
         let device = Device::Cpu;
-        let all = candle_core::safetensors::load(path, &device).map_err(|e| ModelError::file(path, e))?;
-        let name = path.file_stem().and_then(|s| s.to_str()).unwrap_or_default().to_owned();
+        let all =
+            candle_core::safetensors::load(path, &device).map_err(|e| ModelError::file(path, e))?;
+        let name = path
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .unwrap_or_default()
+            .to_owned();
         let sidecar = path.with_extension("json");
         let meta: Value = std::fs::read_to_string(&sidecar)
             .map_err(|e| ModelError::file(&sidecar, e))
@@ -76,12 +81,19 @@ impl Fixture {
         } else {
             Weights::from_map(weights)
         };
-        Ok(Self { name, weights, meta, tensors })
+        Ok(Self {
+            name,
+            weights,
+            meta,
+            tensors,
+        })
     }
 
     /// The tensor `input.*` / `output.*` called `name`.
     pub fn tensor(&self, name: &str) -> Result<&Tensor> {
-        self.tensors.get(name).ok_or_else(|| ModelError::Input(format!("fixture {} has no tensor `{name}`", self.name)))
+        self.tensors.get(name).ok_or_else(|| {
+            ModelError::Input(format!("fixture {} has no tensor `{name}`", self.name))
+        })
     }
 
     /// True when the fixture holds `name`.
@@ -94,23 +106,38 @@ impl Fixture {
         self.meta["config"][key]
             .as_u64()
             .map(|v| v as usize)
-            .ok_or_else(|| ModelError::Config(format!("fixture {}: config.{key} is missing or not an integer", self.name)))
+            .ok_or_else(|| {
+                ModelError::Config(format!(
+                    "fixture {}: config.{key} is missing or not an integer",
+                    self.name
+                ))
+            })
     }
 
     /// `config.<key>` as a float.
     pub fn config_f64(&self, key: &str) -> Result<f64> {
-        self.meta["config"][key].as_f64().ok_or_else(|| ModelError::Config(format!("fixture {}: config.{key} is missing or not a number", self.name)))
+        self.meta["config"][key].as_f64().ok_or_else(|| {
+            ModelError::Config(format!(
+                "fixture {}: config.{key} is missing or not a number",
+                self.name
+            ))
+        })
     }
 
     /// `config.<key>` as an integer, or `default` when absent.
     pub fn config_usize_or(&self, key: &str, default: usize) -> usize {
-        self.meta["config"][key].as_u64().map_or(default, |v| v as usize)
+        self.meta["config"][key]
+            .as_u64()
+            .map_or(default, |v| v as usize)
     }
 }
 
 /// `NAME_official_format.bin` beside `NAME.safetensors`.
 pub fn official_format_path(path: &Path) -> PathBuf {
-    let stem = path.file_stem().and_then(|s| s.to_str()).unwrap_or_default();
+    let stem = path
+        .file_stem()
+        .and_then(|s| s.to_str())
+        .unwrap_or_default();
     path.with_file_name(format!("{stem}_official_format.bin"))
 }
 
@@ -186,7 +213,10 @@ pub fn check(module: FixtureModule, fx: &Fixture) -> Result<Vec<Comparison>> {
         FixtureModule::Rotations => c.rotations()?,
     }
     if c.out.is_empty() {
-        return Err(ModelError::Input(format!("fixture {} has none of the outputs of this module", fx.name)));
+        return Err(ModelError::Input(format!(
+            "fixture {} has none of the outputs of this module",
+            fx.name
+        )));
     }
     Ok(c.out)
 }
@@ -198,14 +228,25 @@ struct Checker<'a> {
 
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f64> {
     if a.dims() != b.dims() {
-        return Err(ModelError::Input(format!("shape {:?} vs reference {:?}", a.dims(), b.dims())));
+        return Err(ModelError::Input(format!(
+            "shape {:?} vs reference {:?}",
+            a.dims(),
+            b.dims()
+        )));
     }
-    let d = (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f64>()?;
+    let d = (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?
+        .abs()?
+        .flatten_all()?
+        .max(0)?
+        .to_scalar::<f64>()?;
     Ok(if d.is_nan() { f64::INFINITY } else { d })
 }
 
 impl Checker<'_> {
-    fn build<M>(&self, f: impl FnOnce(candle_nn::VarBuilder) -> candle_core::Result<M>) -> Result<M> {
+    fn build<M>(
+        &self,
+        f: impl FnOnce(candle_nn::VarBuilder) -> candle_core::Result<M>,
+    ) -> Result<M> {
         self.fx.weights.build(DType::F32, &Device::Cpu, f)
     }
 
@@ -220,8 +261,14 @@ impl Checker<'_> {
             return Ok(());
         }
         let reference = self.fx.tensor(&key)?;
-        let diff = max_abs_diff(ours, reference).map_err(|e| ModelError::Input(format!("{key}: {e}")))?;
-        self.out.push(Comparison { name: key, diff, tolerance, relative: false });
+        let diff =
+            max_abs_diff(ours, reference).map_err(|e| ModelError::Input(format!("{key}: {e}")))?;
+        self.out.push(Comparison {
+            name: key,
+            diff,
+            tolerance,
+            relative: false,
+        });
         Ok(())
     }
 
@@ -233,12 +280,24 @@ impl Checker<'_> {
         }
         let reference = self.fx.tensor(&key)?;
         if reference.elem_count() != ours.elem_count() {
-            return Err(ModelError::Input(format!("{key}: {} elements vs reference {}", ours.elem_count(), reference.elem_count())));
+            return Err(ModelError::Input(format!(
+                "{key}: {} elements vs reference {}",
+                ours.elem_count(),
+                reference.elem_count()
+            )));
         }
         let a = ours.flatten_all()?.to_dtype(DType::I64)?.to_vec1::<i64>()?;
-        let b = reference.flatten_all()?.to_dtype(DType::I64)?.to_vec1::<i64>()?;
+        let b = reference
+            .flatten_all()?
+            .to_dtype(DType::I64)?
+            .to_vec1::<i64>()?;
         let wrong = a.iter().zip(&b).filter(|(x, y)| x != y).count();
-        self.out.push(Comparison { name: key, diff: wrong as f64, tolerance: 0.0, relative: false });
+        self.out.push(Comparison {
+            name: key,
+            diff: wrong as f64,
+            tolerance: 0.0,
+            relative: false,
+        });
         Ok(())
     }
 
@@ -247,17 +306,35 @@ impl Checker<'_> {
         if !self.fx.has(&key) {
             return Ok(());
         }
-        let reference = self.fx.tensor(&key)?.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+        let reference = self
+            .fx
+            .tensor(&key)?
+            .flatten_all()?
+            .to_dtype(DType::F64)?
+            .to_vec1::<f64>()?;
         let r = reference.first().copied().unwrap_or(f64::NAN);
         let diff = ((ours - r) / r.abs().max(1e-30)).abs();
-        self.out.push(Comparison { name: key, diff: if diff.is_nan() { f64::INFINITY } else { diff }, tolerance: rtol, relative: true });
+        self.out.push(Comparison {
+            name: key,
+            diff: if diff.is_nan() { f64::INFINITY } else { diff },
+            tolerance: rtol,
+            relative: true,
+        });
         Ok(())
     }
 
     fn states(&mut self, prefix: &str, state: &MambaState, suffix: &str) -> Result<()> {
         let dev = Device::Cpu;
-        self.cmp(&format!("{prefix}conv_state{suffix}"), &state.conv_tensor(&dev)?, TOL_INTERNAL)?;
-        self.cmp(&format!("{prefix}ssm_state{suffix}"), &state.ssm_tensor(&dev)?, TOL_INTERNAL)
+        self.cmp(
+            &format!("{prefix}conv_state{suffix}"),
+            &state.conv_tensor(&dev)?,
+            TOL_INTERNAL,
+        )?;
+        self.cmp(
+            &format!("{prefix}ssm_state{suffix}"),
+            &state.ssm_tensor(&dev)?,
+            TOL_INTERNAL,
+        )
     }
 
     fn mamba_mixer(&mut self) -> Result<()> {
@@ -267,7 +344,9 @@ impl Checker<'_> {
             d_state: fx.config_usize_or("d_state", 16),
             d_conv: fx.config_usize_or("d_conv", 4),
             expand: fx.config_usize_or("expand", 2),
-            dt_rank: fx.config_usize("dt_rank").or_else(|_| fx.config_usize("d_model").map(|d| d.div_ceil(16)))?,
+            dt_rank: fx
+                .config_usize("dt_rank")
+                .or_else(|_| fx.config_usize("d_model").map(|d| d.div_ceil(16)))?,
         };
         let mixer = self.build(|vb| MambaMixer::new(cfg, vb))?;
         let x = self.input("hidden_states")?.clone();
@@ -284,8 +363,16 @@ impl Checker<'_> {
             ssms.push(state.ssm_tensor(&dev)?);
         }
         self.cmp("step.out", &Tensor::cat(&outs, 1)?, TOL_OUTPUT)?;
-        self.cmp("step.conv_state_per_step", &Tensor::stack(&convs, 0)?, TOL_INTERNAL)?;
-        self.cmp("step.ssm_state_per_step", &Tensor::stack(&ssms, 0)?, TOL_INTERNAL)?;
+        self.cmp(
+            "step.conv_state_per_step",
+            &Tensor::stack(&convs, 0)?,
+            TOL_INTERNAL,
+        )?;
+        self.cmp(
+            "step.ssm_state_per_step",
+            &Tensor::stack(&ssms, 0)?,
+            TOL_INTERNAL,
+        )?;
         self.states("step.", &state, "_final")?;
 
         // Prefill, then steps.
@@ -316,7 +403,11 @@ impl Checker<'_> {
         self.cmp("forward_with_residual.hidden_states", &h, TOL_OUTPUT)?;
         self.cmp("forward_with_residual.residual", &res, TOL_OUTPUT)?;
 
-        let run = |from: usize, state: &mut MambaState, hs: &mut Vec<Tensor>, rs: &mut Vec<Tensor>| -> Result<()> {
+        let run = |from: usize,
+                   state: &mut MambaState,
+                   hs: &mut Vec<Tensor>,
+                   rs: &mut Vec<Tensor>|
+         -> Result<()> {
             for i in from..t {
                 let (h, r) = block.forward(&x.narrow(1, i, 1)?, None, state)?;
                 hs.push(h);
@@ -337,14 +428,23 @@ impl Checker<'_> {
         self.states("prefill.", &state, "")?;
         let (mut hs, mut rs) = (vec![h], vec![r]);
         run(p, &mut state, &mut hs, &mut rs)?;
-        self.cmp("prefill_step.hidden_states", &Tensor::cat(&hs, 1)?, TOL_OUTPUT)?;
+        self.cmp(
+            "prefill_step.hidden_states",
+            &Tensor::cat(&hs, 1)?,
+            TOL_OUTPUT,
+        )?;
         self.cmp("prefill_step.residual", &Tensor::cat(&rs, 1)?, TOL_OUTPUT)?;
         self.states("prefill_step.", &state, "_final")
     }
 
     fn mamba_scan(&mut self) -> Result<()> {
         let fx = self.fx;
-        let (i, o, n, di) = (fx.config_usize("in_dim")?, fx.config_usize("out_dim")?, fx.config_usize("n_layer")?, fx.config_usize("d_intermediate_arg")?);
+        let (i, o, n, di) = (
+            fx.config_usize("in_dim")?,
+            fx.config_usize("out_dim")?,
+            fx.config_usize("n_layer")?,
+            fx.config_usize("d_intermediate_arg")?,
+        );
         let scan = self.build(|vb| MambaScan::new(i, o, n, di, vb))?;
         let x = self.input("hidden_states")?.clone();
         let (b, t, _) = x.dims3()?;
@@ -367,7 +467,11 @@ impl Checker<'_> {
 
     fn mamba_model(&mut self) -> Result<()> {
         let fx = self.fx;
-        let (d, n, di) = (fx.config_usize("d_model")?, fx.config_usize("n_layer")?, fx.config_usize("d_intermediate_arg")?);
+        let (d, n, di) = (
+            fx.config_usize("d_model")?,
+            fx.config_usize("n_layer")?,
+            fx.config_usize("d_intermediate_arg")?,
+        );
         let model = self.build(|vb| MambaModel::new(d, n, di, vb))?;
         let x = self.input("hidden_states")?.clone();
         self.cmp("forward", &model.forward(&x)?, TOL_OUTPUT)
@@ -384,7 +488,11 @@ impl Checker<'_> {
             }
             let a = fx.tensor(&key)?;
             // The 2-channel encoder reads the first two channels of 3-channel features.
-            let a = if a.dim(2)? > audio_in { a.narrow(2, 0, audio_in)? } else { a.clone() };
+            let a = if a.dim(2)? > audio_in {
+                a.narrow(2, 0, audio_in)?
+            } else {
+                a.clone()
+            };
             self.cmp(output, &enc.forward(&a)?, TOL_WAV)?;
         }
         Ok(())
@@ -396,8 +504,16 @@ impl Checker<'_> {
             layers: fx.config_usize("vae_layer")?,
             width: fx.config_usize("vae_length")?,
             dims: fx.config_usize("vae_test_dim")?,
-            codebook: if with_codebook { fx.config_usize("vae_codebook_size")? } else { 0 },
-            beta: if with_codebook { fx.config_f64("vae_quantizer_lambda").unwrap_or(1.0) } else { 0.0 },
+            codebook: if with_codebook {
+                fx.config_usize("vae_codebook_size")?
+            } else {
+                0
+            },
+            beta: if with_codebook {
+                fx.config_f64("vae_quantizer_lambda").unwrap_or(1.0)
+            } else {
+                0.0
+            },
             causal: false,
         })
     }
@@ -413,11 +529,23 @@ impl Checker<'_> {
         self.cmp_exact("quantizer.min_encoding_indices", &idx.flatten_all()?)?;
         self.cmp("map2latent", &vq.map2latent(&x)?, TOL_OUTPUT)?;
         self.cmp("decode_from_indices", &vq.decode(&idx)?, TOL_OUTPUT)?;
-        self.cmp("decoder_on_encoder_latent", &vq.decode_latent(&latent)?, TOL_OUTPUT)?;
+        self.cmp(
+            "decoder_on_encoder_latent",
+            &vq.decode_latent(&latent)?,
+            TOL_OUTPUT,
+        )?;
         let f = vq.forward(&x)?;
         self.cmp("forward.poses_feat", &f.poses_feat, TOL_OUTPUT)?;
-        self.cmp("forward.embedding_loss", &f.embedding_loss.reshape(1)?, TOL_OUTPUT)?;
-        self.cmp_relative("forward.perplexity", f.perplexity.to_scalar::<f32>()? as f64, RTOL_PERPLEXITY)?;
+        self.cmp(
+            "forward.embedding_loss",
+            &f.embedding_loss.reshape(1)?,
+            TOL_OUTPUT,
+        )?;
+        self.cmp_relative(
+            "forward.perplexity",
+            f.perplexity.to_scalar::<f32>()? as f64,
+            RTOL_PERPLEXITY,
+        )?;
         self.cmp("forward.rec_pose", &f.rec_pose, TOL_OUTPUT)
     }
 
@@ -439,15 +567,24 @@ impl Checker<'_> {
             pose_length: fx.config_usize("pose_length")?,
             pre_frames: fx.config_usize("pre_frames")?,
             pose_dims: fx.config_usize("pose_dims")?,
-            word_index_num: fx.config_usize("word_vocab").or_else(|_| fx.config_usize("word_index_num"))?,
+            word_index_num: fx
+                .config_usize("word_vocab")
+                .or_else(|_| fx.config_usize("word_index_num"))?,
             word_dims: fx.config_usize("word_dims")?,
             stream: None,
         };
         let generator = self.build(|vb| Generator::new(cfg, vb))?;
         let t = |name: &str| fx.tensor(&format!("input.{name}"));
-        let (audio, words, speakers, motion) = (t("in_audio")?, t("in_word")?, t("in_id")?, t("in_motion")?);
+        let (audio, words, speakers, motion) =
+            (t("in_audio")?, t("in_word")?, t("in_id")?, t("in_motion")?);
         let mut trace = BTreeMap::new();
-        let input = GeneratorInput { audio, words, speakers, motion, mask: t("mask")? };
+        let input = GeneratorInput {
+            audio,
+            words,
+            speakers,
+            motion,
+            mask: t("mask")?,
+        };
         let out = generator.forward_traced(&input, Some(&mut trace))?;
         let named = |o: &crate::generator::GeneratorOutput| {
             [
@@ -468,7 +605,10 @@ impl Checker<'_> {
             self.cmp(&format!("intermediate.{name}"), t, TOL_INTERNAL)?;
         }
         if fx.has("input.mask_random") {
-            let input = GeneratorInput { mask: t("mask_random")?, ..input };
+            let input = GeneratorInput {
+                mask: t("mask_random")?,
+                ..input
+            };
             let out = generator.forward(&input)?;
             for (name, t) in named(&out) {
                 self.cmp(&format!("random_mask.{name}"), &t, TOL_OUTPUT)?;
@@ -482,25 +622,57 @@ impl Checker<'_> {
             let aa = self.input(input)?.clone();
             let m = rot::axis_angle_to_matrix_t(&aa)?;
             let q = rot::matrix_to_quaternion_t(&m)?;
-            self.cmp(&format!("{set}.axis_angle_to_quaternion"), &rot::axis_angle_to_quaternion_t(&aa)?, TOL_ROTATION)?;
+            self.cmp(
+                &format!("{set}.axis_angle_to_quaternion"),
+                &rot::axis_angle_to_quaternion_t(&aa)?,
+                TOL_ROTATION,
+            )?;
             self.cmp(&format!("{set}.axis_angle_to_matrix"), &m, TOL_ROTATION)?;
             let d6 = rot::matrix_to_rot6d_t(&m)?;
             self.cmp(&format!("{set}.matrix_to_rotation_6d"), &d6, TOL_ROTATION)?;
-            self.cmp(&format!("{set}.rotation_6d_to_matrix"), &rot::rot6d_to_matrix_t(&d6)?, TOL_ROTATION)?;
-            self.cmp(&format!("{set}.quaternion_to_matrix"), &rot::quaternion_to_matrix_t(&q)?, TOL_ROTATION)?;
+            self.cmp(
+                &format!("{set}.rotation_6d_to_matrix"),
+                &rot::rot6d_to_matrix_t(&d6)?,
+                TOL_ROTATION,
+            )?;
+            self.cmp(
+                &format!("{set}.quaternion_to_matrix"),
+                &rot::quaternion_to_matrix_t(&q)?,
+                TOL_ROTATION,
+            )?;
             let ours_aa = rot::matrix_to_axis_angle_t(&m)?;
             let ours_qaa = rot::quaternion_to_axis_angle_t(&q)?;
             if set == "random" {
                 self.cmp(&format!("{set}.matrix_to_quaternion"), &q, TOL_ROTATION)?;
-                self.cmp(&format!("{set}.matrix_to_axis_angle"), &ours_aa, TOL_ROTATION)?;
-                self.cmp(&format!("{set}.quaternion_to_axis_angle"), &ours_qaa, TOL_ROTATION)?;
+                self.cmp(
+                    &format!("{set}.matrix_to_axis_angle"),
+                    &ours_aa,
+                    TOL_ROTATION,
+                )?;
+                self.cmp(
+                    &format!("{set}.quaternion_to_axis_angle"),
+                    &ours_qaa,
+                    TOL_ROTATION,
+                )?;
             } else {
                 // Near π the sign of the vector part is decided by differences that are ~0,
                 // and near 0 the vector part carries ~1e-5 absolute error: compare the
                 // rotations these represent.
-                self.cmp_as_matrix(&format!("{set}.matrix_to_quaternion"), &q, rot::quaternion_to_matrix_t)?;
-                self.cmp_as_matrix(&format!("{set}.matrix_to_axis_angle"), &ours_aa, rot::axis_angle_to_matrix_t)?;
-                self.cmp_as_matrix(&format!("{set}.quaternion_to_axis_angle"), &ours_qaa, rot::axis_angle_to_matrix_t)?;
+                self.cmp_as_matrix(
+                    &format!("{set}.matrix_to_quaternion"),
+                    &q,
+                    rot::quaternion_to_matrix_t,
+                )?;
+                self.cmp_as_matrix(
+                    &format!("{set}.matrix_to_axis_angle"),
+                    &ours_aa,
+                    rot::axis_angle_to_matrix_t,
+                )?;
+                self.cmp_as_matrix(
+                    &format!("{set}.quaternion_to_axis_angle"),
+                    &ours_qaa,
+                    rot::axis_angle_to_matrix_t,
+                )?;
             }
         }
         let d6 = self.input("rot6d_unnormalized")?.clone();
@@ -509,19 +681,37 @@ impl Checker<'_> {
         let m2 = rot::axis_angle_to_matrix_t(&aa)?;
         self.cmp("unnormalized.rotation_6d_to_matrix", &m, TOL_ROTATION)?;
         self.cmp("unnormalized.matrix_to_axis_angle", &aa, TOL_ROTATION)?;
-        self.cmp("unnormalized.axis_angle_to_matrix_roundtrip", &m2, TOL_ROTATION)?;
-        self.cmp("unnormalized.matrix_to_rotation_6d_roundtrip", &rot::matrix_to_rot6d_t(&m2)?, TOL_ROTATION)
+        self.cmp(
+            "unnormalized.axis_angle_to_matrix_roundtrip",
+            &m2,
+            TOL_ROTATION,
+        )?;
+        self.cmp(
+            "unnormalized.matrix_to_rotation_6d_roundtrip",
+            &rot::matrix_to_rot6d_t(&m2)?,
+            TOL_ROTATION,
+        )
     }
 
     /// Compares two rotation representations through their matrices.
-    fn cmp_as_matrix(&mut self, name: &str, ours: &Tensor, to_matrix: fn(&Tensor) -> candle_core::Result<Tensor>) -> Result<()> {
+    fn cmp_as_matrix(
+        &mut self,
+        name: &str,
+        ours: &Tensor,
+        to_matrix: fn(&Tensor) -> candle_core::Result<Tensor>,
+    ) -> Result<()> {
         let key = format!("output.{name}");
         if !self.fx.has(&key) {
             return Ok(());
         }
         let reference = to_matrix(self.fx.tensor(&key)?)?;
         let diff = max_abs_diff(&to_matrix(ours)?, &reference)?;
-        self.out.push(Comparison { name: format!("{key} (as matrices)"), diff, tolerance: TOL_ROTATION, relative: false });
+        self.out.push(Comparison {
+            name: format!("{key} (as matrices)"),
+            diff,
+            tolerance: TOL_ROTATION,
+            relative: false,
+        });
         Ok(())
     }
 }

@@ -14,14 +14,16 @@ use serde::{Deserialize, Serialize};
 
 use crate::audio::{FrameEncoder, FrameEncoderState, WavEncoder};
 use crate::mamba::MambaState;
-use crate::transformer::KvCache;
-use crate::vq::ConvStackState;
-use crate::stream::frontend::FrontEndConfig;
-use crate::transformer::AttentionSpan;
 use crate::mamba::{MambaModel, MambaScan};
 use crate::nn::{Embedding, Linear, softmax_last};
 use crate::skeleton::MOTION_DIMS;
-use crate::transformer::{Mlp, PeriodicPositionalEncoding, TransformerDecoderLayer, TransformerEncoderLayer};
+use crate::stream::frontend::FrontEndConfig;
+use crate::transformer::AttentionSpan;
+use crate::transformer::KvCache;
+use crate::transformer::{
+    Mlp, PeriodicPositionalEncoding, TransformerDecoderLayer, TransformerEncoderLayer,
+};
+use crate::vq::ConvStackState;
 use crate::vq::VqEncoder;
 
 /// Number of speaker ids of BEAT2 (after the reference's id mapping).
@@ -166,7 +168,10 @@ impl GeneratorConfig {
             word_index_num: 4,
             word_dims: 64,
             stream: Some(StreamOptions {
-                front_end: FrontEndConfig { level: Some(crate::stream::frontend::LevelConfig::default()), ..FrontEndConfig::default() },
+                front_end: FrontEndConfig {
+                    level: Some(crate::stream::frontend::LevelConfig::default()),
+                    ..FrontEndConfig::default()
+                },
                 window: 32,
                 audio_layers: 3,
                 audio_lookahead: 3,
@@ -197,23 +202,43 @@ impl GeneratorConfig {
     /// Checks the widths the architecture needs (divisibility by the head counts, ...).
     pub fn validate(&self) -> std::result::Result<(), String> {
         if self.hidden_size == 0 || !self.hidden_size.is_multiple_of(8) {
-            return Err(format!("hidden_size {} must be a positive multiple of 8", self.hidden_size));
+            return Err(format!(
+                "hidden_size {} must be a positive multiple of 8",
+                self.hidden_size
+            ));
         }
         if self.audio_f == 0 || !self.audio_f.is_multiple_of(4) {
-            return Err(format!("audio_f {} must be a positive multiple of 4", self.audio_f));
+            return Err(format!(
+                "audio_f {} must be a positive multiple of 4",
+                self.audio_f
+            ));
         }
-        if self.motion_f == 0 || self.vae_codebook_size == 0 || self.word_index_num == 0 || self.word_dims == 0 {
-            return Err("motion_f, vae_codebook_size, word_index_num and word_dims must be positive".into());
+        if self.motion_f == 0
+            || self.vae_codebook_size == 0
+            || self.word_index_num == 0
+            || self.word_dims == 0
+        {
+            return Err(
+                "motion_f, vae_codebook_size, word_index_num and word_dims must be positive".into(),
+            );
         }
         if self.pose_length == 0 || self.pre_frames >= self.pose_length {
-            return Err(format!("pre_frames {} must be smaller than pose_length {}", self.pre_frames, self.pose_length));
+            return Err(format!(
+                "pre_frames {} must be smaller than pose_length {}",
+                self.pre_frames, self.pose_length
+            ));
         }
         if let Some(o) = &self.stream
-            && (o.window == 0 || o.audio_layers == 0) {
-                return Err("stream window and audio_layers must be positive".into());
-            }
+            && (o.window == 0 || o.audio_layers == 0)
+        {
+            return Err("stream window and audio_layers must be positive".into());
+        }
         if self.motion_dims() != MOTION_DIMS {
-            return Err(format!("pose_dims {} gives a motion input of {} channels, the skeleton has {MOTION_DIMS}", self.pose_dims, self.motion_dims()));
+            return Err(format!(
+                "pose_dims {} gives a motion input of {} channels, the skeleton has {MOTION_DIMS}",
+                self.pose_dims,
+                self.motion_dims()
+            ));
         }
         Ok(())
     }
@@ -293,14 +318,44 @@ impl GlobalScan {
     pub fn new(cfg: &GeneratorConfig, vb: VarBuilder) -> Result<Self> {
         let (h, af, mf) = (cfg.hidden_size, cfg.audio_f, cfg.motion_f);
         Ok(Self {
-            learnable_query: vb.get_with_hints((1, 1, cfg.motion_dims()), "learnable_query", Init::Const(0.0))?,
-            motion_encoder: VqEncoder::new(3, cfg.motion_dims(), mf, cfg.stream.is_some(), vb.pp("motion_encoder"))?,
+            learnable_query: vb.get_with_hints(
+                (1, 1, cfg.motion_dims()),
+                "learnable_query",
+                Init::Const(0.0),
+            )?,
+            motion_encoder: VqEncoder::new(
+                3,
+                cfg.motion_dims(),
+                mf,
+                cfg.stream.is_some(),
+                vb.pp("motion_encoder"),
+            )?,
             motion_proj1: Mlp::new(mf, h, mf, vb.pp("motion_proj1"))?,
             motion_proj2: Linear::new(mf, h, true, vb.pp("motion_proj2"))?,
-            position_embeddings: PeriodicPositionalEncoding::new(h, cfg.pose_length, cfg.pose_length, vb.pp("position_embeddings"))?,
-            face_q_self_attn: TransformerEncoderLayer::new(h, 4, h, vb.pp("face_q_self_attn.layers.0"))?,
-            body_q_self_attn: TransformerEncoderLayer::new(h, 4, h, vb.pp("body_q_self_attn.layers.0"))?,
-            motion_self_encoder: TransformerEncoderLayer::new(h, 4, h, vb.pp("motion_self_encoder.layers.0"))?,
+            position_embeddings: PeriodicPositionalEncoding::new(
+                h,
+                cfg.pose_length,
+                cfg.pose_length,
+                vb.pp("position_embeddings"),
+            )?,
+            face_q_self_attn: TransformerEncoderLayer::new(
+                h,
+                4,
+                h,
+                vb.pp("face_q_self_attn.layers.0"),
+            )?,
+            body_q_self_attn: TransformerEncoderLayer::new(
+                h,
+                4,
+                h,
+                vb.pp("body_q_self_attn.layers.0"),
+            )?,
+            motion_self_encoder: TransformerEncoderLayer::new(
+                h,
+                4,
+                h,
+                vb.pp("motion_self_encoder.layers.0"),
+            )?,
             face_scan: MambaScan::new(af, af, 1, 2 * af, vb.pp("face_scan"))?,
             body_scan: MambaScan::new(mf, mf, 1, h, vb.pp("body_scan"))?,
             out: Linear::new(af + mf, h, true, vb.pp("out"))?,
@@ -311,22 +366,51 @@ impl GlobalScan {
 
     /// Returns `(global_motion, global_features)`, both `[b, t, hidden]`, from `motion, mask
     /// [b, t, 337]`, `speaker_body [b, t, hidden]` and `fusion_face [b, t, audio_f]`.
-    fn forward(&self, motion: &Tensor, mask: &Tensor, speaker_face: &Tensor, speaker_body: &Tensor, fusion_face: &Tensor, trace: &mut Trace) -> Result<(Tensor, Tensor)> {
+    fn forward(
+        &self,
+        motion: &Tensor,
+        mask: &Tensor,
+        speaker_face: &Tensor,
+        speaker_body: &Tensor,
+        fusion_face: &Tensor,
+        trace: &mut Trace,
+    ) -> Result<(Tensor, Tensor)> {
         // Two independent branches: the motion path, and the face scan over the fused audio.
         let motion_branch = || -> Result<[Tensor; 5]> {
             let query = self.learnable_query.broadcast_as(motion.shape())?;
             let masked = mask.eq(1.0)?.where_cond(&query, motion)?;
             let body_features = self.motion_encoder.forward(&masked)?;
-            let motion_features = self.motion_proj2.forward(&self.motion_proj1.forward(&body_features)?)?;
-            let speaker_body = self.body_q_self_attn.forward_span(speaker_body, self.span)?;
-            let pe_in = positional(&self.position_embeddings, &(&speaker_body + &motion_features)?, self.span, self.period)?;
+            let motion_features = self
+                .motion_proj2
+                .forward(&self.motion_proj1.forward(&body_features)?)?;
+            let speaker_body = self
+                .body_q_self_attn
+                .forward_span(speaker_body, self.span)?;
+            let pe_in = positional(
+                &self.position_embeddings,
+                &(&speaker_body + &motion_features)?,
+                self.span,
+                self.period,
+            )?;
             let global_motion = self.motion_self_encoder.forward_span(&pe_in, self.span)?;
             let body = self.body_scan.forward(&body_features)?;
-            Ok([body_features, motion_features, speaker_body, global_motion, body])
+            Ok([
+                body_features,
+                motion_features,
+                speaker_body,
+                global_motion,
+                body,
+            ])
         };
         let face_branch = || self.face_scan.forward(fusion_face);
         let (m, face) = join(trace.is_none(), motion_branch, face_branch);
-        let [body_features, motion_features, speaker_body, global_motion, body] = m?;
+        let [
+            body_features,
+            motion_features,
+            speaker_body,
+            global_motion,
+            body,
+        ] = m?;
         let face = face?;
         record(trace, "global_scan.motion_encoder.output", &body_features);
         record(trace, "global_scan.motion_proj2.output", &motion_features);
@@ -335,7 +419,11 @@ impl GlobalScan {
             record(trace, "global_scan.face_q_self_attn.output", &dead);
         }
         record(trace, "global_scan.body_q_self_attn.output", &speaker_body);
-        record(trace, "global_scan.motion_self_encoder.output", &global_motion);
+        record(
+            trace,
+            "global_scan.motion_self_encoder.output",
+            &global_motion,
+        );
         record(trace, "global_scan.face_scan.output", &face);
         record(trace, "global_scan.body_scan.output", &body);
         let global_features = self.out.forward(&Tensor::cat(&[face, body], 2)?)?;
@@ -347,7 +435,12 @@ impl GlobalScan {
 
 /// The official encoding (position inside the window, at most the table's length) or, for
 /// the causal model, that of the absolute frame index from 0.
-fn positional(pe: &PeriodicPositionalEncoding, x: &Tensor, span: AttentionSpan, period: usize) -> Result<Tensor> {
+fn positional(
+    pe: &PeriodicPositionalEncoding,
+    x: &Tensor,
+    span: AttentionSpan,
+    period: usize,
+) -> Result<Tensor> {
     match span {
         AttentionSpan::Full => pe.forward(x),
         AttentionSpan::Causal { .. } => pe.forward_from(x, 0, period),
@@ -356,8 +449,16 @@ fn positional(pe: &PeriodicPositionalEncoding, x: &Tensor, span: AttentionSpan, 
 
 /// `rayon::join` when `parallel`, else the two calls in order (used while tracing, so that
 /// recorded intermediates come from one thread).
-fn join<A: Send, B: Send>(parallel: bool, a: impl FnOnce() -> A + Send, b: impl FnOnce() -> B + Send) -> (A, B) {
-    if parallel { rayon::join(a, b) } else { (a(), b()) }
+fn join<A: Send, B: Send>(
+    parallel: bool,
+    a: impl FnOnce() -> A + Send,
+    b: impl FnOnce() -> B + Send,
+) -> (A, B) {
+    if parallel {
+        rayon::join(a, b)
+    } else {
+        (a(), b())
+    }
 }
 
 /// One body part's head of [`LocalScan`]: down-projection to the latent and code classifier.
@@ -370,7 +471,10 @@ struct PartHead {
 impl PartHead {
     fn new(cfg: &GeneratorConfig, vb: &VarBuilder, part: &str) -> Result<Self> {
         let (h, k) = (cfg.hidden_size, cfg.vae_codebook_size);
-        Ok(Self { down: Linear::new(h, k, true, vb.pp(format!("motion_down_{part}")))?, classifier: Mlp::new(k, h, k, vb.pp(format!("{part}_classifier")))? })
+        Ok(Self {
+            down: Linear::new(h, k, true, vb.pp(format!("motion_down_{part}")))?,
+            classifier: Mlp::new(k, h, k, vb.pp(format!("{part}_classifier")))?,
+        })
     }
 
     fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
@@ -409,9 +513,23 @@ impl LocalScan {
     /// Loads every submodule under `vb` (`local_scan.*`).
     pub fn new(cfg: &GeneratorConfig, vb: VarBuilder) -> Result<Self> {
         let h = cfg.hidden_size;
-        let motion_cross_attn = (0..8).map(|i| TransformerDecoderLayer::new(h, 4, h, vb.pp(format!("motion_cross_attn.layers.{i}")))).collect::<Result<_>>()?;
+        let motion_cross_attn = (0..8)
+            .map(|i| {
+                TransformerDecoderLayer::new(
+                    h,
+                    4,
+                    h,
+                    vb.pp(format!("motion_cross_attn.layers.{i}")),
+                )
+            })
+            .collect::<Result<_>>()?;
         Ok(Self {
-            position_embeddings: PeriodicPositionalEncoding::new(h, cfg.pose_length, cfg.pose_length, vb.pp("position_embeddings"))?,
+            position_embeddings: PeriodicPositionalEncoding::new(
+                h,
+                cfg.pose_length,
+                cfg.pose_length,
+                vb.pp("position_embeddings"),
+            )?,
             motion_cross_attn,
             motion2latent_upper: Mlp::new(h, h, h, vb.pp("motion2latent_upper"))?,
             motion2latent_hands: Mlp::new(h, h, h, vb.pp("motion2latent_hands"))?,
@@ -434,7 +552,15 @@ impl LocalScan {
         })
     }
 
-    fn forward(&self, global_motion: &Tensor, global_features: &Tensor, speaker_face: &Tensor, speaker_body: &Tensor, fusion_body: &Tensor, trace: &mut Trace) -> Result<GeneratorOutput> {
+    fn forward(
+        &self,
+        global_motion: &Tensor,
+        global_features: &Tensor,
+        speaker_face: &Tensor,
+        speaker_body: &Tensor,
+        fusion_body: &Tensor,
+        trace: &mut Trace,
+    ) -> Result<GeneratorOutput> {
         let pe = |x: &Tensor| positional(&self.position_embeddings, x, self.span, self.period);
         let span = self.span;
         let parallel = trace.is_none();
@@ -442,7 +568,11 @@ impl LocalScan {
         // cross-attention decoder and the three body-part scans.
         let face_branch = || -> Result<Tensor> {
             let face_in = pe(speaker_face)?;
-            self.face_scan.forward(&self.face_proj.forward(&Tensor::cat(&[&face_in, global_features], 2)?)?)
+            self.face_scan.forward(
+                &self
+                    .face_proj
+                    .forward(&Tensor::cat(&[&face_in, global_features], 2)?)?,
+            )
         };
         let body_branch = || -> Result<[Tensor; 8]> {
             let memory = self.body_proj.forward(fusion_body)?;
@@ -454,14 +584,28 @@ impl LocalScan {
             let upper = self.motion2latent_upper.forward(&gm)?;
             let hands = self.motion2latent_hands.forward(&gm)?;
             let lower = self.motion2latent_lower.forward(&gm)?;
-            let scan = |model: &MambaModel, proj: &Linear, own: &Tensor, a: &Tensor, b: &Tensor| -> Result<Tensor> {
+            let scan = |model: &MambaModel,
+                        proj: &Linear,
+                        own: &Tensor,
+                        a: &Tensor,
+                        b: &Tensor|
+             -> Result<Tensor> {
                 let own_in = pe(&own.broadcast_add(speaker_body)?)?;
-                model.forward_span(&proj.forward(&Tensor::cat(&[&own_in, &(a + b)?], 2)?)?, span)
+                model.forward_span(
+                    &proj.forward(&Tensor::cat(&[&own_in, &(a + b)?], 2)?)?,
+                    span,
+                )
             };
             let (mu, (mh, ml)) = join(
                 parallel,
                 || scan(&self.upper_scan, &self.upper_proj, &upper, &hands, &lower),
-                || join(parallel, || scan(&self.hands_scan, &self.hands_proj, &hands, &upper, &lower), || scan(&self.lower_scan, &self.lower_proj, &lower, &upper, &hands)),
+                || {
+                    join(
+                        parallel,
+                        || scan(&self.hands_scan, &self.hands_proj, &hands, &upper, &lower),
+                        || scan(&self.lower_scan, &self.lower_proj, &lower, &upper, &hands),
+                    )
+                },
             );
             Ok([memory, q, upper, hands, lower, mu?, mh?, ml?])
         };
@@ -481,7 +625,16 @@ impl LocalScan {
         let (rec_upper, cls_upper) = self.upper.forward(&(mu + upper)?)?;
         let (rec_hands, cls_hands) = self.hands.forward(&(mh + hands)?)?;
         let (rec_lower, cls_lower) = self.lower.forward(&(ml + lower)?)?;
-        Ok(GeneratorOutput { rec_face, rec_upper, rec_lower, rec_hands, cls_face, cls_upper, cls_lower, cls_hands })
+        Ok(GeneratorOutput {
+            rec_face,
+            rec_upper,
+            rec_lower,
+            rec_hands,
+            cls_face,
+            cls_upper,
+            cls_lower,
+            cls_hands,
+        })
     }
 }
 
@@ -528,13 +681,27 @@ impl Generator {
         let audio = |name: &str, channels: usize| -> Result<AudioEncoder> {
             Ok(match &cfg.stream {
                 None => AudioEncoder::Wav(WavEncoder::new(af, channels, vb.pp(name))?),
-                Some(o) => AudioEncoder::Frames(FrameEncoder::new(o.front_end.dims(), af, o.audio_layers, o.audio_lookahead, vb.pp(name))?),
+                Some(o) => AudioEncoder::Frames(FrameEncoder::new(
+                    o.front_end.dims(),
+                    af,
+                    o.audio_layers,
+                    o.audio_lookahead,
+                    vb.pp(name),
+                )?),
             })
         };
         Ok(Self {
-            text_pre_encoder_face: Embedding::new(cfg.word_index_num, cfg.word_dims, vb.pp("text_pre_encoder_face"))?,
+            text_pre_encoder_face: Embedding::new(
+                cfg.word_index_num,
+                cfg.word_dims,
+                vb.pp("text_pre_encoder_face"),
+            )?,
             text_encoder_face: Linear::new(cfg.word_dims, af, true, vb.pp("text_encoder_face"))?,
-            text_pre_encoder_body: Embedding::new(cfg.word_index_num, cfg.word_dims, vb.pp("text_pre_encoder_body"))?,
+            text_pre_encoder_body: Embedding::new(
+                cfg.word_index_num,
+                cfg.word_dims,
+                vb.pp("text_pre_encoder_body"),
+            )?,
             text_encoder_body: Linear::new(cfg.word_dims, af, true, vb.pp("text_encoder_body"))?,
             audio_pre_encoder_face: audio("audio_pre_encoder_face", 3)?,
             audio_pre_encoder_body: audio("audio_pre_encoder_body", 2)?,
@@ -566,10 +733,21 @@ impl Generator {
 
     /// [`Self::forward`] that also records intermediate tensors under the reference's module
     /// paths (`"global_scan.face_scan.output"`, ...) when `trace` is given.
-    pub fn forward_traced(&self, input: &GeneratorInput, mut trace: Trace) -> Result<GeneratorOutput> {
+    pub fn forward_traced(
+        &self,
+        input: &GeneratorInput,
+        mut trace: Trace,
+    ) -> Result<GeneratorOutput> {
         let (b, t, _) = input.motion.dims3()?;
-        let speech = self.encode_speech_traced(input.audio, &input.words.reshape((b, t))?, &mut trace)?;
-        self.forward_speech_traced(&speech, input.speakers, input.motion, input.mask, &mut trace)
+        let speech =
+            self.encode_speech_traced(input.audio, &input.words.reshape((b, t))?, &mut trace)?;
+        self.forward_speech_traced(
+            &speech,
+            input.speakers,
+            input.motion,
+            input.mask,
+            &mut trace,
+        )
     }
 
     /// The part of a forward pass that depends only on audio and words (both audio
@@ -581,15 +759,34 @@ impl Generator {
 
     /// The rest of the forward pass, from encoded speech: `speakers [batch, frames(, 1)]`,
     /// `motion, mask [batch, frames, 337]`.
-    pub fn forward_speech(&self, speech: &Speech, speakers: &Tensor, motion: &Tensor, mask: &Tensor) -> Result<GeneratorOutput> {
+    pub fn forward_speech(
+        &self,
+        speech: &Speech,
+        speakers: &Tensor,
+        motion: &Tensor,
+        mask: &Tensor,
+    ) -> Result<GeneratorOutput> {
         self.forward_speech_traced(speech, speakers, motion, mask, &mut None)
     }
 
-    fn encode_speech_traced(&self, audio: &Tensor, words: &Tensor, trace: &mut Trace) -> Result<Speech> {
+    fn encode_speech_traced(
+        &self,
+        audio: &Tensor,
+        words: &Tensor,
+        trace: &mut Trace,
+    ) -> Result<Speech> {
         let t = words.dim(1)?;
-        let face_words = if self.face_words() { words.clone() } else { words.zeros_like()? };
-        let word_face = self.text_encoder_face.forward(&self.text_pre_encoder_face.forward(&face_words)?)?;
-        let word_body = self.text_encoder_body.forward(&self.text_pre_encoder_body.forward(words)?)?;
+        let face_words = if self.face_words() {
+            words.clone()
+        } else {
+            words.zeros_like()?
+        };
+        let word_face = self
+            .text_encoder_face
+            .forward(&self.text_pre_encoder_face.forward(&face_words)?)?;
+        let word_body = self
+            .text_encoder_body
+            .forward(&self.text_pre_encoder_body.forward(words)?)?;
         record(trace, "text_encoder_face.output", &word_face);
         record(trace, "text_encoder_body.output", &word_body);
 
@@ -600,28 +797,76 @@ impl Generator {
             AudioEncoder::Wav(_) => audio.narrow(2, 0, 2)?,
             AudioEncoder::Frames(_) => audio.clone(),
         };
-        let (audio_face, audio_body) = join(trace.is_none(), || self.audio_pre_encoder_face.forward(&audio), || self.audio_pre_encoder_body.forward(&body_audio));
+        let (audio_face, audio_body) = join(
+            trace.is_none(),
+            || self.audio_pre_encoder_face.forward(&audio),
+            || self.audio_pre_encoder_body.forward(&body_audio),
+        );
         let (audio_face, audio_body) = (audio_face?, audio_body?);
         record(trace, "audio_pre_encoder_face.output", &audio_face);
         record(trace, "audio_pre_encoder_body.output", &audio_body);
         let audio_face = match_length(&audio_face, t)?;
         let audio_body = match_length(&audio_body, t)?;
 
-        let fusion_face = fuse(&self.at_attn_face, &word_face, &audio_face, trace, "at_attn_face.output")?;
-        let fusion_body = fuse(&self.at_attn_body, &word_body, &audio_body, trace, "at_attn_body.output")?;
-        Ok(Speech { fusion_face, fusion_body })
+        let fusion_face = fuse(
+            &self.at_attn_face,
+            &word_face,
+            &audio_face,
+            trace,
+            "at_attn_face.output",
+        )?;
+        let fusion_body = fuse(
+            &self.at_attn_body,
+            &word_body,
+            &audio_body,
+            trace,
+            "at_attn_body.output",
+        )?;
+        Ok(Speech {
+            fusion_face,
+            fusion_body,
+        })
     }
 
-    fn forward_speech_traced(&self, speech: &Speech, speakers: &Tensor, motion: &Tensor, mask: &Tensor, trace: &mut Trace) -> Result<GeneratorOutput> {
+    fn forward_speech_traced(
+        &self,
+        speech: &Speech,
+        speakers: &Tensor,
+        motion: &Tensor,
+        mask: &Tensor,
+        trace: &mut Trace,
+    ) -> Result<GeneratorOutput> {
         let (b, t, _) = motion.dims3()?;
         let speakers = speakers.reshape((b, t))?;
         let speaker_face = self.speaker_encoder_face.forward(&speakers)?;
         let speaker_body = self.speaker_encoder_body.forward(&speakers)?;
-        record(trace, "speaker_encoder_face.output", &speaker_face.unsqueeze(2)?);
-        record(trace, "speaker_encoder_body.output", &speaker_body.unsqueeze(2)?);
+        record(
+            trace,
+            "speaker_encoder_face.output",
+            &speaker_face.unsqueeze(2)?,
+        );
+        record(
+            trace,
+            "speaker_encoder_body.output",
+            &speaker_body.unsqueeze(2)?,
+        );
 
-        let (global_motion, global_features) = self.global_scan.forward(motion, mask, &speaker_face, &speaker_body, &speech.fusion_face, trace)?;
-        self.local_scan.forward(&global_motion, &global_features, &speaker_face, &speaker_body, &speech.fusion_body, trace)
+        let (global_motion, global_features) = self.global_scan.forward(
+            motion,
+            mask,
+            &speaker_face,
+            &speaker_body,
+            &speech.fusion_face,
+            trace,
+        )?;
+        self.local_scan.forward(
+            &global_motion,
+            &global_features,
+            &speaker_face,
+            &speaker_body,
+            &speech.fusion_body,
+            trace,
+        )
     }
 }
 
@@ -692,7 +937,11 @@ impl GeneratorState {
             + k(&self.cross_self)
             + k(&self.cross_memory)
             + m(&self.local_face)
-            + self.parts.iter().map(|(c, s)| c.size_bytes() + m(s)).sum::<usize>()
+            + self
+                .parts
+                .iter()
+                .map(|(c, s)| c.size_bytes() + m(s))
+                .sum::<usize>()
     }
 }
 
@@ -727,7 +976,9 @@ impl Generator {
     /// A fresh streaming state for one session (`stream` generators only).
     pub fn stream_state(&self) -> Result<GeneratorState> {
         let (fe, be) = self.frame_encoders()?;
-        let AttentionSpan::Causal { window } = self.cfg.span() else { candle_core::bail!("only a `stream` generator can step") };
+        let AttentionSpan::Causal { window } = self.cfg.span() else {
+            candle_core::bail!("only a `stream` generator can step")
+        };
         let h = self.cfg.hidden_size;
         let g = &self.global_scan;
         let l = &self.local_scan;
@@ -741,10 +992,18 @@ impl Generator {
             motion_self: KvCache::new(window, h),
             global_face: g.face_scan.zero_states(1),
             global_body: g.body_scan.zero_states(1),
-            cross_self: (0..l.motion_cross_attn.len()).map(|_| KvCache::new(window, h)).collect(),
-            cross_memory: (0..l.motion_cross_attn.len()).map(|_| KvCache::new(window, h)).collect(),
+            cross_self: (0..l.motion_cross_attn.len())
+                .map(|_| KvCache::new(window, h))
+                .collect(),
+            cross_memory: (0..l.motion_cross_attn.len())
+                .map(|_| KvCache::new(window, h))
+                .collect(),
             local_face: l.face_scan.zero_states(1),
-            parts: [part(&l.upper_scan), part(&l.hands_scan), part(&l.lower_scan)],
+            parts: [
+                part(&l.upper_scan),
+                part(&l.hands_scan),
+                part(&l.lower_scan),
+            ],
         })
     }
 
@@ -752,12 +1011,18 @@ impl Generator {
     /// zero frames that flush the look-ahead at the end): returns the face and body audio
     /// encodings `[m, audio_f]` of the sessions whose encoded frame became ready (the frame
     /// `audio_lookahead()` back), and those sessions' indices.
-    pub fn step_audio(&self, features: Option<&[f32]>, states: &mut [&mut GeneratorState]) -> Result<(Tensor, Tensor, Vec<usize>)> {
+    pub fn step_audio(
+        &self,
+        features: Option<&[f32]>,
+        states: &mut [&mut GeneratorState],
+    ) -> Result<(Tensor, Tensor, Vec<usize>)> {
         let (fe, be) = self.frame_encoders()?;
         let dev = self.global_scan.learnable_query.device().clone();
-        let mut fs: Vec<&mut FrameEncoderState> = states.iter_mut().map(|s| &mut s.audio_face).collect();
+        let mut fs: Vec<&mut FrameEncoderState> =
+            states.iter_mut().map(|s| &mut s.audio_face).collect();
         let (face, idx) = fe.step_multi(features, &mut fs, &dev)?;
-        let mut bs: Vec<&mut FrameEncoderState> = states.iter_mut().map(|s| &mut s.audio_body).collect();
+        let mut bs: Vec<&mut FrameEncoderState> =
+            states.iter_mut().map(|s| &mut s.audio_body).collect();
         let (body, idx_b) = be.step_multi(features, &mut bs, &dev)?;
         if idx != idx_b {
             candle_core::bail!("face and body audio encoders disagree on readiness");
@@ -767,21 +1032,35 @@ impl Generator {
 
     /// Advances `n` sessions by one frame each (batched: every projection is one GEMM over
     /// the sessions). Returns the per-part outputs as `[n, 1, codebook]` tensors.
-    pub fn step(&self, inputs: &[StepInput], states: &mut [&mut GeneratorState]) -> Result<GeneratorOutput> {
+    pub fn step(
+        &self,
+        inputs: &[StepInput],
+        states: &mut [&mut GeneratorState],
+    ) -> Result<GeneratorOutput> {
         let n = inputs.len();
         let cfg = &self.cfg;
         let (h, af) = (cfg.hidden_size, cfg.audio_f);
         if states.len() != n || n == 0 {
-            candle_core::bail!("step needs one state per input ({} inputs, {} states)", n, states.len());
+            candle_core::bail!(
+                "step needs one state per input ({} inputs, {} states)",
+                n,
+                states.len()
+            );
         }
         let dev = self.global_scan.learnable_query.device().clone();
-        let ids = |f: &dyn Fn(&StepInput) -> u32| Tensor::from_vec(inputs.iter().map(f).collect::<Vec<u32>>(), (n, 1), &dev);
+        let ids = |f: &dyn Fn(&StepInput) -> u32| {
+            Tensor::from_vec(inputs.iter().map(f).collect::<Vec<u32>>(), (n, 1), &dev)
+        };
         let words = ids(&|i| i.word)?;
         let speakers = ids(&|i| i.speaker)?;
         let rows = |audio_face: bool, w: usize| -> Result<Tensor> {
             let mut v = Vec::with_capacity(n * w);
             for i in inputs {
-                let r = if audio_face { i.audio_face } else { i.audio_body };
+                let r = if audio_face {
+                    i.audio_face
+                } else {
+                    i.audio_body
+                };
                 if r.len() != w {
                     candle_core::bail!("step input row of {} values, expected {w}", r.len());
                 }
@@ -791,12 +1070,32 @@ impl Generator {
         };
         let audio_face = rows(true, af)?;
         let audio_body = rows(false, af)?;
-        let face_words = if self.face_words() { words.clone() } else { words.zeros_like()? };
-        let word_face = self.text_encoder_face.forward(&self.text_pre_encoder_face.forward(&face_words)?)?;
-        let word_body = self.text_encoder_body.forward(&self.text_pre_encoder_body.forward(&words)?)?;
+        let face_words = if self.face_words() {
+            words.clone()
+        } else {
+            words.zeros_like()?
+        };
+        let word_face = self
+            .text_encoder_face
+            .forward(&self.text_pre_encoder_face.forward(&face_words)?)?;
+        let word_body = self
+            .text_encoder_body
+            .forward(&self.text_pre_encoder_body.forward(&words)?)?;
         let mut no_trace: Trace = None;
-        let fusion_face = fuse(&self.at_attn_face, &word_face, &audio_face, &mut no_trace, "")?;
-        let fusion_body = fuse(&self.at_attn_body, &word_body, &audio_body, &mut no_trace, "")?;
+        let fusion_face = fuse(
+            &self.at_attn_face,
+            &word_face,
+            &audio_face,
+            &mut no_trace,
+            "",
+        )?;
+        let fusion_body = fuse(
+            &self.at_attn_body,
+            &word_body,
+            &audio_body,
+            &mut no_trace,
+            "",
+        )?;
         let speaker_face = self.speaker_encoder_face.forward(&speakers)?; // [n, 1, h]
         let speaker_body = self.speaker_encoder_body.forward(&speakers)?;
         let positions: Vec<usize> = states.iter().map(|s| s.frame).collect();
@@ -809,31 +1108,52 @@ impl Generator {
         for i in inputs {
             match i.motion {
                 Some(m) if m.len() == md => motion.extend_from_slice(m),
-                Some(m) => candle_core::bail!("seed motion row of {} values, expected {md}", m.len()),
+                Some(m) => {
+                    candle_core::bail!("seed motion row of {} values, expected {md}", m.len())
+                }
                 None => motion.extend_from_slice(&query),
             }
         }
-        let mut me: Vec<&mut ConvStackState> = states.iter_mut().map(|s| &mut s.motion_encoder).collect();
+        let mut me: Vec<&mut ConvStackState> =
+            states.iter_mut().map(|s| &mut s.motion_encoder).collect();
         let body_features = g.motion_encoder.step_multi(&motion, &mut me)?;
         let body_features = Tensor::from_vec(body_features, (n, 1, cfg.motion_f), &dev)?;
-        let motion_features = g.motion_proj2.forward(&g.motion_proj1.forward(&body_features)?)?;
+        let motion_features = g
+            .motion_proj2
+            .forward(&g.motion_proj1.forward(&body_features)?)?;
         let mut caches: Vec<&mut KvCache> = states.iter_mut().map(|s| &mut s.body_q).collect();
-        let speaker_body_att = g.body_q_self_attn.step(&speaker_body.reshape((n, h))?, &mut caches)?;
+        let speaker_body_att = g
+            .body_q_self_attn
+            .step(&speaker_body.reshape((n, h))?, &mut caches)?;
         let pe_g = g.position_embeddings.rows(&positions, g.period)?;
         let pe_in = ((speaker_body_att + motion_features.reshape((n, h))?)? + &pe_g)?;
         let mut caches: Vec<&mut KvCache> = states.iter_mut().map(|s| &mut s.motion_self).collect();
-        let global_motion = g.motion_self_encoder.step(&pe_in, &mut caches)?.reshape((n, 1, h))?;
-        let mut fs: Vec<&mut [MambaState]> = states.iter_mut().map(|s| s.global_face.as_mut_slice()).collect();
+        let global_motion = g
+            .motion_self_encoder
+            .step(&pe_in, &mut caches)?
+            .reshape((n, 1, h))?;
+        let mut fs: Vec<&mut [MambaState]> = states
+            .iter_mut()
+            .map(|s| s.global_face.as_mut_slice())
+            .collect();
         let face = g.face_scan.step_multi(&fusion_face, &mut fs)?;
-        let mut bs: Vec<&mut [MambaState]> = states.iter_mut().map(|s| s.global_body.as_mut_slice()).collect();
+        let mut bs: Vec<&mut [MambaState]> = states
+            .iter_mut()
+            .map(|s| s.global_body.as_mut_slice())
+            .collect();
         let body = g.body_scan.step_multi(&body_features, &mut bs)?;
         let global_features = g.out.forward(&Tensor::cat(&[face, body], 2)?)?;
 
         // ---- LocalScan
         let l = &self.local_scan;
-        let pe_l = l.position_embeddings.rows(&positions, l.period)?.reshape((n, 1, h))?;
+        let pe_l = l
+            .position_embeddings
+            .rows(&positions, l.period)?
+            .reshape((n, 1, h))?;
         let memory = l.body_proj.forward(&fusion_body)?.reshape((n, h))?;
-        let mut q = global_motion.reshape((n, h))?.broadcast_add(&pe_l.reshape((n, h))?)?;
+        let mut q = global_motion
+            .reshape((n, h))?
+            .broadcast_add(&pe_l.reshape((n, h))?)?;
         for (li, layer) in l.motion_cross_attn.iter().enumerate() {
             let mut sc: Vec<&mut KvCache> = Vec::with_capacity(n);
             let mut cc: Vec<&mut KvCache> = Vec::with_capacity(n);
@@ -850,9 +1170,22 @@ impl Generator {
         let hands = l.motion2latent_hands.forward(&gm)?;
         let lower = l.motion2latent_lower.forward(&gm)?;
         let face_in = (&speaker_face + &pe_l)?;
-        let mut fs: Vec<&mut [MambaState]> = states.iter_mut().map(|s| s.local_face.as_mut_slice()).collect();
-        let face = l.face_scan.step_multi(&l.face_proj.forward(&Tensor::cat(&[&face_in, &global_features], 2)?)?, &mut fs)?;
-        let mut part = |k: usize, model: &MambaModel, proj: &Linear, own: &Tensor, a: &Tensor, b: &Tensor| -> Result<Tensor> {
+        let mut fs: Vec<&mut [MambaState]> = states
+            .iter_mut()
+            .map(|s| s.local_face.as_mut_slice())
+            .collect();
+        let face = l.face_scan.step_multi(
+            &l.face_proj
+                .forward(&Tensor::cat(&[&face_in, &global_features], 2)?)?,
+            &mut fs,
+        )?;
+        let mut part = |k: usize,
+                        model: &MambaModel,
+                        proj: &Linear,
+                        own: &Tensor,
+                        a: &Tensor,
+                        b: &Tensor|
+         -> Result<Tensor> {
             let own_in = (own.broadcast_add(&speaker_body)? + &pe_l)?;
             let x = proj.forward(&Tensor::cat(&[&own_in, &(a + b)?], 2)?)?;
             let mut caches: Vec<&mut KvCache> = Vec::with_capacity(n);
@@ -875,6 +1208,15 @@ impl Generator {
         let (rec_upper, cls_upper) = l.upper.forward(&(mu + upper)?)?;
         let (rec_hands, cls_hands) = l.hands.forward(&(mh + hands)?)?;
         let (rec_lower, cls_lower) = l.lower.forward(&(ml + lower)?)?;
-        Ok(GeneratorOutput { rec_face, rec_upper, rec_lower, rec_hands, cls_face, cls_upper, cls_lower, cls_hands })
+        Ok(GeneratorOutput {
+            rec_face,
+            rec_upper,
+            rec_lower,
+            rec_hands,
+            cls_face,
+            cls_upper,
+            cls_lower,
+            cls_hands,
+        })
     }
 }

@@ -32,7 +32,9 @@ use crate::data::npz::Npz;
 use crate::data::{ArrayIssue, DataError};
 use crate::error::{ModelError, Result};
 use crate::rotation::{Mat3, axis_angle_to_matrix};
-use crate::skeleton::{CONTACT_JOINTS, HAND_JOINTS, NUM_CONTACTS, NUM_JOINTS, PARENTS, POSE_AA_DIMS};
+use crate::skeleton::{
+    CONTACT_JOINTS, HAND_JOINTS, NUM_CONTACTS, NUM_JOINTS, PARENTS, POSE_AA_DIMS,
+};
 
 /// Per-frame joint displacement (m) below which a foot joint counts as in contact
 /// (0.01 m per frame = 0.3 m/s at 30 fps).
@@ -124,7 +126,11 @@ impl Skeleton {
     /// The built-in approximate SMPL-X skeleton (zero betas, flat hand mean); see the module
     /// docs for the table's provenance.
     pub fn default_smplx() -> Self {
-        Self { parents: PARENTS, rest: DEFAULT_REST.to_vec(), hand_mean: vec![0.0; HAND_MEAN_DIMS] }
+        Self {
+            parents: PARENTS,
+            rest: DEFAULT_REST.to_vec(),
+            hand_mean: vec![0.0; HAND_MEAN_DIMS],
+        }
     }
 
     /// A skeleton with the SMPL-X tree and the given rest joints (`[55]`) and hand mean
@@ -140,10 +146,19 @@ impl Skeleton {
                 hand_mean.len()
             )));
         }
-        if !rest.iter().flatten().chain(&hand_mean).all(|v| v.is_finite()) {
+        if !rest
+            .iter()
+            .flatten()
+            .chain(&hand_mean)
+            .all(|v| v.is_finite())
+        {
             return Err(ModelError::Input("skeleton values must be finite".into()));
         }
-        Ok(Self { parents: PARENTS, rest, hand_mean })
+        Ok(Self {
+            parents: PARENTS,
+            rest,
+            hand_mean,
+        })
     }
 
     /// Reads an SMPL-X model file (`.npz`, e.g. `SMPLX_NEUTRAL_2020.npz`) and computes the rest
@@ -167,14 +182,25 @@ impl Skeleton {
         let err = |issue: ArrayIssue| ModelError::file(path, issue);
         let template = npz.require("v_template", &[None, Some(3)]).map_err(err)?;
         let n_verts = template.shape[0];
-        let regressor = npz.require("J_regressor", &[None, Some(n_verts)]).map_err(err)?;
+        let regressor = npz
+            .require("J_regressor", &[None, Some(n_verts)])
+            .map_err(err)?;
         let n_joints = regressor.shape[0];
         if n_joints < NUM_JOINTS {
-            return Err(ModelError::file(path, format!("`J_regressor` has {n_joints} joints, expected at least {NUM_JOINTS}")));
+            return Err(ModelError::file(
+                path,
+                format!("`J_regressor` has {n_joints} joints, expected at least {NUM_JOINTS}"),
+            ));
         }
-        let kintree = npz.require("kintree_table", &[Some(2), Some(n_joints)]).map_err(err)?;
-        let left = npz.require("hands_meanl", &[Some(HAND_MEAN_DIMS / 2)]).map_err(err)?;
-        let right = npz.require("hands_meanr", &[Some(HAND_MEAN_DIMS / 2)]).map_err(err)?;
+        let kintree = npz
+            .require("kintree_table", &[Some(2), Some(n_joints)])
+            .map_err(err)?;
+        let left = npz
+            .require("hands_meanl", &[Some(HAND_MEAN_DIMS / 2)])
+            .map_err(err)?;
+        let right = npz
+            .require("hands_meanr", &[Some(HAND_MEAN_DIMS / 2)])
+            .map_err(err)?;
 
         // Shaped template v = v_template + shapedirs[:, :, :k] · betas[:k].
         let mut verts = template.data;
@@ -182,13 +208,19 @@ impl Skeleton {
             if let Some(i) = betas.iter().position(|b| !b.is_finite()) {
                 return Err(ModelError::Input(format!("betas[{i}] is not finite")));
             }
-            let dirs = npz.require("shapedirs", &[Some(n_verts), Some(3), None]).map_err(err)?;
+            let dirs = npz
+                .require("shapedirs", &[Some(n_verts), Some(3), None])
+                .map_err(err)?;
             let s = dirs.shape[2];
             let shape_space = if s >= 300 { 300 } else { s.min(10) };
             let k = betas.len().min(shape_space);
             if k > 0 {
                 for (v, row) in verts.iter_mut().zip(dirs.data.chunks_exact(s)) {
-                    *v += row[..k].iter().zip(&betas[..k]).map(|(d, b)| d * b).sum::<f32>();
+                    *v += row[..k]
+                        .iter()
+                        .zip(&betas[..k])
+                        .map(|(d, b)| d * b)
+                        .sum::<f32>();
                 }
             }
         }
@@ -213,12 +245,21 @@ impl Skeleton {
             } else if raw >= 0.0 && (raw as usize) < j && raw.fract() == 0.0 {
                 raw as i32
             } else {
-                return Err(ModelError::file(path, format!("`kintree_table` gives joint {j} the parent {raw}; parents must precede their children")));
+                return Err(ModelError::file(
+                    path,
+                    format!(
+                        "`kintree_table` gives joint {j} the parent {raw}; parents must precede their children"
+                    ),
+                ));
             };
         }
         let mut hand_mean = left.data;
         hand_mean.extend_from_slice(&right.data);
-        Ok(Self { parents, rest, hand_mean })
+        Ok(Self {
+            parents,
+            rest,
+            hand_mean,
+        })
     }
 
     /// Parent of each joint (`-1` for the root).
@@ -244,7 +285,11 @@ impl Skeleton {
     /// # Panics
     /// If `pose_aa` is not 165 long ([`Skeleton::forward_batch`] checks instead).
     pub fn forward(&self, pose_aa: &[f32], trans: [f32; 3]) -> Vec<[f32; 3]> {
-        assert_eq!(pose_aa.len(), POSE_AA_DIMS, "a pose has 165 axis-angle values");
+        assert_eq!(
+            pose_aa.len(),
+            POSE_AA_DIMS,
+            "a pose has 165 axis-angle values"
+        );
         let first_hand = HAND_JOINTS[0];
         let mut rot: Vec<Mat3> = Vec::with_capacity(NUM_JOINTS);
         let mut pos: Vec<[f32; 3]> = Vec::with_capacity(NUM_JOINTS);
@@ -303,7 +348,10 @@ impl Skeleton {
 /// # Panics
 /// If `positions` holds fewer than `frames × 165` values.
 pub fn foot_contacts(positions: &[f32], frames: usize) -> Vec<f32> {
-    assert!(positions.len() >= frames * NUM_JOINTS * 3, "positions must be [frames, 55, 3]");
+    assert!(
+        positions.len() >= frames * NUM_JOINTS * 3,
+        "positions must be [frames, 55, 3]"
+    );
     let at = |t: usize, j: usize| -> [f32; 3] {
         let o = (t * NUM_JOINTS + j) * 3;
         [positions[o], positions[o + 1], positions[o + 2]]
@@ -311,8 +359,16 @@ pub fn foot_contacts(positions: &[f32], frames: usize) -> Vec<f32> {
     let mut out = Vec::with_capacity(frames * NUM_CONTACTS);
     for t in 0..frames {
         for &j in &CONTACT_JOINTS {
-            let speed = if t + 1 < frames { norm(sub(at(t + 1, j), at(t, j))) } else { 0.0 };
-            out.push(if speed < CONTACT_THRESHOLD_M { 1.0 } else { 0.0 });
+            let speed = if t + 1 < frames {
+                norm(sub(at(t + 1, j), at(t, j)))
+            } else {
+                0.0
+            };
+            out.push(if speed < CONTACT_THRESHOLD_M {
+                1.0
+            } else {
+                0.0
+            });
         }
     }
     out

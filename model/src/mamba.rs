@@ -40,7 +40,13 @@ pub struct MambaConfig {
 impl MambaConfig {
     /// The defaults MambaTalk uses: `d_state 16, d_conv 4, expand 2, dt_rank ceil(d/16)`.
     pub fn new(d_model: usize) -> Self {
-        Self { d_model, d_state: 16, d_conv: 4, expand: 2, dt_rank: d_model.div_ceil(16) }
+        Self {
+            d_model,
+            d_state: 16,
+            d_conv: 4,
+            expand: 2,
+            dt_rank: d_model.div_ceil(16),
+        }
     }
 
     /// `expand * d_model`.
@@ -91,7 +97,11 @@ impl MambaState {
     /// SSM state as a tensor `[batch, d_inner, d_state]` (the `mamba_ssm` layout).
     pub fn ssm_tensor(&self, device: &candle_core::Device) -> Result<Tensor> {
         let per = self.d_inner * self.d_state;
-        let data: Vec<f32> = self.ssm.chunks(per.max(1)).flat_map(|t| tiled_to_standard(t, self.d_inner, self.d_state)).collect();
+        let data: Vec<f32> = self
+            .ssm
+            .chunks(per.max(1))
+            .flat_map(|t| tiled_to_standard(t, self.d_inner, self.d_state))
+            .collect();
         Tensor::from_vec(data, (self.batch, self.d_inner, self.d_state), device)
     }
 
@@ -102,8 +112,13 @@ impl MambaState {
 
     /// Stacks the states of several batches into one (batch sizes add up).
     pub fn concat(states: &[&MambaState]) -> Result<Self> {
-        let Some(first) = states.first() else { candle_core::bail!("cannot concatenate zero Mamba states") };
-        let mut out = Self { batch: 0, ..first.clone_dims() };
+        let Some(first) = states.first() else {
+            candle_core::bail!("cannot concatenate zero Mamba states")
+        };
+        let mut out = Self {
+            batch: 0,
+            ..first.clone_dims()
+        };
         for s in states {
             if (s.d_inner, s.d_conv, s.d_state) != (first.d_inner, first.d_conv, first.d_state) {
                 candle_core::bail!("Mamba states of different dimensions cannot be concatenated");
@@ -118,7 +133,10 @@ impl MambaState {
     /// Splits a batched state back into per-sequence batches of the given sizes.
     pub fn split(&self, sizes: &[usize]) -> Result<Vec<Self>> {
         if sizes.iter().sum::<usize>() != self.batch {
-            candle_core::bail!("split sizes {sizes:?} do not add up to batch {}", self.batch);
+            candle_core::bail!(
+                "split sizes {sizes:?} do not add up to batch {}",
+                self.batch
+            );
         }
         let (cs, ss) = (self.d_inner * self.d_conv, self.d_inner * self.d_state);
         let mut at = 0;
@@ -138,7 +156,14 @@ impl MambaState {
     }
 
     fn clone_dims(&self) -> Self {
-        Self { batch: self.batch, d_inner: self.d_inner, d_conv: self.d_conv, d_state: self.d_state, conv: vec![], ssm: vec![] }
+        Self {
+            batch: self.batch,
+            d_inner: self.d_inner,
+            d_conv: self.d_conv,
+            d_state: self.d_state,
+            conv: vec![],
+            ssm: vec![],
+        }
     }
 }
 
@@ -166,18 +191,41 @@ pub struct MambaMixer {
 impl MambaMixer {
     /// Loads `in_proj`, `conv1d`, `x_proj`, `dt_proj`, `A_log`, `D`, `out_proj` under `vb`.
     pub fn new(cfg: MambaConfig, vb: VarBuilder) -> Result<Self> {
-        let (d, di, n, r, k) = (cfg.d_model, cfg.d_inner(), cfg.d_state, cfg.dt_rank, cfg.d_conv);
+        let (d, di, n, r, k) = (
+            cfg.d_model,
+            cfg.d_inner(),
+            cfg.d_state,
+            cfg.dt_rank,
+            cfg.d_conv,
+        );
         let in_proj = Linear::new(d, 2 * di, false, vb.pp("in_proj"))?;
         let cb = 1.0 / (k as f64).sqrt();
-        let conv_w = vb.pp("conv1d").get_with_hints((di, 1, k), "weight", Init::Uniform { lo: -cb, up: cb })?;
-        let conv_b = vb.pp("conv1d").get_with_hints(di, "bias", Init::Uniform { lo: -cb, up: cb })?;
+        let conv_w = vb.pp("conv1d").get_with_hints(
+            (di, 1, k),
+            "weight",
+            Init::Uniform { lo: -cb, up: cb },
+        )?;
+        let conv_b =
+            vb.pp("conv1d")
+                .get_with_hints(di, "bias", Init::Uniform { lo: -cb, up: cb })?;
         let x_proj = Linear::new(di, r + 2 * n, false, vb.pp("x_proj"))?;
         let dt_proj = Linear::new(r, di, true, vb.pp("dt_proj"))?;
         let a_log = vb.get_with_hints((di, n), "A_log", Init::Const(0.0))?;
         let d_skip = vb.get_with_hints(di, "D", Init::Const(1.0))?;
         let out_proj = Linear::new(di, d, false, vb.pp("out_proj"))?;
-        let a_t = a_log.exp()?.neg()?.t()?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
-        let conv_w_rows = conv_w.reshape((di, k))?.t()?.contiguous()?.flatten_all()?.to_vec1()?;
+        let a_t = a_log
+            .exp()?
+            .neg()?
+            .t()?
+            .contiguous()?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        let conv_w_rows = conv_w
+            .reshape((di, k))?
+            .t()?
+            .contiguous()?
+            .flatten_all()?
+            .to_vec1()?;
         Ok(Self {
             cfg,
             in_proj,
@@ -210,7 +258,11 @@ impl MambaMixer {
         let (b, t, d) = x.dims3()?;
         let cfg = &self.cfg;
         if d != cfg.d_model || state.batch != b || state.d_inner != cfg.d_inner() {
-            candle_core::bail!("Mamba mixer input [{b},{t},{d}] does not match d_model {} / state batch {}", cfg.d_model, state.batch);
+            candle_core::bail!(
+                "Mamba mixer input [{b},{t},{d}] does not match d_model {} / state batch {}",
+                cfg.d_model,
+                state.batch
+            );
         }
         let (cs, ss) = (state.d_inner * state.d_conv, state.d_inner * state.d_state);
         let mut conv: Vec<&mut [f32]> = state.conv.chunks_mut(cs).collect();
@@ -222,7 +274,10 @@ impl MambaMixer {
     /// `x [n, frames, d_model]` -> `[n, frames, d_model]`. The projections run as one batched
     /// GEMM; the conv and the scan continue each sequence's own state.
     pub fn step_multi(&self, x: &Tensor, states: &mut [&mut MambaState]) -> Result<Tensor> {
-        if states.iter().any(|s| s.batch != 1 || s.d_inner != self.cfg.d_inner()) {
+        if states
+            .iter()
+            .any(|s| s.batch != 1 || s.d_inner != self.cfg.d_inner())
+        {
             candle_core::bail!("step_multi takes one batch-1 state of matching width per sequence");
         }
         let mut conv: Vec<&mut [f32]> = Vec::with_capacity(states.len());
@@ -235,27 +290,60 @@ impl MambaMixer {
         self.forward_multi(x, &mut conv, &mut ssm)
     }
 
-    fn forward_multi(&self, x: &Tensor, conv_states: &mut [&mut [f32]], ssm_states: &mut [&mut [f32]]) -> Result<Tensor> {
+    fn forward_multi(
+        &self,
+        x: &Tensor,
+        conv_states: &mut [&mut [f32]],
+        ssm_states: &mut [&mut [f32]],
+    ) -> Result<Tensor> {
         let (b, t, d) = x.dims3()?;
         let cfg = &self.cfg;
         let (di, n, r) = (cfg.d_inner(), cfg.d_state, cfg.dt_rank);
         if d != cfg.d_model || conv_states.len() != b || ssm_states.len() != b {
-            candle_core::bail!("Mamba mixer input [{b},{t},{d}] does not match d_model {} / {} states", cfg.d_model, conv_states.len());
+            candle_core::bail!(
+                "Mamba mixer input [{b},{t},{d}] does not match d_model {} / {} states",
+                cfg.d_model,
+                conv_states.len()
+            );
         }
         if x.track_op() || self.tensors.iter().any(Tensor::track_op) {
             return self.forward_diff(x, conv_states, ssm_states);
         }
         let device = x.device().clone();
         let xz = self.in_proj.forward(x)?.contiguous()?; // [b, t, 2 di]
-        let u = with_f32(&xz, |xz| causal_conv_silu(xz, b, t, di, &self.conv_w, &self.conv_b, cfg.d_conv, conv_states))?;
+        let u = with_f32(&xz, |xz| {
+            causal_conv_silu(
+                xz,
+                b,
+                t,
+                di,
+                &self.conv_w,
+                &self.conv_b,
+                cfg.d_conv,
+                conv_states,
+            )
+        })?;
         let u = Tensor::from_vec(u, (b * t, di), &device)?;
         let xd = self.x_proj.forward(&u)?.contiguous()?; // [b t, r + 2n]
-        let dt = self.dt_proj.forward(&xd.narrow(1, 0, r)?.contiguous()?)?.contiguous()?; // [b t, di]
+        let dt = self
+            .dt_proj
+            .forward(&xd.narrow(1, 0, r)?.contiguous()?)?
+            .contiguous()?; // [b t, di]
         let y = with_f32(&u, |u| {
             with_f32(&dt, |dt| {
                 with_f32(&xd, |xd| {
                     with_f32(&xz, |xz| {
-                        let io = ScanIo { u, dt, xd, xz, batch: b, frames: t, d_inner: di, d_state: n, dt_rank: r };
+                        let io = ScanIo {
+                            u,
+                            dt,
+                            xd,
+                            xz,
+                            batch: b,
+                            frames: t,
+                            d_inner: di,
+                            d_state: n,
+                            dt_rank: r,
+                        };
                         selective_scan(&io, &self.a_t, &self.d, ssm_states)
                     })
                 })
@@ -269,7 +357,12 @@ impl MambaMixer {
 impl MambaMixer {
     /// The differentiable formulation (training): the same maths in candle ops, the scan as a
     /// loop over frames. Continues and updates the states (their values enter as constants).
-    fn forward_diff(&self, x: &Tensor, conv_states: &mut [&mut [f32]], ssm_states: &mut [&mut [f32]]) -> Result<Tensor> {
+    fn forward_diff(
+        &self,
+        x: &Tensor,
+        conv_states: &mut [&mut [f32]],
+        ssm_states: &mut [&mut [f32]],
+    ) -> Result<Tensor> {
         let (b, t, _) = x.dims3()?;
         let cfg = &self.cfg;
         let (di, n, r, k) = (cfg.d_inner(), cfg.d_state, cfg.dt_rank, cfg.d_conv);
@@ -288,9 +381,15 @@ impl MambaMixer {
         let prev = Tensor::from_vec(prev, (b, k - 1, di), dev)?.to_dtype(x.dtype())?;
         let padded = Tensor::cat(&[&prev, &xs], 1)?;
         let w = conv_w.reshape((di, k))?;
-        let mut xc = conv_b.reshape((1, 1, di))?.broadcast_as((b, t, di))?.contiguous()?;
+        let mut xc = conv_b
+            .reshape((1, 1, di))?
+            .broadcast_as((b, t, di))?
+            .contiguous()?;
         for j in 0..k {
-            xc = (xc + padded.narrow(1, j, t)?.broadcast_mul(&w.narrow(1, j, 1)?.reshape((1, 1, di))?)?)?;
+            xc = (xc
+                + padded
+                    .narrow(1, j, t)?
+                    .broadcast_mul(&w.narrow(1, j, 1)?.reshape((1, 1, di))?)?)?;
         }
         let u = candle_nn::ops::silu(&xc)?;
         let xd = self.x_proj.forward(&u)?;
@@ -300,7 +399,10 @@ impl MambaMixer {
         let bm = xd.narrow(2, r, n)?;
         let cm = xd.narrow(2, r + n, n)?;
         let a = a_log.exp()?.neg()?; // [di, n]
-        let s0: Vec<f32> = ssm_states.iter().flat_map(|s| tiled_to_standard(s, di, n)).collect();
+        let s0: Vec<f32> = ssm_states
+            .iter()
+            .flat_map(|s| tiled_to_standard(s, di, n))
+            .collect();
         let mut s = Tensor::from_vec(s0, (b, di, n), dev)?.to_dtype(x.dtype())?;
         let mut ys = Vec::with_capacity(t);
         for ti in 0..t {
@@ -316,12 +418,27 @@ impl MambaMixer {
         let y = (y + u.broadcast_mul(&d_skip.reshape((1, 1, di))?)?)?;
         let y = (y * candle_nn::ops::silu(&z)?)?;
         // Carry the states on (as values).
-        let s_end = s.detach().flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?;
+        let s_end = s
+            .detach()
+            .flatten_all()?
+            .to_dtype(candle_core::DType::F32)?
+            .to_vec1::<f32>()?;
         for (bi, st) in ssm_states.iter_mut().enumerate() {
-            st.copy_from_slice(&standard_to_tiled(&s_end[bi * di * n..(bi + 1) * di * n], di, n));
+            st.copy_from_slice(&standard_to_tiled(
+                &s_end[bi * di * n..(bi + 1) * di * n],
+                di,
+                n,
+            ));
         }
-        let tail = padded.narrow(1, t + k - 1 - k, k)?.detach().to_dtype(candle_core::DType::F32)?; // last k inputs [b, k, di]
-        let tail = tail.transpose(1, 2)?.contiguous()?.flatten_all()?.to_vec1::<f32>()?; // [b, di, k]
+        let tail = padded
+            .narrow(1, t + k - 1 - k, k)?
+            .detach()
+            .to_dtype(candle_core::DType::F32)?; // last k inputs [b, k, di]
+        let tail = tail
+            .transpose(1, 2)?
+            .contiguous()?
+            .flatten_all()?
+            .to_vec1::<f32>()?; // [b, di, k]
         for (bi, st) in conv_states.iter_mut().enumerate() {
             st.copy_from_slice(&tail[bi * di * k..(bi + 1) * di * k]);
         }
@@ -333,7 +450,16 @@ impl MambaMixer {
 /// `w [k, di]`, continuing `conv_state [b, di, k]`; returns `u [b, t, di]` and leaves the last
 /// `k` inputs in `conv_state`.
 #[allow(clippy::too_many_arguments)]
-fn causal_conv_silu(xz: &[f32], b: usize, t: usize, di: usize, w: &[f32], bias: &[f32], k: usize, conv_states: &mut [&mut [f32]]) -> Vec<f32> {
+fn causal_conv_silu(
+    xz: &[f32],
+    b: usize,
+    t: usize,
+    di: usize,
+    w: &[f32],
+    bias: &[f32],
+    k: usize,
+    conv_states: &mut [&mut [f32]],
+) -> Vec<f32> {
     let mut u = vec![0f32; b * t * di];
     let row = 2 * di;
     for bi in 0..b {
@@ -368,7 +494,11 @@ fn causal_conv_silu(xz: &[f32], b: usize, t: usize, di: usize, w: &[f32], bias: 
         for j in 0..k {
             let pos = t as isize - k as isize + j as isize; // index into x, negative -> old state
             for c in 0..di {
-                new_state[c * k + j] = if pos >= 0 { xs[pos as usize * row + c] } else { state[c * k + (k as isize + pos) as usize] };
+                new_state[c * k + j] = if pos >= 0 {
+                    xs[pos as usize * row + c]
+                } else {
+                    state[c * k + (k as isize + pos) as usize]
+                };
             }
         }
         state.copy_from_slice(&new_state);
@@ -465,7 +595,14 @@ fn selective_scan(io: &ScanIo, a_t: &[f32], d_skip: &[f32], ssm: &mut [&mut [f32
 /// The loops run over channels innermost (state held as `[n, width]`), so they vectorise
 /// with no reduction inside a vector; the sum over the state index keeps the reference order.
 #[inline(always)]
-fn scan_block(io: &ScanIo, a_t: &[f32], d_skip: &[f32], bi: usize, c0: usize, state: &mut [f32]) -> Vec<f32> {
+fn scan_block(
+    io: &ScanIo,
+    a_t: &[f32],
+    d_skip: &[f32],
+    bi: usize,
+    c0: usize,
+    state: &mut [f32],
+) -> Vec<f32> {
     let (t, di, n) = (io.frames, io.d_inner, io.d_state);
     let width = state.len() / n;
     let mut y = vec![0f32; t * width];
@@ -491,10 +628,21 @@ fn scan_block(io: &ScanIo, a_t: &[f32], d_skip: &[f32], bi: usize, c0: usize, st
             let sk = &mut st[k * width..(k + 1) * width];
             // Fixed 16-lane chunks: the compiler keeps these in vector registers (a plain
             // loop over the slices fell back to scalar code behind its overlap checks).
-            let mut lanes = out.chunks_exact_mut(LANES).zip(sk.chunks_exact_mut(LANES)).zip(ak.chunks_exact(LANES)).zip(delta.chunks_exact(LANES).zip(du.chunks_exact(LANES)));
+            let mut lanes = out
+                .chunks_exact_mut(LANES)
+                .zip(sk.chunks_exact_mut(LANES))
+                .zip(ak.chunks_exact(LANES))
+                .zip(delta.chunks_exact(LANES).zip(du.chunks_exact(LANES)));
             for (((o, s), a), (d, u)) in &mut lanes {
-                let (o, s): (&mut [f32; LANES], &mut [f32; LANES]) = (o.try_into().expect("lane chunk"), s.try_into().expect("lane chunk"));
-                let (a, d, u): (&[f32; LANES], &[f32; LANES], &[f32; LANES]) = (a.try_into().expect("lane chunk"), d.try_into().expect("lane chunk"), u.try_into().expect("lane chunk"));
+                let (o, s): (&mut [f32; LANES], &mut [f32; LANES]) = (
+                    o.try_into().expect("lane chunk"),
+                    s.try_into().expect("lane chunk"),
+                );
+                let (a, d, u): (&[f32; LANES], &[f32; LANES], &[f32; LANES]) = (
+                    a.try_into().expect("lane chunk"),
+                    d.try_into().expect("lane chunk"),
+                    u.try_into().expect("lane chunk"),
+                );
                 for j in 0..LANES {
                     let v = fast_exp(d[j] * a[j]) * s[j] + u[j] * bk;
                     s[j] = v;
@@ -518,22 +666,44 @@ fn scan_block(io: &ScanIo, a_t: &[f32], d_skip: &[f32], bi: usize, c0: usize, st
 }
 
 /// [`scan_block`] compiled for the widest vector unit the CPU has.
-fn scan_block_dispatch(io: &ScanIo, a: &[f32], d_skip: &[f32], bi: usize, c0: usize, state: &mut [f32]) -> Vec<f32> {
+fn scan_block_dispatch(
+    io: &ScanIo,
+    a: &[f32],
+    d_skip: &[f32],
+    bi: usize,
+    c0: usize,
+    state: &mut [f32],
+) -> Vec<f32> {
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx512f")]
-        fn avx512(io: &ScanIo, a: &[f32], d: &[f32], bi: usize, c0: usize, s: &mut [f32]) -> Vec<f32> {
+        fn avx512(
+            io: &ScanIo,
+            a: &[f32],
+            d: &[f32],
+            bi: usize,
+            c0: usize,
+            s: &mut [f32],
+        ) -> Vec<f32> {
             scan_block(io, a, d, bi, c0, s)
         }
         #[target_feature(enable = "avx2,fma")]
-        fn avx2(io: &ScanIo, a: &[f32], d: &[f32], bi: usize, c0: usize, s: &mut [f32]) -> Vec<f32> {
+        fn avx2(
+            io: &ScanIo,
+            a: &[f32],
+            d: &[f32],
+            bi: usize,
+            c0: usize,
+            s: &mut [f32],
+        ) -> Vec<f32> {
             scan_block(io, a, d, bi, c0, s)
         }
         if std::arch::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU supports the features the function was compiled for.
             return unsafe { avx512(io, a, d_skip, bi, c0, state) };
         }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
             // SAFETY: as above.
             return unsafe { avx2(io, a, d_skip, bi, c0, state) };
         }
@@ -552,7 +722,10 @@ pub(crate) fn fast_exp(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
     let n = (x * LOG2E + ROUND) - ROUND;
     let r = (x - n * LN2_HI) - n * LN2_LO;
-    let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
     // SAFETY: n is an integer in [-126, 127] (x was clamped), representable as i32.
     let n_int: i32 = unsafe { n.to_int_unchecked() };
     let scale = f32::from_bits(((n_int + 127) as u32) << 23);
@@ -576,7 +749,10 @@ fn softplus(x: f32) -> f32 {
 fn fast_log1p(y: f32) -> f32 {
     let s = y / (2.0 + y);
     let s2 = s * s;
-    let p = 1.0 + s2 * (1.0 / 3.0 + s2 * (1.0 / 5.0 + s2 * (1.0 / 7.0 + s2 * (1.0 / 9.0 + s2 * (1.0 / 11.0 + s2 * (1.0 / 13.0))))));
+    let p = 1.0
+        + s2 * (1.0 / 3.0
+            + s2 * (1.0 / 5.0
+                + s2 * (1.0 / 7.0 + s2 * (1.0 / 9.0 + s2 * (1.0 / 11.0 + s2 * (1.0 / 13.0))))));
     2.0 * s * p
 }
 
@@ -598,7 +774,11 @@ impl GatedMlp {
     /// Loads `fc1 [2h, d]` and `fc2 [d, h]` under `vb`.
     pub fn new(d: usize, d_intermediate: usize, vb: VarBuilder) -> Result<Self> {
         let hidden = Self::hidden_for(d_intermediate);
-        Ok(Self { fc1: Linear::new(d, 2 * hidden, false, vb.pp("fc1"))?, fc2: Linear::new(hidden, d, false, vb.pp("fc2"))?, hidden })
+        Ok(Self {
+            fc1: Linear::new(d, 2 * hidden, false, vb.pp("fc1"))?,
+            fc2: Linear::new(hidden, d, false, vb.pp("fc2"))?,
+            hidden,
+        })
     }
 }
 
@@ -640,19 +820,31 @@ impl MambaBlock {
 
     /// `(hidden, residual)` -> `(hidden', residual')`, all `[batch, frames, d]`; `residual`
     /// None at the first block. Continues `state`.
-    pub fn forward(&self, hidden: &Tensor, residual: Option<&Tensor>, state: &mut MambaState) -> Result<(Tensor, Tensor)> {
+    pub fn forward(
+        &self,
+        hidden: &Tensor,
+        residual: Option<&Tensor>,
+        state: &mut MambaState,
+    ) -> Result<(Tensor, Tensor)> {
         let r1 = match residual {
             Some(r) => (hidden + r)?,
             None => hidden.clone(),
         };
-        let m = self.mixer.forward_with_state(&self.norm.forward(&r1)?, state)?;
+        let m = self
+            .mixer
+            .forward_with_state(&self.norm.forward(&r1)?, state)?;
         let r2 = (m + r1)?;
         let h = self.mlp.forward(&self.norm2.forward(&r2)?)?;
         Ok((h, r2))
     }
 
     /// [`Self::forward`] for `n` sequences with separate batch-1 states.
-    pub fn step_multi(&self, hidden: &Tensor, residual: Option<&Tensor>, states: &mut [&mut MambaState]) -> Result<(Tensor, Tensor)> {
+    pub fn step_multi(
+        &self,
+        hidden: &Tensor,
+        residual: Option<&Tensor>,
+        states: &mut [&mut MambaState],
+    ) -> Result<(Tensor, Tensor)> {
         let r1 = match residual {
             Some(r) => (hidden + r)?,
             None => hidden.clone(),
@@ -665,7 +857,11 @@ impl MambaBlock {
 }
 
 /// [`run_blocks`] for `n` sequences with separate per-layer states (`states[i][l]`).
-fn run_blocks_multi(layers: &[MambaBlock], x: &Tensor, states: &mut [&mut [MambaState]]) -> Result<Tensor> {
+fn run_blocks_multi(
+    layers: &[MambaBlock],
+    x: &Tensor,
+    states: &mut [&mut [MambaState]],
+) -> Result<Tensor> {
     if states.iter().any(|s| s.len() != layers.len()) {
         candle_core::bail!("expected {} Mamba layer states per sequence", layers.len());
     }
@@ -686,7 +882,11 @@ fn run_blocks_multi(layers: &[MambaBlock], x: &Tensor, states: &mut [&mut [Mamba
 /// Runs blocks over `x` from `residual = None` and returns `hidden + residual`.
 fn run_blocks(layers: &[MambaBlock], x: &Tensor, states: &mut [MambaState]) -> Result<Tensor> {
     if states.len() != layers.len() {
-        candle_core::bail!("expected {} Mamba layer states, got {}", layers.len(), states.len());
+        candle_core::bail!(
+            "expected {} Mamba layer states, got {}",
+            layers.len(),
+            states.len()
+        );
     }
     let mut hidden = x.clone();
     let mut residual: Option<Tensor> = None;
@@ -702,7 +902,10 @@ fn run_blocks(layers: &[MambaBlock], x: &Tensor, states: &mut [MambaState]) -> R
 }
 
 fn zero_states(layers: &[MambaBlock], batch: usize) -> Vec<MambaState> {
-    layers.iter().map(|l| MambaState::zeros(l.mixer_config(), batch)).collect()
+    layers
+        .iter()
+        .map(|l| MambaState::zeros(l.mixer_config(), batch))
+        .collect()
 }
 
 /// MambaTalk's `MambaScan`: blocks of width `in_dim`, `norm_f`, `out: Linear(in_dim, out_dim)`.
@@ -715,9 +918,21 @@ pub struct MambaScan {
 
 impl MambaScan {
     /// Loads `layers.{i}`, `norm_f`, `out` under `vb`.
-    pub fn new(in_dim: usize, out_dim: usize, n_layer: usize, d_intermediate: usize, vb: VarBuilder) -> Result<Self> {
-        let layers = (0..n_layer).map(|i| MambaBlock::new(in_dim, d_intermediate, vb.pp(format!("layers.{i}")))).collect::<Result<_>>()?;
-        Ok(Self { layers, norm_f: LayerNorm::new(in_dim, NORM_EPS, vb.pp("norm_f"))?, out: Linear::new(in_dim, out_dim, true, vb.pp("out"))? })
+    pub fn new(
+        in_dim: usize,
+        out_dim: usize,
+        n_layer: usize,
+        d_intermediate: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let layers = (0..n_layer)
+            .map(|i| MambaBlock::new(in_dim, d_intermediate, vb.pp(format!("layers.{i}"))))
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            layers,
+            norm_f: LayerNorm::new(in_dim, NORM_EPS, vb.pp("norm_f"))?,
+            out: Linear::new(in_dim, out_dim, true, vb.pp("out"))?,
+        })
     }
 
     /// Fresh per-layer states for `batch` sequences.
@@ -756,10 +971,22 @@ pub struct MambaModel {
 
 impl MambaModel {
     /// Loads `attention.layers.0`, `layers.{i}`, `norm_f` under `vb`.
-    pub fn new(d_model: usize, n_layer: usize, d_intermediate: usize, vb: VarBuilder) -> Result<Self> {
-        let attention = TransformerEncoderLayer::new(d_model, 8, d_model, vb.pp("attention.layers.0"))?;
-        let layers = (0..n_layer).map(|i| MambaBlock::new(d_model, d_intermediate, vb.pp(format!("layers.{i}")))).collect::<Result<_>>()?;
-        Ok(Self { attention, layers, norm_f: LayerNorm::new(d_model, NORM_EPS, vb.pp("norm_f"))? })
+    pub fn new(
+        d_model: usize,
+        n_layer: usize,
+        d_intermediate: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let attention =
+            TransformerEncoderLayer::new(d_model, 8, d_model, vb.pp("attention.layers.0"))?;
+        let layers = (0..n_layer)
+            .map(|i| MambaBlock::new(d_model, d_intermediate, vb.pp(format!("layers.{i}"))))
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            attention,
+            layers,
+            norm_f: LayerNorm::new(d_model, NORM_EPS, vb.pp("norm_f"))?,
+        })
     }
 
     /// `x [batch, frames, d]` -> `[batch, frames, d]`.
@@ -781,9 +1008,17 @@ impl MambaModel {
     }
 
     /// One causal streaming step of `n` sessions: `x [n, 1, d]` -> `[n, 1, d]`.
-    pub fn step_multi(&self, x: &Tensor, caches: &mut [&mut KvCache], states: &mut [&mut [MambaState]]) -> Result<Tensor> {
+    pub fn step_multi(
+        &self,
+        x: &Tensor,
+        caches: &mut [&mut KvCache],
+        states: &mut [&mut [MambaState]],
+    ) -> Result<Tensor> {
         let (n, _, d) = x.dims3()?;
-        let h = self.attention.step(&x.reshape((n, d))?, caches)?.reshape((n, 1, d))?;
+        let h = self
+            .attention
+            .step(&x.reshape((n, d))?, caches)?
+            .reshape((n, 1, d))?;
         let h = run_blocks_multi(&self.layers, &h, states)?;
         self.norm_f.forward(&h)
     }
@@ -797,7 +1032,11 @@ mod tests {
     fn softplus_matches_the_reference_formula() {
         for i in -4000..4000 {
             let x = i as f32 * 0.01;
-            let reference = if x > 20.0 { x as f64 } else { (x as f64).exp().ln_1p() };
+            let reference = if x > 20.0 {
+                x as f64
+            } else {
+                (x as f64).exp().ln_1p()
+            };
             let err = (super::softplus(x) as f64 - reference).abs() / reference.max(1e-30);
             assert!(err < 1e-6, "softplus({x}) off by {err:e}");
         }

@@ -27,9 +27,23 @@ impl Linear {
     /// Loads `weight` (and `bias` when `bias` is true) under `vb`.
     pub fn new(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
         let bound = 1.0 / (in_dim as f64).sqrt();
-        let weight = vb.get_with_hints((out_dim, in_dim), "weight", Init::Uniform { lo: -bound, up: bound })?;
+        let weight = vb.get_with_hints(
+            (out_dim, in_dim),
+            "weight",
+            Init::Uniform {
+                lo: -bound,
+                up: bound,
+            },
+        )?;
         let bias = if bias {
-            Some(vb.get_with_hints(out_dim, "bias", Init::Uniform { lo: -bound, up: bound })?)
+            Some(vb.get_with_hints(
+                out_dim,
+                "bias",
+                Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            )?)
         } else {
             None
         };
@@ -39,14 +53,28 @@ impl Linear {
     /// Wraps existing tensors (`weight [out, in]`).
     pub fn from_tensors(weight: Tensor, bias: Option<Tensor>) -> Result<Self> {
         if weight.track_op() || !weight.device().is_cpu() || weight.dtype() != DType::F32 {
-            return Ok(Self { weight, bias, transposed: false, half: Default::default() });
+            return Ok(Self {
+                weight,
+                bias,
+                transposed: false,
+                half: Default::default(),
+            });
         }
-        Ok(Self { weight: weight.t()?.contiguous()?, bias, transposed: true, half: Default::default() })
+        Ok(Self {
+            weight: weight.t()?.contiguous()?,
+            bias,
+            transposed: true,
+            half: Default::default(),
+        })
     }
 
     /// `weight [out, in]` (a view when stored transposed).
     pub fn weight(&self) -> Result<Tensor> {
-        if self.transposed { self.weight.t() } else { Ok(self.weight.clone()) }
+        if self.transposed {
+            self.weight.t()
+        } else {
+            Ok(self.weight.clone())
+        }
     }
 
     /// Output width.
@@ -111,7 +139,10 @@ pub fn few_row_kernel_rows() -> usize {
 ///
 /// # Safety
 /// As [`sgemm`]; `half` must belong to this weight.
-unsafe fn sgemm_weight(g: &Gemm, half: &std::sync::OnceLock<Option<small::HalfWeight>>) -> Result<()> {
+unsafe fn sgemm_weight(
+    g: &Gemm,
+    half: &std::sync::OnceLock<Option<small::HalfWeight>>,
+) -> Result<()> {
     if g.m <= small::max_rows() && g.rhs_cs == 1 && g.rhs_rs == g.n as isize {
         // SAFETY: a row-major k x n rhs with row stride n holds k n values.
         let w = unsafe { std::slice::from_raw_parts(g.rhs, g.k * g.n) };
@@ -190,7 +221,14 @@ pub(crate) unsafe fn sgemm_scaled(g: &Gemm, scale: f32) -> Result<()> {
             dst2[..g.n].copy_from_slice(d);
             dst2[g.n..].copy_from_slice(d);
         }
-        let g2 = Gemm { m: 2, dst: dst2.as_mut_ptr(), dst_rs: g.n, lhs: lhs2.as_ptr(), lhs_rs: g.k, ..*g };
+        let g2 = Gemm {
+            m: 2,
+            dst: dst2.as_mut_ptr(),
+            dst_rs: g.n,
+            lhs: lhs2.as_ptr(),
+            lhs_rs: g.k,
+            ..*g
+        };
         // SAFETY: g2 describes the two local buffers and the caller's rhs.
         unsafe { sgemm_scaled(&g2, scale)? };
         // SAFETY: as above.
@@ -239,7 +277,11 @@ pub(crate) unsafe fn sgemm_scaled(g: &Gemm, scale: f32) -> Result<()> {
             let end = (start + block).min(len);
             let one = &one;
             s.spawn(move |_| {
-                if split_rows { one(start, end, 0, g.n) } else { one(0, g.m, start, end) }
+                if split_rows {
+                    one(start, end, 0, g.n)
+                } else {
+                    one(0, g.m, start, end)
+                }
             });
         }
     });
@@ -254,8 +296,16 @@ impl Module for Linear {
         let rows = x.elem_count() / in_dim.max(1);
         // One 2-D GEMM over all leading dims: faster than a broadcast batched matmul.
         let x2 = x.reshape((rows, in_dim))?;
-        let y = if !self.transposed || x.track_op() || !x.device().is_cpu() || x.dtype() != DType::F32 {
-            let w_t = if self.transposed { self.weight.clone() } else { self.weight.t()? };
+        let y = if !self.transposed
+            || x.track_op()
+            || !x.device().is_cpu()
+            || x.dtype() != DType::F32
+        {
+            let w_t = if self.transposed {
+                self.weight.clone()
+            } else {
+                self.weight.t()?
+            };
             let y = x2.matmul(&w_t)?;
             match &self.bias {
                 Some(b) => y.broadcast_add(b)?,
@@ -324,7 +374,14 @@ pub struct Embedding {
 impl Embedding {
     /// Loads `weight [num, dim]` under `vb`.
     pub fn new(num: usize, dim: usize, vb: VarBuilder) -> Result<Self> {
-        let weight = vb.get_with_hints((num, dim), "weight", Init::Randn { mean: 0.0, stdev: 1.0 })?;
+        let weight = vb.get_with_hints(
+            (num, dim),
+            "weight",
+            Init::Randn {
+                mean: 0.0,
+                stdev: 1.0,
+            },
+        )?;
         Ok(Self { weight })
     }
 
@@ -372,11 +429,40 @@ pub struct Conv1d {
 
 impl Conv1d {
     /// Loads `weight [out, in, k]` and `bias [out]` under `vb`.
-    pub fn new(in_c: usize, out_c: usize, k: usize, stride: usize, padding: usize, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        in_c: usize,
+        out_c: usize,
+        k: usize,
+        stride: usize,
+        padding: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let bound = 1.0 / ((in_c * k) as f64).sqrt();
-        let weight = vb.get_with_hints((out_c, in_c, k), "weight", Init::Uniform { lo: -bound, up: bound })?;
-        let bias = vb.get_with_hints(out_c, "bias", Init::Uniform { lo: -bound, up: bound })?;
-        Ok(Self { weight, bias, stride, pad_left: padding, pad_right: padding, packed: Default::default(), half: Default::default() })
+        let weight = vb.get_with_hints(
+            (out_c, in_c, k),
+            "weight",
+            Init::Uniform {
+                lo: -bound,
+                up: bound,
+            },
+        )?;
+        let bias = vb.get_with_hints(
+            out_c,
+            "bias",
+            Init::Uniform {
+                lo: -bound,
+                up: bound,
+            },
+        )?;
+        Ok(Self {
+            weight,
+            bias,
+            stride,
+            pad_left: padding,
+            pad_right: padding,
+            packed: Default::default(),
+            half: Default::default(),
+        })
     }
 
     /// The same conv with `left` zeros before and `right` after the input instead (e.g.
@@ -391,14 +477,32 @@ impl Conv1d {
     /// `bn(conv(x)) = conv'(x)` with `w' = w * g / sqrt(var + eps)`, `b' = (b - mean) * g / sqrt(var + eps) + beta`.
     pub fn fold_batch_norm(&self, bn: &BatchNorm) -> Result<Self> {
         let scale = bn.scale()?;
-        let weight = self.weight.broadcast_mul(&scale.reshape((scale.elem_count(), 1, 1))?)?;
+        let weight = self
+            .weight
+            .broadcast_mul(&scale.reshape((scale.elem_count(), 1, 1))?)?;
         let bias = ((&self.bias - &bn.running_mean)? * &scale)?.add(&bn.bias)?;
-        Ok(Self { weight, bias, stride: self.stride, pad_left: self.pad_left, pad_right: self.pad_right, packed: Default::default(), half: Default::default() })
+        Ok(Self {
+            weight,
+            bias,
+            stride: self.stride,
+            pad_left: self.pad_left,
+            pad_right: self.pad_right,
+            packed: Default::default(),
+            half: Default::default(),
+        })
     }
 
     /// Wraps existing tensors: `weight [out, in, k]`, `bias [out]`.
     pub fn from_parts(weight: Tensor, bias: Tensor, stride: usize, padding: usize) -> Self {
-        Self { weight, bias, stride, pad_left: padding, pad_right: padding, packed: Default::default(), half: Default::default() }
+        Self {
+            weight,
+            bias,
+            stride,
+            pad_left: padding,
+            pad_right: padding,
+            packed: Default::default(),
+            half: Default::default(),
+        }
     }
 
     /// Output channels.
@@ -410,7 +514,11 @@ impl Conv1d {
     pub fn output_len(&self, t: usize) -> usize {
         let k = self.kernel_size();
         let padded = t + self.pad_left + self.pad_right;
-        if padded < k { 0 } else { (padded - k) / self.stride + 1 }
+        if padded < k {
+            0
+        } else {
+            (padded - k) / self.stride + 1
+        }
     }
 
     fn packed(&self) -> Result<&(Vec<f32>, Vec<f32>)> {
@@ -419,7 +527,12 @@ impl Conv1d {
         }
         let (out_c, in_c, k) = self.weight.dims3()?;
         // [out, in, k] -> [k, in, out]
-        let w = self.weight.permute((2, 1, 0))?.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let w = self
+            .weight
+            .permute((2, 1, 0))?
+            .contiguous()?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
         debug_assert_eq!(w.len(), k * in_c * out_c);
         let b = self.bias.to_vec1::<f32>()?;
         Ok(self.packed.get_or_init(|| (w, b)))
@@ -433,7 +546,10 @@ impl Conv1d {
             return self.forward_diff_time_major(x);
         }
         if !x.device().is_cpu() || x.dtype() != DType::F32 {
-            return self.forward(&x.transpose(1, 2)?.contiguous()?)?.transpose(1, 2)?.contiguous();
+            return self
+                .forward(&x.transpose(1, 2)?.contiguous()?)?
+                .transpose(1, 2)?
+                .contiguous();
         }
         let (b, t, in_c) = x.dims3()?;
         let t_out = self.output_len(t);
@@ -442,7 +558,8 @@ impl Conv1d {
         with_f32(x, |xs| {
             for bi in 0..b {
                 let seq = &xs[bi * t * in_c..(bi + 1) * t * in_c];
-                let (y, _) = self.run_raw(seq, t, in_c, |_, row, bias| row.copy_from_slice(bias))?;
+                let (y, _) =
+                    self.run_raw(seq, t, in_c, |_, row, bias| row.copy_from_slice(bias))?;
                 out.extend_from_slice(&y);
             }
             Ok::<(), candle_core::Error>(())
@@ -483,17 +600,32 @@ impl Conv1d {
         }
         let cols = Tensor::cat(&cols, 2)?.reshape((b * t_out, k * in_c))?;
         // [out, in, k] -> [k, in, out] -> [k * in, out]: row j * in + c multiplies column block j.
-        let w = self.weight.permute((2, 1, 0))?.contiguous()?.reshape((k * in_c, out_c))?;
-        cols.matmul(&w)?.broadcast_add(&self.bias)?.reshape((b, t_out, out_c))
+        let w = self
+            .weight
+            .permute((2, 1, 0))?
+            .contiguous()?
+            .reshape((k * in_c, out_c))?;
+        cols.matmul(&w)?
+            .broadcast_add(&self.bias)?
+            .reshape((b, t_out, out_c))
     }
 
     /// The time-major conv of one sequence on raw memory: `x [t, in]` -> `([t', out], t')`.
     /// `init(r, row, bias)` fills output row `r` before the product is added to it (e.g. the
     /// bias, or bias plus a residual), so epilogues cost no extra pass.
-    pub(crate) fn run_raw(&self, x: &[f32], t: usize, in_c: usize, mut init: impl FnMut(usize, &mut [f32], &[f32])) -> Result<(Vec<f32>, usize)> {
+    pub(crate) fn run_raw(
+        &self,
+        x: &[f32],
+        t: usize,
+        in_c: usize,
+        mut init: impl FnMut(usize, &mut [f32], &[f32]),
+    ) -> Result<(Vec<f32>, usize)> {
         let (out_c, w_in, k) = self.weight.dims3()?;
         if w_in != in_c || x.len() != t * in_c {
-            candle_core::bail!("conv expects {w_in} input channels, got {in_c} ({} values for {t} steps)", x.len());
+            candle_core::bail!(
+                "conv expects {w_in} input channels, got {in_c} ({} values for {t} steps)",
+                x.len()
+            );
         }
         let t_out = self.output_len(t);
         let (w, bias) = self.packed()?;
@@ -543,7 +675,10 @@ impl Conv1d {
         if self.stride != 1 || self.pad_left + self.pad_right + 1 != k {
             candle_core::bail!("only stride-1 convs with pad_left + pad_right = k - 1 can stream");
         }
-        Ok(ConvState { buf: vec![0.0; (k - 1) * in_c], warmup: self.pad_right })
+        Ok(ConvState {
+            buf: vec![0.0; (k - 1) * in_c],
+            warmup: self.pad_right,
+        })
     }
 
     /// Frames the output lags the input when streaming (the right context).
@@ -554,11 +689,18 @@ impl Conv1d {
     /// One streaming step for `n` streams: `x [n, in]` (one new input frame each) ->
     /// `[n, out]`, the output frame `lookahead()` frames back; `ready[i]` is false while
     /// stream `i` is still warming up (its row is then meaningless and must be dropped).
-    pub fn step_multi(&self, x: &[f32], states: &mut [&mut ConvState]) -> Result<(Vec<f32>, Vec<bool>)> {
+    pub fn step_multi(
+        &self,
+        x: &[f32],
+        states: &mut [&mut ConvState],
+    ) -> Result<(Vec<f32>, Vec<bool>)> {
         let (out_c, in_c, k) = self.weight.dims3()?;
         let n = states.len();
         if x.len() != n * in_c || states.iter().any(|s| s.buf.len() != (k - 1) * in_c) {
-            candle_core::bail!("conv step: {} values for {n} streams of {in_c} channels", x.len());
+            candle_core::bail!(
+                "conv step: {} values for {n} streams of {in_c} channels",
+                x.len()
+            );
         }
         let (w, bias) = self.packed()?;
         let kin = k * in_c;
@@ -576,7 +718,19 @@ impl Conv1d {
         }
         // SAFETY: out is n x out_c, cols is n x (k*in_c), w is (k*in_c) x out_c, row-major.
         unsafe {
-            let g = Gemm { m: n, n: out_c, k: kin, dst: out.as_mut_ptr(), dst_rs: out_c, lhs: cols.as_ptr(), lhs_rs: kin, rhs: w.as_ptr(), rhs_rs: out_c as isize, rhs_cs: 1, accumulate: true };
+            let g = Gemm {
+                m: n,
+                n: out_c,
+                k: kin,
+                dst: out.as_mut_ptr(),
+                dst_rs: out_c,
+                lhs: cols.as_ptr(),
+                lhs_rs: kin,
+                rhs: w.as_ptr(),
+                rhs_rs: out_c as isize,
+                rhs_cs: 1,
+                accumulate: true,
+            };
             sgemm_weight(&g, &self.half)?;
         }
         let ready = states
@@ -623,12 +777,20 @@ impl Module for Conv1d {
     /// `x [batch, in, time]` -> `[batch, out, (time + 2 pad - k) / stride + 1]`.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if x.track_op() || self.weight.track_op() {
-            return self.forward_diff_time_major(&x.transpose(1, 2)?)?.transpose(1, 2);
+            return self
+                .forward_diff_time_major(&x.transpose(1, 2)?)?
+                .transpose(1, 2);
         }
         let y = if self.pad_left == self.pad_right {
             x.conv1d(&self.weight, self.pad_left, self.stride, 1, 1)?
         } else {
-            x.pad_with_zeros(2, self.pad_left, self.pad_right)?.conv1d(&self.weight, 0, self.stride, 1, 1)?
+            x.pad_with_zeros(2, self.pad_left, self.pad_right)?.conv1d(
+                &self.weight,
+                0,
+                self.stride,
+                1,
+                1,
+            )?
         };
         y.broadcast_add(&self.bias.reshape((1, self.bias.elem_count(), 1))?)
     }
@@ -677,14 +839,22 @@ impl BatchNorm {
 
 /// Runs `f` on the contiguous f32 data of a CPU tensor without copying.
 pub fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
-    let t = if t.is_contiguous() { t.clone() } else { t.contiguous()? };
+    let t = if t.is_contiguous() {
+        t.clone()
+    } else {
+        t.contiguous()?
+    };
     let (storage, layout) = t.storage_and_layout();
     match &*storage {
         Storage::Cpu(CpuStorage::F32(data)) => {
             let start = layout.start_offset();
             Ok(f(&data[start..start + t.elem_count()]))
         }
-        _ => candle_core::bail!("expected an f32 CPU tensor, got {:?} on {:?}", t.dtype(), t.device().location()),
+        _ => candle_core::bail!(
+            "expected an f32 CPU tensor, got {:?} on {:?}",
+            t.dtype(),
+            t.device().location()
+        ),
     }
 }
 
@@ -700,12 +870,30 @@ mod tests {
 
     /// `dst (+)= scale * lhs * rhs` in f64, as the reference.
     #[allow(clippy::too_many_arguments)]
-    fn naive(m: usize, n: usize, k: usize, lhs: &[f32], lhs_rs: usize, rhs: &[f32], rhs_rs: usize, dst: &mut [f32], dst_rs: usize, accumulate: bool, scale: f32) {
+    fn naive(
+        m: usize,
+        n: usize,
+        k: usize,
+        lhs: &[f32],
+        lhs_rs: usize,
+        rhs: &[f32],
+        rhs_rs: usize,
+        dst: &mut [f32],
+        dst_rs: usize,
+        accumulate: bool,
+        scale: f32,
+    ) {
         for i in 0..m {
             for j in 0..n {
-                let s: f64 = (0..k).map(|kk| lhs[i * lhs_rs + kk] as f64 * rhs[kk * rhs_rs + j] as f64).sum();
+                let s: f64 = (0..k)
+                    .map(|kk| lhs[i * lhs_rs + kk] as f64 * rhs[kk * rhs_rs + j] as f64)
+                    .sum();
                 let d = &mut dst[i * dst_rs + j];
-                *d = if accumulate { *d + (scale as f64 * s) as f32 } else { (scale as f64 * s) as f32 };
+                *d = if accumulate {
+                    *d + (scale as f64 * s) as f32
+                } else {
+                    (scale as f64 * s) as f32
+                };
             }
         }
     }
@@ -715,10 +903,23 @@ mod tests {
     /// gets no f16 copy.
     #[test]
     fn f16_weights_give_the_f32_results_bit_for_bit() {
-        for &(m, n, k) in &[(1, 7, 5), (5, 61, 96), (8, 128, 128), (13, 384, 128), (48, 40, 256), (3, 106, 17)] {
-            let w: Vec<f32> = values(k * n, 9).iter().map(|&v| half::f16::from_f32(v).to_f32()).collect();
+        for &(m, n, k) in &[
+            (1, 7, 5),
+            (5, 61, 96),
+            (8, 128, 128),
+            (13, 384, 128),
+            (48, 40, 256),
+            (3, 106, 17),
+        ] {
+            let w: Vec<f32> = values(k * n, 9)
+                .iter()
+                .map(|&v| half::f16::from_f32(v).to_f32())
+                .collect();
             let Some(hw) = small::HalfWeight::exact(&w, k, n) else {
-                assert!(!small_kernel_available(), "an f16-exact weight got no f16 copy");
+                assert!(
+                    !small_kernel_available(),
+                    "an f16-exact weight got no f16 copy"
+                );
                 return;
             };
             let lhs = values(m * k, 4);
@@ -726,10 +927,31 @@ mod tests {
                 for accumulate in [false, true] {
                     let init = values(m * n, 5);
                     let (mut a, mut b) = (init.clone(), init.clone());
-                    let g = Gemm { m, n, k, dst: b.as_mut_ptr(), dst_rs: n, lhs: lhs.as_ptr(), lhs_rs: k, rhs: w.as_ptr(), rhs_rs: n as isize, rhs_cs: 1, accumulate };
+                    let g = Gemm {
+                        m,
+                        n,
+                        k,
+                        dst: b.as_mut_ptr(),
+                        dst_rs: n,
+                        lhs: lhs.as_ptr(),
+                        lhs_rs: k,
+                        rhs: w.as_ptr(),
+                        rhs_rs: n as isize,
+                        rhs_cs: 1,
+                        accumulate,
+                    };
                     // SAFETY: lhs is m x k, the outputs m x n, w k x n, all row-major; `isa` is available.
                     unsafe {
-                        assert!(small::run_half_with(isa, m, lhs.as_ptr(), k, &hw, a.as_mut_ptr(), n, accumulate));
+                        assert!(small::run_half_with(
+                            isa,
+                            m,
+                            lhs.as_ptr(),
+                            k,
+                            &hw,
+                            a.as_mut_ptr(),
+                            n,
+                            accumulate
+                        ));
                         assert!(small::try_run_with(isa, &g, 1.0));
                     }
                     assert_eq!(a, b, "{isa:?} {m}x{n}x{k} accumulate={accumulate}");
@@ -746,7 +968,13 @@ mod tests {
     }
 
     fn values(len: usize, seed: u32) -> Vec<f32> {
-        (0..len).map(|i| (((i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed) >> 8) % 1000) as f32 / 500.0 - 1.0).collect()
+        (0..len)
+            .map(|i| {
+                (((i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed) >> 8) % 1000) as f32
+                    / 500.0
+                    - 1.0
+            })
+            .collect()
     }
 
     /// Few-row products (the streaming path, any tile remainder, padded strides) and taller
@@ -754,8 +982,21 @@ mod tests {
     /// few-row kernel this CPU runs; a row's result does not depend on the row count.
     #[test]
     fn products_of_every_shape_match_the_reference() {
-        let kernels: Vec<Option<Isa>> = std::iter::once(None).chain(Isa::available().into_iter().map(Some)).collect();
-        for &(m, n, k) in &[(1, 1, 1), (1, 61, 7), (3, 16, 128), (5, 106, 9), (8, 48, 64), (9, 100, 33), (17, 384, 128), (48, 40, 256), (49, 130, 20), (64, 512, 128)] {
+        let kernels: Vec<Option<Isa>> = std::iter::once(None)
+            .chain(Isa::available().into_iter().map(Some))
+            .collect();
+        for &(m, n, k) in &[
+            (1, 1, 1),
+            (1, 61, 7),
+            (3, 16, 128),
+            (5, 106, 9),
+            (8, 48, 64),
+            (9, 100, 33),
+            (17, 384, 128),
+            (48, 40, 256),
+            (49, 130, 20),
+            (64, 512, 128),
+        ] {
             for accumulate in [false, true] {
                 for &isa in &kernels {
                     if isa.is_some_and(|i| m > i.max_rows()) {
@@ -767,33 +1008,65 @@ mod tests {
                     let init = values(m * dst_rs, 3);
                     let (mut got, mut want) = (init.clone(), init.clone());
                     let scale = 0.75;
-                    let g = Gemm { m, n, k, dst: got.as_mut_ptr(), dst_rs, lhs: lhs.as_ptr(), lhs_rs, rhs: rhs.as_ptr(), rhs_rs: rhs_rs as isize, rhs_cs: 1, accumulate };
+                    let g = Gemm {
+                        m,
+                        n,
+                        k,
+                        dst: got.as_mut_ptr(),
+                        dst_rs,
+                        lhs: lhs.as_ptr(),
+                        lhs_rs,
+                        rhs: rhs.as_ptr(),
+                        rhs_rs: rhs_rs as isize,
+                        rhs_cs: 1,
+                        accumulate,
+                    };
                     let product = |g: &Gemm| {
                         // SAFETY: every buffer holds the rows and strides described; `isa` is available.
                         unsafe {
                             match isa {
                                 None => sgemm_scaled(g, scale).expect("product"),
-                                Some(isa) => assert!(small::try_run_with(isa, g, scale), "{isa:?} refused {m}x{n}x{k}"),
+                                Some(isa) => assert!(
+                                    small::try_run_with(isa, g, scale),
+                                    "{isa:?} refused {m}x{n}x{k}"
+                                ),
                             }
                         }
                     };
                     product(&g);
-                    naive(m, n, k, &lhs, lhs_rs, &rhs, rhs_rs, &mut want, dst_rs, accumulate, scale);
+                    naive(
+                        m, n, k, &lhs, lhs_rs, &rhs, rhs_rs, &mut want, dst_rs, accumulate, scale,
+                    );
                     for i in 0..m {
                         for j in 0..dst_rs {
                             let (a, b) = (got[i * dst_rs + j], want[i * dst_rs + j]);
                             if j >= n {
-                                assert_eq!(a, init[i * dst_rs + j], "{isa:?}: padding column {j} of row {i} was written ({m}x{n}x{k})");
+                                assert_eq!(
+                                    a,
+                                    init[i * dst_rs + j],
+                                    "{isa:?}: padding column {j} of row {i} was written ({m}x{n}x{k})"
+                                );
                             } else {
-                                assert!((a - b).abs() <= 1e-4 * (1.0 + b.abs()), "{isa:?} {m}x{n}x{k} acc={accumulate}: [{i},{j}] {a} vs {b}");
+                                assert!(
+                                    (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                                    "{isa:?} {m}x{n}x{k} acc={accumulate}: [{i},{j}] {a} vs {b}"
+                                );
                             }
                         }
                     }
                     // Row 0 alone equals row 0 of the batch, bit for bit (the few-row kernels).
                     if isa.map_or(m <= small::max_rows(), |i| m <= i.max_rows()) {
                         let mut one = init[..dst_rs].to_vec();
-                        product(&Gemm { m: 1, dst: one.as_mut_ptr(), ..g });
-                        assert_eq!(&one[..n], &got[..n], "{isa:?} {m}x{n}x{k}: a row alone differs from the same row in a batch");
+                        product(&Gemm {
+                            m: 1,
+                            dst: one.as_mut_ptr(),
+                            ..g
+                        });
+                        assert_eq!(
+                            &one[..n],
+                            &got[..n],
+                            "{isa:?} {m}x{n}x{k}: a row alone differs from the same row in a batch"
+                        );
                     }
                 }
             }

@@ -20,12 +20,14 @@ use std::path::Path;
 
 use candle_core::{D, DType, Device, Tensor};
 
-
 use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
 use crate::generator::{Generator, NUM_SPEAKERS};
 use crate::rotation as rot;
-use crate::skeleton::{HAND_JOINTS, JAW, LOWER_JOINTS, MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, POSE_6D_DIMS, POSE_AA_DIMS, UPPER_JOINTS, scatter_joints};
+use crate::skeleton::{
+    HAND_JOINTS, JAW, LOWER_JOINTS, MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, POSE_6D_DIMS,
+    POSE_AA_DIMS, UPPER_JOINTS, scatter_joints,
+};
 use crate::vq::{Vae, VqVae};
 use crate::weights::Weights;
 
@@ -64,7 +66,11 @@ pub struct Seed {
 impl Seed {
     /// `frames` frames of the rest pose at the origin, feet on the ground.
     pub fn rest(frames: usize) -> Self {
-        Self { poses: vec![0.0; frames * POSE_AA_DIMS], trans: vec![0.0; frames * 3], contacts: vec![1.0; frames * NUM_CONTACTS] }
+        Self {
+            poses: vec![0.0; frames * POSE_AA_DIMS],
+            trans: vec![0.0; frames * 3],
+            contacts: vec![1.0; frames * NUM_CONTACTS],
+        }
     }
 
     fn frames(&self) -> usize {
@@ -106,7 +112,11 @@ pub struct Motion {
 pub fn official_output_frames(n: usize, pose_length: usize, pre_frames: usize) -> usize {
     let n8 = n - n % 8;
     let hop = pose_length - pre_frames;
-    if n8 < pose_length { 0 } else { hop * ((n8 - pre_frames) / hop) + pre_frames }
+    if n8 < pose_length {
+        0
+    } else {
+        hop * ((n8 - pre_frames) / hop) + pre_frames
+    }
 }
 
 /// The generator, the four part VQ-VAEs and the global-motion VAE.
@@ -126,7 +136,18 @@ impl OfficialModel {
     /// Loads the six checkpoints (safetensors or official `.bin`), strictly.
     pub fn load(cfg: OfficialConfig, files: &OfficialFiles, device: &Device) -> Result<Self> {
         let read = |p: &Path| Weights::from_file(p, device);
-        Self::from_weights(cfg, [&read(files.generator)?, &read(files.face)?, &read(files.upper)?, &read(files.hands)?, &read(files.lower)?, &read(files.global)?], device)
+        Self::from_weights(
+            cfg,
+            [
+                &read(files.generator)?,
+                &read(files.face)?,
+                &read(files.upper)?,
+                &read(files.hands)?,
+                &read(files.lower)?,
+                &read(files.global)?,
+            ],
+            device,
+        )
     }
 
     /// Builds from weights in the order generator, face, upper, hands, lower, global.
@@ -139,7 +160,16 @@ impl OfficialModel {
         let hands = w[3].build(f32, device, |vb| VqVae::new(cfg.hands, vb))?;
         let lower = w[4].build(f32, device, |vb| VqVae::new(cfg.lower, vb))?;
         let global = w[5].build(f32, device, |vb| Vae::new(cfg.global, vb))?;
-        Ok(Self { cfg, generator, face, upper, hands, lower, global, device: device.clone() })
+        Ok(Self {
+            cfg,
+            generator,
+            face,
+            upper,
+            hands,
+            lower,
+            global,
+            device: device.clone(),
+        })
     }
 
     /// Builds from one [`candle_nn::VarBuilder`] per network (e.g. seeded random weights).
@@ -185,27 +215,51 @@ impl OfficialModel {
         let dev = &self.device;
         let samples = input.audio.len() / 3;
         if !input.audio.len().is_multiple_of(3) {
-            return Err(ModelError::Input(format!("audio features have {} values, not a multiple of 3 channels", input.audio.len())));
+            return Err(ModelError::Input(format!(
+                "audio features have {} values, not a multiple of 3 channels",
+                input.audio.len()
+            )));
         }
         if let Some(bad) = input.audio.iter().position(|v| !v.is_finite()) {
-            return Err(ModelError::Input(format!("audio feature {bad} is not finite")));
+            return Err(ModelError::Input(format!(
+                "audio feature {bad} is not finite"
+            )));
         }
         if input.speaker as usize >= NUM_SPEAKERS {
-            return Err(ModelError::Input(format!("speaker id {} is out of range (0..{NUM_SPEAKERS})", input.speaker)));
+            return Err(ModelError::Input(format!(
+                "speaker id {} is out of range (0..{NUM_SPEAKERS})",
+                input.speaker
+            )));
         }
-        if input.seed.frames() < pre || input.seed.trans.len() < 3 * pre || input.seed.contacts.len() < NUM_CONTACTS * pre {
-            return Err(ModelError::Input(format!("the seed needs {pre} frames of poses, translation and contacts")));
+        if input.seed.frames() < pre
+            || input.seed.trans.len() < 3 * pre
+            || input.seed.contacts.len() < NUM_CONTACTS * pre
+        {
+            return Err(ModelError::Input(format!(
+                "the seed needs {pre} frames of poses, translation and contacts"
+            )));
         }
         let n = input.frames - input.frames % 8;
         let total = official_output_frames(input.frames, len, pre);
         if total == 0 {
-            return Err(ModelError::Input(format!("{} frames is shorter than one window of {len} frames", input.frames)));
+            return Err(ModelError::Input(format!(
+                "{} frames is shorter than one window of {len} frames",
+                input.frames
+            )));
         }
         let words: Vec<u32> = match input.words {
-            Some(w) if w.len() < n => return Err(ModelError::Input(format!("{} word ids for {n} frames", w.len()))),
+            Some(w) if w.len() < n => {
+                return Err(ModelError::Input(format!(
+                    "{} word ids for {n} frames",
+                    w.len()
+                )));
+            }
             Some(w) => {
                 if let Some(bad) = w[..n].iter().find(|&&id| id as usize >= g.word_index_num) {
-                    return Err(ModelError::Input(format!("word id {bad} is outside the vocabulary of {}", g.word_index_num)));
+                    return Err(ModelError::Input(format!(
+                        "word id {bad} is outside the vocabulary of {}",
+                        g.word_index_num
+                    )));
                 }
                 w[..n].to_vec()
             }
@@ -213,7 +267,11 @@ impl OfficialModel {
         };
         let rounds = (total - pre) / hop;
         let audio = Tensor::from_slice(input.audio, (1, samples, 3), dev)?;
-        let init_trans = [input.seed.trans[0], input.seed.trans[1], input.seed.trans[2]];
+        let init_trans = [
+            input.seed.trans[0],
+            input.seed.trans[1],
+            input.seed.trans[2],
+        ];
 
         let mut mask = vec![1f32; len * MOTION_DIMS];
         mask[..pre * MOTION_DIMS].fill(0.0);
@@ -229,20 +287,35 @@ impl OfficialModel {
             let a0 = (f0 * OFFICIAL_SAMPLES_PER_FRAME).min(samples);
             let a1 = (a0 + len * OFFICIAL_SAMPLES_PER_FRAME).min(samples);
             if a1 <= a0 {
-                return Err(ModelError::Input(format!("audio ends before window {i} (frame {f0})")));
+                return Err(ModelError::Input(format!(
+                    "audio ends before window {i} (frame {f0})"
+                )));
             }
             let w = Tensor::from_slice(&words[f0..f0 + len], (1, len), dev)?;
-            Ok(self.generator.encode_speech(&audio.narrow(1, a0, a1 - a0)?, &w)?)
+            Ok(self
+                .generator
+                .encode_speech(&audio.narrow(1, a0, a1 - a0)?, &w)?)
         };
         let mut next = Some(encode(0)?);
         for i in 0..rounds {
-            let speech = next.take().ok_or_else(|| ModelError::Input("internal: missing window encoding".into()))?;
+            let speech = next
+                .take()
+                .ok_or_else(|| ModelError::Input("internal: missing window encoding".into()))?;
             let mut motion = vec![0f32; len * MOTION_DIMS];
             motion[..pre * MOTION_DIMS].copy_from_slice(&seed_rows);
             let motion = Tensor::from_vec(motion, (1, len, MOTION_DIMS), dev)?;
             let (out, upcoming) = rayon::join(
-                || self.generator.forward_speech(&speech, &speakers, &motion, &mask),
-                || if i + 1 < rounds { encode(i + 1).map(Some) } else { Ok(None) },
+                || {
+                    self.generator
+                        .forward_speech(&speech, &speakers, &motion, &mask)
+                },
+                || {
+                    if i + 1 < rounds {
+                        encode(i + 1).map(Some)
+                    } else {
+                        Ok(None)
+                    }
+                },
             );
             let out = out?;
             next = upcoming?;
@@ -274,21 +347,53 @@ impl OfficialModel {
     /// sequence and returns the motion of frames `[from, to)`; `integrator` must stand at
     /// frame `from`. Frames at least [`DECODE_CONTEXT`] from both ends of `[s, e)` (or at the
     /// sequence's real ends) equal a decode of the whole sequence.
-    fn decode_frames(&self, codes: &Codes, s: usize, e: usize, from: usize, to: usize, integrator: &mut Integrator) -> Result<Motion> {
+    fn decode_frames(
+        &self,
+        codes: &Codes,
+        s: usize,
+        e: usize,
+        from: usize,
+        to: usize,
+        integrator: &mut Integrator,
+    ) -> Result<Motion> {
         let dev = &self.device;
         let k = self.cfg.generator.vae_codebook_size;
         let span = e - s;
         let (i0, i1) = (s - codes.start, e - codes.start);
         let idx = |v: &[u32]| Tensor::from_slice(&v[i0..i1], (1, span), dev);
-        let up = self.upper.decode(&idx(&codes.up)?)?.squeeze(0)?.to_vec2::<f32>()?;
-        let hd = self.hands.decode(&idx(&codes.hd)?)?.squeeze(0)?.to_vec2::<f32>()?;
-        let lo = self.lower.decode(&idx(&codes.lo)?)?.squeeze(0)?.to_vec2::<f32>()?;
-        let face = self.face.decode_latent(&Tensor::from_slice(&codes.face[i0 * k..i1 * k], (1, span, k), dev)?)?.squeeze(0)?.to_vec2::<f32>()?;
+        let up = self
+            .upper
+            .decode(&idx(&codes.up)?)?
+            .squeeze(0)?
+            .to_vec2::<f32>()?;
+        let hd = self
+            .hands
+            .decode(&idx(&codes.hd)?)?
+            .squeeze(0)?
+            .to_vec2::<f32>()?;
+        let lo = self
+            .lower
+            .decode(&idx(&codes.lo)?)?
+            .squeeze(0)?
+            .to_vec2::<f32>()?;
+        let face = self
+            .face
+            .decode_latent(&Tensor::from_slice(
+                &codes.face[i0 * k..i1 * k],
+                (1, span, k),
+                dev,
+            )?)?
+            .squeeze(0)?
+            .to_vec2::<f32>()?;
         let mut to_global = Vec::with_capacity(span * 61);
         for row in &lo {
             global_input_row(row, &mut to_global);
         }
-        let g_out = self.global.forward(&Tensor::from_vec(to_global, (1, span, 61), dev)?)?.squeeze(0)?.to_vec2::<f32>()?;
+        let g_out = self
+            .global
+            .forward(&Tensor::from_vec(to_global, (1, span, 61), dev)?)?
+            .squeeze(0)?
+            .to_vec2::<f32>()?;
         let frames = to - from;
         let mut poses = Vec::with_capacity(frames * POSE_AA_DIMS);
         let mut expressions = Vec::with_capacity(frames * NUM_EXPRESSIONS);
@@ -309,12 +414,25 @@ impl OfficialModel {
             contacts.extend_from_slice(&lo[t][57..61]);
             trans.extend_from_slice(&integrator.next(&g_out[t]));
         }
-        Ok(Motion { frames, poses, expressions, trans, contacts })
+        Ok(Motion {
+            frames,
+            poses,
+            expressions,
+            trans,
+            contacts,
+        })
     }
 
     /// Seed rows for the next window from this window's codes: frames `len-pre..len` of the
     /// decoded parts as `[6D pose | translation | contacts]`.
-    fn next_seed(&self, up: &Tensor, hd: &Tensor, lo: &Tensor, init_trans: [f32; 3], pre: usize) -> Result<Vec<f32>> {
+    fn next_seed(
+        &self,
+        up: &Tensor,
+        hd: &Tensor,
+        lo: &Tensor,
+        init_trans: [f32; 3],
+        pre: usize,
+    ) -> Result<Vec<f32>> {
         let up = self.upper.decode(up)?.squeeze(0)?.to_vec2::<f32>()?;
         let hd = self.hands.decode(hd)?.squeeze(0)?.to_vec2::<f32>()?;
         let lo = self.lower.decode(lo)?.squeeze(0)?.to_vec2::<f32>()?;
@@ -337,7 +455,9 @@ impl OfficialModel {
 /// 6D, zero translation, the decoded contacts; appended to `out`.
 pub(crate) fn global_input_row(lower: &[f32], out: &mut Vec<f32>) {
     for j in 0..LOWER_JOINTS.len() {
-        out.extend_from_slice(&rot::matrix_to_rot6d(&rot::rot6d_to_matrix(six(&lower[6 * j..6 * j + 6]))));
+        out.extend_from_slice(&rot::matrix_to_rot6d(&rot::rot6d_to_matrix(six(
+            &lower[6 * j..6 * j + 6]
+        ))));
     }
     out.extend_from_slice(&[0.0; 3]);
     out.extend_from_slice(&lower[57..61]);
@@ -369,7 +489,11 @@ pub(crate) struct Integrator {
 
 impl Integrator {
     pub(crate) fn new(init: [f32; 3]) -> Self {
-        Self { x: init[0], z: init[2], velocity: None }
+        Self {
+            x: init[0],
+            z: init[2],
+            velocity: None,
+        }
     }
 
     pub(crate) fn next(&mut self, row: &[f32]) -> [f32; 3] {
@@ -390,8 +514,15 @@ fn six(v: &[f32]) -> [f32; 6] {
 /// jaw and eyes zero.
 fn assemble_pose(up: &[f32], hd: &[f32], lo: &[f32]) -> Vec<f32> {
     let mut frame = vec![0f32; POSE_AA_DIMS];
-    for (joints, six6) in [(&UPPER_JOINTS[..], up), (&HAND_JOINTS[..], hd), (&LOWER_JOINTS[..], &lo[..54])] {
-        let aa: Vec<f32> = six6.chunks_exact(6).flat_map(|d| rot::rot6d_to_axis_angle(six(d))).collect();
+    for (joints, six6) in [
+        (&UPPER_JOINTS[..], up),
+        (&HAND_JOINTS[..], hd),
+        (&LOWER_JOINTS[..], &lo[..54]),
+    ] {
+        let aa: Vec<f32> = six6
+            .chunks_exact(6)
+            .flat_map(|d| rot::rot6d_to_axis_angle(six(d)))
+            .collect();
         scatter_joints(&mut frame, joints, 3, &aa);
     }
     frame
@@ -399,14 +530,19 @@ fn assemble_pose(up: &[f32], hd: &[f32], lo: &[f32]) -> Vec<f32> {
 
 /// 165 axis-angle -> 330 6D.
 fn pose_to_6d(frame: &[f32]) -> Vec<f32> {
-    frame.chunks_exact(3).flat_map(|a| rot::axis_angle_to_rot6d([a[0], a[1], a[2]])).collect()
+    frame
+        .chunks_exact(3)
+        .flat_map(|a| rot::axis_angle_to_rot6d([a[0], a[1], a[2]]))
+        .collect()
 }
 
 /// Seed frames as generator motion rows `[frames, 337]`.
 pub(crate) fn seed_motion(seed: &Seed, frames: usize) -> Vec<f32> {
     let mut rows = Vec::with_capacity(frames * MOTION_DIMS);
     for t in 0..frames {
-        rows.extend_from_slice(&pose_to_6d(&seed.poses[t * POSE_AA_DIMS..(t + 1) * POSE_AA_DIMS]));
+        rows.extend_from_slice(&pose_to_6d(
+            &seed.poses[t * POSE_AA_DIMS..(t + 1) * POSE_AA_DIMS],
+        ));
         rows.extend_from_slice(&seed.trans[3 * t..3 * t + 3]);
         rows.extend_from_slice(&seed.contacts[NUM_CONTACTS * t..NUM_CONTACTS * (t + 1)]);
     }
@@ -420,7 +556,10 @@ mod tests {
 
     #[test]
     fn output_length_follows_the_reference_formula() {
-        assert_eq!(official_output_frames(1906, 64, 4), 60 * ((1904 - 4) / 60) + 4);
+        assert_eq!(
+            official_output_frames(1906, 64, 4),
+            60 * ((1904 - 4) / 60) + 4
+        );
         assert_eq!(official_output_frames(63, 64, 4), 0);
         assert_eq!(official_output_frames(64, 64, 4), 64);
         assert_eq!(official_output_frames(130, 64, 4), 124);
@@ -430,7 +569,14 @@ mod tests {
     fn integration_uses_the_previous_frame_velocity() {
         let v = [30.0f32, 60.0, 90.0];
         let mut integrator = Integrator::new([1.0, 0.0, 0.0]);
-        let x: Vec<f32> = v.iter().map(|&vx| { let mut row = vec![0f32; 61]; row[54] = vx; integrator.next(&row)[0] }).collect();
+        let x: Vec<f32> = v
+            .iter()
+            .map(|&vx| {
+                let mut row = vec![0f32; 61];
+                row[54] = vx;
+                integrator.next(&row)[0]
+            })
+            .collect();
         assert_eq!(x, vec![1.0, 2.0, 4.0]);
     }
 }
@@ -464,10 +610,17 @@ impl<'m> OfficialSession<'m> {
     pub fn new(model: &'m OfficialModel, speaker: u32, seed: &Seed) -> Result<Self> {
         let pre = model.cfg.generator.pre_frames;
         if speaker as usize >= NUM_SPEAKERS {
-            return Err(ModelError::Input(format!("speaker id {speaker} is out of range (0..{NUM_SPEAKERS})")));
+            return Err(ModelError::Input(format!(
+                "speaker id {speaker} is out of range (0..{NUM_SPEAKERS})"
+            )));
         }
-        if seed.frames() < pre || seed.trans.len() < 3 * pre || seed.contacts.len() < NUM_CONTACTS * pre {
-            return Err(ModelError::Input(format!("the seed needs {pre} frames of poses, translation and contacts")));
+        if seed.frames() < pre
+            || seed.trans.len() < 3 * pre
+            || seed.contacts.len() < NUM_CONTACTS * pre
+        {
+            return Err(ModelError::Input(format!(
+                "the seed needs {pre} frames of poses, translation and contacts"
+            )));
         }
         let init_trans = [seed.trans[0], seed.trans[1], seed.trans[2]];
         Ok(Self {
@@ -498,7 +651,8 @@ impl<'m> OfficialSession<'m> {
             .map(|w: usize| {
                 let first_new = if w == 0 { 0 } else { hop * w + pre };
                 let frame = first_new.saturating_sub(DECODE_CONTEXT);
-                let audio_end = w * hop * OFFICIAL_SAMPLES_PER_FRAME + len * OFFICIAL_SAMPLES_PER_FRAME;
+                let audio_end =
+                    w * hop * OFFICIAL_SAMPLES_PER_FRAME + len * OFFICIAL_SAMPLES_PER_FRAME;
                 audio_end.saturating_sub(frame * SAMPLE_RATE / FPS)
             })
             .max()
@@ -512,7 +666,10 @@ impl<'m> OfficialSession<'m> {
             return Err(ModelError::Input("features after finish".into()));
         }
         if !rows.len().is_multiple_of(3) {
-            return Err(ModelError::Input(format!("{} feature values are not rows of 3", rows.len())));
+            return Err(ModelError::Input(format!(
+                "{} feature values are not rows of 3",
+                rows.len()
+            )));
         }
         if let Some(bad) = rows.iter().position(|v| !v.is_finite()) {
             return Err(ModelError::Input(format!("feature {bad} is not finite")));
@@ -532,7 +689,11 @@ impl<'m> OfficialSession<'m> {
     /// Output frames for the samples received so far.
     fn total_frames(&self) -> usize {
         let g = &self.model.cfg.generator;
-        official_output_frames(self.samples * FPS / SAMPLE_RATE, g.pose_length, g.pre_frames)
+        official_output_frames(
+            self.samples * FPS / SAMPLE_RATE,
+            g.pose_length,
+            g.pre_frames,
+        )
     }
 
     fn run(&mut self) -> Result<Vec<crate::stream::session::Frame>> {
@@ -555,22 +716,36 @@ impl<'m> OfficialSession<'m> {
             if a0 + len * OFFICIAL_SAMPLES_PER_FRAME > self.samples && !self.finished {
                 break;
             }
-            let audio = Tensor::from_slice(&self.features[(a0 - self.f_start) * 3..(a1 - self.f_start) * 3], (1, a1 - a0, 3), dev)?;
+            let audio = Tensor::from_slice(
+                &self.features[(a0 - self.f_start) * 3..(a1 - self.f_start) * 3],
+                (1, a1 - a0, 3),
+                dev,
+            )?;
             let speech = model.generator.encode_speech(&audio, &words)?;
             let mut motion = vec![0f32; len * MOTION_DIMS];
             motion[..pre * MOTION_DIMS].copy_from_slice(&self.seed_rows);
             let motion = Tensor::from_vec(motion, (1, len, MOTION_DIMS), dev)?;
-            let out = model.generator.forward_speech(&speech, &speakers, &motion, &mask)?;
+            let out = model
+                .generator
+                .forward_speech(&speech, &speakers, &motion, &mask)?;
             let up = out.cls_upper.argmax(D::Minus1)?;
             let hd = out.cls_hands.argmax(D::Minus1)?;
             let lo = out.cls_lower.argmax(D::Minus1)?;
             let fz = model.face.quantizer().forward(&out.rec_face)?.z_q;
             let keep = if i == 0 { 0 } else { pre };
-            let take = |t: &Tensor| -> Result<Vec<u32>> { Ok(t.narrow(1, keep, len - keep)?.flatten_all()?.to_vec1::<u32>()?) };
+            let take = |t: &Tensor| -> Result<Vec<u32>> {
+                Ok(t.narrow(1, keep, len - keep)?
+                    .flatten_all()?
+                    .to_vec1::<u32>()?)
+            };
             self.codes.up.extend(take(&up)?);
             self.codes.hd.extend(take(&hd)?);
             self.codes.lo.extend(take(&lo)?);
-            self.codes.face.extend(fz.narrow(1, keep, len - keep)?.flatten_all()?.to_vec1::<f32>()?);
+            self.codes.face.extend(
+                fz.narrow(1, keep, len - keep)?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?,
+            );
             self.seed_rows = model.next_seed(&up, &hd, &lo, self.init_trans, pre)?;
             self.next_window += 1;
             // Audio before the next window is no longer needed.
@@ -580,16 +755,33 @@ impl<'m> OfficialSession<'m> {
         }
         let known = self.codes.start + self.codes.up.len();
         let all_done = self.finished && self.next_window >= rounds;
-        let limit = if all_done { total.min(known) } else { known.saturating_sub(DECODE_CONTEXT).min(total) };
+        let limit = if all_done {
+            total.min(known)
+        } else {
+            known.saturating_sub(DECODE_CONTEXT).min(total)
+        };
         if limit <= self.emitted {
             return Ok(vec![]);
         }
-        let s = self.emitted.saturating_sub(DECODE_CONTEXT).max(self.codes.start);
-        let m = model.decode_frames(&self.codes, s, known, self.emitted, limit, &mut self.integrator)?;
+        let s = self
+            .emitted
+            .saturating_sub(DECODE_CONTEXT)
+            .max(self.codes.start);
+        let m = model.decode_frames(
+            &self.codes,
+            s,
+            known,
+            self.emitted,
+            limit,
+            &mut self.integrator,
+        )?;
         let first = self.emitted;
         self.emitted = limit;
         // Codes older than the left decoding context are no longer needed.
-        let keep_from = self.emitted.saturating_sub(DECODE_CONTEXT).max(self.codes.start);
+        let keep_from = self
+            .emitted
+            .saturating_sub(DECODE_CONTEXT)
+            .max(self.codes.start);
         let k = model.cfg.generator.vae_codebook_size;
         let cut = keep_from - self.codes.start;
         self.codes.up.drain(..cut);
@@ -604,9 +796,15 @@ impl<'m> OfficialSession<'m> {
                     index,
                     time_code: crate::stream::frontend::frame_centre(index),
                     poses: m.poses[t * POSE_AA_DIMS..(t + 1) * POSE_AA_DIMS].to_vec(),
-                    expressions: m.expressions[t * NUM_EXPRESSIONS..(t + 1) * NUM_EXPRESSIONS].to_vec(),
+                    expressions: m.expressions[t * NUM_EXPRESSIONS..(t + 1) * NUM_EXPRESSIONS]
+                        .to_vec(),
                     trans: [m.trans[3 * t], m.trans[3 * t + 1], m.trans[3 * t + 2]],
-                    contacts: [m.contacts[4 * t], m.contacts[4 * t + 1], m.contacts[4 * t + 2], m.contacts[4 * t + 3]],
+                    contacts: [
+                        m.contacts[4 * t],
+                        m.contacts[4 * t + 1],
+                        m.contacts[4 * t + 2],
+                        m.contacts[4 * t + 3],
+                    ],
                 }
             })
             .collect())

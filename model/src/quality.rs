@@ -65,7 +65,16 @@ pub fn frame_rms(audio: &[f32], frames: usize) -> Vec<f64> {
 
 /// Jaw opening angle per frame of `poses [T, 165]`.
 pub fn jaw_opening(poses: &[f32]) -> Vec<f64> {
-    poses.chunks_exact(POSE_AA_DIMS).map(|p| p[3 * JAW..3 * JAW + 3].iter().map(|&v| (v as f64).powi(2)).sum::<f64>().sqrt()).collect()
+    poses
+        .chunks_exact(POSE_AA_DIMS)
+        .map(|p| {
+            p[3 * JAW..3 * JAW + 3]
+                .iter()
+                .map(|&v| (v as f64).powi(2))
+                .sum::<f64>()
+                .sqrt()
+        })
+        .collect()
 }
 
 fn quat(aa: &[f32]) -> [f64; 4] {
@@ -88,7 +97,10 @@ pub fn upper_speeds(poses: &[f32]) -> Vec<f64> {
     frames
         .windows(2)
         .map(|w| {
-            let s: f64 = UPPER_JOINTS.iter().map(|&j| quat_angle(quat(&w[1][3 * j..]), quat(&w[0][3 * j..]))).sum();
+            let s: f64 = UPPER_JOINTS
+                .iter()
+                .map(|&j| quat_angle(quat(&w[1][3 * j..]), quat(&w[0][3 * j..])))
+                .sum();
             s / UPPER_JOINTS.len() as f64 * FPS as f64
         })
         .collect()
@@ -97,11 +109,22 @@ pub fn upper_speeds(poses: &[f32]) -> Vec<f64> {
 /// Per-joint angle (rad) between two pose sequences, for the upper-body joints:
 /// `[T][13]` flattened (robustness comparisons).
 pub fn upper_angle_differences(a: &[f32], b: &[f32]) -> Vec<f64> {
-    a.chunks_exact(POSE_AA_DIMS).zip(b.chunks_exact(POSE_AA_DIMS)).flat_map(|(p, q)| UPPER_JOINTS.iter().map(move |&j| quat_angle(quat(&p[3 * j..]), quat(&q[3 * j..])))).collect()
+    a.chunks_exact(POSE_AA_DIMS)
+        .zip(b.chunks_exact(POSE_AA_DIMS))
+        .flat_map(|(p, q)| {
+            UPPER_JOINTS
+                .iter()
+                .map(move |&j| quat_angle(quat(&p[3 * j..]), quat(&q[3 * j..])))
+        })
+        .collect()
 }
 
 fn mean(v: &[f64]) -> f64 {
-    if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 }
+    if v.is_empty() {
+        f64::NAN
+    } else {
+        v.iter().sum::<f64>() / v.len() as f64
+    }
 }
 
 fn std(v: &[f64]) -> f64 {
@@ -140,7 +163,9 @@ pub fn jaw_r(jaw: &[f64], rms: &[f64]) -> f64 {
     if t <= JAW_LAGS + 1 {
         return f64::NAN;
     }
-    (0..=JAW_LAGS).map(|k| pearson(&jaw[k..t - JAW_LAGS + k], &rms[..t - JAW_LAGS])).fold(f64::NAN, f64::max)
+    (0..=JAW_LAGS)
+        .map(|k| pearson(&jaw[k..t - JAW_LAGS + k], &rms[..t - JAW_LAGS]))
+        .fold(f64::NAN, f64::max)
 }
 
 /// The figures of `poses [T, 165]`, `expressions [T, 100]` against 16 kHz mono `audio`.
@@ -151,18 +176,54 @@ pub fn figures(poses: &[f32], expressions: &[f32], audio: &[f32]) -> Figures {
     let rms = frame_rms(audio, t);
     let jaw = jaw_opening(poses);
     let spd = upper_speeds(poses);
-    let frac = |f: &dyn Fn(f64) -> bool| spd.iter().filter(|&&s| f(s)).count() as f64 / spd.len().max(1) as f64;
-    let expr_std = mean(&(0..NUM_EXPRESSIONS).map(|c| std(&expressions.iter().skip(c).step_by(NUM_EXPRESSIONS).map(|&v| v as f64).collect::<Vec<_>>())).collect::<Vec<_>>());
-    let upper: Vec<Vec<f64>> = poses.chunks_exact(POSE_AA_DIMS).map(|p| UPPER_JOINTS.iter().flat_map(|&j| p[3 * j..3 * j + 3].iter().map(|&v| v as f64)).collect()).collect();
+    let frac = |f: &dyn Fn(f64) -> bool| {
+        spd.iter().filter(|&&s| f(s)).count() as f64 / spd.len().max(1) as f64
+    };
+    let expr_std = mean(
+        &(0..NUM_EXPRESSIONS)
+            .map(|c| {
+                std(&expressions
+                    .iter()
+                    .skip(c)
+                    .step_by(NUM_EXPRESSIONS)
+                    .map(|&v| v as f64)
+                    .collect::<Vec<_>>())
+            })
+            .collect::<Vec<_>>(),
+    );
+    let upper: Vec<Vec<f64>> = poses
+        .chunks_exact(POSE_AA_DIMS)
+        .map(|p| {
+            UPPER_JOINTS
+                .iter()
+                .flat_map(|&j| p[3 * j..3 * j + 3].iter().map(|&v| v as f64))
+                .collect()
+        })
+        .collect();
     let dims = 3 * UPPER_JOINTS.len();
-    let means: Vec<f64> = (0..dims).map(|d| mean(&upper.iter().map(|r| r[d]).collect::<Vec<_>>())).collect();
-    let spread = mean(&upper.iter().flat_map(|r| r.iter().zip(&means).map(|(v, m)| (v - m).abs())).collect::<Vec<_>>());
+    let means: Vec<f64> = (0..dims)
+        .map(|d| mean(&upper.iter().map(|r| r[d]).collect::<Vec<_>>()))
+        .collect();
+    let spread = mean(
+        &upper
+            .iter()
+            .flat_map(|r| r.iter().zip(&means).map(|(v, m)| (v - m).abs()))
+            .collect::<Vec<_>>(),
+    );
     let thr = percentile(&rms, 95.0) * 0.1;
     let (mut loud, mut quiet) = (Vec::new(), Vec::new());
     for (i, &s) in spd.iter().enumerate() {
-        if rms[i + 1] > thr { loud.push(s) } else { quiet.push(s) }
+        if rms[i + 1] > thr {
+            loud.push(s)
+        } else {
+            quiet.push(s)
+        }
     }
-    let speech_ratio = if quiet.is_empty() { f64::NAN } else { mean(&loud) / mean(&quiet).max(1e-9) };
+    let speech_ratio = if quiet.is_empty() {
+        f64::NAN
+    } else {
+        mean(&loud) / mean(&quiet).max(1e-9)
+    };
     Figures {
         frames: t,
         jaw_r: jaw_r(&jaw, &rms),
@@ -203,7 +264,11 @@ mod tests {
         let s = upper_speeds(&poses);
         assert_eq!(s.len(), t - 1);
         assert!(s.iter().all(|v| (v - 0.3).abs() < 1e-5), "{s:?}");
-        let f = figures(&poses, &vec![0f32; t * NUM_EXPRESSIONS], &vec![0.1f32; 16000]);
+        let f = figures(
+            &poses,
+            &vec![0f32; t * NUM_EXPRESSIONS],
+            &vec![0.1f32; 16000],
+        );
         assert_eq!(f.frozen, 0.0);
         assert_eq!(f.snap, 0.0);
         assert!(f.finite);
@@ -212,7 +277,9 @@ mod tests {
     #[test]
     fn jaw_r_finds_the_lag() {
         let rms: Vec<f64> = (0..100).map(|i| ((i as f64) * 0.3).sin() + 1.0).collect();
-        let jaw: Vec<f64> = (0..100).map(|i| if i >= 2 { rms[i - 2] } else { 0.0 }).collect();
+        let jaw: Vec<f64> = (0..100)
+            .map(|i| if i >= 2 { rms[i - 2] } else { 0.0 })
+            .collect();
         assert!((jaw_r(&jaw, &rms) - 1.0).abs() < 1e-9);
     }
 

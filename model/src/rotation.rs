@@ -16,7 +16,11 @@ pub type Mat3 = [[f32; 3]; 3];
 const SMALL_ANGLE: f32 = 1e-6;
 
 fn sin_half_over_angle(angle: f32) -> f32 {
-    if angle.abs() < SMALL_ANGLE { 0.5 - angle * angle / 48.0 } else { (angle * 0.5).sin() / angle }
+    if angle.abs() < SMALL_ANGLE {
+        0.5 - angle * angle / 48.0
+    } else {
+        (angle * 0.5).sin() / angle
+    }
 }
 
 /// Axis-angle `[3]` (radians, axis scaled by angle) -> quaternion `(w, x, y, z)`.
@@ -31,9 +35,21 @@ pub fn quaternion_to_matrix(q: [f32; 4]) -> Mat3 {
     let [r, i, j, k] = q;
     let two_s = 2.0 / (r * r + i * i + j * j + k * k);
     [
-        [1.0 - two_s * (j * j + k * k), two_s * (i * j - k * r), two_s * (i * k + j * r)],
-        [two_s * (i * j + k * r), 1.0 - two_s * (i * i + k * k), two_s * (j * k - i * r)],
-        [two_s * (i * k - j * r), two_s * (j * k + i * r), 1.0 - two_s * (i * i + j * j)],
+        [
+            1.0 - two_s * (j * j + k * k),
+            two_s * (i * j - k * r),
+            two_s * (i * k + j * r),
+        ],
+        [
+            two_s * (i * j + k * r),
+            1.0 - two_s * (i * i + k * k),
+            two_s * (j * k - i * r),
+        ],
+        [
+            two_s * (i * k - j * r),
+            two_s * (j * k + i * r),
+            1.0 - two_s * (i * i + j * j),
+        ],
     ]
 }
 
@@ -59,7 +75,12 @@ pub fn matrix_to_quaternion(m: &Mat3) -> [f32; 4] {
     let x = 0.5 * sqrt_positive_part(1.0 + m00 - m11 - m22);
     let y = 0.5 * sqrt_positive_part(1.0 - m00 + m11 - m22);
     let z = 0.5 * sqrt_positive_part(1.0 - m00 - m11 + m22);
-    [w, copysign(x, m[2][1] - m[1][2]), copysign(y, m[0][2] - m[2][0]), copysign(z, m[1][0] - m[0][1])]
+    [
+        w,
+        copysign(x, m[2][1] - m[1][2]),
+        copysign(y, m[0][2] - m[2][0]),
+        copysign(z, m[1][0] - m[0][1]),
+    ]
 }
 
 /// Rotation matrix -> unit quaternion `(w, x, y, z)`, `w >= 0`, by Shepperd's method (the
@@ -71,18 +92,42 @@ pub fn matrix_to_quaternion_stable(m: &Mat3) -> [f32; 4] {
     let tr = m00 + m11 + m22;
     let q = if tr > 0.0 {
         let s = (tr + 1.0).sqrt() * 2.0;
-        [0.25 * s, (m[2][1] - m[1][2]) / s, (m[0][2] - m[2][0]) / s, (m[1][0] - m[0][1]) / s]
+        [
+            0.25 * s,
+            (m[2][1] - m[1][2]) / s,
+            (m[0][2] - m[2][0]) / s,
+            (m[1][0] - m[0][1]) / s,
+        ]
     } else if m00 > m11 && m00 > m22 {
         let s = (1.0 + m00 - m11 - m22).sqrt() * 2.0;
-        [(m[2][1] - m[1][2]) / s, 0.25 * s, (m[0][1] + m[1][0]) / s, (m[0][2] + m[2][0]) / s]
+        [
+            (m[2][1] - m[1][2]) / s,
+            0.25 * s,
+            (m[0][1] + m[1][0]) / s,
+            (m[0][2] + m[2][0]) / s,
+        ]
     } else if m11 > m22 {
         let s = (1.0 + m11 - m00 - m22).sqrt() * 2.0;
-        [(m[0][2] - m[2][0]) / s, (m[0][1] + m[1][0]) / s, 0.25 * s, (m[1][2] + m[2][1]) / s]
+        [
+            (m[0][2] - m[2][0]) / s,
+            (m[0][1] + m[1][0]) / s,
+            0.25 * s,
+            (m[1][2] + m[2][1]) / s,
+        ]
     } else {
         let s = (1.0 + m22 - m00 - m11).sqrt() * 2.0;
-        [(m[1][0] - m[0][1]) / s, (m[0][2] + m[2][0]) / s, (m[1][2] + m[2][1]) / s, 0.25 * s]
+        [
+            (m[1][0] - m[0][1]) / s,
+            (m[0][2] + m[2][0]) / s,
+            (m[1][2] + m[2][1]) / s,
+            0.25 * s,
+        ]
     };
-    if q[0] < 0.0 { [-q[0], -q[1], -q[2], -q[3]] } else { q }
+    if q[0] < 0.0 {
+        [-q[0], -q[1], -q[2], -q[3]]
+    } else {
+        q
+    }
 }
 
 /// 6D -> axis-angle through [`matrix_to_quaternion_stable`].
@@ -119,8 +164,16 @@ pub fn rot6d_to_matrix(d: [f32; 6]) -> Mat3 {
     let a2 = [d[3], d[4], d[5]];
     let b1 = normalize(a1);
     let dot = b1[0] * a2[0] + b1[1] * a2[1] + b1[2] * a2[2];
-    let b2 = normalize([a2[0] - dot * b1[0], a2[1] - dot * b1[1], a2[2] - dot * b1[2]]);
-    let b3 = [b1[1] * b2[2] - b1[2] * b2[1], b1[2] * b2[0] - b1[0] * b2[2], b1[0] * b2[1] - b1[1] * b2[0]];
+    let b2 = normalize([
+        a2[0] - dot * b1[0],
+        a2[1] - dot * b1[1],
+        a2[2] - dot * b1[2],
+    ]);
+    let b3 = [
+        b1[1] * b2[2] - b1[2] * b2[1],
+        b1[2] * b2[0] - b1[0] * b2[2],
+        b1[0] * b2[1] - b1[1] * b2[0],
+    ];
     [b1, b2, b3]
 }
 
@@ -135,7 +188,9 @@ pub fn axis_angle_to_rot6d(aa: [f32; 3]) -> [f32; 6] {
 }
 
 fn flat(m: &Mat3) -> [f32; 9] {
-    [m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2]]
+    [
+        m[0][0], m[0][1], m[0][2], m[1][0], m[1][1], m[1][2], m[2][0], m[2][1], m[2][2],
+    ]
 }
 
 fn unflat(v: &[f32]) -> Mat3 {
@@ -144,13 +199,21 @@ fn unflat(v: &[f32]) -> Mat3 {
 
 /// Maps `f` over the rotations of `t`, whose last `in_dims.len()` dims equal `in_dims`; the
 /// result replaces them with `out_dims`.
-fn map_rows<const I: usize, const O: usize>(t: &Tensor, in_dims: &[usize], out_dims: &[usize], f: impl Fn(&[f32; I]) -> [f32; O]) -> Result<Tensor> {
+fn map_rows<const I: usize, const O: usize>(
+    t: &Tensor,
+    in_dims: &[usize],
+    out_dims: &[usize],
+    f: impl Fn(&[f32; I]) -> [f32; O],
+) -> Result<Tensor> {
     let dims = t.dims();
     if dims.len() < in_dims.len() || &dims[dims.len() - in_dims.len()..] != in_dims {
         candle_core::bail!("expected a tensor [..., {in_dims:?}], got {dims:?}");
     }
     let lead = &dims[..dims.len() - in_dims.len()];
-    let data = t.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+    let data = t
+        .to_dtype(candle_core::DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
     let mut out = Vec::with_capacity(data.len() / I * O);
     for row in data.chunks_exact(I) {
         let mut a = [0f32; I];
@@ -208,7 +271,9 @@ pub fn rot6d_to_matrix_diff(t: &Tensor) -> Result<Tensor> {
     let last = t.rank() - 1;
     let a1 = t.narrow(last, 0, 3)?;
     let a2 = t.narrow(last, 3, 3)?;
-    let norm = |v: &Tensor| -> Result<Tensor> { v.broadcast_div(&v.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?.maximum(1e-12)?) };
+    let norm = |v: &Tensor| -> Result<Tensor> {
+        v.broadcast_div(&v.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?.maximum(1e-12)?)
+    };
     let b1 = norm(&a1)?;
     let dot = (&b1 * &a2)?.sum_keepdim(D::Minus1)?;
     let b2 = norm(&(a2 - b1.broadcast_mul(&dot)?)?)?;
@@ -230,14 +295,24 @@ mod tests {
 
     #[test]
     fn zero_axis_angle_is_identity_6d() {
-        assert_eq!(axis_angle_to_rot6d([0.0; 3]), [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]);
+        assert_eq!(
+            axis_angle_to_rot6d([0.0; 3]),
+            [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]
+        );
     }
 
     #[test]
     fn stable_conversion_round_trips_near_pi_and_zero() {
-        for aa in [[0.3f32, -1.1, 0.7], [std::f32::consts::PI - 1e-4, 0.0, 0.0], [2.2, 2.2, 0.0001], [1e-7, 0.0, 0.0], [0.0, std::f32::consts::PI, 0.0]] {
+        for aa in [
+            [0.3f32, -1.1, 0.7],
+            [std::f32::consts::PI - 1e-4, 0.0, 0.0],
+            [2.2, 2.2, 0.0001],
+            [1e-7, 0.0, 0.0],
+            [0.0, std::f32::consts::PI, 0.0],
+        ] {
             let m = axis_angle_to_matrix(aa);
-            let back = axis_angle_to_matrix(quaternion_to_axis_angle(matrix_to_quaternion_stable(&m)));
+            let back =
+                axis_angle_to_matrix(quaternion_to_axis_angle(matrix_to_quaternion_stable(&m)));
             for (r, b) in m.iter().zip(&back) {
                 for (x, y) in r.iter().zip(b) {
                     assert!((x - y).abs() < 1e-5, "{aa:?}");

@@ -31,13 +31,27 @@ impl MultiheadAttention {
             candle_core::bail!("d_model {d} is not divisible by {n_head} heads");
         }
         let bound = (6.0 / (4 * d) as f64).sqrt();
-        let w = vb.get_with_hints((3 * d, d), "in_proj_weight", Init::Uniform { lo: -bound, up: bound })?;
+        let w = vb.get_with_hints(
+            (3 * d, d),
+            "in_proj_weight",
+            Init::Uniform {
+                lo: -bound,
+                up: bound,
+            },
+        )?;
         let b = vb.get_with_hints(3 * d, "in_proj_bias", Init::Const(0.0))?;
         let q = Linear::from_tensors(w.narrow(0, 0, d)?, Some(b.narrow(0, 0, d)?))?;
         let kv = Linear::from_tensors(w.narrow(0, d, 2 * d)?, Some(b.narrow(0, d, 2 * d)?))?;
         let qkv = Linear::from_tensors(w, Some(b))?;
         let out_proj = Linear::new(d, d, true, vb.pp("out_proj"))?;
-        Ok(Self { qkv, q, kv, out_proj, n_head, d })
+        Ok(Self {
+            qkv,
+            q,
+            kv,
+            out_proj,
+            n_head,
+            d,
+        })
     }
 
     /// Self-attention: `x [b, t, d]` -> `[b, t, d]`.
@@ -52,9 +66,25 @@ impl MultiheadAttention {
         if fast_path(&qkv) {
             let (b, t, _) = qkv.dims3()?;
             let o = with_f32(&qkv, |p| {
-                attention_span_raw(&Heads { q: p, k: &p[d..], v: &p[2 * d..], q_rs: 3 * d, kv_rs: 3 * d, b, tq: t, tk: t, h: self.n_head, dh: d / self.n_head }, span)
+                attention_span_raw(
+                    &Heads {
+                        q: p,
+                        k: &p[d..],
+                        v: &p[2 * d..],
+                        q_rs: 3 * d,
+                        kv_rs: 3 * d,
+                        b,
+                        tq: t,
+                        tk: t,
+                        h: self.n_head,
+                        dh: d / self.n_head,
+                    },
+                    span,
+                )
             })??;
-            return self.out_proj.forward(&Tensor::from_vec(o, (b, t, d), x.device())?);
+            return self
+                .out_proj
+                .forward(&Tensor::from_vec(o, (b, t, d), x.device())?);
         }
         let q = qkv.narrow(2, 0, d)?;
         let k = qkv.narrow(2, d, d)?;
@@ -70,7 +100,12 @@ impl MultiheadAttention {
 
     /// Cross-attention over the memory frames `span` allows (memory frame `j` is aligned with
     /// query frame `j`): `x [b, tq, d]`, `memory [b, tk, d]` -> `[b, tq, d]`.
-    pub fn cross_attention_span(&self, x: &Tensor, memory: &Tensor, span: AttentionSpan) -> Result<Tensor> {
+    pub fn cross_attention_span(
+        &self,
+        x: &Tensor,
+        memory: &Tensor,
+        span: AttentionSpan,
+    ) -> Result<Tensor> {
         let q = self.q.forward(x)?;
         let kv = self.kv.forward(memory)?;
         let d = self.d;
@@ -78,9 +113,27 @@ impl MultiheadAttention {
             let (b, tq, _) = q.dims3()?;
             let tk = kv.dim(1)?;
             let o = with_f32(&q, |qp| {
-                with_f32(&kv, |kvp| attention_span_raw(&Heads { q: qp, k: kvp, v: &kvp[d..], q_rs: d, kv_rs: 2 * d, b, tq, tk, h: self.n_head, dh: d / self.n_head }, span))
+                with_f32(&kv, |kvp| {
+                    attention_span_raw(
+                        &Heads {
+                            q: qp,
+                            k: kvp,
+                            v: &kvp[d..],
+                            q_rs: d,
+                            kv_rs: 2 * d,
+                            b,
+                            tq,
+                            tk,
+                            h: self.n_head,
+                            dh: d / self.n_head,
+                        },
+                        span,
+                    )
+                })
             })???;
-            return self.out_proj.forward(&Tensor::from_vec(o, (b, tq, d), x.device())?);
+            return self
+                .out_proj
+                .forward(&Tensor::from_vec(o, (b, tq, d), x.device())?);
         }
         let k = kv.narrow(2, 0, self.d)?;
         let v = kv.narrow(2, self.d, self.d)?;
@@ -93,35 +146,77 @@ impl MultiheadAttention {
     pub fn step_self(&self, x: &Tensor, caches: &mut [&mut KvCache]) -> Result<Tensor> {
         let qkv = self.qkv.forward(x)?;
         let d = self.d;
-        let o = with_f32(&qkv, |p| self.step_attend(caches, |i| (&p[i * 3 * d..i * 3 * d + d], &p[i * 3 * d + d..i * 3 * d + 2 * d], &p[i * 3 * d + 2 * d..i * 3 * d + 3 * d])))??;
-        self.out_proj.forward(&Tensor::from_vec(o, (caches.len(), d), x.device())?)
+        let o = with_f32(&qkv, |p| {
+            self.step_attend(caches, |i| {
+                (
+                    &p[i * 3 * d..i * 3 * d + d],
+                    &p[i * 3 * d + d..i * 3 * d + 2 * d],
+                    &p[i * 3 * d + 2 * d..i * 3 * d + 3 * d],
+                )
+            })
+        })??;
+        self.out_proj
+            .forward(&Tensor::from_vec(o, (caches.len(), d), x.device())?)
     }
 
     /// One streaming step of causal cross-attention: queries `x [n, d]`, this frame's memory
     /// `memory [n, d]` (appended to each session's cache) -> `[n, d]`.
-    pub fn step_cross(&self, x: &Tensor, memory: &Tensor, caches: &mut [&mut KvCache]) -> Result<Tensor> {
+    pub fn step_cross(
+        &self,
+        x: &Tensor,
+        memory: &Tensor,
+        caches: &mut [&mut KvCache],
+    ) -> Result<Tensor> {
         let q = self.q.forward(x)?;
         let kv = self.kv.forward(memory)?;
         let d = self.d;
-        let o = with_f32(&q, |qp| with_f32(&kv, |kvp| self.step_attend(caches, |i| (&qp[i * d..(i + 1) * d], &kvp[i * 2 * d..i * 2 * d + d], &kvp[i * 2 * d + d..(i + 1) * 2 * d]))))???;
-        self.out_proj.forward(&Tensor::from_vec(o, (caches.len(), d), x.device())?)
+        let o = with_f32(&q, |qp| {
+            with_f32(&kv, |kvp| {
+                self.step_attend(caches, |i| {
+                    (
+                        &qp[i * d..(i + 1) * d],
+                        &kvp[i * 2 * d..i * 2 * d + d],
+                        &kvp[i * 2 * d + d..(i + 1) * 2 * d],
+                    )
+                })
+            })
+        })???;
+        self.out_proj
+            .forward(&Tensor::from_vec(o, (caches.len(), d), x.device())?)
     }
 
-    fn step_attend<'a>(&self, caches: &mut [&mut KvCache], rows: impl Fn(usize) -> (&'a [f32], &'a [f32], &'a [f32])) -> Result<Vec<f32>> {
+    fn step_attend<'a>(
+        &self,
+        caches: &mut [&mut KvCache],
+        rows: impl Fn(usize) -> (&'a [f32], &'a [f32], &'a [f32]),
+    ) -> Result<Vec<f32>> {
         let d = self.d;
         let mut out = vec![0f32; caches.len() * d];
         let mut scratch = Vec::new();
         for (i, cache) in caches.iter_mut().enumerate() {
             let (q, k, v) = rows(i);
             cache.push(k, v)?;
-            attend_one(q, cache.keys(), cache.values(), self.n_head, &mut scratch, &mut out[i * d..(i + 1) * d]);
+            attend_one(
+                q,
+                cache.keys(),
+                cache.values(),
+                self.n_head,
+                &mut scratch,
+                &mut out[i * d..(i + 1) * d],
+            );
         }
         Ok(out)
     }
 
     /// Attention over projected `q [b, tq, d]`, `k, v [b, tk, d]`; `bias [tq, tk]` is added to
     /// the scores (use `-inf` to mask).
-    pub fn attend(&self, q: &Tensor, k: &Tensor, v: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    pub fn attend(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        bias: Option<&Tensor>,
+    ) -> Result<Tensor> {
         let (b, tq, d) = q.dims3()?;
         let tk = k.dim(1)?;
         let h = self.n_head;
@@ -152,11 +247,26 @@ pub enum AttentionSpan {
 
 impl AttentionSpan {
     /// The additive score mask `[tq, tk]` (0 or -inf), or None for [`Self::Full`].
-    pub fn bias(&self, tq: usize, tk: usize, device: &candle_core::Device) -> Result<Option<Tensor>> {
+    pub fn bias(
+        &self,
+        tq: usize,
+        tk: usize,
+        device: &candle_core::Device,
+    ) -> Result<Option<Tensor>> {
         match *self {
             AttentionSpan::Full => Ok(None),
             AttentionSpan::Causal { window } => {
-                let data: Vec<f32> = (0..tq).flat_map(|i| (0..tk).map(move |j| if j <= i && j + window > i { 0.0 } else { f32::NEG_INFINITY })).collect();
+                let data: Vec<f32> = (0..tq)
+                    .flat_map(|i| {
+                        (0..tk).map(move |j| {
+                            if j <= i && j + window > i {
+                                0.0
+                            } else {
+                                f32::NEG_INFINITY
+                            }
+                        })
+                    })
+                    .collect();
                 Ok(Some(Tensor::from_vec(data, (tq, tk), device)?))
             }
         }
@@ -181,7 +291,13 @@ pub struct KvCache {
 impl KvCache {
     /// An empty cache of `window` frames of width `d`.
     pub fn new(window: usize, d: usize) -> Self {
-        Self { window: window.max(1), d, k: Vec::with_capacity(window * d), v: Vec::with_capacity(window * d), next: 0 }
+        Self {
+            window: window.max(1),
+            d,
+            k: Vec::with_capacity(window * d),
+            v: Vec::with_capacity(window * d),
+            next: 0,
+        }
     }
 
     /// Frames held.
@@ -212,7 +328,12 @@ impl KvCache {
     /// Appends one frame's key and value, replacing the oldest beyond the window.
     pub fn push(&mut self, k: &[f32], v: &[f32]) -> Result<()> {
         if k.len() != self.d || v.len() != self.d {
-            candle_core::bail!("kv cache of width {} got rows of {} and {}", self.d, k.len(), v.len());
+            candle_core::bail!(
+                "kv cache of width {} got rows of {} and {}",
+                self.d,
+                k.len(),
+                v.len()
+            );
         }
         if self.len() < self.window {
             self.k.extend_from_slice(k);
@@ -297,7 +418,17 @@ pub(crate) fn attention_span_raw(a: &Heads, span: AttentionSpan) -> Result<Vec<f
             if k1 <= k0 {
                 candle_core::bail!("causal attention: query {i0} has no key (keys: {})", a.tk);
             }
-            let bias: Vec<f32> = (i0..i1).flat_map(|i| (k0..k1).map(move |j| if j <= i && j + window > i { 0.0 } else { f32::NEG_INFINITY })).collect();
+            let bias: Vec<f32> = (i0..i1)
+                .flat_map(|i| {
+                    (k0..k1).map(move |j| {
+                        if j <= i && j + window > i {
+                            0.0
+                        } else {
+                            f32::NEG_INFINITY
+                        }
+                    })
+                })
+                .collect();
             let heads = Heads {
                 q: &a.q[(bi * a.tq + i0) * a.q_rs..],
                 k: &a.k[(bi * a.tk + k0) * a.kv_rs..],
@@ -317,7 +448,10 @@ pub(crate) fn attention_span_raw(a: &Heads, span: AttentionSpan) -> Result<Vec<f
 
 /// True when `t` can take the raw-memory inference path.
 fn fast_path(t: &Tensor) -> bool {
-    !t.track_op() && t.device().is_cpu() && t.dtype() == candle_core::DType::F32 && t.is_contiguous()
+    !t.track_op()
+        && t.device().is_cpu()
+        && t.dtype() == candle_core::DType::F32
+        && t.is_contiguous()
 }
 
 /// Head views into projected activations: head `hh` of query row `(bi, i)` is
@@ -343,7 +477,9 @@ pub(crate) fn attention_raw(a: &Heads, bias: Option<&[f32]>) -> Result<Vec<f32>>
     use rayon::prelude::*;
     let d = a.h * a.dh;
     let scale = 1.0 / (a.dh as f32).sqrt();
-    let tasks: Vec<(usize, usize)> = (0..a.b).flat_map(|bi| (0..a.h).map(move |hh| (bi, hh))).collect();
+    let tasks: Vec<(usize, usize)> = (0..a.b)
+        .flat_map(|bi| (0..a.h).map(move |hh| (bi, hh)))
+        .collect();
     let one = |&(bi, hh): &(usize, usize)| -> Result<Vec<f32>> {
         let (tq, tk, dh) = (a.tq, a.tk, a.dh);
         let q = &a.q[bi * tq * a.q_rs + hh * dh..];
@@ -404,7 +540,11 @@ pub(crate) fn attention_raw(a: &Heads, bias: Option<&[f32]>) -> Result<Vec<f32>>
         Ok(out)
     };
     let work = a.b * a.h * a.tq * a.tk * a.dh;
-    let parts: Vec<Result<Vec<f32>>> = if tasks.len() > 1 && work >= 1 << 16 { tasks.par_iter().map(one).collect() } else { tasks.iter().map(one).collect() };
+    let parts: Vec<Result<Vec<f32>>> = if tasks.len() > 1 && work >= 1 << 16 {
+        tasks.par_iter().map(one).collect()
+    } else {
+        tasks.iter().map(one).collect()
+    };
     let mut o = vec![0f32; a.b * a.tq * d];
     for (&(bi, hh), part) in tasks.iter().zip(parts) {
         let part = part?;
@@ -425,7 +565,10 @@ struct FeedForward {
 
 impl FeedForward {
     fn new(d: usize, ff: usize, vb: &VarBuilder) -> Result<Self> {
-        Ok(Self { linear1: Linear::new(d, ff, true, vb.pp("linear1"))?, linear2: Linear::new(ff, d, true, vb.pp("linear2"))? })
+        Ok(Self {
+            linear1: Linear::new(d, ff, true, vb.pp("linear1"))?,
+            linear2: Linear::new(ff, d, true, vb.pp("linear2"))?,
+        })
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
@@ -461,13 +604,17 @@ impl TransformerEncoderLayer {
 
     /// `x [b, t, d]` -> `[b, t, d]` with self-attention over `span`.
     pub fn forward_span(&self, x: &Tensor, span: AttentionSpan) -> Result<Tensor> {
-        let x = self.norm1.forward(&(x + self.self_attn.self_attention_span(x, span)?)?)?;
+        let x = self
+            .norm1
+            .forward(&(x + self.self_attn.self_attention_span(x, span)?)?)?;
         self.norm2.forward(&(&x + self.ff.forward(&x)?)?)
     }
 
     /// One causal streaming step: `x [n, d]` (one frame of `n` sessions) -> `[n, d]`.
     pub fn step(&self, x: &Tensor, caches: &mut [&mut KvCache]) -> Result<Tensor> {
-        let x = self.norm1.forward(&(x + self.self_attn.step_self(x, caches)?)?)?;
+        let x = self
+            .norm1
+            .forward(&(x + self.self_attn.step_self(x, caches)?)?)?;
         self.norm2.forward(&(&x + self.ff.forward(&x)?)?)
     }
 }
@@ -504,15 +651,29 @@ impl TransformerDecoderLayer {
 
     /// As [`Self::forward`] with both attentions over `span` (memory frame-aligned with `x`).
     pub fn forward_span(&self, x: &Tensor, memory: &Tensor, span: AttentionSpan) -> Result<Tensor> {
-        let x = self.norm1.forward(&(x + self.self_attn.self_attention_span(x, span)?)?)?;
-        let x = self.norm2.forward(&(&x + self.multihead_attn.cross_attention_span(&x, memory, span)?)?)?;
+        let x = self
+            .norm1
+            .forward(&(x + self.self_attn.self_attention_span(x, span)?)?)?;
+        let x = self
+            .norm2
+            .forward(&(&x + self.multihead_attn.cross_attention_span(&x, memory, span)?)?)?;
         self.norm3.forward(&(&x + self.ff.forward(&x)?)?)
     }
 
     /// One causal streaming step: `x, memory [n, d]` -> `[n, d]`.
-    pub fn step(&self, x: &Tensor, memory: &Tensor, self_caches: &mut [&mut KvCache], cross_caches: &mut [&mut KvCache]) -> Result<Tensor> {
-        let x = self.norm1.forward(&(x + self.self_attn.step_self(x, self_caches)?)?)?;
-        let x = self.norm2.forward(&(&x + self.multihead_attn.step_cross(&x, memory, cross_caches)?)?)?;
+    pub fn step(
+        &self,
+        x: &Tensor,
+        memory: &Tensor,
+        self_caches: &mut [&mut KvCache],
+        cross_caches: &mut [&mut KvCache],
+    ) -> Result<Tensor> {
+        let x = self
+            .norm1
+            .forward(&(x + self.self_attn.step_self(x, self_caches)?)?)?;
+        let x = self
+            .norm2
+            .forward(&(&x + self.multihead_attn.step_cross(&x, memory, cross_caches)?)?)?;
         self.norm3.forward(&(&x + self.ff.forward(&x)?)?)
     }
 }
@@ -540,7 +701,12 @@ impl PeriodicPositionalEncoding {
     }
 
     /// The table `[1, len, d]`.
-    pub fn table(d: usize, period: usize, len: usize, device: &candle_core::Device) -> Result<Tensor> {
+    pub fn table(
+        d: usize,
+        period: usize,
+        len: usize,
+        device: &candle_core::Device,
+    ) -> Result<Tensor> {
         let mut data = vec![0f32; len * d];
         for p in 0..len {
             let pos = (p % period) as f32;
@@ -570,7 +736,9 @@ impl PeriodicPositionalEncoding {
         let period = period.clamp(1, self.len());
         let idx: Vec<u32> = positions.iter().map(|&p| (p % period) as u32).collect();
         let n = idx.len();
-        self.pe.squeeze(0)?.index_select(&Tensor::from_vec(idx, n, self.pe.device())?, 0)
+        self.pe
+            .squeeze(0)?
+            .index_select(&Tensor::from_vec(idx, n, self.pe.device())?, 0)
     }
 
     /// `x [b, t, d]` -> `x + pe[(start + i) % period]` for frame `i`: the encoding of the
@@ -587,7 +755,10 @@ impl PeriodicPositionalEncoding {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let t = x.dim(1)?;
         if t > self.len() {
-            candle_core::bail!("sequence of {t} frames is longer than the positional table ({})", self.len());
+            candle_core::bail!(
+                "sequence of {t} frames is longer than the positional table ({})",
+                self.len()
+            );
         }
         x.broadcast_add(&self.pe.narrow(1, 0, t)?)
     }
@@ -603,7 +774,10 @@ pub struct Mlp {
 impl Mlp {
     /// Loads `mlp.0` and `mlp.2` under `vb`.
     pub fn new(in_dim: usize, hidden: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { fc0: Linear::new(in_dim, hidden, true, vb.pp("mlp.0"))?, fc2: Linear::new(hidden, out_dim, true, vb.pp("mlp.2"))? })
+        Ok(Self {
+            fc0: Linear::new(in_dim, hidden, true, vb.pp("mlp.0"))?,
+            fc2: Linear::new(hidden, out_dim, true, vb.pp("mlp.2"))?,
+        })
     }
 }
 

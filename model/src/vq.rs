@@ -52,7 +52,12 @@ impl ConvStackState {
 }
 
 /// Steps conv number `j` of every stream's stack: `x [n, in]` -> `[n, out]`.
-fn step_conv(conv: &Conv1d, j: usize, x: &[f32], states: &mut [&mut ConvStackState]) -> Result<Vec<f32>> {
+fn step_conv(
+    conv: &Conv1d,
+    j: usize,
+    x: &[f32],
+    states: &mut [&mut ConvStackState],
+) -> Result<Vec<f32>> {
     let mut cs: Vec<&mut ConvState> = states.iter_mut().map(|s| &mut s.convs[j]).collect();
     let (y, ready) = conv.step_multi(x, &mut cs)?;
     if ready.iter().any(|r| !r) {
@@ -79,7 +84,10 @@ pub struct ResBlock {
 impl ResBlock {
     /// Loads `model.0` and `model.2` under `vb`.
     pub fn new(c: usize, causal: bool, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { conv0: conv3(c, c, causal, vb.pp("model.0"))?, conv2: conv3(c, c, causal, vb.pp("model.2"))? })
+        Ok(Self {
+            conv0: conv3(c, c, causal, vb.pp("model.0"))?,
+            conv2: conv3(c, c, causal, vb.pp("model.2"))?,
+        })
     }
 
     fn convs(&self) -> [&Conv1d; 2] {
@@ -101,7 +109,9 @@ impl ResBlock {
 impl Module for ResBlock {
     /// `[batch, frames, c]` -> same.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        x + self.conv2.forward_time_major(&leaky_relu(&self.conv0.forward_time_major(x)?, SLOPE)?)?
+        x + self
+            .conv2
+            .forward_time_major(&leaky_relu(&self.conv0.forward_time_major(x)?, SLOPE)?)?
     }
 }
 
@@ -113,11 +123,20 @@ pub struct VqEncoder {
 
 impl VqEncoder {
     /// Loads `main.{3i}` (conv) and `main.{3i+2}` (ResBlock) for `i < layers` under `vb`.
-    pub fn new(layers: usize, in_dim: usize, width: usize, causal: bool, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        layers: usize,
+        in_dim: usize,
+        width: usize,
+        causal: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let mut stages = Vec::with_capacity(layers);
         for i in 0..layers {
             let c_in = if i == 0 { in_dim } else { width };
-            stages.push((conv3(c_in, width, causal, vb.pp(format!("main.{}", 3 * i)))?, ResBlock::new(width, causal, vb.pp(format!("main.{}", 3 * i + 2)))?));
+            stages.push((
+                conv3(c_in, width, causal, vb.pp(format!("main.{}", 3 * i)))?,
+                ResBlock::new(width, causal, vb.pp(format!("main.{}", 3 * i + 2)))?,
+            ));
         }
         Ok(Self { stages })
     }
@@ -166,14 +185,33 @@ pub struct VqDecoder {
 
 impl VqDecoder {
     /// Loads `main.0`, `main.1` (ResBlocks), `main.{2+2i}` (convs) and `main.{2+2n}` under `vb`.
-    pub fn new(layers: usize, width: usize, out_dim: usize, causal: bool, vb: VarBuilder) -> Result<Self> {
-        let res = [ResBlock::new(width, causal, vb.pp("main.0"))?, ResBlock::new(width, causal, vb.pp("main.1"))?];
+    pub fn new(
+        layers: usize,
+        width: usize,
+        out_dim: usize,
+        causal: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let res = [
+            ResBlock::new(width, causal, vb.pp("main.0"))?,
+            ResBlock::new(width, causal, vb.pp("main.1"))?,
+        ];
         let mut convs = Vec::with_capacity(layers);
         for i in 0..layers {
             let c_out = if i + 1 == layers { out_dim } else { width };
-            convs.push(conv3(width, c_out, causal, vb.pp(format!("main.{}", 2 + 2 * i)))?);
+            convs.push(conv3(
+                width,
+                c_out,
+                causal,
+                vb.pp(format!("main.{}", 2 + 2 * i)),
+            )?);
         }
-        let last = conv3(out_dim, out_dim, causal, vb.pp(format!("main.{}", 2 + 2 * layers)))?;
+        let last = conv3(
+            out_dim,
+            out_dim,
+            causal,
+            vb.pp(format!("main.{}", 2 + 2 * layers)),
+        )?;
         Ok(Self { res, convs, last })
     }
 
@@ -239,7 +277,14 @@ impl Quantizer {
     /// Loads `embedding.weight [codes, width]` under `vb`.
     pub fn new(codes: usize, width: usize, beta: f64, vb: VarBuilder) -> Result<Self> {
         let bound = 1.0 / codes as f64;
-        let embedding = vb.pp("embedding").get_with_hints((codes, width), "weight", Init::Uniform { lo: -bound, up: bound })?;
+        let embedding = vb.pp("embedding").get_with_hints(
+            (codes, width),
+            "weight",
+            Init::Uniform {
+                lo: -bound,
+                up: bound,
+            },
+        )?;
         Ok(Self { embedding, beta })
     }
 
@@ -263,7 +308,9 @@ impl Quantizer {
     pub fn get_codebook_entry(&self, indices: &Tensor) -> Result<Tensor> {
         let (b, t) = indices.dims2()?;
         let flat = indices.flatten_all()?.to_dtype(DType::U32)?;
-        self.embedding.index_select(&flat, 0)?.reshape((b, t, self.embedding.dim(1)?))
+        self.embedding
+            .index_select(&flat, 0)?
+            .reshape((b, t, self.embedding.dim(1)?))
     }
 
     /// Quantises `z [batch, frames, width]` (loss, straight-through latents, indices, perplexity).
@@ -271,7 +318,8 @@ impl Quantizer {
         let (b, t, _) = z.dims3()?;
         let idx = self.map2index(z)?;
         let zq = self.get_codebook_entry(&idx)?;
-        let loss = ((&zq - z.detach())?.sqr()?.mean_all()? + ((zq.detach() - z)?.sqr()?.mean_all()? * self.beta)?)?;
+        let loss = ((&zq - z.detach())?.sqr()?.mean_all()?
+            + ((zq.detach() - z)?.sqr()?.mean_all()? * self.beta)?)?;
         let z_q = (z + (&zq - z)?.detach())?;
         let indices = idx.flatten_all()?;
         let codes = self.embedding.dim(0)?;
@@ -280,9 +328,18 @@ impl Quantizer {
             counts[i as usize] += 1.0;
         }
         let n = (b * t) as f32;
-        let entropy: f32 = counts.iter().map(|&c| c / n).map(|p| p * (p + 1e-10).ln()).sum();
+        let entropy: f32 = counts
+            .iter()
+            .map(|&c| c / n)
+            .map(|p| p * (p + 1e-10).ln())
+            .sum();
         let perplexity = Tensor::new((-entropy).exp(), z.device())?;
-        Ok(Quantized { embedding_loss: loss, z_q, indices, perplexity })
+        Ok(Quantized {
+            embedding_loss: loss,
+            z_q,
+            indices,
+            perplexity,
+        })
     }
 }
 
@@ -316,7 +373,13 @@ impl VqVae {
             cfg,
             encoder: VqEncoder::new(cfg.layers, cfg.dims, cfg.width, false, vb.pp("encoder"))?,
             quantizer: Quantizer::new(cfg.codebook, cfg.width, cfg.beta, vb.pp("quantizer"))?,
-            decoder: VqDecoder::new(cfg.layers, cfg.width, cfg.dims, cfg.causal, vb.pp("decoder"))?,
+            decoder: VqDecoder::new(
+                cfg.layers,
+                cfg.width,
+                cfg.dims,
+                cfg.causal,
+                vb.pp("decoder"),
+            )?,
         })
     }
 
@@ -347,7 +410,8 @@ impl VqVae {
 
     /// Decodes code indices `[batch, frames]` -> `[batch, frames, dims]`.
     pub fn decode(&self, indices: &Tensor) -> Result<Tensor> {
-        self.decoder.forward(&self.quantizer.get_codebook_entry(indices)?)
+        self.decoder
+            .forward(&self.quantizer.get_codebook_entry(indices)?)
     }
 
     /// Decodes latents `[batch, frames, width]` (quantised or not) -> `[batch, frames, dims]`.
@@ -364,7 +428,12 @@ impl VqVae {
     pub fn forward(&self, x: &Tensor) -> Result<VqVaeOutput> {
         let q = self.quantizer.forward(&self.encoder.forward(x)?)?;
         let rec_pose = self.decoder.forward(&q.z_q)?;
-        Ok(VqVaeOutput { poses_feat: q.z_q, embedding_loss: q.embedding_loss, perplexity: q.perplexity, rec_pose })
+        Ok(VqVaeOutput {
+            poses_feat: q.z_q,
+            embedding_loss: q.embedding_loss,
+            perplexity: q.perplexity,
+            rec_pose,
+        })
     }
 }
 
@@ -380,8 +449,20 @@ impl Vae {
     /// global-motion autoencoder runs at inference, encoder included).
     pub fn new(cfg: VqConfig, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            encoder: VqEncoder::new(cfg.layers, cfg.dims, cfg.width, cfg.causal, vb.pp("encoder"))?,
-            decoder: VqDecoder::new(cfg.layers, cfg.width, cfg.dims, cfg.causal, vb.pp("decoder"))?,
+            encoder: VqEncoder::new(
+                cfg.layers,
+                cfg.dims,
+                cfg.width,
+                cfg.causal,
+                vb.pp("encoder"),
+            )?,
+            decoder: VqDecoder::new(
+                cfg.layers,
+                cfg.width,
+                cfg.dims,
+                cfg.causal,
+                vb.pp("decoder"),
+            )?,
         })
     }
 

@@ -34,14 +34,16 @@ impl Weights {
     /// Reads every tensor of a safetensors file onto `device`.
     pub fn from_safetensors(path: impl AsRef<Path>, device: &Device) -> Result<Self> {
         let path = path.as_ref();
-        let tensors = candle_core::safetensors::load(path, device).map_err(|e| ModelError::file(path, e))?;
+        let tensors =
+            candle_core::safetensors::load(path, device).map_err(|e| ModelError::file(path, e))?;
         Ok(Self { tensors })
     }
 
     /// Reads every tensor of safetensors bytes (an embedded file) onto `device`; `name`
     /// labels errors.
     pub fn from_safetensors_bytes(bytes: &[u8], name: &str, device: &Device) -> Result<Self> {
-        let tensors = candle_core::safetensors::load_buffer(bytes, device).map_err(|e| ModelError::file(Path::new(name), e))?;
+        let tensors = candle_core::safetensors::load_buffer(bytes, device)
+            .map_err(|e| ModelError::file(Path::new(name), e))?;
         Ok(Self { tensors })
     }
 
@@ -57,11 +59,17 @@ impl Weights {
             Ok(_) | Err(_) => read(None).map_err(|e| ModelError::file(path, e))?,
         };
         if pairs.is_empty() {
-            return Err(ModelError::file(path, "no tensors found (expected a `model_state` state dict)"));
+            return Err(ModelError::file(
+                path,
+                "no tensors found (expected a `model_state` state dict)",
+            ));
         }
         let mut tensors = HashMap::with_capacity(pairs.len());
         for (name, tensor) in pairs {
-            let name = name.strip_prefix("module.").map(str::to_owned).unwrap_or(name);
+            let name = name
+                .strip_prefix("module.")
+                .map(str::to_owned)
+                .unwrap_or(name);
             let tensor = tensor.to_device(device)?;
             tensors.insert(name, tensor);
         }
@@ -75,7 +83,10 @@ impl Weights {
         match path.extension().and_then(|e| e.to_str()) {
             Some("safetensors") => Self::from_safetensors(path, device),
             Some("bin" | "pt" | "pth") => Self::from_pytorch(path, device),
-            _ => Err(ModelError::file(path, "unknown checkpoint extension (expected .safetensors, .bin, .pt or .pth)")),
+            _ => Err(ModelError::file(
+                path,
+                "unknown checkpoint extension (expected .safetensors, .bin, .pt or .pth)",
+            )),
         }
     }
 
@@ -119,7 +130,12 @@ impl Weights {
     /// Builds a module strictly: `build` receives a [`VarBuilder`] over these tensors
     /// (converted to `dtype` on `device`); a missing tensor, a shape mismatch or a tensor that
     /// `build` never asked for is an error naming it.
-    pub fn build<M>(&self, dtype: DType, device: &Device, build: impl FnOnce(VarBuilder) -> candle_core::Result<M>) -> Result<M> {
+    pub fn build<M>(
+        &self,
+        dtype: DType,
+        device: &Device,
+        build: impl FnOnce(VarBuilder) -> candle_core::Result<M>,
+    ) -> Result<M> {
         let backend = Tracking {
             tensors: self.tensors.clone(),
             used: Arc::new(Mutex::new(BTreeSet::new())),
@@ -146,7 +162,10 @@ impl Weights {
             unexpected.sort();
             let count = unexpected.len();
             unexpected.truncate(20);
-            return Err(ModelError::UnexpectedWeights { count, shown: unexpected });
+            return Err(ModelError::UnexpectedWeights {
+                count,
+                shown: unexpected,
+            });
         }
         Ok(module)
     }
@@ -176,9 +195,19 @@ impl Tracking {
 }
 
 impl SimpleBackend for Tracking {
-    fn get(&self, s: Shape, name: &str, _h: candle_nn::Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        _h: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         let Some(t) = self.tensors.get(name) else {
-            return Err(self.record(ModelError::MissingWeight { name: name.to_owned(), expected: s.dims().to_vec() }));
+            return Err(self.record(ModelError::MissingWeight {
+                name: name.to_owned(),
+                expected: s.dims().to_vec(),
+            }));
         };
         if t.shape() != &s {
             return Err(self.record(ModelError::ShapeMismatch {
@@ -193,7 +222,10 @@ impl SimpleBackend for Tracking {
 
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
         let Some(t) = self.tensors.get(name) else {
-            return Err(self.record(ModelError::MissingWeight { name: name.to_owned(), expected: vec![] }));
+            return Err(self.record(ModelError::MissingWeight {
+                name: name.to_owned(),
+                expected: vec![],
+            }));
         };
         self.mark(name);
         t.to_dtype(dtype)?.to_device(dev)
@@ -241,7 +273,14 @@ impl SplitMix {
 }
 
 impl SimpleBackend for Seeded {
-    fn get(&self, s: Shape, name: &str, h: candle_nn::Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+    fn get(
+        &self,
+        s: Shape,
+        name: &str,
+        h: candle_nn::Init,
+        dtype: DType,
+        dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         let mut hash = self.seed ^ 0xCBF2_9CE4_8422_2325;
         for b in name.bytes() {
             hash = (hash ^ b as u64).wrapping_mul(0x0100_0000_01B3);
@@ -250,18 +289,29 @@ impl SimpleBackend for Seeded {
         let n = s.elem_count();
         let data: Vec<f32> = match h {
             candle_nn::Init::Const(c) => vec![c as f32; n],
-            candle_nn::Init::Uniform { lo, up } => (0..n).map(|_| (lo + (up - lo) * rng.next_f64()) as f32).collect(),
-            candle_nn::Init::Randn { mean, stdev } => (0..n).map(|_| (mean + stdev * rng.normal()) as f32).collect(),
+            candle_nn::Init::Uniform { lo, up } => (0..n)
+                .map(|_| (lo + (up - lo) * rng.next_f64()) as f32)
+                .collect(),
+            candle_nn::Init::Randn { mean, stdev } => (0..n)
+                .map(|_| (mean + stdev * rng.normal()) as f32)
+                .collect(),
             candle_nn::Init::Kaiming { .. } => {
                 let fan_in = s.dims().iter().skip(1).product::<usize>().max(1) as f64;
                 let bound = (3.0 / fan_in).sqrt();
-                (0..n).map(|_| (bound * (2.0 * rng.next_f64() - 1.0)) as f32).collect()
+                (0..n)
+                    .map(|_| (bound * (2.0 * rng.next_f64() - 1.0)) as f32)
+                    .collect()
             }
         };
         Tensor::from_vec(data, s, dev)?.to_dtype(dtype)
     }
 
-    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+    fn get_unchecked(
+        &self,
+        name: &str,
+        _dtype: DType,
+        _dev: &Device,
+    ) -> candle_core::Result<Tensor> {
         candle_core::bail!("seeded weights have no shape for `{name}`")
     }
 

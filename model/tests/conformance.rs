@@ -9,19 +9,31 @@ use mambatalk_model::fixture::{Fixture, FixtureModule, check};
 use mambatalk_model::weights::Weights;
 
 fn fixture_path(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(format!("{name}.safetensors"))
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(format!("{name}.safetensors"))
 }
 
 /// Loads fixture `name`, runs `module` on it and asserts every output is within tolerance.
 fn conform(name: &str, module: FixtureModule) {
-    let fx = Fixture::load(fixture_path(name)).unwrap_or_else(|e| panic!("cannot load fixture {name}: {e}"));
+    let fx = Fixture::load(fixture_path(name))
+        .unwrap_or_else(|e| panic!("cannot load fixture {name}: {e}"));
     let results = check(module, &fx).unwrap_or_else(|e| panic!("{name}: {e}"));
     let mut report = String::new();
     for r in &results {
-        report.push_str(&format!("  {:<60} {:>10.3e} (tol {:.0e}){}\n", r.name, r.diff, r.tolerance, if r.passed() { "" } else { "  FAIL" }));
+        report.push_str(&format!(
+            "  {:<60} {:>10.3e} (tol {:.0e}){}\n",
+            r.name,
+            r.diff,
+            r.tolerance,
+            if r.passed() { "" } else { "  FAIL" }
+        ));
     }
     println!("{name}:\n{report}");
-    assert!(results.iter().all(|r| r.passed()), "{name} is out of tolerance:\n{report}");
+    assert!(
+        results.iter().all(|r| r.passed()),
+        "{name} is out of tolerance:\n{report}"
+    );
 }
 
 #[test]
@@ -108,10 +120,20 @@ fn rotations() {
 fn official_format_bin_keys_match_the_state_dict() {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
     for name in ["mambatalk_small", "vqvae_face"] {
-        let w = Weights::from_pytorch(dir.join(format!("{name}_official_format.bin")), &candle_core::Device::Cpu).expect("load .bin");
-        let sidecar = std::fs::read_to_string(dir.join(format!("{name}.json"))).expect("json sidecar");
+        let w = Weights::from_pytorch(
+            dir.join(format!("{name}_official_format.bin")),
+            &candle_core::Device::Cpu,
+        )
+        .expect("load .bin");
+        let sidecar =
+            std::fs::read_to_string(dir.join(format!("{name}.json"))).expect("json sidecar");
         let meta: serde_json::Value = serde_json::from_str(&sidecar).expect("parse sidecar");
-        let mut expected: Vec<String> = meta["weights"].as_object().expect("weights listing").keys().cloned().collect();
+        let mut expected: Vec<String> = meta["weights"]
+            .as_object()
+            .expect("weights listing")
+            .keys()
+            .cloned()
+            .collect();
         expected.sort();
         assert_eq!(w.names(), expected, "{name}");
     }

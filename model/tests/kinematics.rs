@@ -15,7 +15,10 @@ struct Lcg(u64);
 
 impl Lcg {
     fn next(&mut self) -> f32 {
-        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        self.0 = self
+            .0
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
         ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
     }
 }
@@ -30,7 +33,10 @@ fn close(a: [f32; 3], b: [f32; 3], tol: f32) -> bool {
 
 /// A fresh scratch directory under the system temp dir.
 fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("mambatalk-kinematics-{}-{name}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!(
+        "mambatalk-kinematics-{}-{name}",
+        std::process::id()
+    ));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     dir
@@ -49,18 +55,42 @@ fn write_npz(path: &Path, entries: &[(&str, Entry)]) {
     let opts = npyz::zip::write::FileOptions::default;
     for (name, entry) in entries {
         match entry {
-            Entry::F32(shape, data) => {
-                npz.array::<f32>(name, opts()).unwrap().default_dtype().shape(shape).begin_nd().unwrap().extend(data.iter().copied()).unwrap()
-            }
-            Entry::F64(shape, data) => {
-                npz.array::<f64>(name, opts()).unwrap().default_dtype().shape(shape).begin_nd().unwrap().extend(data.iter().copied()).unwrap()
-            }
-            Entry::I64(shape, data) => {
-                npz.array::<i64>(name, opts()).unwrap().default_dtype().shape(shape).begin_nd().unwrap().extend(data.iter().copied()).unwrap()
-            }
+            Entry::F32(shape, data) => npz
+                .array::<f32>(name, opts())
+                .unwrap()
+                .default_dtype()
+                .shape(shape)
+                .begin_nd()
+                .unwrap()
+                .extend(data.iter().copied())
+                .unwrap(),
+            Entry::F64(shape, data) => npz
+                .array::<f64>(name, opts())
+                .unwrap()
+                .default_dtype()
+                .shape(shape)
+                .begin_nd()
+                .unwrap()
+                .extend(data.iter().copied())
+                .unwrap(),
+            Entry::I64(shape, data) => npz
+                .array::<i64>(name, opts())
+                .unwrap()
+                .default_dtype()
+                .shape(shape)
+                .begin_nd()
+                .unwrap()
+                .extend(data.iter().copied())
+                .unwrap(),
             Entry::Str(s) => {
                 let dtype = npyz::DType::Plain(format!("<U{}", s.chars().count()).parse().unwrap());
-                let mut w = npz.array::<str>(name, opts()).unwrap().dtype(dtype).shape(&[]).begin_nd().unwrap();
+                let mut w = npz
+                    .array::<str>(name, opts())
+                    .unwrap()
+                    .dtype(dtype)
+                    .shape(&[])
+                    .begin_nd()
+                    .unwrap();
                 w.push(s).unwrap();
                 w.finish().unwrap();
             }
@@ -85,9 +115,18 @@ fn fake_model(rng: &mut Lcg) -> Vec<(&'static str, Entry)> {
     let hand = |rng: &mut Lcg| (0..45).map(|_| 0.2 * rng.next()).collect::<Vec<f32>>();
     vec![
         ("v_template", Entry::F32(vec![V as u64, 3], template)),
-        ("shapedirs", Entry::F64(vec![V as u64, 3, S as u64], shapedirs)),
-        ("J_regressor", Entry::F64(vec![NUM_JOINTS as u64, V as u64], regressor)),
-        ("kintree_table", Entry::I64(vec![2, NUM_JOINTS as u64], kintree)),
+        (
+            "shapedirs",
+            Entry::F64(vec![V as u64, 3, S as u64], shapedirs),
+        ),
+        (
+            "J_regressor",
+            Entry::F64(vec![NUM_JOINTS as u64, V as u64], regressor),
+        ),
+        (
+            "kintree_table",
+            Entry::I64(vec![2, NUM_JOINTS as u64], kintree),
+        ),
         ("hands_meanl", Entry::F32(vec![45], hand(rng))),
         ("hands_meanr", Entry::F32(vec![45], hand(rng))),
         ("gender", Entry::Str("neutral")),
@@ -110,7 +149,14 @@ fn zero_pose_gives_the_rest_table() {
     let joints = sk.forward(&[0.0; POSE_AA_DIMS], trans);
     assert_eq!(joints.len(), NUM_JOINTS);
     for (j, (p, r)) in joints.iter().zip(sk.rest()).enumerate() {
-        assert!(close(*p, [r[0] + trans[0], r[1] + trans[1], r[2] + trans[2]], 1e-6), "joint {j}");
+        assert!(
+            close(
+                *p,
+                [r[0] + trans[0], r[1] + trans[1], r[2] + trans[2]],
+                1e-6
+            ),
+            "joint {j}"
+        );
     }
     // The documented frame: pelvis near (0.003, -0.351, 0.012), head above, feet below.
     assert!(close(sk.rest()[0], [0.0031, -0.3514, 0.0120], 1e-4));
@@ -127,10 +173,22 @@ fn root_rotation_rotates_all_joints() {
     let joints = sk.forward(&pose, trans);
     let rest = sk.rest();
     for j in 0..NUM_JOINTS {
-        let d = [rest[j][0] - rest[0][0], rest[j][1] - rest[0][1], rest[j][2] - rest[0][2]];
+        let d = [
+            rest[j][0] - rest[0][0],
+            rest[j][1] - rest[0][1],
+            rest[j][2] - rest[0][2],
+        ];
         // R_y(90°) maps (x, y, z) to (z, y, -x).
-        let expected = [rest[0][0] + d[2] + trans[0], rest[0][1] + d[1] + trans[1], rest[0][2] - d[0] + trans[2]];
-        assert!(close(joints[j], expected, 1e-5), "joint {j}: {:?} vs {expected:?}", joints[j]);
+        let expected = [
+            rest[0][0] + d[2] + trans[0],
+            rest[0][1] + d[1] + trans[1],
+            rest[0][2] - d[0] + trans[2],
+        ];
+        assert!(
+            close(joints[j], expected, 1e-5),
+            "joint {j}: {:?} vs {expected:?}",
+            joints[j]
+        );
     }
     // The left wrist (x > 0 at rest) now points along -z.
     assert!(joints[20][2] - joints[0][2] < -0.6);
@@ -149,7 +207,10 @@ fn bone_lengths_are_preserved_under_random_poses() {
         for j in 1..NUM_JOINTS {
             let p = sk.parents()[j] as usize;
             let (posed, unposed) = (dist(joints[j], joints[p]), dist(rest[j], rest[p]));
-            assert!((posed - unposed).abs() < 1e-5, "bone {p}->{j}: {posed} vs {unposed}");
+            assert!(
+                (posed - unposed).abs() < 1e-5,
+                "bone {p}->{j}: {posed} vs {unposed}"
+            );
         }
     }
 }
@@ -175,12 +236,24 @@ fn batch_matches_single_frames() {
     let batch = sk.forward_batch(&poses, &trans).unwrap();
     assert_eq!(batch.len(), 3 * NUM_JOINTS * 3);
     for t in 0..3 {
-        let single: Vec<f32> =
-            sk.forward(&poses[t * 165..(t + 1) * 165], [trans[3 * t], trans[3 * t + 1], trans[3 * t + 2]]).into_iter().flatten().collect();
+        let single: Vec<f32> = sk
+            .forward(
+                &poses[t * 165..(t + 1) * 165],
+                [trans[3 * t], trans[3 * t + 1], trans[3 * t + 2]],
+            )
+            .into_iter()
+            .flatten()
+            .collect();
         assert_eq!(&batch[t * 165..(t + 1) * 165], &single[..]);
     }
-    assert!(matches!(sk.forward_batch(&poses, &trans[..6]), Err(ModelError::Input(_))));
-    assert!(matches!(sk.forward_batch(&poses[..100], &trans[..3]), Err(ModelError::Input(_))));
+    assert!(matches!(
+        sk.forward_batch(&poses, &trans[..6]),
+        Err(ModelError::Input(_))
+    ));
+    assert!(matches!(
+        sk.forward_batch(&poses[..100], &trans[..3]),
+        Err(ModelError::Input(_))
+    ));
 }
 
 /// Contacts follow the per-frame displacement of joints 7, 8, 10, 11 against 0.01 m.
@@ -207,7 +280,11 @@ fn foot_contacts_on_a_hand_built_trajectory() {
     let column = |k: usize| (0..frames).map(|t| c[4 * t + k]).collect::<Vec<_>>();
     assert_eq!(column(0), [0.0, 0.0, 1.0, 1.0, 1.0], "left ankle");
     assert_eq!(column(1), [1.0; 5], "right ankle");
-    assert_eq!(column(2), [1.0, 1.0, 1.0, 0.0, 1.0], "left foot; the last frame is always 1");
+    assert_eq!(
+        column(2),
+        [1.0, 1.0, 1.0, 0.0, 1.0],
+        "left foot; the last frame is always 1"
+    );
     assert_eq!(column(3), [1.0; 5], "right foot");
 }
 
@@ -224,10 +301,16 @@ fn smplx_npz_loader_on_a_synthetic_model() {
     let betas = [0.5f32, -1.0, 2.0, 0.25, 9.0]; // one more than S: ignored
     let expected = |with_betas: bool| -> Vec<[f32; 3]> {
         let vert = |v: usize, k: usize| {
-            let shape: f32 = if with_betas { (0..S).map(|s| dirs[(v * 3 + k) * S + s] * betas[s]).sum() } else { 0.0 };
+            let shape: f32 = if with_betas {
+                (0..S).map(|s| dirs[(v * 3 + k) * S + s] * betas[s]).sum()
+            } else {
+                0.0
+            };
             template[v * 3 + k] + shape
         };
-        (0..NUM_JOINTS).map(|j| [0, 1, 2].map(|k| 0.25 * vert(j, k) + 0.75 * vert((j + 7) % V, k))).collect()
+        (0..NUM_JOINTS)
+            .map(|j| [0, 1, 2].map(|k| 0.25 * vert(j, k) + 0.75 * vert((j + 7) % V, k)))
+            .collect()
     };
 
     let sk = Skeleton::from_smplx_npz(&path, None).unwrap();
@@ -268,7 +351,10 @@ fn file_error(result: Result<Skeleton, ModelError>) -> String {
 fn smplx_npz_missing_key() {
     let dir = scratch("missing");
     let path = dir.join("model.npz");
-    let entries: Vec<_> = fake_model(&mut Lcg(5)).into_iter().filter(|(k, _)| *k != "J_regressor").collect();
+    let entries: Vec<_> = fake_model(&mut Lcg(5))
+        .into_iter()
+        .filter(|(k, _)| *k != "J_regressor")
+        .collect();
     write_npz(&path, &entries);
     let reason = file_error(Skeleton::from_smplx_npz(&path, None));
     assert!(reason.contains("missing array `J_regressor`"), "{reason}");
@@ -284,7 +370,10 @@ fn smplx_npz_wrong_shape() {
     entries[0].1 = Entry::F32(vec![V as u64, 2], vec![0.0; V * 2]);
     write_npz(&path, &entries);
     let reason = file_error(Skeleton::from_smplx_npz(&path, None));
-    assert!(reason.contains("`v_template` has shape [80, 2], expected [N, 3]"), "{reason}");
+    assert!(
+        reason.contains("`v_template` has shape [80, 2], expected [N, 3]"),
+        "{reason}"
+    );
 
     let mut entries = fake_model(&mut Lcg(5));
     entries[2].1 = Entry::F64(vec![20, V as u64], vec![0.0; 20 * V]);
@@ -313,13 +402,19 @@ fn smplx_npz_bad_dtype_and_not_an_npz() {
     entries[2].1 = Entry::Str("sparse");
     write_npz(&path, &entries);
     let reason = file_error(Skeleton::from_smplx_npz(&path, None));
-    assert!(reason.contains("`J_regressor` has dtype `<U6`, expected a dense numeric array"), "{reason}");
+    assert!(
+        reason.contains("`J_regressor` has dtype `<U6`, expected a dense numeric array"),
+        "{reason}"
+    );
 
     let junk = dir.join("junk.npz");
     std::fs::write(&junk, b"definitely not a zip archive").unwrap();
     let reason = file_error(Skeleton::from_smplx_npz(&junk, None));
     assert!(reason.contains("not a readable npz"), "{reason}");
-    assert!(matches!(Skeleton::from_smplx_npz(dir.join("absent.npz"), None), Err(ModelError::File { .. })));
+    assert!(matches!(
+        Skeleton::from_smplx_npz(dir.join("absent.npz"), None),
+        Err(ModelError::File { .. })
+    ));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -3,15 +3,31 @@
 use candle_core::{DType, Device};
 use mambatalk_model::audio::official_features;
 use mambatalk_model::generator::GeneratorConfig;
-use mambatalk_model::pipeline::{OfficialConfig, OfficialInput, OfficialModel, Seed, official_output_frames};
+use mambatalk_model::pipeline::{
+    OfficialConfig, OfficialInput, OfficialModel, Seed, official_output_frames,
+};
 use mambatalk_model::vq::VqConfig;
 use mambatalk_model::weights::seeded_var_builder;
 
 fn small_config() -> OfficialConfig {
     let k = 32;
-    let vq = |layers, dims, codebook| VqConfig { layers, width: k, dims, codebook, beta: 1.0, causal: false };
+    let vq = |layers, dims, codebook| VqConfig {
+        layers,
+        width: k,
+        dims,
+        codebook,
+        beta: 1.0,
+        causal: false,
+    };
     OfficialConfig {
-        generator: GeneratorConfig { hidden_size: 64, audio_f: 64, motion_f: 32, vae_codebook_size: k, word_index_num: 50, ..GeneratorConfig::official() },
+        generator: GeneratorConfig {
+            hidden_size: 64,
+            audio_f: 64,
+            motion_f: 32,
+            vae_codebook_size: k,
+            word_index_num: 50,
+            ..GeneratorConfig::official()
+        },
         face: vq(2, 106, k),
         upper: vq(2, 78, k),
         hands: vq(2, 180, k),
@@ -44,9 +60,18 @@ fn windowed_inference_produces_the_official_frame_count_and_finite_motion() {
     let seconds = 5;
     let x = signal(16000 * seconds);
     let features = official_features(&x, None).expect("features");
-    let seed = Seed { trans: [0.1f32, 0.9, -0.2].repeat(4), ..Seed::rest(4) };
+    let seed = Seed {
+        trans: [0.1f32, 0.9, -0.2].repeat(4),
+        ..Seed::rest(4)
+    };
     let frames = 30 * seconds;
-    let input = OfficialInput { audio: &features, frames, words: None, speaker: 1, seed: &seed };
+    let input = OfficialInput {
+        audio: &features,
+        frames,
+        words: None,
+        speaker: 1,
+        seed: &seed,
+    };
     let m = model.infer(&input).expect("infer");
     assert_eq!(m.frames, official_output_frames(frames, 64, 4));
     assert_eq!(m.frames, 124);
@@ -54,12 +79,22 @@ fn windowed_inference_produces_the_official_frame_count_and_finite_motion() {
     assert_eq!(m.expressions.len(), m.frames * 100);
     assert_eq!(m.trans.len(), m.frames * 3);
     assert_eq!(m.contacts.len(), m.frames * 4);
-    for v in m.poses.iter().chain(&m.expressions).chain(&m.trans).chain(&m.contacts) {
+    for v in m
+        .poses
+        .iter()
+        .chain(&m.expressions)
+        .chain(&m.trans)
+        .chain(&m.contacts)
+    {
         assert!(v.is_finite());
     }
     // Eyes are never generated; x and z start at the seed's first frame.
     for t in 0..m.frames {
-        assert!(m.poses[t * 165 + 69..t * 165 + 75].iter().all(|&v| v == 0.0));
+        assert!(
+            m.poses[t * 165 + 69..t * 165 + 75]
+                .iter()
+                .all(|&v| v == 0.0)
+        );
     }
     assert_eq!(m.trans[0], 0.1);
     assert_eq!(m.trans[2], -0.2);
@@ -76,16 +111,62 @@ fn inputs_that_cannot_be_served_are_clear_errors() {
     let x = signal(16000 * 3);
     let features = official_features(&x, None).expect("features");
     let seed = Seed::rest(4);
-    let ok = OfficialInput { audio: &features, frames: 90, words: None, speaker: 1, seed: &seed };
-    assert!(model.infer(&OfficialInput { frames: 40, ..ok.clone() }).is_err(), "shorter than a window");
-    assert!(model.infer(&OfficialInput { speaker: 25, ..ok.clone() }).is_err(), "speaker out of range");
+    let ok = OfficialInput {
+        audio: &features,
+        frames: 90,
+        words: None,
+        speaker: 1,
+        seed: &seed,
+    };
+    assert!(
+        model
+            .infer(&OfficialInput {
+                frames: 40,
+                ..ok.clone()
+            })
+            .is_err(),
+        "shorter than a window"
+    );
+    assert!(
+        model
+            .infer(&OfficialInput {
+                speaker: 25,
+                ..ok.clone()
+            })
+            .is_err(),
+        "speaker out of range"
+    );
     let words = vec![999u32; 90];
-    assert!(model.infer(&OfficialInput { words: Some(&words), ..ok.clone() }).is_err(), "word id outside vocab");
+    assert!(
+        model
+            .infer(&OfficialInput {
+                words: Some(&words),
+                ..ok.clone()
+            })
+            .is_err(),
+        "word id outside vocab"
+    );
     let mut bad = features.clone();
     bad[10] = f32::NAN;
-    assert!(model.infer(&OfficialInput { audio: &bad, ..ok.clone() }).is_err(), "NaN audio");
+    assert!(
+        model
+            .infer(&OfficialInput {
+                audio: &bad,
+                ..ok.clone()
+            })
+            .is_err(),
+        "NaN audio"
+    );
     let short_seed = Seed::rest(2);
-    assert!(model.infer(&OfficialInput { seed: &short_seed, ..ok.clone() }).is_err(), "seed too short");
+    assert!(
+        model
+            .infer(&OfficialInput {
+                seed: &short_seed,
+                ..ok.clone()
+            })
+            .is_err(),
+        "seed too short"
+    );
     assert!(model.infer(&ok).is_ok());
 }
 
@@ -98,9 +179,20 @@ fn official_session_streams_the_windowed_inference() {
     let seconds = 9;
     let x = signal(16000 * seconds + 777);
     let features = official_features(&x, None).expect("features");
-    let seed = Seed { trans: [0.2f32, 0.8, 0.1].repeat(4), ..Seed::rest(4) };
+    let seed = Seed {
+        trans: [0.2f32, 0.8, 0.1].repeat(4),
+        ..Seed::rest(4)
+    };
     let frames = x.len() * 30 / 16000;
-    let offline = model.infer(&OfficialInput { audio: &features, frames, words: None, speaker: 2, seed: &seed }).expect("infer");
+    let offline = model
+        .infer(&OfficialInput {
+            audio: &features,
+            frames,
+            words: None,
+            speaker: 2,
+            seed: &seed,
+        })
+        .expect("infer");
     let mut live = OfficialSession::new(&model, 2, &seed).expect("session");
     let mut out = vec![];
     for chunk in features.chunks(3 * 1601) {
@@ -110,17 +202,34 @@ fn official_session_streams_the_windowed_inference() {
     out.extend(live.finish().expect("finish"));
     assert!(before_finish > 0 && before_finish < out.len());
     assert_eq!(out.len(), offline.frames);
-    let m = |aa: &[f32]| -> Vec<f32> { aa.chunks_exact(3).flat_map(|a| mambatalk_model::rotation::axis_angle_to_matrix([a[0], a[1], a[2]]).into_iter().flatten()).collect() };
+    let m = |aa: &[f32]| -> Vec<f32> {
+        aa.chunks_exact(3)
+            .flat_map(|a| {
+                mambatalk_model::rotation::axis_angle_to_matrix([a[0], a[1], a[2]])
+                    .into_iter()
+                    .flatten()
+            })
+            .collect()
+    };
     let mut worst = 0f32;
     for (t, f) in out.iter().enumerate() {
         assert_eq!(f.index as usize, t);
         let a = m(&f.poses);
         let b = m(&offline.poses[t * 165..(t + 1) * 165]);
-        let rest = f.expressions.iter().chain(&f.trans).chain(&f.contacts).zip(offline.expressions[t * 100..(t + 1) * 100].iter().chain(&offline.trans[t * 3..t * 3 + 3]).chain(&offline.contacts[t * 4..t * 4 + 4]));
+        let rest = f.expressions.iter().chain(&f.trans).chain(&f.contacts).zip(
+            offline.expressions[t * 100..(t + 1) * 100]
+                .iter()
+                .chain(&offline.trans[t * 3..t * 3 + 3])
+                .chain(&offline.contacts[t * 4..t * 4 + 4]),
+        );
         for (p, q) in a.iter().zip(&b).chain(rest) {
             worst = worst.max((p - q).abs());
         }
     }
     assert!(worst < 1e-4, "max diff {worst}");
-    assert!(live.latency_samples() > 16000 * 2 && live.latency_samples() < 16000 * 3, "latency {}", live.latency_samples());
+    assert!(
+        live.latency_samples() > 16000 * 2 && live.latency_samples() < 16000 * 3,
+        "latency {}",
+        live.latency_samples()
+    );
 }

@@ -3,14 +3,25 @@
 
 use candle_core::{DType, Device, Tensor};
 use mambatalk_model::mamba::{MambaModel, MambaScan, MambaState};
-use mambatalk_model::transformer::{AttentionSpan, KvCache, TransformerDecoderLayer, TransformerEncoderLayer};
+use mambatalk_model::transformer::{
+    AttentionSpan, KvCache, TransformerDecoderLayer, TransformerEncoderLayer,
+};
 use mambatalk_model::vq::{VqConfig, VqVae};
 use mambatalk_model::weights::seeded_var_builder;
 
 const TOL: f32 = 1e-4;
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b).expect("sub").abs().expect("abs").flatten_all().expect("flat").max(0).expect("max").to_scalar::<f32>().expect("scalar")
+    (a - b)
+        .expect("sub")
+        .abs()
+        .expect("abs")
+        .flatten_all()
+        .expect("flat")
+        .max(0)
+        .expect("max")
+        .to_scalar::<f32>()
+        .expect("scalar")
 }
 
 fn randn(shape: (usize, usize, usize), seed: u64) -> Tensor {
@@ -54,7 +65,8 @@ fn chunkings(t: usize) -> Vec<Vec<usize>> {
 #[test]
 fn mamba_scan_chunked_equals_whole() {
     let dev = Device::Cpu;
-    let scan = MambaScan::new(32, 24, 2, 48, seeded_var_builder(1, DType::F32, &dev)).expect("scan");
+    let scan =
+        MambaScan::new(32, 24, 2, 48, seeded_var_builder(1, DType::F32, &dev)).expect("scan");
     let t = 90;
     let x = randn((2, t, 32), 3);
     let whole = scan.forward(&x).expect("whole");
@@ -71,46 +83,80 @@ fn mamba_scan_chunked_equals_whole() {
             at += c;
         }
         let streamed = Tensor::cat(&outs, 1).expect("cat");
-        assert!(max_diff(&streamed, &whole) < TOL, "diff {}", max_diff(&streamed, &whole));
+        assert!(
+            max_diff(&streamed, &whole) < TOL,
+            "diff {}",
+            max_diff(&streamed, &whole)
+        );
     }
 }
 
 #[test]
 fn causal_encoder_layer_steps_equal_the_masked_sequence() {
     let dev = Device::Cpu;
-    let layer = TransformerEncoderLayer::new(32, 4, 32, seeded_var_builder(2, DType::F32, &dev)).expect("layer");
+    let layer = TransformerEncoderLayer::new(32, 4, 32, seeded_var_builder(2, DType::F32, &dev))
+        .expect("layer");
     let (t, w) = (70, 16);
     let x = randn((2, t, 32), 5);
-    let whole = layer.forward_span(&x, AttentionSpan::Causal { window: w }).expect("whole");
+    let whole = layer
+        .forward_span(&x, AttentionSpan::Causal { window: w })
+        .expect("whole");
     let mut caches = [KvCache::new(w, 32), KvCache::new(w, 32)];
     let mut outs = vec![];
     for i in 0..t {
-        let xi = x.narrow(1, i, 1).expect("narrow").reshape((2, 32)).expect("reshape");
+        let xi = x
+            .narrow(1, i, 1)
+            .expect("narrow")
+            .reshape((2, 32))
+            .expect("reshape");
         let [c0, c1] = &mut caches;
-        outs.push(layer.step(&xi, &mut [c0, c1]).expect("step").unsqueeze(1).expect("unsqueeze"));
+        outs.push(
+            layer
+                .step(&xi, &mut [c0, c1])
+                .expect("step")
+                .unsqueeze(1)
+                .expect("unsqueeze"),
+        );
     }
     let streamed = Tensor::cat(&outs, 1).expect("cat");
-    assert!(max_diff(&streamed, &whole) < TOL, "diff {}", max_diff(&streamed, &whole));
+    assert!(
+        max_diff(&streamed, &whole) < TOL,
+        "diff {}",
+        max_diff(&streamed, &whole)
+    );
     assert!(caches[0].len() == w);
 }
 
 #[test]
 fn causal_decoder_layer_steps_equal_the_masked_sequence() {
     let dev = Device::Cpu;
-    let layer = TransformerDecoderLayer::new(32, 4, 32, seeded_var_builder(3, DType::F32, &dev)).expect("layer");
+    let layer = TransformerDecoderLayer::new(32, 4, 32, seeded_var_builder(3, DType::F32, &dev))
+        .expect("layer");
     let (t, w) = (50, 8);
     let x = randn((1, t, 32), 6);
     let mem = randn((1, t, 32), 7);
-    let whole = layer.forward_span(&x, &mem, AttentionSpan::Causal { window: w }).expect("whole");
+    let whole = layer
+        .forward_span(&x, &mem, AttentionSpan::Causal { window: w })
+        .expect("whole");
     let (mut sc, mut cc) = (KvCache::new(w, 32), KvCache::new(w, 32));
     let mut outs = vec![];
     for i in 0..t {
         let xi = x.narrow(1, i, 1).expect("x").reshape((1, 32)).expect("r");
         let mi = mem.narrow(1, i, 1).expect("m").reshape((1, 32)).expect("r");
-        outs.push(layer.step(&xi, &mi, &mut [&mut sc], &mut [&mut cc]).expect("step").unsqueeze(1).expect("u"));
+        outs.push(
+            layer
+                .step(&xi, &mi, &mut [&mut sc], &mut [&mut cc])
+                .expect("step")
+                .unsqueeze(1)
+                .expect("u"),
+        );
     }
     let streamed = Tensor::cat(&outs, 1).expect("cat");
-    assert!(max_diff(&streamed, &whole) < TOL, "diff {}", max_diff(&streamed, &whole));
+    assert!(
+        max_diff(&streamed, &whole) < TOL,
+        "diff {}",
+        max_diff(&streamed, &whole)
+    );
 }
 
 #[test]
@@ -119,23 +165,40 @@ fn causal_mamba_model_steps_equal_the_sequence() {
     let model = MambaModel::new(32, 1, 32, seeded_var_builder(4, DType::F32, &dev)).expect("model");
     let (t, w) = (40, 12);
     let x = randn((1, t, 32), 8);
-    let whole = model.forward_span(&x, AttentionSpan::Causal { window: w }).expect("whole");
+    let whole = model
+        .forward_span(&x, AttentionSpan::Causal { window: w })
+        .expect("whole");
     let mut cache = KvCache::new(w, 32);
     let mut states = model.zero_states();
     let mut outs = vec![];
     for i in 0..t {
         let xi = x.narrow(1, i, 1).expect("x");
         let mut st: Vec<&mut [MambaState]> = vec![&mut states];
-        outs.push(model.step_multi(&xi, &mut [&mut cache], &mut st).expect("step"));
+        outs.push(
+            model
+                .step_multi(&xi, &mut [&mut cache], &mut st)
+                .expect("step"),
+        );
     }
     let streamed = Tensor::cat(&outs, 1).expect("cat");
-    assert!(max_diff(&streamed, &whole) < TOL, "diff {}", max_diff(&streamed, &whole));
+    assert!(
+        max_diff(&streamed, &whole) < TOL,
+        "diff {}",
+        max_diff(&streamed, &whole)
+    );
 }
 
 #[test]
 fn causal_vq_decoder_streams_frame_by_frame() {
     let dev = Device::Cpu;
-    let cfg = VqConfig { layers: 2, width: 32, dims: 78, codebook: 16, beta: 1.0, causal: true };
+    let cfg = VqConfig {
+        layers: 2,
+        width: 32,
+        dims: 78,
+        codebook: 16,
+        beta: 1.0,
+        causal: true,
+    };
     let vq = VqVae::new(cfg, seeded_var_builder(5, DType::F32, &dev)).expect("vq");
     let t = 45;
     let z = randn((1, t, 32), 9);
@@ -144,15 +207,25 @@ fn causal_vq_decoder_streams_frame_by_frame() {
     let zs = z.flatten_all().expect("f").to_vec1::<f32>().expect("v");
     let mut out = vec![];
     for i in 0..t {
-        out.extend(vq.decoder().step_multi(&zs[i * 32..(i + 1) * 32], &mut [&mut st]).expect("step"));
+        out.extend(
+            vq.decoder()
+                .step_multi(&zs[i * 32..(i + 1) * 32], &mut [&mut st])
+                .expect("step"),
+        );
     }
     let streamed = Tensor::from_vec(out, (1, t, 78), &dev).expect("t");
-    assert!(max_diff(&streamed, &whole) < TOL, "diff {}", max_diff(&streamed, &whole));
+    assert!(
+        max_diff(&streamed, &whole) < TOL,
+        "diff {}",
+        max_diff(&streamed, &whole)
+    );
 }
 
 mod generator {
     use super::*;
-    use mambatalk_model::generator::{Generator, GeneratorConfig, GeneratorInput, StepInput, StreamOptions};
+    use mambatalk_model::generator::{
+        Generator, GeneratorConfig, GeneratorInput, StepInput, StreamOptions,
+    };
     use mambatalk_model::stream::frontend::FrontEndConfig;
 
     pub fn small_stream_config() -> GeneratorConfig {
@@ -163,7 +236,19 @@ mod generator {
             vae_codebook_size: 16,
             word_index_num: 12,
             word_dims: 8,
-            stream: Some(StreamOptions { front_end: FrontEndConfig { n_fft: 256, n_mels: 10, ..FrontEndConfig::default() }, window: 8, audio_layers: 2, audio_lookahead: 2, ..GeneratorConfig::stream_default().stream.expect("stream options") }),
+            stream: Some(StreamOptions {
+                front_end: FrontEndConfig {
+                    n_fft: 256,
+                    n_mels: 10,
+                    ..FrontEndConfig::default()
+                },
+                window: 8,
+                audio_layers: 2,
+                audio_lookahead: 2,
+                ..GeneratorConfig::stream_default()
+                    .stream
+                    .expect("stream options")
+            }),
             ..GeneratorConfig::stream_default()
         }
     }
@@ -174,7 +259,8 @@ mod generator {
     fn stream_generator_steps_equal_the_whole_sequence() {
         let dev = Device::Cpu;
         let cfg = small_stream_config();
-        let g = Generator::new(cfg.clone(), seeded_var_builder(11, DType::F32, &dev)).expect("generator");
+        let g = Generator::new(cfg.clone(), seeded_var_builder(11, DType::F32, &dev))
+            .expect("generator");
         let t = 40;
         let f = 12;
         let feats = randn((1, t, f), 21);
@@ -185,23 +271,48 @@ mod generator {
         let mut mask = vec![1f32; t * 337];
         mask[..4 * 337].fill(0.0);
         let mask = Tensor::from_vec(mask, (1, t, 337), &dev).expect("m");
-        let whole = g.forward(&GeneratorInput { audio: &feats, words: &words_t, speakers: &speakers, motion: &motion, mask: &mask }).expect("whole");
+        let whole = g
+            .forward(&GeneratorInput {
+                audio: &feats,
+                words: &words_t,
+                speakers: &speakers,
+                motion: &motion,
+                mask: &mask,
+            })
+            .expect("whole");
 
         let mut st = g.stream_state().expect("state");
         let fv = feats.flatten_all().expect("f").to_vec1::<f32>().expect("v");
-        let mv = motion.flatten_all().expect("f").to_vec1::<f32>().expect("v");
+        let mv = motion
+            .flatten_all()
+            .expect("f")
+            .to_vec1::<f32>()
+            .expect("v");
         let mut outs = vec![];
-        let core = |face: &Tensor, body: &Tensor, st: &mut mambatalk_model::generator::GeneratorState, outs: &mut Vec<Tensor>| {
+        let core = |face: &Tensor,
+                    body: &Tensor,
+                    st: &mut mambatalk_model::generator::GeneratorState,
+                    outs: &mut Vec<Tensor>| {
             let i = st.frame();
             let fr = face.flatten_all().expect("f").to_vec1::<f32>().expect("v");
             let br = body.flatten_all().expect("f").to_vec1::<f32>().expect("v");
             let m = (i < 4).then(|| &mv[i * 337..(i + 1) * 337]);
-            let input = StepInput { audio_face: &fr, audio_body: &br, word: words[i], speaker: 3, motion: m };
+            let input = StepInput {
+                audio_face: &fr,
+                audio_body: &br,
+                word: words[i],
+                speaker: 3,
+                motion: m,
+            };
             let o = g.step(&[input], &mut [st]).expect("step");
-            outs.push(Tensor::cat(&[o.rec_face, o.cls_upper, o.rec_lower, o.cls_hands], 2).expect("cat"));
+            outs.push(
+                Tensor::cat(&[o.rec_face, o.cls_upper, o.rec_lower, o.cls_hands], 2).expect("cat"),
+            );
         };
         for i in 0..t {
-            let (face, body, idx) = g.step_audio(Some(&fv[i * f..(i + 1) * f]), &mut [&mut st]).expect("audio");
+            let (face, body, idx) = g
+                .step_audio(Some(&fv[i * f..(i + 1) * f]), &mut [&mut st])
+                .expect("audio");
             if !idx.is_empty() {
                 core(&face, &body, &mut st, &mut outs);
             }
@@ -212,7 +323,16 @@ mod generator {
             core(&face, &body, &mut st, &mut outs);
         }
         let streamed = Tensor::cat(&outs, 1).expect("cat");
-        let expected = Tensor::cat(&[whole.rec_face, whole.cls_upper, whole.rec_lower, whole.cls_hands], 2).expect("cat");
+        let expected = Tensor::cat(
+            &[
+                whole.rec_face,
+                whole.cls_upper,
+                whole.rec_lower,
+                whole.cls_hands,
+            ],
+            2,
+        )
+        .expect("cat");
         assert_eq!(streamed.dims(), expected.dims());
         let d = max_diff(&streamed, &expected);
         assert!(d < TOL, "diff {d}");
@@ -222,20 +342,42 @@ mod generator {
 mod session {
     use super::*;
     use mambatalk_model::stream::frontend::frame_centre;
-    use mambatalk_model::stream::session::{Frame, INTERRUPT_FRAMES, SessionConfig, StreamModel, StreamModelConfig, StreamSession, advance_sessions};
+    use mambatalk_model::stream::session::{
+        Frame, INTERRUPT_FRAMES, SessionConfig, StreamModel, StreamModelConfig, StreamSession,
+        advance_sessions,
+    };
 
     fn model() -> StreamModel {
-        StreamModel::from_var_builder(StreamModelConfig::default_stream(), seeded_var_builder(31, DType::F32, &Device::Cpu)).expect("stream model")
+        StreamModel::from_var_builder(
+            StreamModelConfig::default_stream(),
+            seeded_var_builder(31, DType::F32, &Device::Cpu),
+        )
+        .expect("stream model")
     }
 
     /// The BEAT2 sample (64 s of real speech, 16 kHz).
     fn speech() -> Vec<f32> {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/data/beat2/2_scott_0_1_1.wav");
-        mambatalk_model::data::wav::read_wav_16k_mono(std::path::Path::new(path)).expect("sample wav")
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../tests/data/beat2/2_scott_0_1_1.wav"
+        );
+        mambatalk_model::data::wav::read_wav_16k_mono(std::path::Path::new(path))
+            .expect("sample wav")
     }
 
-    fn run(model: &StreamModel, pcm: &[f32], chunks: &mut dyn Iterator<Item = usize>) -> Vec<Frame> {
-        let mut s = StreamSession::new(model, SessionConfig { speaker: 1, ..Default::default() }).expect("session");
+    fn run(
+        model: &StreamModel,
+        pcm: &[f32],
+        chunks: &mut dyn Iterator<Item = usize>,
+    ) -> Vec<Frame> {
+        let mut s = StreamSession::new(
+            model,
+            SessionConfig {
+                speaker: 1,
+                ..Default::default()
+            },
+        )
+        .expect("session");
         let mut frames = vec![];
         let mut at = 0;
         while at < pcm.len() {
@@ -251,7 +393,14 @@ mod session {
     /// Rotation matrices of a frame's joints: axis-angle near pi is ill-conditioned (a 1e-7
     /// change of the decoded 6D can move it by 1e-3), so poses are compared as rotations.
     fn matrices(poses: &[f32]) -> Vec<f32> {
-        poses.chunks_exact(3).flat_map(|a| mambatalk_model::rotation::axis_angle_to_matrix([a[0], a[1], a[2]]).into_iter().flatten()).collect()
+        poses
+            .chunks_exact(3)
+            .flat_map(|a| {
+                mambatalk_model::rotation::axis_angle_to_matrix([a[0], a[1], a[2]])
+                    .into_iter()
+                    .flatten()
+            })
+            .collect()
     }
 
     /// Max difference of two frame sequences (same indices and time codes required).
@@ -261,7 +410,18 @@ mod session {
         for (x, y) in a.iter().zip(b) {
             assert_eq!((x.index, x.time_code), (y.index, y.time_code));
             let (mx, my) = (matrices(&x.poses), matrices(&y.poses));
-            for (p, q) in mx.iter().chain(&x.expressions).chain(&x.trans).chain(&x.contacts).zip(my.iter().chain(&y.expressions).chain(&y.trans).chain(&y.contacts)) {
+            for (p, q) in mx
+                .iter()
+                .chain(&x.expressions)
+                .chain(&x.trans)
+                .chain(&x.contacts)
+                .zip(
+                    my.iter()
+                        .chain(&y.expressions)
+                        .chain(&y.trans)
+                        .chain(&y.contacts),
+                )
+            {
                 d = d.max((p - q).abs());
             }
         }
@@ -273,8 +433,19 @@ mod session {
         let model = model();
         let pcm = speech();
         assert!(pcm.len() >= 60 * 16000);
-        let whole = model.offline(&pcm, &SessionConfig { speaker: 1, ..Default::default() }).expect("offline");
-        assert_eq!(whole.len() as u64, mambatalk_model::stream::frontend::frames_for_samples(pcm.len() as u64));
+        let whole = model
+            .offline(
+                &pcm,
+                &SessionConfig {
+                    speaker: 1,
+                    ..Default::default()
+                },
+            )
+            .expect("offline");
+        assert_eq!(
+            whole.len() as u64,
+            mambatalk_model::stream::frontend::frames_for_samples(pcm.len() as u64)
+        );
         let mut rng = 12345u64;
         let mut random = std::iter::from_fn(move || {
             rng ^= rng << 13;
@@ -290,13 +461,24 @@ mod session {
             ("1601", Box::new(std::iter::repeat(1601))),
             ("20 ms", Box::new(std::iter::repeat(320))),
             ("100 ms", Box::new(std::iter::repeat(1600))),
-            ("random", Box::new(std::iter::from_fn(move || random.next()))),
+            (
+                "random",
+                Box::new(std::iter::from_fn(move || random.next())),
+            ),
         ];
         for (name, mut chunks) in chunkings {
             let frames = run(&model, &pcm, &mut *chunks);
             let d = frame_diff(&frames, &whole);
             assert!(d < 1e-4, "{name}: max diff {d}");
-            assert!(frames.iter().all(|f| f.poses.iter().chain(&f.expressions).chain(&f.trans).all(|v| v.is_finite())), "{name}: non-finite output");
+            assert!(
+                frames.iter().all(|f| f
+                    .poses
+                    .iter()
+                    .chain(&f.expressions)
+                    .chain(&f.trans)
+                    .all(|v| v.is_finite())),
+                "{name}: non-finite output"
+            );
         }
     }
 
@@ -311,8 +493,18 @@ mod session {
         let opts = cfg.generator.stream.as_mut().expect("stream options");
         opts.smoothing = 0.5;
         opts.body_codes = CodeChoice::Latent;
-        let smooth = StreamModel::from_var_builder(cfg, seeded_var_builder(31, DType::F32, &Device::Cpu)).expect("model");
-        let whole = smooth.offline(pcm, &SessionConfig { speaker: 1, ..Default::default() }).expect("offline");
+        let smooth =
+            StreamModel::from_var_builder(cfg, seeded_var_builder(31, DType::F32, &Device::Cpu))
+                .expect("model");
+        let whole = smooth
+            .offline(
+                pcm,
+                &SessionConfig {
+                    speaker: 1,
+                    ..Default::default()
+                },
+            )
+            .expect("offline");
         for chunk in [1usize, 333, 1600] {
             let frames = run(&smooth, pcm, &mut std::iter::repeat(chunk));
             let d = frame_diff(&frames, &whole);
@@ -320,11 +512,40 @@ mod session {
         }
         // The same weights unsmoothed (latent codes) move more from frame to frame.
         let mut cfg = StreamModelConfig::default_stream();
-        cfg.generator.stream.as_mut().expect("stream options").body_codes = CodeChoice::Latent;
-        let raw = StreamModel::from_var_builder(cfg, seeded_var_builder(31, DType::F32, &Device::Cpu)).expect("model");
-        let rough = raw.offline(pcm, &SessionConfig { speaker: 1, ..Default::default() }).expect("offline");
-        let jitter = |f: &[Frame]| -> f32 { f.windows(2).map(|w| w[0].expressions.iter().zip(&w[1].expressions).map(|(a, b)| (a - b).abs()).sum::<f32>()).sum() };
-        assert!(jitter(&whole) < 0.8 * jitter(&rough), "smoothed {} vs raw {}", jitter(&whole), jitter(&rough));
+        cfg.generator
+            .stream
+            .as_mut()
+            .expect("stream options")
+            .body_codes = CodeChoice::Latent;
+        let raw =
+            StreamModel::from_var_builder(cfg, seeded_var_builder(31, DType::F32, &Device::Cpu))
+                .expect("model");
+        let rough = raw
+            .offline(
+                pcm,
+                &SessionConfig {
+                    speaker: 1,
+                    ..Default::default()
+                },
+            )
+            .expect("offline");
+        let jitter = |f: &[Frame]| -> f32 {
+            f.windows(2)
+                .map(|w| {
+                    w[0].expressions
+                        .iter()
+                        .zip(&w[1].expressions)
+                        .map(|(a, b)| (a - b).abs())
+                        .sum::<f32>()
+                })
+                .sum()
+        };
+        assert!(
+            jitter(&whole) < 0.8 * jitter(&rough),
+            "smoothed {} vs raw {}",
+            jitter(&whole),
+            jitter(&rough)
+        );
     }
 
     /// The code sampler (soft codes with seeded noise) depends on nothing but the input, the
@@ -342,8 +563,14 @@ mod session {
         opts.noise = 1.5;
         opts.temperature = 0.5;
         opts.noise_frames = 12;
-        let model = StreamModel::from_var_builder(cfg, seeded_var_builder(31, DType::F32, &Device::Cpu)).expect("model");
-        let seeded = |seed: u64| SessionConfig { speaker: 1, noise_seed: seed, ..Default::default() };
+        let model =
+            StreamModel::from_var_builder(cfg, seeded_var_builder(31, DType::F32, &Device::Cpu))
+                .expect("model");
+        let seeded = |seed: u64| SessionConfig {
+            speaker: 1,
+            noise_seed: seed,
+            ..Default::default()
+        };
         let whole = model.offline(pcm, &seeded(5)).expect("offline");
         for chunk in [1usize, 333, 1600] {
             let mut s = StreamSession::new(&model, seeded(5)).expect("session");
@@ -356,7 +583,10 @@ mod session {
             assert!(d < 1e-4, "chunks of {chunk}: max diff {d}");
         }
         let other = model.offline(pcm, &seeded(6)).expect("offline");
-        assert!(frame_diff(&other, &whole) > 1e-2, "another noise seed gives other motion");
+        assert!(
+            frame_diff(&other, &whole) > 1e-2,
+            "another noise seed gives other motion"
+        );
         // Two sessions (seeds 5 and 6) advanced together equal their solo runs.
         let mut a = StreamSession::new(&model, seeded(5)).expect("session");
         let mut b = StreamSession::new(&model, seeded(6)).expect("session");
@@ -388,11 +618,17 @@ mod session {
             received += chunk.len() as u64;
             k += 1;
             // Frame i is ready iff samples up to centre(i + la) + extra arrived.
-            let ready = (0..).take_while(|&i| frame_centre(i + la as u64) + extra as u64 <= received).count() as u64;
+            let ready = (0..)
+                .take_while(|&i| frame_centre(i + la as u64) + extra as u64 <= received)
+                .count() as u64;
             assert_eq!(emitted, ready, "after {received} samples");
         }
         assert!(k > 10 && emitted > 80);
-        assert!(model.latency_ms() <= 150.0, "declared latency {} ms", model.latency_ms());
+        assert!(
+            model.latency_ms() <= 150.0,
+            "declared latency {} ms",
+            model.latency_ms()
+        );
     }
 
     /// Sessions stepped together (different audio, chunkings, start and end times) give the
@@ -402,8 +638,16 @@ mod session {
         let model = model();
         let pcm = speech();
         // (audio offset, length, chunk size, joins at round, speaker)
-        let plans = [(0usize, 16000 * 6, 320usize, 0usize, 1u32), (16000 * 10, 16000 * 4, 1601, 3, 2), (16000 * 20, 16000 * 8, 777, 0, 5), (16000 * 30, 16000 * 3, 4000, 40, 1)];
-        let cfg = |sp: u32| SessionConfig { speaker: sp, ..Default::default() };
+        let plans = [
+            (0usize, 16000 * 6, 320usize, 0usize, 1u32),
+            (16000 * 10, 16000 * 4, 1601, 3, 2),
+            (16000 * 20, 16000 * 8, 777, 0, 5),
+            (16000 * 30, 16000 * 3, 4000, 40, 1),
+        ];
+        let cfg = |sp: u32| SessionConfig {
+            speaker: sp,
+            ..Default::default()
+        };
         let solo: Vec<Vec<Frame>> = plans
             .iter()
             .map(|&(off, len, chunk, _, sp)| {
@@ -416,7 +660,10 @@ mod session {
                 f
             })
             .collect();
-        let mut sessions: Vec<StreamSession> = plans.iter().map(|p| StreamSession::new(&model, cfg(p.4)).expect("session")).collect();
+        let mut sessions: Vec<StreamSession> = plans
+            .iter()
+            .map(|p| StreamSession::new(&model, cfg(p.4)).expect("session"))
+            .collect();
         let mut cursor = vec![0usize; plans.len()];
         let mut out: Vec<Vec<Frame>> = vec![vec![]; plans.len()];
         let mut round = 0;
@@ -428,7 +675,9 @@ mod session {
                 }
                 if cursor[i] < len {
                     let end = (cursor[i] + chunk).min(len);
-                    sessions[i].feed_pcm(&pcm[off + cursor[i]..off + end]).expect("feed");
+                    sessions[i]
+                        .feed_pcm(&pcm[off + cursor[i]..off + end])
+                        .expect("feed");
                     cursor[i] = end;
                 } else {
                     // Leaves: the remaining frames come out of finish.
@@ -440,7 +689,12 @@ mod session {
             if active.is_empty() && sessions.iter().all(|s| s.is_done()) {
                 break;
             }
-            let mut refs: Vec<&mut StreamSession> = sessions.iter_mut().enumerate().filter(|(i, _)| active.contains(i)).map(|(_, s)| s).collect();
+            let mut refs: Vec<&mut StreamSession> = sessions
+                .iter_mut()
+                .enumerate()
+                .filter(|(i, _)| active.contains(i))
+                .map(|(_, s)| s)
+                .collect();
             let new = advance_sessions(&model, &mut refs).expect("advance");
             for (k, f) in new.into_iter().enumerate() {
                 out[active[k]].extend(f);
@@ -458,51 +712,111 @@ mod session {
     /// sessions their solo runs.
     #[test]
     fn the_shipped_f16_model_keeps_both_equalities() {
-        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../server/model/default.safetensors");
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../server/model/default.safetensors"
+        );
         let model = StreamModel::from_checkpoint(path.as_ref(), &Device::Cpu).expect("model");
         let pcm = speech()[16000 * 5..16000 * 17].to_vec();
-        let whole = model.offline(&pcm, &SessionConfig { speaker: 1, ..Default::default() }).expect("offline");
+        let whole = model
+            .offline(
+                &pcm,
+                &SessionConfig {
+                    speaker: 1,
+                    ..Default::default()
+                },
+            )
+            .expect("offline");
         for chunk in [320usize, 1601] {
             let frames = run(&model, &pcm, &mut std::iter::repeat(chunk));
             let d = frame_diff(&frames, &whole);
             assert!(d < 1e-4, "chunks of {chunk}: max diff {d}");
         }
         let solo = run(&model, &pcm, &mut std::iter::repeat(533));
-        let mut sessions: Vec<StreamSession> = (0..5).map(|i| StreamSession::new(&model, SessionConfig { speaker: 1 + u32::from(i > 0), ..Default::default() }).expect("session")).collect();
+        let mut sessions: Vec<StreamSession> = (0..5)
+            .map(|i| {
+                StreamSession::new(
+                    &model,
+                    SessionConfig {
+                        speaker: 1 + u32::from(i > 0),
+                        ..Default::default()
+                    },
+                )
+                .expect("session")
+            })
+            .collect();
         let mut first = vec![];
         for c in pcm.chunks(533) {
             for (i, s) in sessions.iter_mut().enumerate() {
                 let off = (i * 16000) % (pcm.len() - 533);
-                s.feed_pcm(if i == 0 { c } else { &pcm[off..off + c.len()] }).expect("feed");
+                s.feed_pcm(if i == 0 { c } else { &pcm[off..off + c.len()] })
+                    .expect("feed");
             }
             let mut refs: Vec<&mut StreamSession> = sessions.iter_mut().collect();
-            first.extend(advance_sessions(&model, &mut refs).expect("advance").swap_remove(0));
+            first.extend(
+                advance_sessions(&model, &mut refs)
+                    .expect("advance")
+                    .swap_remove(0),
+            );
         }
         first.extend(sessions[0].finish().expect("finish"));
         let d = frame_diff(&first, &solo);
         if mambatalk_model::nn::few_row_kernel_rows() >= sessions.len() {
-            assert_eq!(d, 0.0, "a session batched with others differs from its solo run");
+            assert_eq!(
+                d, 0.0,
+                "a session batched with others differs from its solo run"
+            );
         } else {
-            assert!(d < 1e-5, "a session batched with others differs from its solo run by {d}");
+            assert!(
+                d < 1e-5,
+                "a session batched with others differs from its solo run by {d}"
+            );
         }
     }
 
     #[test]
     fn state_size_does_not_grow_and_outputs_stay_finite() {
         let cfg = StreamModelConfig {
-            generator: mambatalk_model::generator::GeneratorConfig { hidden_size: 32, audio_f: 32, motion_f: 16, vae_codebook_size: 16, ..mambatalk_model::generator::GeneratorConfig::stream_default() },
+            generator: mambatalk_model::generator::GeneratorConfig {
+                hidden_size: 32,
+                audio_f: 32,
+                motion_f: 16,
+                vae_codebook_size: 16,
+                ..mambatalk_model::generator::GeneratorConfig::stream_default()
+            },
             ..StreamModelConfig::default_stream()
         };
         let k = 16;
         let cfg = StreamModelConfig {
-            face: mambatalk_model::vq::VqConfig { width: k, codebook: k, ..cfg.face },
-            upper: mambatalk_model::vq::VqConfig { width: k, codebook: k, ..cfg.upper },
-            hands: mambatalk_model::vq::VqConfig { width: k, codebook: k, ..cfg.hands },
-            lower: mambatalk_model::vq::VqConfig { width: k, codebook: k, ..cfg.lower },
-            global: mambatalk_model::vq::VqConfig { width: k, ..cfg.global },
+            face: mambatalk_model::vq::VqConfig {
+                width: k,
+                codebook: k,
+                ..cfg.face
+            },
+            upper: mambatalk_model::vq::VqConfig {
+                width: k,
+                codebook: k,
+                ..cfg.upper
+            },
+            hands: mambatalk_model::vq::VqConfig {
+                width: k,
+                codebook: k,
+                ..cfg.hands
+            },
+            lower: mambatalk_model::vq::VqConfig {
+                width: k,
+                codebook: k,
+                ..cfg.lower
+            },
+            global: mambatalk_model::vq::VqConfig {
+                width: k,
+                ..cfg.global
+            },
             ..cfg
         };
-        let model = StreamModel::from_var_builder(cfg, seeded_var_builder(41, DType::F32, &Device::Cpu)).expect("model");
+        let model =
+            StreamModel::from_var_builder(cfg, seeded_var_builder(41, DType::F32, &Device::Cpu))
+                .expect("model");
         let pcm = speech();
         let mut s = StreamSession::new(&model, SessionConfig::default()).expect("session");
         s.push_pcm(&pcm[..16000]).expect("1 s");
@@ -515,17 +829,32 @@ mod session {
             let end = (start + 16000).min(pcm.len());
             last = s.push_pcm(&pcm[start..end]).expect("push");
             fed += end - start;
-            assert!(last.iter().all(|f| f.poses.iter().chain(&f.expressions).chain(&f.trans).all(|v| v.is_finite())), "non-finite output at {fed}");
+            assert!(
+                last.iter().all(|f| f
+                    .poses
+                    .iter()
+                    .chain(&f.expressions)
+                    .chain(&f.trans)
+                    .all(|v| v.is_finite())),
+                "non-finite output at {fed}"
+            );
         }
         assert!(!last.is_empty());
-        assert_eq!(s.state_bytes(), after_1s, "state grew from {after_1s} bytes");
+        assert_eq!(
+            s.state_bytes(),
+            after_1s,
+            "state grew from {after_1s} bytes"
+        );
     }
 
     #[test]
     fn interrupt_returns_smoothly_to_rest_and_the_session_continues() {
         let model = model();
         let pcm = speech();
-        let cfg = SessionConfig { speaker: 1, ..Default::default() };
+        let cfg = SessionConfig {
+            speaker: 1,
+            ..Default::default()
+        };
         // A twin session without the interrupt gives the live motion to compare with.
         let mut live = StreamSession::new(&model, cfg.clone()).expect("session");
         let mut s = StreamSession::new(&model, cfg).expect("session");
@@ -533,7 +862,10 @@ mod session {
         let before = s.push_pcm(&pcm[..a]).expect("3 s");
         let live_before = live.push_pcm(&pcm[..a]).expect("3 s");
         assert_eq!(before, live_before);
-        assert!(s.interrupt().expect("interrupt").is_empty(), "interrupt itself emits nothing new");
+        assert!(
+            s.interrupt().expect("interrupt").is_empty(),
+            "interrupt itself emits nothing new"
+        );
         let mut frames = s.push_pcm(&pcm[a..c]).expect("3 s more");
         frames.extend(s.finish().expect("finish"));
         let mut twin = live.push_pcm(&pcm[a..c]).expect("3 s more");
@@ -544,7 +876,10 @@ mod session {
         // joint but the pelvis, and the expressions) by a factor that moves by at most 1/K per
         // frame: 1 -> 0 over K frames, 0 while older audio plays out, 0 -> 1 over K frames.
         let scale = |f: &Frame, l: &Frame| -> f32 {
-            let (num, den) = f.poses[3..].iter().zip(&l.poses[3..]).fold((0f32, 0f32), |(n, d), (x, y)| (n + x * y, d + y * y));
+            let (num, den) = f.poses[3..]
+                .iter()
+                .zip(&l.poses[3..])
+                .fold((0f32, 0f32), |(n, d), (x, y)| (n + x * y, d + y * y));
             if den > 0.0 { num / den } else { 1.0 }
         };
         let resume = mambatalk_model::stream::frontend::frames_for_samples(a as u64);
@@ -552,12 +887,24 @@ mod session {
         let mut reached_rest = None;
         let k = INTERRUPT_FRAMES as f32;
         for (f, l) in frames.iter().zip(&twin) {
-            assert_eq!(f.poses[..3], l.poses[..3], "the pelvis keeps its orientation");
+            assert_eq!(
+                f.poses[..3],
+                l.poses[..3],
+                "the pelvis keeps its orientation"
+            );
             let w = scale(f, l);
             for (x, y) in f.poses[3..].iter().zip(&l.poses[3..]) {
-                assert!((x - w * y).abs() <= 1e-5 * (1.0 + y.abs()), "frame {}: not a scaled pose", f.index);
+                assert!(
+                    (x - w * y).abs() <= 1e-5 * (1.0 + y.abs()),
+                    "frame {}: not a scaled pose",
+                    f.index
+                );
             }
-            assert!((w - prev).abs() <= 1.0 / k + 1e-5, "frame {}: blend jumped from {prev} to {w}", f.index);
+            assert!(
+                (w - prev).abs() <= 1.0 / k + 1e-5,
+                "frame {}: blend jumped from {prev} to {w}",
+                f.index
+            );
             if w == 0.0 && reached_rest.is_none() {
                 reached_rest = Some(f.index);
                 assert!(f.expressions.iter().all(|&v| v == 0.0));
@@ -568,10 +915,17 @@ mod session {
             prev = w;
         }
         let first = frames[0].index;
-        assert_eq!(reached_rest, Some(first + INTERRUPT_FRAMES as u64 - 1), "rest is reached after {INTERRUPT_FRAMES} frames");
+        assert_eq!(
+            reached_rest,
+            Some(first + INTERRUPT_FRAMES as u64 - 1),
+            "rest is reached after {INTERRUPT_FRAMES} frames"
+        );
         assert!((prev - 1.0).abs() < 1e-6, "live motion came back");
         let idx: Vec<u64> = before.iter().chain(&frames).map(|f| f.index).collect();
-        assert!(idx.windows(2).all(|w| w[1] == w[0] + 1), "indices stay contiguous");
+        assert!(
+            idx.windows(2).all(|w| w[1] == w[0] + 1),
+            "indices stay contiguous"
+        );
     }
 
     /// Frames wait for word timings at most `word_wait_ms` of extra audio; words map to ids
@@ -582,7 +936,10 @@ mod session {
         let (la, extra) = model.latency();
         let pcm = speech();
         let wait_ms = 200u32;
-        let cfg = SessionConfig { word_wait_ms: wait_ms, ..Default::default() };
+        let cfg = SessionConfig {
+            word_wait_ms: wait_ms,
+            ..Default::default()
+        };
         let mut s = StreamSession::new(&model, cfg.clone()).expect("session");
         // No words: a frame comes out only after its look-ahead plus the wait.
         let mut emitted = 0u64;
@@ -591,16 +948,33 @@ mod session {
             emitted += s.push_pcm(chunk).expect("push").len() as u64;
             received += chunk.len() as u64;
             let wait = wait_ms as u64 * 16;
-            let ready = (0..).take_while(|&i| frame_centre(i + la as u64) + extra as u64 + wait <= received).count() as u64;
+            let ready = (0..)
+                .take_while(|&i| frame_centre(i + la as u64) + extra as u64 + wait <= received)
+                .count() as u64;
             assert_eq!(emitted, ready, "after {received} samples");
         }
         // Words covering the future release frames early; out-of-vocabulary words are UNK.
         let mut t = StreamSession::new(&model, cfg).expect("session");
-        t.push_words(&[mambatalk_model::stream::session::Word { word: "hello".into(), start: 0.0, end: 5.0 }]).expect("words");
+        t.push_words(&[mambatalk_model::stream::session::Word {
+            word: "hello".into(),
+            start: 0.0,
+            end: 5.0,
+        }])
+        .expect("words");
         let early = t.push_pcm(&pcm[..16000]).expect("push");
-        let no_wait = (0..).take_while(|&i| frame_centre(i + la as u64) + extra as u64 <= 16000).count();
+        let no_wait = (0..)
+            .take_while(|&i| frame_centre(i + la as u64) + extra as u64 <= 16000)
+            .count();
         assert_eq!(early.len(), no_wait, "words known: no waiting");
-        assert!(t.push_words(&[mambatalk_model::stream::session::Word { word: "x".into(), start: 2.0, end: 1.0 }]).is_err(), "end before start");
+        assert!(
+            t.push_words(&[mambatalk_model::stream::session::Word {
+                word: "x".into(),
+                start: 2.0,
+                end: 1.0
+            }])
+            .is_err(),
+            "end before start"
+        );
         // end_utterance releases waiting frames.
         let released = s.end_utterance().expect("end utterance");
         assert!(!released.is_empty());
@@ -615,13 +989,33 @@ mod session {
         use mambatalk_model::stream::session::{MAX_PENDING_WORDS, Word};
         let mut cfg = StreamModelConfig::default_stream();
         cfg.generator.word_index_num = 8;
-        cfg.words = vec!["hello".into(), "world".into(), "again".into(), "more".into()];
+        cfg.words = vec![
+            "hello".into(),
+            "world".into(),
+            "again".into(),
+            "more".into(),
+        ];
         let vocab = cfg.vocab_map();
-        let model = StreamModel::from_var_builder(cfg, seeded_var_builder(3, DType::F32, &Device::Cpu)).expect("model");
+        let model =
+            StreamModel::from_var_builder(cfg, seeded_var_builder(3, DType::F32, &Device::Cpu))
+                .expect("model");
         let pcm = speech();
-        let words: Vec<Word> = (0..40).map(|k| Word { word: ["hello", "world", "again", "zzz"][k % 4].into(), start: k as f64 * 0.1, end: k as f64 * 0.1 + 0.08 }).collect();
+        let words: Vec<Word> = (0..40)
+            .map(|k| Word {
+                word: ["hello", "world", "again", "zzz"][k % 4].into(),
+                start: k as f64 * 0.1,
+                end: k as f64 * 0.1 + 0.08,
+            })
+            .collect();
         let run = |repeats: usize| -> (Vec<Frame>, usize) {
-            let mut s = StreamSession::new(&model, SessionConfig { vocab: vocab.clone(), ..Default::default() }).expect("session");
+            let mut s = StreamSession::new(
+                &model,
+                SessionConfig {
+                    vocab: vocab.clone(),
+                    ..Default::default()
+                },
+            )
+            .expect("session");
             for _ in 0..repeats {
                 s.push_words(&words).expect("words");
             }
@@ -632,23 +1026,69 @@ mod session {
         };
         let (once, held_once) = run(1);
         let (thrice, held_thrice) = run(3);
-        assert_eq!((held_once, held_thrice), (40, 40), "duplicates are not stored");
+        assert_eq!(
+            (held_once, held_thrice),
+            (40, 40),
+            "duplicates are not stored"
+        );
         assert_eq!(once, thrice, "re-sent words change nothing");
         // The cap: a message that would exceed it is refused whole.
-        let mut s = StreamSession::new(&model, SessionConfig { vocab: vocab.clone(), ..Default::default() }).expect("session");
-        let many: Vec<Word> = (0..MAX_PENDING_WORDS).map(|k| Word { word: "more".into(), start: 100.0 + k as f64 * 0.01, end: 100.0 + k as f64 * 0.01 + 0.005 }).collect();
+        let mut s = StreamSession::new(
+            &model,
+            SessionConfig {
+                vocab: vocab.clone(),
+                ..Default::default()
+            },
+        )
+        .expect("session");
+        let many: Vec<Word> = (0..MAX_PENDING_WORDS)
+            .map(|k| Word {
+                word: "more".into(),
+                start: 100.0 + k as f64 * 0.01,
+                end: 100.0 + k as f64 * 0.01 + 0.005,
+            })
+            .collect();
         s.push_words(&many).expect("up to the cap");
-        let one_more = [Word { word: "more".into(), start: 500.0, end: 501.0 }];
-        assert!(matches!(s.push_words(&one_more), Err(ModelError::TooManyWords { limit: MAX_PENDING_WORDS })));
+        let one_more = [Word {
+            word: "more".into(),
+            start: 500.0,
+            end: 501.0,
+        }];
+        assert!(matches!(
+            s.push_words(&one_more),
+            Err(ModelError::TooManyWords {
+                limit: MAX_PENDING_WORDS
+            })
+        ));
         assert_eq!(s.pending_words(), MAX_PENDING_WORDS, "nothing taken");
-        s.push_words(&many[..10]).expect("duplicates at the cap are still ignored");
+        s.push_words(&many[..10])
+            .expect("duplicates at the cap are still ignored");
         // A word that ended before the next frame has no effect and is not held.
-        let mut t = StreamSession::new(&model, SessionConfig { vocab: vocab.clone(), ..Default::default() }).expect("session");
+        let mut t = StreamSession::new(
+            &model,
+            SessionConfig {
+                vocab: vocab.clone(),
+                ..Default::default()
+            },
+        )
+        .expect("session");
         t.push_pcm(&pcm[..16000 * 2]).expect("push");
-        t.push_words(&[Word { word: "hello".into(), start: 0.0, end: 0.5 }]).expect("past word");
+        t.push_words(&[Word {
+            word: "hello".into(),
+            start: 0.0,
+            end: 0.5,
+        }])
+        .expect("past word");
         assert_eq!(t.pending_words(), 0);
         // Words are released as frames pass them.
-        let mut u = StreamSession::new(&model, SessionConfig { vocab, ..Default::default() }).expect("session");
+        let mut u = StreamSession::new(
+            &model,
+            SessionConfig {
+                vocab,
+                ..Default::default()
+            },
+        )
+        .expect("session");
         u.push_words(&words).expect("words");
         u.push_pcm(&pcm[..16000 * 6]).expect("push");
         assert_eq!(u.pending_words(), 0, "ended words are dropped");
@@ -665,9 +1105,17 @@ fn kv_cache_keeps_exactly_the_last_window_rows() {
         assert_eq!(cache.len(), (i + 1).min(3));
     }
     // Rows 4, 5, 6 remain (in ring order), each key still paired with its value.
-    let mut rows: Vec<(f32, f32)> = cache.keys().chunks_exact(2).zip(cache.values().chunks_exact(2)).map(|(k, v)| (k[0], v[0])).collect();
+    let mut rows: Vec<(f32, f32)> = cache
+        .keys()
+        .chunks_exact(2)
+        .zip(cache.values().chunks_exact(2))
+        .map(|(k, v)| (k[0], v[0]))
+        .collect();
     rows.sort_by(|a, b| a.0.total_cmp(&b.0));
     assert_eq!(rows, vec![(4.0, 14.0), (5.0, 15.0), (6.0, 16.0)]);
     assert_eq!(cache.size_bytes(), bytes, "the ring never grows");
-    assert!(cache.push(&[1.0], &[1.0, 2.0]).is_err(), "rows of the wrong width are refused");
+    assert!(
+        cache.push(&[1.0], &[1.0, 2.0]).is_err(),
+        "rows of the wrong width are refused"
+    );
 }

@@ -12,10 +12,21 @@ fn fixtures() -> PathBuf {
 }
 
 fn face_weights() -> Weights {
-    Weights::from_pytorch(fixtures().join("vqvae_face_official_format.bin"), &Device::Cpu).expect("official .bin")
+    Weights::from_pytorch(
+        fixtures().join("vqvae_face_official_format.bin"),
+        &Device::Cpu,
+    )
+    .expect("official .bin")
 }
 
-const FACE: VqConfig = VqConfig { layers: 2, width: 256, dims: 106, codebook: 256, beta: 1.0, causal: false };
+const FACE: VqConfig = VqConfig {
+    layers: 2,
+    width: 256,
+    dims: 106,
+    codebook: 256,
+    beta: 1.0,
+    causal: false,
+};
 
 fn build(w: &Weights) -> Result<VqVae, ModelError> {
     w.build(DType::F32, &Device::Cpu, |vb| VqVae::new(FACE, vb))
@@ -45,9 +56,14 @@ fn missing_weight_is_named() {
 #[test]
 fn unexpected_weight_is_named() {
     let mut w = face_weights();
-    w.insert("decoder.main.8.weight", Tensor::zeros((3, 3), DType::F32, &Device::Cpu).expect("zeros"));
+    w.insert(
+        "decoder.main.8.weight",
+        Tensor::zeros((3, 3), DType::F32, &Device::Cpu).expect("zeros"),
+    );
     match build(&w) {
-        Err(e @ ModelError::UnexpectedWeights { .. }) => assert!(e.to_string().contains("decoder.main.8.weight"), "{e}"),
+        Err(e @ ModelError::UnexpectedWeights { .. }) => {
+            assert!(e.to_string().contains("decoder.main.8.weight"), "{e}")
+        }
         other => panic!("expected UnexpectedWeights, got {other:?}"),
     }
 }
@@ -55,9 +71,16 @@ fn unexpected_weight_is_named() {
 #[test]
 fn shape_mismatch_names_expected_and_found() {
     let mut w = face_weights();
-    w.insert("quantizer.embedding.weight", Tensor::zeros((128, 256), DType::F32, &Device::Cpu).expect("zeros"));
+    w.insert(
+        "quantizer.embedding.weight",
+        Tensor::zeros((128, 256), DType::F32, &Device::Cpu).expect("zeros"),
+    );
     match build(&w) {
-        Err(ModelError::ShapeMismatch { name, expected, found }) => {
+        Err(ModelError::ShapeMismatch {
+            name,
+            expected,
+            found,
+        }) => {
             assert_eq!(name, "quantizer.embedding.weight");
             assert_eq!(expected, vec![256, 256]);
             assert_eq!(found, vec![128, 256]);
@@ -72,11 +95,20 @@ fn unreadable_checkpoint_is_a_file_error() {
     std::fs::create_dir_all(&dir).expect("tmp dir");
     let bad = dir.join("broken.bin");
     std::fs::write(&bad, b"not a zip archive").expect("write");
-    assert!(matches!(Weights::from_pytorch(&bad, &Device::Cpu), Err(ModelError::File { .. })));
+    assert!(matches!(
+        Weights::from_pytorch(&bad, &Device::Cpu),
+        Err(ModelError::File { .. })
+    ));
     let bad_st = dir.join("broken.safetensors");
     std::fs::write(&bad_st, b"\x05\x00\x00\x00\x00\x00\x00\x00{...}").expect("write");
-    assert!(matches!(Weights::from_safetensors(&bad_st, &Device::Cpu), Err(ModelError::File { .. })));
-    assert!(matches!(Weights::from_file(dir.join("weights.onnx"), &Device::Cpu), Err(ModelError::File { .. })));
+    assert!(matches!(
+        Weights::from_safetensors(&bad_st, &Device::Cpu),
+        Err(ModelError::File { .. })
+    ));
+    assert!(matches!(
+        Weights::from_file(dir.join("weights.onnx"), &Device::Cpu),
+        Err(ModelError::File { .. })
+    ));
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -87,12 +119,21 @@ fn safetensors_round_trip_equals_the_bin() {
     let dir = std::env::temp_dir().join(format!("mambatalk-weights-rt-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("tmp dir");
     let path = dir.join("face.safetensors");
-    let map: std::collections::HashMap<String, Tensor> = w.names().into_iter().map(|n| (n.clone(), w.get(&n).expect("present").clone())).collect();
+    let map: std::collections::HashMap<String, Tensor> = w
+        .names()
+        .into_iter()
+        .map(|n| (n.clone(), w.get(&n).expect("present").clone()))
+        .collect();
     candle_core::safetensors::save(&map, &path).expect("save");
     let a = build(&w).expect("bin");
     let b = build(&Weights::from_file(&path, &Device::Cpu).expect("load")).expect("safetensors");
     let x = Tensor::randn(0f32, 1.0, (1, 16, 106), &Device::Cpu).expect("input");
-    let diff = (a.forward(&x).expect("a").rec_pose - b.forward(&x).expect("b").rec_pose).expect("sub").abs().expect("abs").max_all().expect("max");
+    let diff = (a.forward(&x).expect("a").rec_pose - b.forward(&x).expect("b").rec_pose)
+        .expect("sub")
+        .abs()
+        .expect("abs")
+        .max_all()
+        .expect("max");
     assert_eq!(diff.to_scalar::<f32>().expect("scalar"), 0.0);
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -81,9 +81,10 @@ impl ModelSource {
         match self {
             ModelSource::Embedded => DEFAULT_MODEL_ID.to_owned(),
             ModelSource::Seeded(seed) => format!("mambatalk-stream-random-seed{seed}"),
-            ModelSource::File(path) => path
-                .file_stem()
-                .map_or_else(|| "mambatalk-stream".to_owned(), |s| s.to_string_lossy().into_owned()),
+            ModelSource::File(path) => path.file_stem().map_or_else(
+                || "mambatalk-stream".to_owned(),
+                |s| s.to_string_lossy().into_owned(),
+            ),
             ModelSource::Loaded { id, .. } => id.clone(),
         }
     }
@@ -92,15 +93,26 @@ impl ModelSource {
 /// The trained default model ([`DEFAULT_MODEL`]).
 pub fn default_model() -> Result<StreamModel, ServerError> {
     let dev = Device::Cpu;
-    let cfg: StreamModelConfig = serde_json::from_str(DEFAULT_MODEL_CONFIG).map_err(|e| ServerError::ModelConfig { path: "embedded default model".into(), reason: e.to_string() })?;
-    let weights = mambatalk_model::weights::Weights::from_safetensors_bytes(DEFAULT_MODEL, "embedded default model", &dev)?;
+    let cfg: StreamModelConfig =
+        serde_json::from_str(DEFAULT_MODEL_CONFIG).map_err(|e| ServerError::ModelConfig {
+            path: "embedded default model".into(),
+            reason: e.to_string(),
+        })?;
+    let weights = mambatalk_model::weights::Weights::from_safetensors_bytes(
+        DEFAULT_MODEL,
+        "embedded default model",
+        &dev,
+    )?;
     Ok(StreamModel::from_weights(cfg, &weights, &dev)?)
 }
 
 /// The default `stream` model with seeded random weights.
 pub fn seeded_model(seed: u64) -> Result<StreamModel, ServerError> {
     let vb = mambatalk_model::weights::seeded_var_builder(seed, DType::F32, &Device::Cpu);
-    Ok(StreamModel::from_var_builder(StreamModelConfig::default_stream(), vb)?)
+    Ok(StreamModel::from_var_builder(
+        StreamModelConfig::default_stream(),
+        vb,
+    )?)
 }
 
 /// Everything [`crate::serve`] needs.
@@ -183,7 +195,8 @@ impl Config {
         mambatalk_protocol::Limits {
             max_message_bytes: self.max_message_bytes as u64,
             max_session_seconds: self.max_session_seconds,
-            idle_timeout_seconds: u32::try_from(self.idle_timeout.as_secs_f64().ceil() as u64).unwrap_or(u32::MAX),
+            idle_timeout_seconds: u32::try_from(self.idle_timeout.as_secs_f64().ceil() as u64)
+                .unwrap_or(u32::MAX),
             output_queue_frames: u32::try_from(self.output_queue_frames).unwrap_or(u32::MAX),
             resume_grace_seconds: u32::try_from(self.resume_grace.as_secs()).unwrap_or(u32::MAX),
         }
@@ -202,7 +215,11 @@ pub fn default_web_root() -> PathBuf {
 
 /// Command line and environment of the `mambatalk-server` binary.
 #[derive(Debug, Parser)]
-#[command(name = "mambatalk-server", version, about = "Streams speech PCM in, 30 fps SMPL-X motion out (protocol v1)")]
+#[command(
+    name = "mambatalk-server",
+    version,
+    about = "Streams speech PCM in, 30 fps SMPL-X motion out (protocol v1)"
+)]
 pub struct Cli {
     /// Address to listen on.
     #[arg(long, env = "MAMBATALK_BIND", default_value = "127.0.0.1:8080")]
@@ -281,7 +298,12 @@ impl Cli {
             write_timeout: Duration::from_secs(self.write_timeout_seconds.max(1)),
             resume_grace: Duration::from_secs(self.resume_grace_seconds),
             token: self.token.clone().filter(|t| !t.is_empty()),
-            allowed_origins: self.allowed_origins.iter().map(|o| o.trim().to_owned()).filter(|o| !o.is_empty()).collect(),
+            allowed_origins: self
+                .allowed_origins
+                .iter()
+                .map(|o| o.trim().to_owned())
+                .filter(|o| !o.is_empty())
+                .collect(),
             workers: self.workers.unwrap_or_else(default_workers).max(1),
             batch_window: Duration::from_millis(self.batch_window_ms.min(1000)),
             web_root: Some(self.web_root.clone().unwrap_or_else(default_web_root)),
@@ -304,10 +326,22 @@ mod tests {
 
     #[test]
     fn batch_window_defaults_parses_and_is_bounded() {
-        assert_eq!(parse(&[]).batch_window, Duration::from_millis(DEFAULT_BATCH_WINDOW_MS));
-        assert_eq!(parse(&["--batch-window-ms", "0"]).batch_window, Duration::ZERO);
-        assert_eq!(parse(&["--batch-window-ms", "12"]).batch_window, Duration::from_millis(12));
-        assert_eq!(parse(&["--batch-window-ms", "999999"]).batch_window, Duration::from_secs(1));
+        assert_eq!(
+            parse(&[]).batch_window,
+            Duration::from_millis(DEFAULT_BATCH_WINDOW_MS)
+        );
+        assert_eq!(
+            parse(&["--batch-window-ms", "0"]).batch_window,
+            Duration::ZERO
+        );
+        assert_eq!(
+            parse(&["--batch-window-ms", "12"]).batch_window,
+            Duration::from_millis(12)
+        );
+        assert_eq!(
+            parse(&["--batch-window-ms", "999999"]).batch_window,
+            Duration::from_secs(1)
+        );
         assert!(Cli::try_parse_from(["mambatalk-server", "--batch-window-ms", "-1"]).is_err());
         assert_eq!(parse(&["--workers", "3"]).workers, 3);
     }
@@ -317,6 +351,9 @@ mod tests {
     #[test]
     fn default_limits_are_the_protocol_defaults() {
         assert_eq!(parse(&[]).limits(), mambatalk_protocol::Limits::default());
-        assert_eq!(Config::default().limits(), mambatalk_protocol::Limits::default());
+        assert_eq!(
+            Config::default().limits(),
+            mambatalk_protocol::Limits::default()
+        );
     }
 }

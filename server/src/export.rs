@@ -87,12 +87,26 @@ pub enum ExportError {
 fn check_frames(frames: &[Frame]) -> Result<(), ExportError> {
     for (index, f) in frames.iter().enumerate() {
         if f.poses.len() != POSE_AA_DIMS {
-            return Err(ExportError::Shape { index, what: "poses", expected: POSE_AA_DIMS, found: f.poses.len() });
+            return Err(ExportError::Shape {
+                index,
+                what: "poses",
+                expected: POSE_AA_DIMS,
+                found: f.poses.len(),
+            });
         }
         if f.expressions.len() != NUM_EXPRESSIONS {
-            return Err(ExportError::Shape { index, what: "expressions", expected: NUM_EXPRESSIONS, found: f.expressions.len() });
+            return Err(ExportError::Shape {
+                index,
+                what: "expressions",
+                expected: NUM_EXPRESSIONS,
+                found: f.expressions.len(),
+            });
         }
-        for (what, values) in [("poses", &f.poses[..]), ("expressions", &f.expressions[..]), ("trans", &f.trans[..])] {
+        for (what, values) in [
+            ("poses", &f.poses[..]),
+            ("expressions", &f.expressions[..]),
+            ("trans", &f.trans[..]),
+        ] {
             if values.iter().any(|v| !v.is_finite()) {
                 return Err(ExportError::NonFinite { index, what });
             }
@@ -108,54 +122,101 @@ fn check_frames(frames: &[Frame]) -> Result<(), ExportError> {
 pub fn npz_beat2(frames: &[Frame]) -> Result<Vec<u8>, ExportError> {
     check_frames(frames)?;
     let t = frames.len() as u64;
-    let options = npyz::zip::write::FileOptions::default().compression_method(npyz::zip::CompressionMethod::Stored);
+    let options = npyz::zip::write::FileOptions::default()
+        .compression_method(npyz::zip::CompressionMethod::Stored);
     let mut npz = npyz::npz::NpzWriter::new(Cursor::new(Vec::new()));
 
-    let mut w = npz.array::<f32>("poses", options)?.default_dtype().shape(&[t, POSE_AA_DIMS as u64]).begin_nd()?;
+    let mut w = npz
+        .array::<f32>("poses", options)?
+        .default_dtype()
+        .shape(&[t, POSE_AA_DIMS as u64])
+        .begin_nd()?;
     w.extend(frames.iter().flat_map(|f| f.poses.iter().copied()))?;
     w.finish()?;
 
-    let mut w = npz.array::<f64>("expressions", options)?.default_dtype().shape(&[t, NUM_EXPRESSIONS as u64]).begin_nd()?;
-    w.extend(frames.iter().flat_map(|f| f.expressions.iter().map(|&v| f64::from(v))))?;
+    let mut w = npz
+        .array::<f64>("expressions", options)?
+        .default_dtype()
+        .shape(&[t, NUM_EXPRESSIONS as u64])
+        .begin_nd()?;
+    w.extend(
+        frames
+            .iter()
+            .flat_map(|f| f.expressions.iter().map(|&v| f64::from(v))),
+    )?;
     w.finish()?;
 
-    let mut w = npz.array::<f64>("trans", options)?.default_dtype().shape(&[t, 3]).begin_nd()?;
-    w.extend(frames.iter().flat_map(|f| f.trans.iter().map(|&v| f64::from(v))))?;
+    let mut w = npz
+        .array::<f64>("trans", options)?
+        .default_dtype()
+        .shape(&[t, 3])
+        .begin_nd()?;
+    w.extend(
+        frames
+            .iter()
+            .flat_map(|f| f.trans.iter().map(|&v| f64::from(v))),
+    )?;
     w.finish()?;
 
-    let mut w = npz.array::<f32>("betas", options)?.default_dtype().shape(&[NUM_BETAS as u64]).begin_nd()?;
+    let mut w = npz
+        .array::<f32>("betas", options)?
+        .default_dtype()
+        .shape(&[NUM_BETAS as u64])
+        .begin_nd()?;
     w.extend(std::iter::repeat_n(0.0f32, NUM_BETAS))?;
     w.finish()?;
 
     for (key, text) in [("model", SMPLX_MODEL), ("gender", SMPLX_GENDER)] {
         let dtype = unicode_dtype(text.chars().count())?;
-        let mut w = npz.array::<str>(key, options)?.dtype(dtype).shape(&[]).begin_nd()?;
+        let mut w = npz
+            .array::<str>(key, options)?
+            .dtype(dtype)
+            .shape(&[])
+            .begin_nd()?;
         w.push(text)?;
         w.finish()?;
     }
 
-    let mut w = npz.array::<i32>("mocap_frame_rate", options)?.default_dtype().shape(&[]).begin_nd()?;
+    let mut w = npz
+        .array::<i32>("mocap_frame_rate", options)?
+        .default_dtype()
+        .shape(&[])
+        .begin_nd()?;
     w.push(&(EXPORT_FPS as i32))?;
     w.finish()?;
 
-    let cursor = npz.zip_writer().finish().map_err(|e| ExportError::Zip(e.to_string()))?;
+    let cursor = npz
+        .zip_writer()
+        .finish()
+        .map_err(|e| ExportError::Zip(e.to_string()))?;
     Ok(cursor.into_inner())
 }
 
 /// The numpy dtype of a little-endian unicode string of `chars` code points (`<U{chars}`).
 fn unicode_dtype(chars: usize) -> Result<npyz::DType, ExportError> {
-    let type_str: npyz::TypeStr = format!("<U{chars}")
-        .parse()
-        .map_err(|e: npyz::ParseTypeStrError| ExportError::Npz(std::io::Error::new(std::io::ErrorKind::InvalidInput, e.to_string())))?;
+    let type_str: npyz::TypeStr =
+        format!("<U{chars}")
+            .parse()
+            .map_err(|e: npyz::ParseTypeStrError| {
+                ExportError::Npz(std::io::Error::new(
+                    std::io::ErrorKind::InvalidInput,
+                    e.to_string(),
+                ))
+            })?;
     Ok(npyz::DType::Plain(type_str))
 }
 
 /// Joints in BVH (depth-first) order, each with its depth, and whether it has children.
 fn bvh_order(parents: &[i32; NUM_JOINTS]) -> Vec<(usize, usize, bool)> {
-    let children = |j: usize| (0..NUM_JOINTS).filter(move |&c| usize::try_from(parents[c]).ok() == Some(j));
+    let children =
+        |j: usize| (0..NUM_JOINTS).filter(move |&c| usize::try_from(parents[c]).ok() == Some(j));
     let mut order = Vec::with_capacity(NUM_JOINTS);
     // (joint, depth), popped from the back: push children in reverse to visit them ascending.
-    let mut stack: Vec<(usize, usize)> = (0..NUM_JOINTS).filter(|&j| parents[j] < 0).rev().map(|j| (j, 0)).collect();
+    let mut stack: Vec<(usize, usize)> = (0..NUM_JOINTS)
+        .filter(|&j| parents[j] < 0)
+        .rev()
+        .map(|j| (j, 0))
+        .collect();
     while let Some((j, depth)) = stack.pop() {
         let kids: Vec<usize> = children(j).collect();
         order.push((j, depth, !kids.is_empty()));
@@ -191,8 +252,16 @@ pub fn bvh_smplx(frames: &[Frame], skeleton: &Skeleton) -> Result<String, Export
         }
         let indent = "\t".repeat(depth);
         let (keyword, offset, channels) = match usize::try_from(parents[j]) {
-            Err(_) => ("ROOT", [0.0f32; 3], format!("6 Xposition Yposition Zposition {BVH_ROTATION_CHANNELS}")),
-            Ok(p) => ("JOINT", sub(rest[j], rest[p]), format!("3 {BVH_ROTATION_CHANNELS}")),
+            Err(_) => (
+                "ROOT",
+                [0.0f32; 3],
+                format!("6 Xposition Yposition Zposition {BVH_ROTATION_CHANNELS}"),
+            ),
+            Ok(p) => (
+                "JOINT",
+                sub(rest[j], rest[p]),
+                format!("3 {BVH_ROTATION_CHANNELS}"),
+            ),
         };
         let _ = writeln!(out, "{indent}{keyword} {}", JOINT_NAMES[j]);
         let _ = writeln!(out, "{indent}{{");
@@ -200,9 +269,14 @@ pub fn bvh_smplx(frames: &[Frame], skeleton: &Skeleton) -> Result<String, Export
         let _ = writeln!(out, "{indent}\tCHANNELS {channels}");
         if !has_children {
             // A leaf: an end site continuing its bone by half its length.
-            let bone = usize::try_from(parents[j]).map_or([0.0, 0.1, 0.0], |p| sub(rest[j], rest[p]));
+            let bone =
+                usize::try_from(parents[j]).map_or([0.0, 0.1, 0.0], |p| sub(rest[j], rest[p]));
             let tip = [bone[0] * 0.5, bone[1] * 0.5, bone[2] * 0.5];
-            let _ = writeln!(out, "{indent}\tEnd Site\n{indent}\t{{\n{indent}\t\tOFFSET {}\n{indent}\t}}", vec3(tip));
+            let _ = writeln!(
+                out,
+                "{indent}\tEnd Site\n{indent}\t{{\n{indent}\t\tOFFSET {}\n{indent}\t}}",
+                vec3(tip)
+            );
         }
         prev_depth = Some(depth);
     }
@@ -210,7 +284,11 @@ pub fn bvh_smplx(frames: &[Frame], skeleton: &Skeleton) -> Result<String, Export
         close(&mut out, p + 1, 0);
     }
 
-    let _ = writeln!(out, "MOTION\nFrames: {}\nFrame Time: {BVH_FRAME_TIME}", frames.len());
+    let _ = writeln!(
+        out,
+        "MOTION\nFrames: {}\nFrame Time: {BVH_FRAME_TIME}",
+        frames.len()
+    );
     let mut previous: Vec<[f64; 3]> = vec![[0.0; 3]; NUM_JOINTS];
     for (k, f) in frames.iter().enumerate() {
         let mut line = String::with_capacity(1400);
@@ -229,7 +307,11 @@ pub fn bvh_smplx(frames: &[Frame], skeleton: &Skeleton) -> Result<String, Export
             }
             previous[j] = zyx;
             if parents[j] < 0 {
-                let p = [rest[j][0] + f.trans[0], rest[j][1] + f.trans[1], rest[j][2] + f.trans[2]];
+                let p = [
+                    rest[j][0] + f.trans[0],
+                    rest[j][1] + f.trans[1],
+                    rest[j][2] + f.trans[2],
+                ];
                 let _ = write!(line, "{:.6} {:.6} {:.6} ", p[0], p[1], p[2]);
             }
             let _ = write!(line, "{:.4} {:.4} {:.4} ", zyx[0], zyx[1], zyx[2]);
@@ -293,8 +375,12 @@ mod tests {
         Frame {
             index,
             time_code: index * 1600 / 3,
-            poses: (0..POSE_AA_DIMS).map(|i| ((i as f32 + seed) * 0.37).sin() * 1.2).collect(),
-            expressions: (0..NUM_EXPRESSIONS).map(|i| (i as f32 * 0.1 + seed).cos()).collect(),
+            poses: (0..POSE_AA_DIMS)
+                .map(|i| ((i as f32 + seed) * 0.37).sin() * 1.2)
+                .collect(),
+            expressions: (0..NUM_EXPRESSIONS)
+                .map(|i| (i as f32 * 0.1 + seed).cos())
+                .collect(),
             trans: [0.1 * seed, 0.9, -0.05],
             contacts: [1.0, 1.0, 0.0, 0.0],
         }
@@ -322,7 +408,11 @@ mod tests {
     #[test]
     fn euler_zyx_recomposes_the_rotation() {
         for k in 0..200 {
-            let aa = [((k * 7) as f32 * 0.13).sin() * 3.0, ((k * 3) as f32 * 0.29).cos() * 2.0, (k as f32 * 0.41).sin()];
+            let aa = [
+                ((k * 7) as f32 * 0.13).sin() * 3.0,
+                ((k * 3) as f32 * 0.29).cos() * 2.0,
+                (k as f32 * 0.41).sin(),
+            ];
             let m = axis_angle_to_matrix_f64(aa);
             let [z, y, x] = matrix_to_euler_zyx(&m);
             let back = mul(&mul(&rot(2, z), &rot(1, y)), &rot(0, x));
@@ -337,7 +427,12 @@ mod tests {
         let [z, y, x] = matrix_to_euler_zyx(&m);
         let back = mul(&mul(&rot(2, z), &rot(1, y)), &rot(0, x));
         assert!((y - 90.0).abs() < 1e-6);
-        assert!(back.iter().flatten().zip(m.iter().flatten()).all(|(a, b)| (a - b).abs() < 1e-6));
+        assert!(
+            back.iter()
+                .flatten()
+                .zip(m.iter().flatten())
+                .all(|(a, b)| (a - b).abs() < 1e-6)
+        );
     }
 
     #[test]
@@ -364,7 +459,9 @@ mod tests {
     fn bvh_has_the_smplx_hierarchy_and_one_line_per_frame() {
         let frames: Vec<Frame> = (0..5).map(|i| frame(i, i as f32)).collect();
         let text = bvh_smplx(&frames, &Skeleton::default_smplx()).unwrap();
-        assert!(text.starts_with("HIERARCHY\nROOT pelvis\n{\n\tOFFSET 0.000000 0.000000 0.000000\n"));
+        assert!(
+            text.starts_with("HIERARCHY\nROOT pelvis\n{\n\tOFFSET 0.000000 0.000000 0.000000\n")
+        );
         assert_eq!(text.matches("ROOT ").count(), 1);
         assert_eq!(text.matches("JOINT ").count(), NUM_JOINTS - 1);
         assert_eq!(text.matches('{').count(), text.matches('}').count());
@@ -372,15 +469,26 @@ mod tests {
         let channels: usize = hierarchy
             .lines()
             .filter_map(|l| l.trim().strip_prefix("CHANNELS "))
-            .map(|c| c.split_whitespace().next().unwrap().parse::<usize>().unwrap())
+            .map(|c| {
+                c.split_whitespace()
+                    .next()
+                    .unwrap()
+                    .parse::<usize>()
+                    .unwrap()
+            })
             .sum();
         assert_eq!(channels, 6 + 3 * (NUM_JOINTS - 1));
         let mut lines = motion.lines();
         assert_eq!(lines.next(), Some("Frames: 5"));
         assert_eq!(lines.next(), Some("Frame Time: 0.0333333"));
-        let rows: Vec<Vec<f64>> = lines.map(|l| l.split(' ').map(|v| v.parse().unwrap()).collect()).collect();
+        let rows: Vec<Vec<f64>> = lines
+            .map(|l| l.split(' ').map(|v| v.parse().unwrap()).collect())
+            .collect();
         assert_eq!(rows.len(), 5);
-        assert!(rows.iter().all(|r| r.len() == channels && r.iter().all(|v| v.is_finite())));
+        assert!(
+            rows.iter()
+                .all(|r| r.len() == channels && r.iter().all(|v| v.is_finite()))
+        );
         // Root position = rest pelvis + trans.
         let rest = Skeleton::default_smplx().rest()[0];
         assert!((rows[2][0] - f64::from(rest[0] + 0.2)).abs() < 1e-5);
@@ -393,7 +501,13 @@ mod tests {
             let m = mul(&mul(&rot(2, z), &rot(1, y)), &rot(0, x));
             let p = &frames[3].poses;
             let want = axis_angle_to_matrix_f64([p[3 * j], p[3 * j + 1], p[3 * j + 2]]);
-            assert!(m.iter().flatten().zip(want.iter().flatten()).all(|(a, b)| (a - b).abs() < 1e-3), "joint {j}");
+            assert!(
+                m.iter()
+                    .flatten()
+                    .zip(want.iter().flatten())
+                    .all(|(a, b)| (a - b).abs() < 1e-3),
+                "joint {j}"
+            );
         }
     }
 
@@ -410,7 +524,18 @@ mod tests {
         let mut npz = npyz::npz::NpzArchive::new(Cursor::new(bytes)).unwrap();
         let mut names: Vec<String> = npz.array_names().map(str::to_owned).collect();
         names.sort();
-        assert_eq!(names, ["betas", "expressions", "gender", "mocap_frame_rate", "model", "poses", "trans"]);
+        assert_eq!(
+            names,
+            [
+                "betas",
+                "expressions",
+                "gender",
+                "mocap_frame_rate",
+                "model",
+                "poses",
+                "trans"
+            ]
+        );
         let poses = npz.by_name("poses").unwrap().unwrap();
         assert_eq!(poses.shape(), &[7, 165]);
         assert_eq!(poses.dtype().descr(), "'<f4'");
@@ -422,7 +547,10 @@ mod tests {
         assert_eq!(expr[100] as f32, frames[1].expressions[0]);
         let trans = npz.by_name("trans").unwrap().unwrap();
         assert_eq!(trans.shape(), &[7, 3]);
-        assert_eq!(trans.into_vec::<f64>().unwrap()[3] as f32, frames[1].trans[0]);
+        assert_eq!(
+            trans.into_vec::<f64>().unwrap()[3] as f32,
+            frames[1].trans[0]
+        );
         let betas = npz.by_name("betas").unwrap().unwrap();
         assert_eq!(betas.shape(), &[300]);
         assert!(betas.into_vec::<f32>().unwrap().iter().all(|&b| b == 0.0));
@@ -439,10 +567,16 @@ mod tests {
     fn bad_frames_are_errors_not_panics() {
         let mut f = frame(0, 0.0);
         f.poses.pop();
-        assert!(matches!(npz_beat2(&[f.clone()]), Err(ExportError::Shape { what: "poses", .. })));
+        assert!(matches!(
+            npz_beat2(&[f.clone()]),
+            Err(ExportError::Shape { what: "poses", .. })
+        ));
         assert!(bvh_smplx(&[f], &Skeleton::default_smplx()).is_err());
         let mut f = frame(0, 0.0);
         f.trans[1] = f32::NAN;
-        assert!(matches!(npz_beat2(&[f]), Err(ExportError::NonFinite { what: "trans", .. })));
+        assert!(matches!(
+            npz_beat2(&[f]),
+            Err(ExportError::NonFinite { what: "trans", .. })
+        ));
     }
 }

@@ -33,9 +33,12 @@ use axum::routing::post;
 use futures_util::StreamExt;
 use mambatalk_model::data::textgrid::{TextGrid, TierKind};
 use mambatalk_model::kinematics::Skeleton;
-use mambatalk_model::stream::session::{Frame, SessionConfig, StreamModel, StreamSession, Word as ModelWord};
+use mambatalk_model::stream::session::{
+    Frame, SessionConfig, StreamModel, StreamSession, Word as ModelWord,
+};
 use mambatalk_protocol::{
-    ChannelGroup, ChannelSet, ClientMessage, FrameBatch, FrameLayout, MAX_INTENSITY, MAX_SPEAKER_ID, MotionFrame, QUATERNION_ORDER, RotationFormat, Word, downmix, frame_count,
+    ChannelGroup, ChannelSet, ClientMessage, FrameBatch, FrameLayout, MAX_INTENSITY,
+    MAX_SPEAKER_ID, MotionFrame, QUATERNION_ORDER, RotationFormat, Word, downmix, frame_count,
 };
 use serde::Serialize;
 use serde_json::json;
@@ -86,13 +89,18 @@ struct Jobs(Arc<Semaphore>);
 pub fn routes(state: &AppState) -> Router<AppState> {
     m::describe_generate();
     let jobs = Jobs(Arc::new(Semaphore::new(state.config.max_jobs.max(1))));
-    Router::new().route(GENERATE_PATH, post(generate).fallback(wrong_method)).layer(Extension(jobs)).layer(DefaultBodyLimit::disable())
+    Router::new()
+        .route(GENERATE_PATH, post(generate).fallback(wrong_method))
+        .layer(Extension(jobs))
+        .layer(DefaultBodyLimit::disable())
 }
 
 /// Any method but POST on the generate path: 405 with a JSON body and `Allow: POST`.
 async fn wrong_method(method: axum::http::Method) -> ApiError {
     record("method_not_allowed");
-    ApiError::MethodNotAllowed(format!("{method} is not allowed on {GENERATE_PATH}: use POST"))
+    ApiError::MethodNotAllowed(format!(
+        "{method} is not allowed on {GENERATE_PATH}: use POST"
+    ))
 }
 
 /// A refusal or failure of a request: an HTTP status and a JSON body
@@ -248,7 +256,9 @@ impl ExportFormat {
             "json" => Ok(ExportFormat::Json),
             "npz" => Ok(ExportFormat::Npz),
             "bvh" => Ok(ExportFormat::Bvh),
-            other => Err(ApiError::BadParameter(format!("invalid parameter `format`: {other:?} (expected \"json\", \"npz\" or \"bvh\")"))),
+            other => Err(ApiError::BadParameter(format!(
+                "invalid parameter `format`: {other:?} (expected \"json\", \"npz\" or \"bvh\")"
+            ))),
         }
     }
 
@@ -318,7 +328,9 @@ fn parse_bool(key: &str, value: &str) -> Result<bool, ApiError> {
     match value {
         "true" | "1" => Ok(true),
         "false" | "0" => Ok(false),
-        other => Err(ApiError::BadParameter(format!("invalid parameter `{key}`: {other:?} (expected true or false)"))),
+        other => Err(ApiError::BadParameter(format!(
+            "invalid parameter `{key}`: {other:?} (expected true or false)"
+        ))),
     }
 }
 
@@ -329,14 +341,21 @@ impl Params {
         let mut seen: Vec<&str> = Vec::new();
         for (key, value) in pairs {
             let Some(&name) = PARAMETERS.iter().find(|n| **n == key.as_str()) else {
-                return Err(ApiError::BadParameter(format!("unknown parameter `{key}` (known: {})", PARAMETERS.join(", "))));
+                return Err(ApiError::BadParameter(format!(
+                    "unknown parameter `{key}` (known: {})",
+                    PARAMETERS.join(", ")
+                )));
             };
             if seen.contains(&name) {
-                return Err(ApiError::BadParameter(format!("parameter `{name}` given more than once")));
+                return Err(ApiError::BadParameter(format!(
+                    "parameter `{name}` given more than once"
+                )));
             }
             seen.push(name);
             let value = value.trim();
-            let bad = |reason: String| ApiError::BadParameter(format!("invalid parameter `{name}`: {reason}"));
+            let bad = |reason: String| {
+                ApiError::BadParameter(format!("invalid parameter `{name}`: {reason}"))
+            };
             match name {
                 "format" => p.format = ExportFormat::parse(value)?,
                 "stream" => p.stream = Some(parse_bool(name, value)?),
@@ -352,7 +371,11 @@ impl Params {
                         .parse::<f32>()
                         .ok()
                         .filter(|v| v.is_finite() && (0.0..=MAX_INTENSITY).contains(v))
-                        .ok_or_else(|| bad(format!("{value:?} is not a number in 0.0..={MAX_INTENSITY}")))?;
+                        .ok_or_else(|| {
+                            bad(format!(
+                                "{value:?} is not a number in 0.0..={MAX_INTENSITY}"
+                            ))
+                        })?;
                 }
                 "model" => {
                     if value.is_empty() {
@@ -361,17 +384,23 @@ impl Params {
                     p.model = Some(value.to_owned());
                 }
                 "rotation" => {
-                    p.rotation = value.parse::<RotationFormat>().map_err(|e| bad(e.to_string()))?;
+                    p.rotation = value
+                        .parse::<RotationFormat>()
+                        .map_err(|e| bad(e.to_string()))?;
                     p.json_options = true;
                 }
                 "quaternion_order" => {
                     if value != QUATERNION_ORDER {
-                        return Err(bad(format!("only {QUATERNION_ORDER:?} is supported, got {value:?}")));
+                        return Err(bad(format!(
+                            "only {QUATERNION_ORDER:?} is supported, got {value:?}"
+                        )));
                     }
                     p.json_options = true;
                 }
                 group => {
-                    let g = ChannelGroup::from_name(group).ok_or_else(|| ApiError::Internal(format!("unhandled parameter {group}")))?;
+                    let g = ChannelGroup::from_name(group).ok_or_else(|| {
+                        ApiError::Internal(format!("unhandled parameter {group}"))
+                    })?;
                     p.channels.set(g, parse_bool(name, value)?);
                     p.json_options = true;
                 }
@@ -388,7 +417,10 @@ impl Params {
                 )));
             }
             if p.stream == Some(true) {
-                return Err(ApiError::BadParameter(format!("stream=true applies to format=json only (format={})", p.format.as_str())));
+                return Err(ApiError::BadParameter(format!(
+                    "stream=true applies to format=json only (format={})",
+                    p.format.as_str()
+                )));
             }
         }
         Ok(p)
@@ -411,10 +443,17 @@ pub fn parse_words_part(text: &str) -> Result<Vec<Word>, ApiError> {
             object.insert("type".into(), json!("words"));
             serde_json::Value::Object(object)
         }
-        Ok(_) => return Err(bad(&"expected a JSON array of words, a JSON object or JSON-lines speech marks")),
+        Ok(_) => {
+            return Err(bad(
+                &"expected a JSON array of words, a JSON object or JSON-lines speech marks",
+            ));
+        }
         // Several JSON objects, one per line: speech marks as TTS engines write them.
         Err(e) if text.lines().filter(|l| !l.trim().is_empty()).count() > 1 => {
-            let lines_ok = text.lines().filter(|l| !l.trim().is_empty()).all(|l| serde_json::from_str::<serde_json::Value>(l).is_ok());
+            let lines_ok = text
+                .lines()
+                .filter(|l| !l.trim().is_empty())
+                .all(|l| serde_json::from_str::<serde_json::Value>(l).is_ok());
             if !lines_ok {
                 return Err(bad(&e));
             }
@@ -424,7 +463,10 @@ pub fn parse_words_part(text: &str) -> Result<Vec<Word>, ApiError> {
     };
     match ClientMessage::from_json(&message.to_string()) {
         Ok(ClientMessage::Words(words)) => Ok(words),
-        Ok(other) => Err(ApiError::Internal(format!("words normalised to a `{}` message", other.type_name()))),
+        Ok(other) => Err(ApiError::Internal(format!(
+            "words normalised to a `{}` message",
+            other.type_name()
+        ))),
         Err(e) => Err(bad(&e)),
     }
 }
@@ -432,13 +474,17 @@ pub fn parse_words_part(text: &str) -> Result<Vec<Word>, ApiError> {
 /// Words of a Praat TextGrid: the interval tier named `words` (or `word`, any case), else the
 /// first interval tier; empty (silence) intervals are skipped.
 pub fn parse_textgrid_part(bytes: &[u8]) -> Result<Vec<Word>, ApiError> {
-    let grid = TextGrid::parse_bytes(bytes).map_err(|e| ApiError::BadTextGrid(format!("invalid `textgrid`: {e}")))?;
+    let grid = TextGrid::parse_bytes(bytes)
+        .map_err(|e| ApiError::BadTextGrid(format!("invalid `textgrid`: {e}")))?;
     let intervals = |t: &&mambatalk_model::data::textgrid::Tier| t.kind == TierKind::Interval;
     let tier = grid
         .tiers
         .iter()
         .filter(intervals)
-        .find(|t| t.name.trim().eq_ignore_ascii_case("words") || t.name.trim().eq_ignore_ascii_case("word"))
+        .find(|t| {
+            t.name.trim().eq_ignore_ascii_case("words")
+                || t.name.trim().eq_ignore_ascii_case("word")
+        })
         .or_else(|| grid.tiers.iter().find(intervals))
         .ok_or_else(|| ApiError::BadTextGrid("invalid `textgrid`: no interval tier".into()))?;
     tier.intervals
@@ -446,7 +492,11 @@ pub fn parse_textgrid_part(bytes: &[u8]) -> Result<Vec<Word>, ApiError> {
         .enumerate()
         .filter(|(_, iv)| !iv.text.trim().is_empty())
         .map(|(i, iv)| {
-            let w = Word { word: iv.text.trim().to_owned(), start: iv.xmin, end: iv.xmax };
+            let w = Word {
+                word: iv.text.trim().to_owned(),
+                start: iv.xmin,
+                end: iv.xmax,
+            };
             w.validate(&format!("tier {:?} interval {}", tier.name, i + 1))
                 .map(|()| w)
                 .map_err(|e| ApiError::BadTextGrid(format!("invalid `textgrid`: {e}")))
@@ -473,15 +523,23 @@ pub struct DecodedAudio {
 /// longer than `max_seconds`. `hint` is a file extension or media type, if known.
 ///
 /// Never panics: a decoder panic on a malformed file is reported as `unsupported_media`.
-pub fn decode_audio(bytes: Bytes, hints: &[&str], max_seconds: u32) -> Result<DecodedAudio, ApiError> {
+pub fn decode_audio(
+    bytes: Bytes,
+    hints: &[&str],
+    max_seconds: u32,
+) -> Result<DecodedAudio, ApiError> {
     match std::panic::catch_unwind(AssertUnwindSafe(|| decode_inner(bytes, hints, max_seconds))) {
         Ok(result) => result,
-        Err(_) => Err(ApiError::UnsupportedMedia("the audio decoder failed on this file".into())),
+        Err(_) => Err(ApiError::UnsupportedMedia(
+            "the audio decoder failed on this file".into(),
+        )),
     }
 }
 
 fn media_error(e: &SymphoniaError) -> ApiError {
-    ApiError::UnsupportedMedia(format!("undecodable audio: {e} (accepted: WAV PCM 8/16/24/32-bit or float, FLAC, MP3, OGG/Vorbis)"))
+    ApiError::UnsupportedMedia(format!(
+        "undecodable audio: {e} (accepted: WAV PCM 8/16/24/32-bit or float, FLAC, MP3, OGG/Vorbis)"
+    ))
 }
 
 fn decode_inner(bytes: Bytes, hints: &[&str], max_seconds: u32) -> Result<DecodedAudio, ApiError> {
@@ -496,22 +554,34 @@ fn decode_inner(bytes: Bytes, hints: &[&str], max_seconds: u32) -> Result<Decode
             hint.with_extension(h);
         }
     }
-    let source = MediaSourceStream::new(Box::new(std::io::Cursor::new(bytes)), MediaSourceStreamOptions::default());
+    let source = MediaSourceStream::new(
+        Box::new(std::io::Cursor::new(bytes)),
+        MediaSourceStreamOptions::default(),
+    );
     let mut format = symphonia::default::get_probe()
-        .probe(&hint, source, FormatOptions::default(), MetadataOptions::default())
+        .probe(
+            &hint,
+            source,
+            FormatOptions::default(),
+            MetadataOptions::default(),
+        )
         .map_err(|e| media_error(&e))?;
     let track = format
         .default_track(TrackType::Audio)
         .ok_or_else(|| ApiError::UnsupportedMedia("the file has no audio track".into()))?;
     let track_id = track.id;
     let Some(CodecParameters::Audio(params)) = track.codec_params.clone() else {
-        return Err(ApiError::UnsupportedMedia("the audio track has no codec parameters".into()));
+        return Err(ApiError::UnsupportedMedia(
+            "the audio track has no codec parameters".into(),
+        ));
     };
     // A sample rate outside the accepted range is unsupported media, whatever the length.
     if let Some(rate) = params.sample_rate
         && !(MIN_INPUT_RATE..=MAX_INPUT_RATE).contains(&rate)
     {
-        return Err(ApiError::UnsupportedMedia(format!("unsupported sample rate {rate} Hz (accepted: {MIN_INPUT_RATE}..={MAX_INPUT_RATE})")));
+        return Err(ApiError::UnsupportedMedia(format!(
+            "unsupported sample rate {rate} Hz (accepted: {MIN_INPUT_RATE}..={MAX_INPUT_RATE})"
+        )));
     }
     // Refuse an over-long file before decoding it when the container states its length.
     if let (Some(frames), Some(rate)) = (track.num_frames, params.sample_rate)
@@ -535,7 +605,9 @@ fn decode_inner(bytes: Bytes, hints: &[&str], max_seconds: u32) -> Result<Decode
         let packet = match format.next_packet() {
             Ok(Some(p)) => p,
             Ok(None) | Err(SymphoniaError::ResetRequired) => break,
-            Err(SymphoniaError::IoError(e)) if e.kind() == std::io::ErrorKind::UnexpectedEof => break,
+            Err(SymphoniaError::IoError(e)) if e.kind() == std::io::ErrorKind::UnexpectedEof => {
+                break;
+            }
             Err(e) => return Err(media_error(&e)),
         };
         if packet.track_id != track_id {
@@ -565,10 +637,15 @@ fn decode_inner(bytes: Bytes, hints: &[&str], max_seconds: u32) -> Result<Decode
                     )));
                 }
                 if channels == 0 || u16::try_from(channels).is_err() {
-                    return Err(ApiError::UnsupportedMedia(format!("unsupported channel count {channels}")));
+                    return Err(ApiError::UnsupportedMedia(format!(
+                        "unsupported channel count {channels}"
+                    )));
                 }
                 spec = Some((rate, channels));
-                resampler = Some(StreamResampler::new(rate).map_err(|e| ApiError::UnsupportedMedia(e.to_string()))?);
+                resampler = Some(
+                    StreamResampler::new(rate)
+                        .map_err(|e| ApiError::UnsupportedMedia(e.to_string()))?,
+                );
             }
             Some((r, c)) if r != rate || c != channels => {
                 return Err(ApiError::UnsupportedMedia(format!(
@@ -580,35 +657,65 @@ fn decode_inner(bytes: Bytes, hints: &[&str], max_seconds: u32) -> Result<Decode
         buffer.copy_to_vec_interleaved(&mut interleaved);
         let mono = downmix(&interleaved, u16::try_from(channels).unwrap_or(1));
         if let Some(i) = mono.iter().position(|v| !v.is_finite()) {
-            return Err(ApiError::NonFiniteAudio(format!("sample {} of the file is not finite", samples + i as u64)));
+            return Err(ApiError::NonFiniteAudio(format!(
+                "sample {} of the file is not finite",
+                samples + i as u64
+            )));
         }
         samples += mono.len() as u64;
         if samples > u64::from(max_seconds) * u64::from(rate) {
             return Err(too_long(samples, rate, max_seconds));
         }
         if let Some(r) = resampler.as_mut() {
-            pcm_16k.extend(r.process(&mono).map_err(|e| ApiError::Internal(e.to_string()))?);
+            pcm_16k.extend(
+                r.process(&mono)
+                    .map_err(|e| ApiError::Internal(e.to_string()))?,
+            );
         }
     }
     let (Some((sample_rate, channels)), Some(mut resampler)) = (spec, resampler) else {
         return Err(ApiError::EmptyAudio("the file has no audio samples".into()));
     };
-    pcm_16k.extend(resampler.flush().map_err(|e| ApiError::Internal(e.to_string()))?);
-    Ok(DecodedAudio { sample_rate, channels: u16::try_from(channels).unwrap_or(u16::MAX), samples, codec, pcm_16k })
+    pcm_16k.extend(
+        resampler
+            .flush()
+            .map_err(|e| ApiError::Internal(e.to_string()))?,
+    );
+    Ok(DecodedAudio {
+        sample_rate,
+        channels: u16::try_from(channels).unwrap_or(u16::MAX),
+        samples,
+        codec,
+        pcm_16k,
+    })
 }
 
 fn too_long(samples: u64, rate: u32, max_seconds: u32) -> ApiError {
     ApiError::AudioTooLong(format!(
         "the audio is longer than the limit of {max_seconds} s ({}{:.1} s)",
-        if samples > u64::from(max_seconds) * u64::from(rate) { "at least " } else { "" },
+        if samples > u64::from(max_seconds) * u64::from(rate) {
+            "at least "
+        } else {
+            ""
+        },
         samples as f64 / f64::from(rate)
     ))
 }
 
 /// Encodes frames `first..` as one websocket `frames` batch.
-fn encode_batch(first: u64, frames: &[Frame], layout: FrameLayout, rate: u32, skeleton: Option<&Skeleton>) -> Result<FrameBatch, ApiError> {
-    let motion: Vec<MotionFrame> = frames.iter().map(|f| crate::ws::motion_frame(f, skeleton)).collect();
-    FrameBatch::from_motion(first, layout, rate, &motion).map_err(|e| ApiError::Internal(format!("frame encoding: {e}")))
+fn encode_batch(
+    first: u64,
+    frames: &[Frame],
+    layout: FrameLayout,
+    rate: u32,
+    skeleton: Option<&Skeleton>,
+) -> Result<FrameBatch, ApiError> {
+    let motion: Vec<MotionFrame> = frames
+        .iter()
+        .map(|f| crate::ws::motion_frame(f, skeleton))
+        .collect();
+    FrameBatch::from_motion(first, layout, rate, &motion)
+        .map_err(|e| ApiError::Internal(format!("frame encoding: {e}")))
 }
 
 /// An NDJSON line: `{"type": kind, ..fields of body}`.
@@ -692,10 +799,17 @@ impl Job {
             if let Some(f) = frames.first()
                 && f.index != next
             {
-                return Err(JobError::Failed(format!("frame {} out of order (expected {next})", f.index)));
+                return Err(JobError::Failed(format!(
+                    "frame {} out of order (expected {next})",
+                    f.index
+                )));
             }
             next += frames.len() as u64;
-            if frames.is_empty() || emit(frames, next) { Ok(()) } else { Err(JobError::Cancelled) }
+            if frames.is_empty() || emit(frames, next) {
+                Ok(())
+            } else {
+                Err(JobError::Cancelled)
+            }
         };
         if !self.words.is_empty() {
             deliver(session.push_words(&self.words).map_err(fail)?)?;
@@ -708,7 +822,9 @@ impl Job {
         }
         deliver(session.finish().map_err(fail)?)?;
         if next != total {
-            return Err(JobError::Failed(format!("the model produced {next} of {total} frames")));
+            return Err(JobError::Failed(format!(
+                "the model produced {next} of {total} frames"
+            )));
         }
         Ok(())
     }
@@ -740,15 +856,31 @@ impl Drop for JobGauge {
 }
 
 /// The handler: runs the request in its span and counts its outcome.
-async fn generate(State(state): State<AppState>, Extension(jobs): Extension<Jobs>, request: Request) -> Response {
+async fn generate(
+    State(state): State<AppState>,
+    Extension(jobs): Extension<Jobs>,
+    request: Request,
+) -> Response {
     let id = uuid::Uuid::new_v4().simple().to_string();
-    let span = info_span!("generate", id = &id[..12], format = tracing::field::Empty, frames = tracing::field::Empty);
+    let span = info_span!(
+        "generate",
+        id = &id[..12],
+        format = tracing::field::Empty,
+        frames = tracing::field::Empty
+    );
     let started = Instant::now();
-    match handle(state, jobs, request, started).instrument(span.clone()).await {
+    match handle(state, jobs, request, started)
+        .instrument(span.clone())
+        .await
+    {
         Ok(response) => response,
         Err(e) => {
             let _enter = span.enter();
-            info!(code = e.code(), status = e.status().as_u16(), "refused: {e}");
+            info!(
+                code = e.code(),
+                status = e.status().as_u16(),
+                "refused: {e}"
+            );
             record(e.code());
             e.into_response()
         }
@@ -764,7 +896,12 @@ struct Input {
     words: Vec<Word>,
 }
 
-async fn handle(state: AppState, jobs: Jobs, request: Request, started: Instant) -> Result<Response, ApiError> {
+async fn handle(
+    state: AppState,
+    jobs: Jobs,
+    request: Request,
+    started: Instant,
+) -> Result<Response, ApiError> {
     let (parts, body) = request.into_parts();
     let headers = parts.headers.clone();
     let expect_continue = headers
@@ -775,8 +912,13 @@ async fn handle(state: AppState, jobs: Jobs, request: Request, started: Instant)
 
     // 1. Checks before the body (all parameters, for a raw body).
     let multipart = is_multipart(&headers);
-    let early = early_checks(&state, &parts.headers, parts.uri.query())
-        .and_then(|pairs| if multipart { Ok((pairs, None)) } else { Params::parse(&pairs).map(|p| (Vec::new(), Some(p))) });
+    let early = early_checks(&state, &parts.headers, parts.uri.query()).and_then(|pairs| {
+        if multipart {
+            Ok((pairs, None))
+        } else {
+            Params::parse(&pairs).map(|p| (Vec::new(), Some(p)))
+        }
+    });
     let (pairs, raw_params) = match early {
         Ok(x) => x,
         Err(e) => return refuse(body, expect_continue, e).await,
@@ -788,10 +930,19 @@ async fn handle(state: AppState, jobs: Jobs, request: Request, started: Instant)
         None => read_multipart(Request::from_parts(parts, Body::from(bytes)), pairs).await?,
         Some(params) => {
             let mut hints: Vec<String> = Vec::new();
-            if let Some(ct) = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()) {
+            if let Some(ct) = headers
+                .get(header::CONTENT_TYPE)
+                .and_then(|v| v.to_str().ok())
+            {
                 hints.push(media_type(ct));
             }
-            Input { audio: bytes, hints, file_stem: None, params, words: Vec::new() }
+            Input {
+                audio: bytes,
+                hints,
+                file_stem: None,
+                params,
+                words: Vec::new(),
+            }
         }
     };
     let params = input.params.clone();
@@ -799,29 +950,52 @@ async fn handle(state: AppState, jobs: Jobs, request: Request, started: Instant)
         && requested != state.model_info.id
         && requested != "default"
     {
-        return Err(ApiError::UnknownModel(format!("unknown model {requested:?} (this server serves {:?}; see GET /v1/models)", state.model_info.id)));
+        return Err(ApiError::UnknownModel(format!(
+            "unknown model {requested:?} (this server serves {:?}; see GET /v1/models)",
+            state.model_info.id
+        )));
     }
     let accept_ndjson = headers
         .get_all(header::ACCEPT)
         .iter()
         .filter_map(|v| v.to_str().ok())
-        .any(|v| v.split(',').any(|t| t.split(';').next().is_some_and(|t| t.trim().eq_ignore_ascii_case(NDJSON))));
+        .any(|v| {
+            v.split(',').any(|t| {
+                t.split(';')
+                    .next()
+                    .is_some_and(|t| t.trim().eq_ignore_ascii_case(NDJSON))
+            })
+        });
     let stream = match params.stream {
         Some(s) => s,
         None => accept_ndjson && params.format == ExportFormat::Json,
     };
-    Span::current().record("format", if stream { "ndjson" } else { params.format.as_str() });
+    Span::current().record(
+        "format",
+        if stream {
+            "ndjson"
+        } else {
+            params.format.as_str()
+        },
+    );
 
     // 3. A job slot, then decoding.
-    let permit = jobs
-        .0
-        .clone()
-        .try_acquire_owned()
-        .map_err(|_| ApiError::Busy(format!("all {} generate job slots are in use; retry later", config.max_jobs.max(1))))?;
+    let permit = jobs.0.clone().try_acquire_owned().map_err(|_| {
+        ApiError::Busy(format!(
+            "all {} generate job slots are in use; retry later",
+            config.max_jobs.max(1)
+        ))
+    })?;
     let gauge = JobGauge::new();
     let span = Span::current();
     let max_seconds = config.max_audio_seconds;
-    let Input { audio, hints, file_stem, words, .. } = input;
+    let Input {
+        audio,
+        hints,
+        file_stem,
+        words,
+        ..
+    } = input;
     let decoded = tokio::task::spawn_blocking(move || {
         let _enter = span.enter();
         let hints: Vec<&str> = hints.iter().map(String::as_str).collect();
@@ -865,8 +1039,20 @@ async fn handle(state: AppState, jobs: Jobs, request: Request, started: Instant)
     let job = Job {
         model: state.pool.model().clone(),
         audio: decoded,
-        words: words.into_iter().map(|w| ModelWord { word: w.word, start: w.start, end: w.end }).collect(),
-        session: SessionConfig { speaker: params.speaker, intensity: params.intensity, vocab: (*state.model_info.vocab).clone(), ..SessionConfig::default() },
+        words: words
+            .into_iter()
+            .map(|w| ModelWord {
+                word: w.word,
+                start: w.start,
+                end: w.end,
+            })
+            .collect(),
+        session: SessionConfig {
+            speaker: params.speaker,
+            intensity: params.intensity,
+            vocab: (*state.model_info.vocab).clone(),
+            ..SessionConfig::default()
+        },
         total_frames,
         cancel: Arc::new(AtomicBool::new(false)),
     };
@@ -881,7 +1067,8 @@ async fn handle(state: AppState, jobs: Jobs, request: Request, started: Instant)
         let _enter = span.enter();
         let _permit = permit;
         let _gauge = gauge;
-        let mut frames: Vec<Frame> = Vec::with_capacity(usize::try_from(job.total_frames).unwrap_or(0));
+        let mut frames: Vec<Frame> =
+            Vec::with_capacity(usize::try_from(job.total_frames).unwrap_or(0));
         job.run(|new, _| {
             frames.extend(new);
             true
@@ -909,7 +1096,10 @@ async fn handle(state: AppState, jobs: Jobs, request: Request, started: Instant)
     h.insert(header::CONTENT_TYPE, HeaderValue::from_static(content_type));
     if format != ExportFormat::Json {
         let stem = file_stem.unwrap_or_else(|| "motion".to_owned());
-        if let Ok(v) = HeaderValue::from_str(&format!("attachment; filename=\"{stem}.{}\"", format.as_str())) {
+        if let Ok(v) = HeaderValue::from_str(&format!(
+            "attachment; filename=\"{stem}.{}\"",
+            format.as_str()
+        )) {
             h.insert(header::CONTENT_DISPOSITION, v);
         }
     }
@@ -926,17 +1116,25 @@ async fn handle(state: AppState, jobs: Jobs, request: Request, started: Instant)
 }
 
 /// Origin, token, shutdown, declared length and the query string; returns the query pairs.
-fn early_checks(state: &AppState, headers: &HeaderMap, query: Option<&str>) -> Result<Vec<(String, String)>, ApiError> {
+fn early_checks(
+    state: &AppState,
+    headers: &HeaderMap,
+    query: Option<&str>,
+) -> Result<Vec<(String, String)>, ApiError> {
     let config = &state.config;
     if !origin_allowed(&config.allowed_origins, headers) {
         return Err(ApiError::ForbiddenOrigin("origin not allowed".into()));
     }
     let presented = bearer_token(headers);
-    check_token(config.token.as_deref(), presented.as_deref()).map_err(|e| ApiError::Unauthorized(e.to_string()))?;
+    check_token(config.token.as_deref(), presented.as_deref())
+        .map_err(|e| ApiError::Unauthorized(e.to_string()))?;
     if state.shutdown.is_cancelled() {
         return Err(ApiError::ShuttingDown("the server is shutting down".into()));
     }
-    if let Some(len) = headers.get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.trim().parse::<u64>().ok())
+    if let Some(len) = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok())
         && len > config.max_body_bytes as u64
     {
         return Err(body_too_large(config.max_body_bytes, Some(len)));
@@ -971,9 +1169,14 @@ fn percent_decode(s: &str) -> Result<String, ApiError> {
         match bytes[i] {
             b'+' => out.push(b' '),
             b'%' => {
-                let hex = bytes.get(i + 1..i + 3).and_then(|h| std::str::from_utf8(h).ok()).and_then(|h| u8::from_str_radix(h, 16).ok());
+                let hex = bytes
+                    .get(i + 1..i + 3)
+                    .and_then(|h| std::str::from_utf8(h).ok())
+                    .and_then(|h| u8::from_str_radix(h, 16).ok());
                 let Some(b) = hex else {
-                    return Err(ApiError::BadParameter(format!("malformed percent-encoding in the query: {s:?}")));
+                    return Err(ApiError::BadParameter(format!(
+                        "malformed percent-encoding in the query: {s:?}"
+                    )));
                 };
                 out.push(b);
                 i += 2;
@@ -1015,7 +1218,8 @@ async fn read_limited(body: Body, limit: usize) -> Result<Bytes, ApiError> {
     let mut stream = body.into_data_stream();
     let mut buf: Vec<u8> = Vec::new();
     while let Some(chunk) = stream.next().await {
-        let chunk = chunk.map_err(|e| ApiError::BadMultipart(format!("could not read the request body: {e}")))?;
+        let chunk = chunk
+            .map_err(|e| ApiError::BadMultipart(format!("could not read the request body: {e}")))?;
         if buf.len() + chunk.len() > limit {
             let read = (buf.len() + chunk.len()) as u64;
             drop(buf);
@@ -1037,22 +1241,37 @@ fn is_multipart(headers: &HeaderMap) -> bool {
 
 /// The lower-case media type of a `Content-Type` value, without parameters.
 fn media_type(content_type: &str) -> String {
-    content_type.split(';').next().unwrap_or("").trim().to_ascii_lowercase()
+    content_type
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase()
 }
 
 /// A file stem safe for `Content-Disposition` (`[A-Za-z0-9._-]`, at most 64 characters).
 fn safe_stem(file_name: &str) -> Option<String> {
     let base = file_name.rsplit(['/', '\\']).next().unwrap_or(file_name);
     let stem = base.rsplit_once('.').map_or(base, |(s, _)| s);
-    let clean: String = stem.chars().filter(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-')).take(64).collect();
+    let clean: String = stem
+        .chars()
+        .filter(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'))
+        .take(64)
+        .collect();
     let clean = clean.trim_start_matches('.');
     (!clean.is_empty()).then(|| clean.to_owned())
 }
 
 /// Reads the parts of a `multipart/form-data` body (`audio`, `words`, `textgrid`, parameters).
-async fn read_multipart(request: Request, mut pairs: Vec<(String, String)>) -> Result<Input, ApiError> {
-    let bad = |e: &dyn std::fmt::Display| ApiError::BadMultipart(format!("invalid multipart body: {e}"));
-    let mut multipart = Multipart::from_request(request, &()).await.map_err(|e| bad(&e))?;
+async fn read_multipart(
+    request: Request,
+    mut pairs: Vec<(String, String)>,
+) -> Result<Input, ApiError> {
+    let bad =
+        |e: &dyn std::fmt::Display| ApiError::BadMultipart(format!("invalid multipart body: {e}"));
+    let mut multipart = Multipart::from_request(request, &())
+        .await
+        .map_err(|e| bad(&e))?;
     let mut audio: Option<(Bytes, Vec<String>, Option<String>)> = None;
     // Raw `words` / `textgrid` parts: parsed once the whole body is read, so that both
     // together are `bad_multipart` whatever their content.
@@ -1070,7 +1289,11 @@ async fn read_multipart(request: Request, mut pairs: Vec<(String, String)>) -> R
                     return Err(repeated());
                 }
                 let mut hints = Vec::new();
-                if let Some(ext) = file_name.as_deref().and_then(|f| f.rsplit_once('.')).map(|(_, e)| e.to_ascii_lowercase()) {
+                if let Some(ext) = file_name
+                    .as_deref()
+                    .and_then(|f| f.rsplit_once('.'))
+                    .map(|(_, e)| e.to_ascii_lowercase())
+                {
                     hints.push(ext);
                 }
                 if let Some(ct) = content_type.filter(|c| c != "application/octet-stream") {
@@ -1091,7 +1314,9 @@ async fn read_multipart(request: Request, mut pairs: Vec<(String, String)>) -> R
                 textgrid = Some(data);
             }
             param if PARAMETERS.contains(&param) => {
-                let value = String::from_utf8(data.to_vec()).map_err(|_| ApiError::BadParameter(format!("parameter `{param}` is not UTF-8")))?;
+                let value = String::from_utf8(data.to_vec()).map_err(|_| {
+                    ApiError::BadParameter(format!("parameter `{param}` is not UTF-8"))
+                })?;
                 pairs.push((param.to_owned(), value));
             }
             other => {
@@ -1103,34 +1328,61 @@ async fn read_multipart(request: Request, mut pairs: Vec<(String, String)>) -> R
         }
     }
     let params = Params::parse(&pairs)?;
-    let (audio, hints, file_stem) = audio.ok_or_else(|| ApiError::EmptyAudio("the multipart body has no `audio` part".into()))?;
+    let (audio, hints, file_stem) = audio
+        .ok_or_else(|| ApiError::EmptyAudio("the multipart body has no `audio` part".into()))?;
     let words = match (words, textgrid) {
-        (Some(_), Some(_)) => return Err(ApiError::BadMultipart("give `words` or `textgrid`, not both".into())),
-        (Some(w), None) => parse_words_part(std::str::from_utf8(&w).map_err(|_| ApiError::BadWords("invalid `words`: not UTF-8".into()))?)?,
+        (Some(_), Some(_)) => {
+            return Err(ApiError::BadMultipart(
+                "give `words` or `textgrid`, not both".into(),
+            ));
+        }
+        (Some(w), None) => parse_words_part(
+            std::str::from_utf8(&w)
+                .map_err(|_| ApiError::BadWords("invalid `words`: not UTF-8".into()))?,
+        )?,
         (None, Some(t)) => parse_textgrid_part(&t)?,
         (None, None) => Vec::new(),
     };
     check_word_count(&words)?;
-    Ok(Input { audio, hints, file_stem, params, words })
+    Ok(Input {
+        audio,
+        hints,
+        file_stem,
+        params,
+        words,
+    })
 }
 
 /// At most [`MAX_PENDING_WORDS`] words per request (a live session holds no more either).
 fn check_word_count(words: &[Word]) -> Result<(), ApiError> {
     use mambatalk_model::stream::session::MAX_PENDING_WORDS;
     if words.len() > MAX_PENDING_WORDS {
-        return Err(ApiError::BadWords(format!("{} words: at most {MAX_PENDING_WORDS} per request", words.len())));
+        return Err(ApiError::BadWords(format!(
+            "{} words: at most {MAX_PENDING_WORDS} per request",
+            words.len()
+        )));
     }
     Ok(())
 }
 
 /// The JSON body: the metadata with the frames as one websocket `frames` batch under `batch`.
 fn json_body(frames: &[Frame], metadata: &Metadata, params: &Params) -> Result<Vec<u8>, ApiError> {
-    let skeleton = params.channels.joint_positions.then(Skeleton::default_smplx);
+    let skeleton = params
+        .channels
+        .joint_positions
+        .then(Skeleton::default_smplx);
     let head = serde_json::to_string(metadata).map_err(|e| ApiError::Internal(e.to_string()))?;
     let batch = if frames.is_empty() {
         "null".to_owned()
     } else {
-        encode_batch(0, frames, params.layout(), metadata.sample_rate, skeleton.as_ref())?.to_json()
+        encode_batch(
+            0,
+            frames,
+            params.layout(),
+            metadata.sample_rate,
+            skeleton.as_ref(),
+        )?
+        .to_json()
     };
     // `head` is a non-empty JSON object: splice the batch in before its closing brace.
     let mut out = head.into_bytes();
@@ -1144,26 +1396,51 @@ fn json_body(frames: &[Frame], metadata: &Metadata, params: &Params) -> Result<V
 }
 
 /// The response body of a non-streamed request and its content type.
-fn encode_body(format: ExportFormat, frames: &[Frame], metadata: &Metadata, params: &Params) -> Result<(&'static str, Vec<u8>), ApiError> {
+fn encode_body(
+    format: ExportFormat,
+    frames: &[Frame],
+    metadata: &Metadata,
+    params: &Params,
+) -> Result<(&'static str, Vec<u8>), ApiError> {
     let export = |e: export::ExportError| ApiError::Internal(format!("export: {e}"));
     match format {
         ExportFormat::Json => Ok(("application/json", json_body(frames, metadata, params)?)),
-        ExportFormat::Npz => Ok(("application/octet-stream", export::npz_beat2(frames).map_err(export)?)),
-        ExportFormat::Bvh => Ok(("text/plain; charset=utf-8", export::bvh_smplx(frames, &Skeleton::default_smplx()).map_err(export)?.into_bytes())),
+        ExportFormat::Npz => Ok((
+            "application/octet-stream",
+            export::npz_beat2(frames).map_err(export)?,
+        )),
+        ExportFormat::Bvh => Ok((
+            "text/plain; charset=utf-8",
+            export::bvh_smplx(frames, &Skeleton::default_smplx())
+                .map_err(export)?
+                .into_bytes(),
+        )),
     }
 }
 
 /// One NDJSON line `{"type": kind, ..body}`.
 fn line(kind: &str, body: impl Serialize) -> Bytes {
     let value = Line { kind, body };
-    let mut text = serde_json::to_string(&value).unwrap_or_else(|e| format!(r#"{{"type":"error","error":{{"code":"internal","message":{}}}}}"#, json!(e.to_string())));
+    let mut text = serde_json::to_string(&value).unwrap_or_else(|e| {
+        format!(
+            r#"{{"type":"error","error":{{"code":"internal","message":{}}}}}"#,
+            json!(e.to_string())
+        )
+    });
     text.push('\n');
     Bytes::from(text)
 }
 
 /// The NDJSON response: a `metadata` line, then `frames` batches and `progress` lines as the
 /// session produces them, then `done` (or `error`).
-fn stream_ndjson(job: Job, metadata: Metadata, params: Params, permit: OwnedSemaphorePermit, gauge: JobGauge, started: Instant) -> Response {
+fn stream_ndjson(
+    job: Job,
+    metadata: Metadata,
+    params: Params,
+    permit: OwnedSemaphorePermit,
+    gauge: JobGauge,
+    started: Instant,
+) -> Response {
     let (tx, rx) = mpsc::channel::<Bytes>(16);
     let span = Span::current();
     tokio::task::spawn_blocking(move || {
@@ -1177,13 +1454,22 @@ fn stream_ndjson(job: Job, metadata: Metadata, params: Params, permit: OwnedSema
             record("cancelled");
             return;
         }
-        let skeleton = params.channels.joint_positions.then(Skeleton::default_smplx);
+        let skeleton = params
+            .channels
+            .joint_positions
+            .then(Skeleton::default_smplx);
         let layout = params.layout();
         let mut failure: Option<ApiError> = None;
         let result = job.run(|frames, done| {
             let first = done - frames.len() as u64;
             for (k, chunk) in frames.chunks(MAX_BATCH).enumerate() {
-                let batch = match encode_batch(first + (k * MAX_BATCH) as u64, chunk, layout, rate, skeleton.as_ref()) {
+                let batch = match encode_batch(
+                    first + (k * MAX_BATCH) as u64,
+                    chunk,
+                    layout,
+                    rate,
+                    skeleton.as_ref(),
+                ) {
                     Ok(b) => b,
                     Err(e) => {
                         failure = Some(e);
@@ -1196,7 +1482,14 @@ fn stream_ndjson(job: Job, metadata: Metadata, params: Params, permit: OwnedSema
                     return false;
                 }
             }
-            tx.blocking_send(line("progress", Progress { frames: done, total })).is_ok()
+            tx.blocking_send(line(
+                "progress",
+                Progress {
+                    frames: done,
+                    total,
+                },
+            ))
+            .is_ok()
         });
         let error = match (result, failure) {
             (_, Some(e)) => Some(e),
@@ -1213,8 +1506,16 @@ fn stream_ndjson(job: Job, metadata: Metadata, params: Params, permit: OwnedSema
                 let elapsed = started.elapsed();
                 metrics::histogram!(m::GENERATE_SECONDS).record(elapsed.as_secs_f64());
                 record("ok");
-                info!(frames = total, seconds = elapsed.as_secs_f64(), "generated (ndjson)");
-                let done = DoneLine { total_frames: total, total_samples: samples, elapsed_ms: elapsed.as_millis() as u64 };
+                info!(
+                    frames = total,
+                    seconds = elapsed.as_secs_f64(),
+                    "generated (ndjson)"
+                );
+                let done = DoneLine {
+                    total_frames: total,
+                    total_samples: samples,
+                    elapsed_ms: elapsed.as_millis() as u64,
+                };
                 let _ = tx.blocking_send(line("done", done));
             }
             Some(e) => {
@@ -1224,9 +1525,13 @@ fn stream_ndjson(job: Job, metadata: Metadata, params: Params, permit: OwnedSema
             }
         }
     });
-    let stream = futures_util::stream::unfold(rx, |mut rx| async move { rx.recv().await.map(|b| (Ok::<Bytes, Infallible>(b), rx)) });
+    let stream = futures_util::stream::unfold(rx, |mut rx| async move {
+        rx.recv().await.map(|b| (Ok::<Bytes, Infallible>(b), rx))
+    });
     let mut response = Response::new(Body::from_stream(stream));
-    response.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static(NDJSON));
+    response
+        .headers_mut()
+        .insert(header::CONTENT_TYPE, HeaderValue::from_static(NDJSON));
     response
 }
 
@@ -1242,29 +1547,50 @@ mod tests {
     /// A WAV file of interleaved samples (written with hound): PCM16 quantised as the
     /// protocol's `pcm_s16le` encoder does, or 32-bit float when `float`.
     fn wav(samples: &[f32], rate: u32, channels: u16, float: bool) -> Bytes {
-        let format = if float { hound::SampleFormat::Float } else { hound::SampleFormat::Int };
-        let spec = hound::WavSpec { channels, sample_rate: rate, bits_per_sample: if float { 32 } else { 16 }, sample_format: format };
+        let format = if float {
+            hound::SampleFormat::Float
+        } else {
+            hound::SampleFormat::Int
+        };
+        let spec = hound::WavSpec {
+            channels,
+            sample_rate: rate,
+            bits_per_sample: if float { 32 } else { 16 },
+            sample_format: format,
+        };
         let mut out = std::io::Cursor::new(Vec::new());
         let mut w = hound::WavWriter::new(&mut out, spec).unwrap();
         if float {
             samples.iter().for_each(|&s| w.write_sample(s).unwrap());
         } else {
-            let pcm = mambatalk_protocol::encode_pcm(samples, mambatalk_protocol::AudioEncoding::PcmS16le);
-            pcm.chunks_exact(2).for_each(|b| w.write_sample(i16::from_le_bytes([b[0], b[1]])).unwrap());
+            let pcm = mambatalk_protocol::encode_pcm(
+                samples,
+                mambatalk_protocol::AudioEncoding::PcmS16le,
+            );
+            pcm.chunks_exact(2)
+                .for_each(|b| w.write_sample(i16::from_le_bytes([b[0], b[1]])).unwrap());
         }
         w.finalize().unwrap();
         Bytes::from(out.into_inner())
     }
 
     fn tone(n: usize, rate: u32) -> Vec<f32> {
-        (0..n).map(|i| (i as f32 * 440.0 * std::f32::consts::TAU / rate as f32).sin() * 0.3).collect()
+        (0..n)
+            .map(|i| (i as f32 * 440.0 * std::f32::consts::TAU / rate as f32).sin() * 0.3)
+            .collect()
     }
 
     #[test]
     fn parameters_parse_and_refuse() {
         let p = Params::parse(&pairs("format=npz&speaker=3&intensity=1.5&model=x")).unwrap();
-        assert_eq!((p.format, p.speaker, p.intensity, p.model.as_deref()), (ExportFormat::Npz, 3, 1.5, Some("x")));
-        let p = Params::parse(&pairs("rotation=quaternion&contacts=true&face=0&quaternion_order=wxyz")).unwrap();
+        assert_eq!(
+            (p.format, p.speaker, p.intensity, p.model.as_deref()),
+            (ExportFormat::Npz, 3, 1.5, Some("x"))
+        );
+        let p = Params::parse(&pairs(
+            "rotation=quaternion&contacts=true&face=0&quaternion_order=wxyz",
+        ))
+        .unwrap();
         assert_eq!(p.rotation, RotationFormat::Quaternion);
         assert!(p.channels.contacts && !p.channels.face);
         assert_eq!(Params::parse(&[]).unwrap(), Params::default());
@@ -1287,7 +1613,10 @@ mod tests {
             assert_eq!(e.code(), "bad_parameter", "{bad}");
             assert_eq!(e.status(), StatusCode::BAD_REQUEST);
         }
-        assert_eq!(pairs("a=x%20y+z&b=%C3%A9"), [("a".into(), "x y z".into()), ("b".into(), "é".into())]);
+        assert_eq!(
+            pairs("a=x%20y+z&b=%C3%A9"),
+            [("a".into(), "x y z".into()), ("b".into(), "é".into())]
+        );
         assert!(parse_query("a=%zz").is_err());
         assert!(parse_query("a=%C3").is_err());
     }
@@ -1295,16 +1624,36 @@ mod tests {
     #[test]
     fn words_parts_in_every_shape() {
         let w = parse_words_part(r#"[{"word":"hi","start":0.1,"end":0.4}]"#).unwrap();
-        assert_eq!(w, [Word { word: "hi".into(), start: 0.1, end: 0.4 }]);
+        assert_eq!(
+            w,
+            [Word {
+                word: "hi".into(),
+                start: 0.1,
+                end: 0.4
+            }]
+        );
         let w = parse_words_part(r#"{"alignment":{"chars":["h","i"," ","y","o"],"charStartTimesMs":[0,100,200,300,400],"charDurationsMs":[100,100,100,100,100]}}"#).unwrap();
         assert_eq!(w.len(), 2);
         let w = parse_words_part("{\"time\":6,\"type\":\"word\",\"value\":\"Hello\"}\n{\"time\":732,\"type\":\"word\",\"value\":\"world\"}\n").unwrap();
         assert_eq!(w.len(), 2);
         assert!((w[0].end - 0.732).abs() < 1e-9);
-        let w = parse_words_part(r#"{"word_boundaries":[{"text":"hi","audio_offset":1000000,"duration":2000000}]}"#).unwrap();
+        let w = parse_words_part(
+            r#"{"word_boundaries":[{"text":"hi","audio_offset":1000000,"duration":2000000}]}"#,
+        )
+        .unwrap();
         assert!((w[0].start - 0.1).abs() < 1e-9);
-        for bad in [r#"[{"word":"x","start":0.5,"end":0.1}]"#, r#"[{"word":"x","start":-1,"end":0.1}]"#, "not json", "42", r#"{"nothing":1}"#] {
-            assert_eq!(parse_words_part(bad).unwrap_err().code(), "bad_words", "{bad}");
+        for bad in [
+            r#"[{"word":"x","start":0.5,"end":0.1}]"#,
+            r#"[{"word":"x","start":-1,"end":0.1}]"#,
+            "not json",
+            "42",
+            r#"{"nothing":1}"#,
+        ] {
+            assert_eq!(
+                parse_words_part(bad).unwrap_err().code(),
+                "bad_words",
+                "{bad}"
+            );
         }
     }
 
@@ -1316,8 +1665,25 @@ mod tests {
             intervals [1]:\n xmin = 0\n xmax = 0.5\n text = \"\"\n intervals [2]:\n xmin = 0.5\n xmax = 1.2\n text = \"hello\"\n\
             intervals [3]:\n xmin = 1.2\n xmax = 2\n text = \"world\"\n";
         let w = parse_textgrid_part(tg.as_bytes()).unwrap();
-        assert_eq!(w, [Word { word: "hello".into(), start: 0.5, end: 1.2 }, Word { word: "world".into(), start: 1.2, end: 2.0 }]);
-        assert_eq!(parse_textgrid_part(b"garbage").unwrap_err().code(), "bad_textgrid");
+        assert_eq!(
+            w,
+            [
+                Word {
+                    word: "hello".into(),
+                    start: 0.5,
+                    end: 1.2
+                },
+                Word {
+                    word: "world".into(),
+                    start: 1.2,
+                    end: 2.0
+                }
+            ]
+        );
+        assert_eq!(
+            parse_textgrid_part(b"garbage").unwrap_err().code(),
+            "bad_textgrid"
+        );
     }
 
     #[test]
@@ -1327,8 +1693,15 @@ mod tests {
         let stereo: Vec<f32> = mono.iter().flat_map(|&s| [s, s * 0.5]).collect();
         let file = wav(&stereo, 48_000, 2, false);
         let d = decode_audio(file, &["wav"], 60).unwrap();
-        assert_eq!((d.sample_rate, d.channels, d.samples), (48_000, 2, mono.len() as u64));
-        let format = mambatalk_protocol::AudioFormat { sample_rate: 48_000, channels: 2, encoding: mambatalk_protocol::AudioEncoding::PcmS16le };
+        assert_eq!(
+            (d.sample_rate, d.channels, d.samples),
+            (48_000, 2, mono.len() as u64)
+        );
+        let format = mambatalk_protocol::AudioFormat {
+            sample_rate: 48_000,
+            channels: 2,
+            encoding: mambatalk_protocol::AudioEncoding::PcmS16le,
+        };
         let bytes = format.encode(&stereo);
         let mut rs = StreamResampler::new(48_000).unwrap();
         let mut expected = Vec::new();
@@ -1341,11 +1714,23 @@ mod tests {
 
     #[test]
     fn float_wav_at_extreme_rates() {
-        for rate in [MIN_INPUT_RATE, 11_025, 16_000, 44_099, 192_000, 383_999, MAX_INPUT_RATE] {
+        for rate in [
+            MIN_INPUT_RATE,
+            11_025,
+            16_000,
+            44_099,
+            192_000,
+            383_999,
+            MAX_INPUT_RATE,
+        ] {
             let x = tone(rate as usize / 2, rate);
             let d = decode_audio(wav(&x, rate, 1, true), &[], 60).unwrap();
             assert_eq!(d.samples, x.len() as u64, "{rate}");
-            assert_eq!(d.pcm_16k.len() as u64, crate::resample::resampled_len(x.len() as u64, rate), "{rate}");
+            assert_eq!(
+                d.pcm_16k.len() as u64,
+                crate::resample::resampled_len(x.len() as u64, rate),
+                "{rate}"
+            );
         }
         let e = decode_audio(wav(&tone(100, 2_000), 2_000, 1, true), &[], 60).unwrap_err();
         assert_eq!(e.code(), "unsupported_media");
@@ -1353,20 +1738,42 @@ mod tests {
 
     #[test]
     fn bad_audio_is_refused_with_the_right_code() {
-        assert_eq!(decode_audio(Bytes::new(), &[], 60).unwrap_err().code(), "empty_audio");
+        assert_eq!(
+            decode_audio(Bytes::new(), &[], 60).unwrap_err().code(),
+            "empty_audio"
+        );
         let garbage = Bytes::from("this is not audio at all. ".repeat(400));
-        assert_eq!(decode_audio(garbage, &["wav"], 60).unwrap_err().code(), "unsupported_media");
+        assert_eq!(
+            decode_audio(garbage, &["wav"], 60).unwrap_err().code(),
+            "unsupported_media"
+        );
         let mut truncated = wav(&tone(16_000, 16_000), 16_000, 1, false).to_vec();
         truncated.truncate(30);
-        assert_eq!(decode_audio(Bytes::from(truncated), &[], 60).unwrap_err().code(), "unsupported_media");
+        assert_eq!(
+            decode_audio(Bytes::from(truncated), &[], 60)
+                .unwrap_err()
+                .code(),
+            "unsupported_media"
+        );
         let long = wav(&tone(16_000 * 3, 16_000), 16_000, 1, false);
         let e = decode_audio(long, &[], 2).unwrap_err();
-        assert_eq!((e.code(), e.status()), ("audio_too_long", StatusCode::PAYLOAD_TOO_LARGE));
+        assert_eq!(
+            (e.code(), e.status()),
+            ("audio_too_long", StatusCode::PAYLOAD_TOO_LARGE)
+        );
         let mut x = tone(1000, 16_000);
         x[500] = f32::NAN;
-        assert_eq!(decode_audio(wav(&x, 16_000, 1, true), &[], 60).unwrap_err().code(), "non_finite_audio");
+        assert_eq!(
+            decode_audio(wav(&x, 16_000, 1, true), &[], 60)
+                .unwrap_err()
+                .code(),
+            "non_finite_audio"
+        );
         let empty = wav(&[], 16_000, 1, false);
-        assert_eq!(decode_audio(empty, &[], 60).unwrap_err().code(), "empty_audio");
+        assert_eq!(
+            decode_audio(empty, &[], 60).unwrap_err().code(),
+            "empty_audio"
+        );
         // Random bytes behind a valid RIFF header: no panic, a clean refusal or a decode.
         let mut noisy = wav(&tone(1000, 16_000), 16_000, 1, false).to_vec();
         for (i, b) in noisy.iter_mut().enumerate().skip(20).take(30) {
@@ -1378,11 +1785,20 @@ mod tests {
     #[test]
     fn error_bodies_are_json() {
         let e = ApiError::BodyTooLarge("too big".into());
-        assert_eq!(e.to_json(), json!({"error": {"code": "body_too_large", "message": "too big"}}));
+        assert_eq!(
+            e.to_json(),
+            json!({"error": {"code": "body_too_large", "message": "too big"}})
+        );
         let r = e.into_response();
         assert_eq!(r.status(), StatusCode::PAYLOAD_TOO_LARGE);
-        assert_eq!(r.headers().get(header::CONTENT_TYPE).unwrap(), "application/json");
-        assert_eq!(safe_stem("../dir/My File (1).wav").as_deref(), Some("MyFile1"));
+        assert_eq!(
+            r.headers().get(header::CONTENT_TYPE).unwrap(),
+            "application/json"
+        );
+        assert_eq!(
+            safe_stem("../dir/My File (1).wav").as_deref(),
+            Some("MyFile1")
+        );
         assert_eq!(safe_stem("...").as_deref(), None);
         assert_eq!(safe_stem("take.2.flac").as_deref(), Some("take.2"));
         assert_eq!(safe_stem("").as_deref(), None);

@@ -25,8 +25,13 @@ pub fn router(state: AppState) -> Router {
         .route("/v1/models", get(models))
         .merge(crate::generate::routes(&state));
     if let Some(dir) = web_root {
-        let guard = axum::middleware::from_fn_with_state(std::sync::Arc::new(dir.clone()), static_guard);
-        router = router.fallback_service(Router::new().fallback_service(ServeDir::new(dir)).layer(guard));
+        let guard =
+            axum::middleware::from_fn_with_state(std::sync::Arc::new(dir.clone()), static_guard);
+        router = router.fallback_service(
+            Router::new()
+                .fallback_service(ServeDir::new(dir))
+                .layer(guard),
+        );
     }
     router.layer(TraceLayer::new_for_http()).with_state(state)
 }
@@ -35,7 +40,11 @@ pub fn router(state: AppState) -> Router {
 /// with `.` (dotfiles, `..`), one that resolves outside the root (a symlink out of it) or to
 /// anything but a regular file (a FIFO, a device) is a 404; directories serve their
 /// `index.html` under the same rule.
-async fn static_guard(State(root): State<std::sync::Arc<std::path::PathBuf>>, request: axum::extract::Request, next: axum::middleware::Next) -> Response {
+async fn static_guard(
+    State(root): State<std::sync::Arc<std::path::PathBuf>>,
+    request: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
     if static_file(&root, request.uri().path()).is_some() {
         next.run(request).await
     } else {
@@ -45,7 +54,9 @@ async fn static_guard(State(root): State<std::sync::Arc<std::path::PathBuf>>, re
 
 /// The regular file inside `root` that the URL path `path` names, if any ([`static_guard`]).
 fn static_file(root: &std::path::Path, path: &str) -> Option<std::path::PathBuf> {
-    let decoded = percent_encoding::percent_decode_str(path).decode_utf8().ok()?;
+    let decoded = percent_encoding::percent_decode_str(path)
+        .decode_utf8()
+        .ok()?;
     let mut file = root.to_path_buf();
     for segment in decoded.split('/').filter(|s| !s.is_empty()) {
         if segment.starts_with('.') || segment.contains('\\') {
@@ -80,7 +91,11 @@ async fn ready(State(state): State<AppState>) -> Response {
 
 /// Prometheus text exposition.
 async fn metrics(State(state): State<AppState>) -> Response {
-    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], state.metrics.render()).into_response()
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        state.metrics.render(),
+    )
+        .into_response()
 }
 
 /// The served model(s).
@@ -118,7 +133,9 @@ pub fn origin_allowed(allowed: &[String], headers: &HeaderMap) -> bool {
     }
     match headers.get(header::ORIGIN) {
         None => true,
-        Some(o) => o.to_str().is_ok_and(|o| allowed.iter().any(|a| a == o || a == "*")),
+        Some(o) => o
+            .to_str()
+            .is_ok_and(|o| allowed.iter().any(|a| a == o || a == "*")),
     }
 }
 
@@ -127,7 +144,10 @@ pub fn origin_allowed(allowed: &[String], headers: &HeaderMap) -> bool {
 pub fn bearer_token(headers: &HeaderMap) -> Option<String> {
     let value = headers.get(header::AUTHORIZATION)?;
     let text = value.to_str().unwrap_or("");
-    let token = text.strip_prefix("Bearer ").or_else(|| text.strip_prefix("bearer ")).unwrap_or("");
+    let token = text
+        .strip_prefix("Bearer ")
+        .or_else(|| text.strip_prefix("bearer "))
+        .unwrap_or("");
     Some(token.trim().to_owned())
 }
 
@@ -144,7 +164,9 @@ pub enum TokenError {
 
 /// Checks a presented token against the server's (`None`: no token required).
 pub fn check_token(expected: Option<&str>, presented: Option<&str>) -> Result<(), TokenError> {
-    let Some(expected) = expected else { return Ok(()) };
+    let Some(expected) = expected else {
+        return Ok(());
+    };
     match presented {
         None => Err(TokenError::Missing),
         Some(t) if constant_time_eq(t.as_bytes(), expected.as_bytes()) => Ok(()),
@@ -166,12 +188,21 @@ mod tests {
     fn tokens() {
         assert_eq!(check_token(None, None), Ok(()));
         assert_eq!(check_token(Some("s3cret"), None), Err(TokenError::Missing));
-        assert_eq!(check_token(Some("s3cret"), Some("nope")), Err(TokenError::Invalid));
-        assert_eq!(check_token(Some("s3cret"), Some("")), Err(TokenError::Invalid));
+        assert_eq!(
+            check_token(Some("s3cret"), Some("nope")),
+            Err(TokenError::Invalid)
+        );
+        assert_eq!(
+            check_token(Some("s3cret"), Some("")),
+            Err(TokenError::Invalid)
+        );
         assert_eq!(check_token(Some("s3cret"), Some("s3cret")), Ok(()));
         let mut h = HeaderMap::new();
         assert_eq!(bearer_token(&h), None);
-        h.insert(header::AUTHORIZATION, HeaderValue::from_static("Bearer s3cret"));
+        h.insert(
+            header::AUTHORIZATION,
+            HeaderValue::from_static("Bearer s3cret"),
+        );
         assert_eq!(bearer_token(&h).as_deref(), Some("s3cret"));
         h.insert(header::AUTHORIZATION, HeaderValue::from_static("Basic abc"));
         assert_eq!(bearer_token(&h).as_deref(), Some(""));
@@ -183,10 +214,16 @@ mod tests {
         let allowed = vec!["https://a.example".to_owned()];
         assert!(origin_allowed(&[], &h));
         assert!(origin_allowed(&allowed, &h));
-        h.insert(header::ORIGIN, HeaderValue::from_static("https://b.example"));
+        h.insert(
+            header::ORIGIN,
+            HeaderValue::from_static("https://b.example"),
+        );
         assert!(!origin_allowed(&allowed, &h));
         assert!(origin_allowed(&["*".to_owned()], &h));
-        h.insert(header::ORIGIN, HeaderValue::from_static("https://a.example"));
+        h.insert(
+            header::ORIGIN,
+            HeaderValue::from_static("https://a.example"),
+        );
         assert!(origin_allowed(&allowed, &h));
     }
 }

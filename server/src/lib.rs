@@ -84,7 +84,12 @@ pub async fn serve(
         .await
         .map_err(|e| ServerError::Internal(format!("model loader panicked: {e}")))??
     };
-    let pool = Arc::new(pool::Pool::start(model, config.workers.max(1), config.output_queue_frames, config.batch_window)?);
+    let pool = Arc::new(pool::Pool::start(
+        model,
+        config.workers.max(1),
+        config.output_queue_frames,
+        config.batch_window,
+    )?);
     let model_info = Arc::new(pool.model_info(&config.model));
     let token = CancellationToken::new();
     let state = AppState {
@@ -112,7 +117,9 @@ pub async fn serve(
     let listener = axum::serve::ListenerExt::tap_io(listener, |tcp| {
         let _ = tcp.set_nodelay(true);
     });
-    axum::serve(listener, app).with_graceful_shutdown(signal).await?;
+    axum::serve(listener, app)
+        .with_graceful_shutdown(signal)
+        .await?;
     // axum does not wait for upgraded connections: the tracker does. Parked sessions cannot
     // be resumed any more.
     token.cancel();
@@ -132,6 +139,9 @@ fn warm_up(model: &mambatalk_model::stream::session::StreamModel) -> Result<(), 
     let mut session = StreamSession::new(model, SessionConfig::default())?;
     session.push_pcm(&[0.0; 8000])?;
     session.finish()?;
-    tracing::debug!(ms = started.elapsed().as_secs_f64() * 1e3, "model warmed up");
+    tracing::debug!(
+        ms = started.elapsed().as_secs_f64() * 1e3,
+        "model warmed up"
+    );
     Ok(())
 }

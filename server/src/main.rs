@@ -14,17 +14,27 @@ fn main() -> anyhow::Result<()> {
         }
     }
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,tower_http=info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,tower_http=info".into()),
+        )
         .init();
     let cli = Cli::parse();
     let config = cli.to_config();
-    let runtime = tokio::runtime::Builder::new_multi_thread().enable_all().build().context("tokio runtime")?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("tokio runtime")?;
     runtime.block_on(async move {
         // Handlers first: a SIGTERM that arrives while the model loads, or just after the
         // server first answers, must start a drain rather than kill the process.
         let shutdown = shutdown_signal()?;
-        let listener = tokio::net::TcpListener::bind(cli.bind).await.with_context(|| format!("binding {}", cli.bind))?;
-        mambatalk_server::serve(listener, config, shutdown).await.context("server")?;
+        let listener = tokio::net::TcpListener::bind(cli.bind)
+            .await
+            .with_context(|| format!("binding {}", cli.bind))?;
+        mambatalk_server::serve(listener, config, shutdown)
+            .await
+            .context("server")?;
         Ok(())
     })
 }
@@ -36,7 +46,8 @@ fn shutdown_signal() -> anyhow::Result<impl std::future::Future<Output = ()> + S
     {
         use tokio::signal::unix::{SignalKind, signal};
         let mut term = signal(SignalKind::terminate()).context("installing the SIGTERM handler")?;
-        let mut interrupt = signal(SignalKind::interrupt()).context("installing the ctrl-c handler")?;
+        let mut interrupt =
+            signal(SignalKind::interrupt()).context("installing the ctrl-c handler")?;
         Ok(async move {
             tokio::select! {
                 _ = term.recv() => {},

@@ -36,7 +36,9 @@ pub struct MetricsHandle(Option<PrometheusHandle>);
 impl MetricsHandle {
     /// The Prometheus text exposition.
     pub fn render(&self) -> String {
-        self.0.as_ref().map_or_else(String::new, PrometheusHandle::render)
+        self.0
+            .as_ref()
+            .map_or_else(String::new, PrometheusHandle::render)
     }
 }
 
@@ -47,9 +49,16 @@ pub fn install() -> MetricsHandle {
         let builder = PrometheusBuilder::new()
             .set_buckets_for_metric(
                 Matcher::Full(STEP_SECONDS.to_owned()),
-                &[0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.033, 0.05, 0.1, 0.25, 0.5, 1.0],
+                &[
+                    0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.033, 0.05, 0.1, 0.25, 0.5, 1.0,
+                ],
             )
-            .and_then(|b| b.set_buckets_for_metric(Matcher::Full(STEP_BATCH.to_owned()), &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0]));
+            .and_then(|b| {
+                b.set_buckets_for_metric(
+                    Matcher::Full(STEP_BATCH.to_owned()),
+                    &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0],
+                )
+            });
         match builder.and_then(PrometheusBuilder::install_recorder) {
             Ok(h) => {
                 describe();
@@ -68,9 +77,16 @@ fn describe() {
     metrics::describe_gauge!(SESSIONS_ACTIVE, "Sessions currently open");
     metrics::describe_counter!(SESSIONS_TOTAL, "Sessions opened");
     metrics::describe_counter!(FRAMES_EMITTED, "Frames sent to clients");
-    metrics::describe_histogram!(STEP_SECONDS, metrics::Unit::Seconds, "Wall time of one batched inference call");
+    metrics::describe_histogram!(
+        STEP_SECONDS,
+        metrics::Unit::Seconds,
+        "Wall time of one batched inference call"
+    );
     metrics::describe_histogram!(STEP_BATCH, "Sessions advanced per batched inference call");
-    metrics::describe_counter!(REJECTED, "Sessions or requests refused or failed, by reason");
+    metrics::describe_counter!(
+        REJECTED,
+        "Sessions or requests refused or failed, by reason"
+    );
     metrics::describe_gauge!(QUEUE_DEPTH, "Frames waiting in output queues");
     metrics::gauge!(SESSIONS_ACTIVE).set(0.0);
     metrics::counter!(SESSIONS_TOTAL).absolute(0);
@@ -87,6 +103,10 @@ pub fn rejected(reason: &'static str) {
 pub fn describe_generate() {
     metrics::describe_counter!(GENERATE_REQUESTS, "POST /v1/generate requests, by outcome");
     metrics::describe_gauge!(GENERATE_JOBS, "POST /v1/generate jobs decoding or running");
-    metrics::describe_histogram!(GENERATE_SECONDS, metrics::Unit::Seconds, "Wall time of a completed POST /v1/generate job");
+    metrics::describe_histogram!(
+        GENERATE_SECONDS,
+        metrics::Unit::Seconds,
+        "Wall time of a completed POST /v1/generate job"
+    );
     metrics::gauge!(GENERATE_JOBS).increment(0.0);
 }

@@ -23,7 +23,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::time::Instant;
 
-use mambatalk_model::stream::session::{Frame, SessionConfig, StreamModel, StreamSession, Word, advance_sessions};
+use mambatalk_model::stream::session::{
+    Frame, SessionConfig, StreamModel, StreamSession, Word, advance_sessions,
+};
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 use tracing::{debug, warn};
@@ -143,7 +145,12 @@ pub struct Pool {
 
 impl Pool {
     /// Starts `workers` threads serving `model`.
-    pub fn start(model: Arc<StreamModel>, workers: usize, queue_frames: usize, batch_window: std::time::Duration) -> Result<Self, ServerError> {
+    pub fn start(
+        model: Arc<StreamModel>,
+        workers: usize,
+        queue_frames: usize,
+        batch_window: std::time::Duration,
+    ) -> Result<Self, ServerError> {
         let mut list = Vec::with_capacity(workers);
         for index in 0..workers.max(1) {
             let (tx, rx) = mpsc::channel(COMMAND_QUEUE);
@@ -157,9 +164,17 @@ impl Pool {
                 .name(format!("mambatalk-infer-{index}"))
                 .spawn(move || pool.install(move || worker_loop(&model, rx, index, batch_window)))
                 .map_err(|e| ServerError::Worker(e.to_string()))?;
-            list.push(Worker { tx, load: Arc::new(AtomicUsize::new(0)) });
+            list.push(Worker {
+                tx,
+                load: Arc::new(AtomicUsize::new(0)),
+            });
         }
-        Ok(Pool { workers: list, next_id: AtomicU64::new(1), model, queue_frames: queue_frames.max(1) })
+        Ok(Pool {
+            workers: list,
+            next_id: AtomicU64::new(1),
+            model,
+            queue_frames: queue_frames.max(1),
+        })
     }
 
     /// Number of workers.
@@ -194,7 +209,8 @@ impl Pool {
             .ok_or_else(|| ServerError::Worker("no inference worker".into()))?;
         let id = self.next_id.fetch_add(1, Ordering::Relaxed);
         // One message per frame at worst, up to the hard cap.
-        let (events_tx, events) = mpsc::channel(self.queue_frames.saturating_mul(2).saturating_add(72));
+        let (events_tx, events) =
+            mpsc::channel(self.queue_frames.saturating_mul(2).saturating_add(72));
         let shared = Arc::new(SessionShared {
             queued: AtomicUsize::new(0),
             overflow: CancellationToken::new(),
@@ -205,11 +221,22 @@ impl Pool {
         });
         worker
             .tx
-            .send(Command::Open { id, config, events: events_tx, shared: shared.clone() })
+            .send(Command::Open {
+                id,
+                config,
+                events: events_tx,
+                shared: shared.clone(),
+            })
             .await
             .map_err(|_| ServerError::Worker("inference worker stopped".into()))?;
         worker.load.fetch_add(1, Ordering::Relaxed);
-        Ok(SessionHandle { id, tx: worker.tx.clone(), events: Some(events), shared, load: worker.load.clone() })
+        Ok(SessionHandle {
+            id,
+            tx: worker.tx.clone(),
+            events: Some(events),
+            shared,
+            load: worker.load.clone(),
+        })
     }
 }
 
@@ -232,7 +259,10 @@ impl SessionHandle {
     }
 
     async fn send(&self, cmd: Command) -> Result<(), ServerError> {
-        self.tx.send(cmd).await.map_err(|_| ServerError::Worker("inference worker stopped".into()))
+        self.tx
+            .send(cmd)
+            .await
+            .map_err(|_| ServerError::Worker("inference worker stopped".into()))
     }
 
     /// Sends 16 kHz audio (waits for room in the worker's inbox).
@@ -240,7 +270,9 @@ impl SessionHandle {
         if samples.is_empty() {
             return Ok(());
         }
-        self.shared.backlog.fetch_add(samples.len(), Ordering::AcqRel);
+        self.shared
+            .backlog
+            .fetch_add(samples.len(), Ordering::AcqRel);
         self.send(Command::Pcm(self.id, samples)).await
     }
 
@@ -250,8 +282,13 @@ impl SessionHandle {
     }
 
     /// Changes speaker and/or intensity.
-    pub async fn control(&self, speaker: Option<u32>, intensity: Option<f32>) -> Result<(), ServerError> {
-        self.send(Command::Control(self.id, speaker, intensity)).await
+    pub async fn control(
+        &self,
+        speaker: Option<u32>,
+        intensity: Option<f32>,
+    ) -> Result<(), ServerError> {
+        self.send(Command::Control(self.id, speaker, intensity))
+            .await
     }
 
     /// Interrupts (blend to rest).
@@ -266,7 +303,13 @@ impl SessionHandle {
 
     /// Records that `frames` frames have left the output queue (written to the socket).
     pub fn sent(&self, frames: usize) {
-        let before = self.shared.queued.fetch_update(Ordering::AcqRel, Ordering::Acquire, |q| Some(q.saturating_sub(frames))).unwrap_or(0);
+        let before = self
+            .shared
+            .queued
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |q| {
+                Some(q.saturating_sub(frames))
+            })
+            .unwrap_or(0);
         metrics::gauge!(m::QUEUE_DEPTH).decrement(frames as f64);
         // A worker may be waiting for budget to feed this session's backlog.
         if before >= self.shared.limit && self.shared.backlog.load(Ordering::Acquire) > 0 {
@@ -301,7 +344,9 @@ struct Slot<'m> {
 impl Slot<'_> {
     /// Frames of output budget left.
     fn room(&self) -> usize {
-        self.shared.limit.saturating_sub(self.shared.queued.load(Ordering::Acquire))
+        self.shared
+            .limit
+            .saturating_sub(self.shared.queued.load(Ordering::Acquire))
     }
 
     /// Sends frames; false when the session must be dropped (its task is gone, or it is
@@ -338,9 +383,16 @@ impl Slot<'_> {
         if n == 0 {
             return Ok(false);
         }
-        self.session.feed_pcm(&self.backlog[..n]).map_err(|e| e.to_string())?;
+        self.session
+            .feed_pcm(&self.backlog[..n])
+            .map_err(|e| e.to_string())?;
         self.backlog.drain(..n);
-        let _ = self.shared.backlog.fetch_update(Ordering::AcqRel, Ordering::Acquire, |b| Some(b.saturating_sub(n)));
+        let _ = self
+            .shared
+            .backlog
+            .fetch_update(Ordering::AcqRel, Ordering::Acquire, |b| {
+                Some(b.saturating_sub(n))
+            });
         self.shared.progress.notify_one();
         Ok(true)
     }
@@ -358,7 +410,12 @@ const SAMPLES_PER_FRAME: usize = 533;
 const FEED_PER_ROUND: usize = 4 * SAMPLES_PER_FRAME;
 
 /// The body of one worker thread.
-fn worker_loop(model: &StreamModel, mut rx: mpsc::Receiver<Command>, index: usize, batch_window: std::time::Duration) {
+fn worker_loop(
+    model: &StreamModel,
+    mut rx: mpsc::Receiver<Command>,
+    index: usize,
+    batch_window: std::time::Duration,
+) {
     let mut slots: HashMap<u64, Slot<'_>> = HashMap::new();
     let mut dirty: HashSet<u64> = HashSet::new();
     let mut last_round = Instant::now();
@@ -384,7 +441,11 @@ fn worker_loop(model: &StreamModel, mut rx: mpsc::Receiver<Command>, index: usiz
             // batched). Under load a step outlasts the window and the next round starts at
             // once with everything that arrived meanwhile.
             let now = Instant::now();
-            let window_end = if slots.len() > 1 { (last_round + batch_window).max(now) } else { now };
+            let window_end = if slots.len() > 1 {
+                (last_round + batch_window).max(now)
+            } else {
+                now
+            };
             handle(model, &mut slots, &mut dirty, cmd);
             loop {
                 while let Ok(cmd) = rx.try_recv() {
@@ -404,7 +465,11 @@ fn worker_loop(model: &StreamModel, mut rx: mpsc::Receiver<Command>, index: usiz
         // utterance at once gets its first frames after one round, not after all of them.
         let mut failed = Vec::new();
         for (id, slot) in slots.iter_mut() {
-            let budget = slot.room().saturating_mul(SAMPLES_PER_FRAME).max(if slot.room() > 0 { 1 } else { 0 }).min(FEED_PER_ROUND);
+            let budget = slot
+                .room()
+                .saturating_mul(SAMPLES_PER_FRAME)
+                .max(if slot.room() > 0 { 1 } else { 0 })
+                .min(FEED_PER_ROUND);
             match slot.feed(budget) {
                 Ok(true) => {
                     dirty.insert(*id);
@@ -422,7 +487,11 @@ fn worker_loop(model: &StreamModel, mut rx: mpsc::Receiver<Command>, index: usiz
         }
         advance(model, &mut slots, &mut dirty);
         // Sessions whose stream has ended and whose audio is all in: the final frames.
-        let ended: Vec<u64> = slots.iter().filter(|(_, s)| s.ending && s.backlog.is_empty()).map(|(id, _)| *id).collect();
+        let ended: Vec<u64> = slots
+            .iter()
+            .filter(|(_, s)| s.ending && s.backlog.is_empty())
+            .map(|(id, _)| *id)
+            .collect();
         for id in ended {
             if let Some(mut slot) = slots.remove(&id) {
                 match slot.session.finish() {
@@ -446,12 +515,31 @@ fn worker_loop(model: &StreamModel, mut rx: mpsc::Receiver<Command>, index: usiz
 
 /// Applies one command. Words and interrupts compute the frames they make ready right away;
 /// audio goes to the session's backlog, fed by the worker loop within the output budget.
-fn handle<'m>(model: &'m StreamModel, slots: &mut HashMap<u64, Slot<'m>>, dirty: &mut HashSet<u64>, cmd: Command) {
+fn handle<'m>(
+    model: &'m StreamModel,
+    slots: &mut HashMap<u64, Slot<'m>>,
+    dirty: &mut HashSet<u64>,
+    cmd: Command,
+) {
     let (id, result) = match cmd {
-        Command::Open { id, config, events, shared } => {
+        Command::Open {
+            id,
+            config,
+            events,
+            shared,
+        } => {
             match StreamSession::new(model, config) {
                 Ok(session) => {
-                    slots.insert(id, Slot { session, events, shared, backlog: Vec::new(), ending: false });
+                    slots.insert(
+                        id,
+                        Slot {
+                            session,
+                            events,
+                            shared,
+                            backlog: Vec::new(),
+                            ending: false,
+                        },
+                    );
                 }
                 Err(e) => {
                     let _ = events.try_send(Event::Failed(e.to_string()));
@@ -466,17 +554,26 @@ fn handle<'m>(model: &'m StreamModel, slots: &mut HashMap<u64, Slot<'m>>, dirty:
         }
         Command::Credit(_) => return,
         Command::Pcm(id, pcm) => {
-            let Some(slot) = slots.get_mut(&id) else { return };
+            let Some(slot) = slots.get_mut(&id) else {
+                return;
+            };
             if slot.ending {
                 let n = pcm.len();
-                let _ = slot.shared.backlog.fetch_update(Ordering::AcqRel, Ordering::Acquire, |b| Some(b.saturating_sub(n)));
+                let _ =
+                    slot.shared
+                        .backlog
+                        .fetch_update(Ordering::AcqRel, Ordering::Acquire, |b| {
+                            Some(b.saturating_sub(n))
+                        });
                 return;
             }
             slot.backlog.extend_from_slice(&pcm);
             return;
         }
         Command::Words(id, words) => {
-            let Some(slot) = slots.get_mut(&id) else { return };
+            let Some(slot) = slots.get_mut(&id) else {
+                return;
+            };
             match slot.session.push_words(&words) {
                 Err(e @ mambatalk_model::ModelError::TooManyWords { .. }) => {
                     let _ = slot.events.try_send(Event::WordsRefused(e.to_string()));
@@ -488,11 +585,20 @@ fn handle<'m>(model: &'m StreamModel, slots: &mut HashMap<u64, Slot<'m>>, dirty:
             }
         }
         Command::Control(id, speaker, intensity) => {
-            let Some(slot) = slots.get_mut(&id) else { return };
-            (id, slot.session.set_control(speaker, intensity).map(|()| Vec::new()))
+            let Some(slot) = slots.get_mut(&id) else {
+                return;
+            };
+            (
+                id,
+                slot.session
+                    .set_control(speaker, intensity)
+                    .map(|()| Vec::new()),
+            )
         }
         Command::Interrupt(id) => {
-            let Some(slot) = slots.get_mut(&id) else { return };
+            let Some(slot) = slots.get_mut(&id) else {
+                return;
+            };
             // The interrupt refers to all audio received so far: feed the whole backlog.
             let all = slot.backlog.len();
             if let Err(e) = slot.feed(all) {
@@ -526,7 +632,11 @@ fn handle<'m>(model: &'m StreamModel, slots: &mut HashMap<u64, Slot<'m>>, dirty:
 }
 
 /// One batched step over every session that received audio since the last step.
-fn advance<'m>(model: &'m StreamModel, slots: &mut HashMap<u64, Slot<'m>>, dirty: &mut HashSet<u64>) {
+fn advance<'m>(
+    model: &'m StreamModel,
+    slots: &mut HashMap<u64, Slot<'m>>,
+    dirty: &mut HashSet<u64>,
+) {
     if dirty.is_empty() {
         return;
     }

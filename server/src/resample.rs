@@ -39,7 +39,11 @@ pub struct StreamResampler {
 
 impl std::fmt::Debug for StreamResampler {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("StreamResampler").field("rate", &self.rate).field("fed", &self.fed).field("emitted", &self.emitted).finish()
+        f.debug_struct("StreamResampler")
+            .field("rate", &self.rate)
+            .field("fed", &self.fed)
+            .field("emitted", &self.emitted)
+            .finish()
     }
 }
 
@@ -50,12 +54,27 @@ impl StreamResampler {
             None
         } else {
             let chunk = (rate as usize / 100).max(1);
-            let fft = Fft::<f32>::new(rate as usize, MODEL_RATE as usize, chunk, 1, FixedSync::Input)
-                .map_err(|e| ServerError::Resampler(format!("{rate} Hz: {e}")))?;
+            let fft = Fft::<f32>::new(
+                rate as usize,
+                MODEL_RATE as usize,
+                chunk,
+                1,
+                FixedSync::Input,
+            )
+            .map_err(|e| ServerError::Resampler(format!("{rate} Hz: {e}")))?;
             Some(Box::new(fft))
         };
         let skip = inner.as_ref().map_or(0, |r| r.output_delay());
-        Ok(StreamResampler { rate, inner, fifo: Vec::new(), scratch: Vec::new(), fed: 0, emitted: 0, skip, flushed: false })
+        Ok(StreamResampler {
+            rate,
+            inner,
+            fifo: Vec::new(),
+            scratch: Vec::new(),
+            fed: 0,
+            emitted: 0,
+            skip,
+            flushed: false,
+        })
     }
 
     /// The input rate.
@@ -66,7 +85,9 @@ impl StreamResampler {
     /// Output samples (16 kHz) by which the resampler delays audio: its filter delay plus
     /// one chunk of buffering (0 at 16 kHz).
     pub fn latency_samples(&self) -> u64 {
-        self.inner.as_ref().map_or(0, |r| (r.output_delay() + r.output_frames_next()) as u64)
+        self.inner
+            .as_ref()
+            .map_or(0, |r| (r.output_delay() + r.output_frames_next()) as u64)
     }
 
     /// Input frames received.
@@ -118,7 +139,9 @@ impl StreamResampler {
         let mut out = Vec::new();
         let mut rounds = 0;
         while self.emitted + (out.len() as u64) < target {
-            let Some(r) = self.inner.as_deref_mut() else { break };
+            let Some(r) = self.inner.as_deref_mut() else {
+                break;
+            };
             let need = r.input_frames_next();
             let avail = self.fifo.len().min(need);
             let mut chunk = self.fifo[..avail].to_vec();
@@ -160,16 +183,30 @@ impl StreamResampler {
 
 /// One resampler call on `chunk` (`valid` frames of it are real input, the rest silence).
 /// Returns the frames consumed and a view of the produced frames in `scratch`.
-fn run<'s>(r: &mut Fft<f32>, chunk: &[f32], valid: usize, scratch: &'s mut Vec<f32>) -> Result<(usize, &'s [f32]), ServerError> {
+fn run<'s>(
+    r: &mut Fft<f32>,
+    chunk: &[f32],
+    valid: usize,
+    scratch: &'s mut Vec<f32>,
+) -> Result<(usize, &'s [f32]), ServerError> {
     let err = |e: &dyn std::fmt::Display| ServerError::Resampler(e.to_string());
     let frames = chunk.len();
     let max = r.output_frames_max();
     scratch.resize(max, 0.0);
     let input = InterleavedSlice::new(chunk, 1, frames).map_err(|e| err(&e))?;
-    let mut output = InterleavedSlice::new_mut(scratch.as_mut_slice(), 1, max).map_err(|e| err(&e))?;
+    let mut output =
+        InterleavedSlice::new_mut(scratch.as_mut_slice(), 1, max).map_err(|e| err(&e))?;
     let indexing = Indexing::new().partial_len(valid);
     let (nin, nout) = r
-        .process_into_buffer(&input, &mut output, if valid < frames { Some(&indexing) } else { None })
+        .process_into_buffer(
+            &input,
+            &mut output,
+            if valid < frames {
+                Some(&indexing)
+            } else {
+                None
+            },
+        )
         .map_err(|e| err(&e))?;
     Ok((nin, &scratch[..nout]))
 }
@@ -180,7 +217,9 @@ mod tests {
 
     #[test]
     fn lengths_are_exact_for_any_chunking() -> Result<(), ServerError> {
-        for rate in [8_000u32, 8_001, 11_025, 22_050, 44_099, 44_100, 48_000, 16_000] {
+        for rate in [
+            8_000u32, 8_001, 11_025, 22_050, 44_099, 44_100, 48_000, 16_000,
+        ] {
             let n = rate as usize + 123;
             let input: Vec<f32> = (0..n).map(|i| (i as f32 * 0.01).sin() * 0.5).collect();
             let mut whole = StreamResampler::new(rate)?;

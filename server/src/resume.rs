@@ -44,7 +44,12 @@ struct Inner<T> {
 
 impl<T> Default for Registry<T> {
     fn default() -> Self {
-        Registry { inner: Arc::new(Mutex::new(Inner { entries: HashMap::new(), parkings: 0 })) }
+        Registry {
+            inner: Arc::new(Mutex::new(Inner {
+                entries: HashMap::new(),
+                parkings: 0,
+            })),
+        }
     }
 }
 
@@ -57,7 +62,9 @@ impl<T: Send + 'static> Registry<T> {
     /// Records that a connection runs session `id`; `takeover` is cancelled when a resume
     /// for `id` arrives on another connection.
     pub fn attach(&self, id: &str, takeover: CancellationToken) {
-        self.lock().entries.insert(id.to_owned(), Entry::Attached(takeover));
+        self.lock()
+            .entries
+            .insert(id.to_owned(), Entry::Attached(takeover));
     }
 
     /// Parks `session` under `id` for `grace`; it is dropped (and its worker session closed)
@@ -73,7 +80,9 @@ impl<T: Send + 'static> Registry<T> {
             let mut inner = self.lock();
             inner.parkings += 1;
             let n = inner.parkings;
-            inner.entries.insert(id.to_owned(), Entry::Parked(Box::new(session), n, deadline));
+            inner
+                .entries
+                .insert(id.to_owned(), Entry::Parked(Box::new(session), n, deadline));
             n
         };
         let inner = self.inner.clone();
@@ -121,15 +130,26 @@ impl<T: Send + 'static> Registry<T> {
     pub fn clear_parked(&self) {
         let parked: Vec<Entry<T>> = {
             let mut inner = self.lock();
-            let ids: Vec<String> = inner.entries.iter().filter(|(_, e)| matches!(e, Entry::Parked(..))).map(|(k, _)| k.clone()).collect();
-            ids.iter().filter_map(|id| inner.entries.remove(id)).collect()
+            let ids: Vec<String> = inner
+                .entries
+                .iter()
+                .filter(|(_, e)| matches!(e, Entry::Parked(..)))
+                .map(|(k, _)| k.clone())
+                .collect();
+            ids.iter()
+                .filter_map(|id| inner.entries.remove(id))
+                .collect()
         };
         drop(parked);
     }
 
     /// Sessions parked now.
     pub fn parked(&self) -> usize {
-        self.lock().entries.values().filter(|e| matches!(e, Entry::Parked(..))).count()
+        self.lock()
+            .entries
+            .values()
+            .filter(|e| matches!(e, Entry::Parked(..)))
+            .count()
     }
 }
 
@@ -145,12 +165,17 @@ mod tests {
         r.park("a", 1, Duration::from_secs(10));
         for _ in 0..3 {
             tokio::time::sleep(Duration::from_secs(3)).await;
-            let Take::Parked(v, deadline) = r.take("a") else { panic!("parked") };
+            let Take::Parked(v, deadline) = r.take("a") else {
+                panic!("parked")
+            };
             r.park_until("a", *v, deadline);
         }
         tokio::time::sleep(Duration::from_millis(1500)).await;
         tokio::task::yield_now().await;
-        assert!(matches!(r.take("a"), Take::Unknown), "expired 10 s after the first parking");
+        assert!(
+            matches!(r.take("a"), Take::Unknown),
+            "expired 10 s after the first parking"
+        );
     }
 
     #[tokio::test(start_paused = true)]

@@ -28,8 +28,9 @@ use axum::response::{IntoResponse, Response};
 use mambatalk_model::kinematics::Skeleton;
 use mambatalk_model::stream::session::{Frame, SessionConfig, Word as ModelWord};
 use mambatalk_protocol::{
-    ClientMessage, Done, ErrorCode, ErrorMessage, FrameBatch, FrameLayout, MotionFrame, NUM_EXPRESSIONS, NUM_JOINTS, Ready,
-    ServerMessage, Speaker, Start, Status, WsMessage, frame_count,
+    ClientMessage, Done, ErrorCode, ErrorMessage, FrameBatch, FrameLayout, MotionFrame,
+    NUM_EXPRESSIONS, NUM_JOINTS, Ready, ServerMessage, Speaker, Start, Status, WsMessage,
+    frame_count,
 };
 use tokio::sync::OwnedSemaphorePermit;
 use tokio::time::{Instant, sleep_until, timeout};
@@ -40,8 +41,8 @@ use crate::AppState;
 use crate::http::{bearer_token, check_token, origin_allowed};
 use crate::metrics as m;
 use crate::pool::{Event, SessionHandle};
-use crate::resume::Take;
 use crate::resample::{MODEL_RATE, StreamResampler};
+use crate::resume::Take;
 
 /// Extra bytes axum accepts above `max_message_bytes`, so that oversize messages reach us and
 /// get a proper `message_too_large` close instead of a TCP reset.
@@ -58,7 +59,11 @@ const COMPUTE_MARGIN_MS: f64 = 10.0;
 
 /// The upgrade handler: origin check and connection cap before the upgrade, everything else
 /// in-band.
-pub async fn stream_handler(State(state): State<AppState>, headers: HeaderMap, ws: WebSocketUpgrade) -> Response {
+pub async fn stream_handler(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    ws: WebSocketUpgrade,
+) -> Response {
     if !origin_allowed(&state.config.allowed_origins, &headers) {
         m::rejected("forbidden_origin");
         return (StatusCode::FORBIDDEN, "origin not allowed").into_response();
@@ -69,7 +74,11 @@ pub async fn stream_handler(State(state): State<AppState>, headers: HeaderMap, w
     }
     // Connections that have not (yet) got a session slot are capped too, so idle sockets cannot
     // pile up; the in-band `too_many_sessions` stays the normal answer.
-    let cap = state.config.max_sessions.saturating_mul(2).saturating_add(16);
+    let cap = state
+        .config
+        .max_sessions
+        .saturating_mul(2)
+        .saturating_add(16);
     if state.connections.load(Ordering::Relaxed) >= cap {
         m::rejected("too_many_connections");
         return (StatusCode::SERVICE_UNAVAILABLE, "too many connections").into_response();
@@ -77,10 +86,12 @@ pub async fn stream_handler(State(state): State<AppState>, headers: HeaderMap, w
     let header_token = bearer_token(&headers);
     let max = state.config.max_message_bytes.saturating_add(SIZE_SLACK);
     let tasks = state.tasks.clone();
-    ws.max_message_size(max).max_frame_size(max).on_upgrade(move |socket| {
-        let span = info_span!("session", id = tracing::field::Empty);
-        tasks.track_future(run(socket, state, header_token).instrument(span))
-    })
+    ws.max_message_size(max)
+        .max_frame_size(max)
+        .on_upgrade(move |socket| {
+            let span = info_span!("session", id = tracing::field::Empty);
+            tasks.track_future(run(socket, state, header_token).instrument(span))
+        })
 }
 
 /// How long a resume waits for the session's old connection to hand it over.
@@ -97,7 +108,11 @@ struct Failure {
 
 impl Failure {
     fn new(code: ErrorCode, message: impl Into<String>) -> Self {
-        Failure { code, message: message.into(), gone: false }
+        Failure {
+            code,
+            message: message.into(),
+            gone: false,
+        }
     }
 }
 
@@ -201,7 +216,9 @@ async fn run(mut socket: WebSocket, state: AppState, header_token: Option<String
     let outcome = loop {
         // Stop reading the client while the worker has more than the output budget's worth
         // of audio waiting (TCP back-pressure instead of unbounded memory).
-        let reading = shared.as_ref().is_none_or(|s| s.backlog.load(Ordering::Acquire) <= s.max_backlog());
+        let reading = shared
+            .as_ref()
+            .is_none_or(|s| s.backlog.load(Ordering::Acquire) <= s.max_backlog());
         let idle_applies = reading && !draining && active.as_ref().is_none_or(|a| !a.ended);
         if !reading {
             deadline = Instant::now() + idle; // waiting for us is not idleness
@@ -289,11 +306,16 @@ async fn run(mut socket: WebSocket, state: AppState, header_token: Option<String
     };
     drop(shared);
     if let Some(mut a) = active {
-        let resumable = matches!(outcome, Outcome::Gone | Outcome::TakenOver) && !draining && !state.config.resume_grace.is_zero();
+        let resumable = matches!(outcome, Outcome::Gone | Outcome::TakenOver)
+            && !draining
+            && !state.config.resume_grace.is_zero();
         if resumable {
             // The worker's events wait in the parked session for the next connection.
             a.handle.events = events.take();
-            info!(frames_sent = a.next_index, "connection lost: session parked for a resume");
+            info!(
+                frames_sent = a.next_index,
+                "connection lost: session parked for a resume"
+            );
             metrics::counter!(m::SESSIONS_PARKED).increment(1);
             let id = a.session_id.clone();
             state.resumable.park(&id, a, state.config.resume_grace);
@@ -347,28 +369,59 @@ async fn finish(mut socket: WebSocket, outcome: Outcome, write_timeout: Duration
         Outcome::Abandoned => (1000, "abandoned"),
         Outcome::TakenOver => (1001, "session resumed on another connection"),
         Outcome::Completed => {
-            let _ = send_text(&mut socket, ServerMessage::Status(Status::completed()).to_json(), write_timeout).await;
+            let _ = send_text(
+                &mut socket,
+                ServerMessage::Status(Status::completed()).to_json(),
+                write_timeout,
+            )
+            .await;
             (1000, "completed")
         }
         Outcome::Drained => {
             let code = ErrorCode::ShuttingDown;
             m::rejected(code.as_str());
             let message = "the server is shutting down: every frame of the audio received was sent, the session cannot continue";
-            let _ = send_text(&mut socket, ServerMessage::Error(ErrorMessage::new(code, message)).to_json(), write_timeout).await;
-            let _ = send_text(&mut socket, ServerMessage::Status(Status::failed(code)).to_json(), write_timeout).await;
+            let _ = send_text(
+                &mut socket,
+                ServerMessage::Error(ErrorMessage::new(code, message)).to_json(),
+                write_timeout,
+            )
+            .await;
+            let _ = send_text(
+                &mut socket,
+                ServerMessage::Status(Status::failed(code)).to_json(),
+                write_timeout,
+            )
+            .await;
             (code.close_code().as_u16(), code.as_str())
         }
         Outcome::Failed(f) => {
             m::rejected(f.code.as_str());
             info!(code = f.code.as_str(), "session failed: {}", f.message);
             let close = f.code.close_code().as_u16();
-            let _ = send_text(&mut socket, ServerMessage::Error(ErrorMessage::new(f.code, f.message)).to_json(), write_timeout).await;
-            let _ = send_text(&mut socket, ServerMessage::Status(Status::failed(f.code)).to_json(), write_timeout).await;
+            let _ = send_text(
+                &mut socket,
+                ServerMessage::Error(ErrorMessage::new(f.code, f.message)).to_json(),
+                write_timeout,
+            )
+            .await;
+            let _ = send_text(
+                &mut socket,
+                ServerMessage::Status(Status::failed(f.code)).to_json(),
+                write_timeout,
+            )
+            .await;
             (close, f.code.as_str())
         }
     };
-    let frame = CloseFrame { code, reason: reason.into() };
-    if timeout(write_timeout, socket.send(Message::Close(Some(frame)))).await.is_err() {
+    let frame = CloseFrame {
+        code,
+        reason: reason.into(),
+    };
+    if timeout(write_timeout, socket.send(Message::Close(Some(frame))))
+        .await
+        .is_err()
+    {
         return;
     }
     // Linger until the client answers the close, so that nothing we sent is lost to a reset.
@@ -389,8 +442,14 @@ async fn send_text(socket: &mut WebSocket, text: String, limit: Duration) -> Res
 async fn send(socket: &mut WebSocket, msg: Message, limit: Duration) -> Result<(), Failure> {
     match timeout(limit, socket.send(msg)).await {
         Ok(Ok(())) => Ok(()),
-        Ok(Err(e)) => Err(Failure { gone: true, ..Failure::new(ErrorCode::Internal, format!("socket write failed: {e}")) }),
-        Err(_) => Err(Failure::new(ErrorCode::SlowConsumer, "the client does not read")),
+        Ok(Err(e)) => Err(Failure {
+            gone: true,
+            ..Failure::new(ErrorCode::Internal, format!("socket write failed: {e}"))
+        }),
+        Err(_) => Err(Failure::new(
+            ErrorCode::SlowConsumer,
+            "the client does not read",
+        )),
     }
 }
 
@@ -404,18 +463,33 @@ async fn on_text(
 ) -> Result<(), Failure> {
     let limit = state.config.max_message_bytes;
     if text.len() > limit {
-        return Err(Failure::new(ErrorCode::MessageTooLarge, format!("text message of {} bytes exceeds {limit} bytes", text.len())));
+        return Err(Failure::new(
+            ErrorCode::MessageTooLarge,
+            format!("text message of {} bytes exceeds {limit} bytes", text.len()),
+        ));
     }
     let msg = ClientMessage::from_json(text)?;
     match (active.as_mut(), msg) {
-        (_, ClientMessage::Ping { id }) => send_text(socket, ServerMessage::Pong { id }.to_json(), state.config.write_timeout).await,
+        (_, ClientMessage::Ping { id }) => {
+            send_text(
+                socket,
+                ServerMessage::Pong { id }.to_json(),
+                state.config.write_timeout,
+            )
+            .await
+        }
         (None, ClientMessage::Start(start)) if start.resume.is_some() => {
             let (mut a, next) = resume(start, state, header_token).await?;
             let mut ready = a.ready(state);
             ready.resumed = true;
             ready.next_frame = next;
             ready.received_samples = a.received;
-            let sent = send_text(socket, ServerMessage::Ready(Box::new(ready)).to_json(), state.config.write_timeout).await;
+            let sent = send_text(
+                socket,
+                ServerMessage::Ready(Box::new(ready)).to_json(),
+                state.config.write_timeout,
+            )
+            .await;
             let sent = match sent {
                 Ok(()) => a.replay(next, socket).await,
                 Err(f) => Err(f),
@@ -428,21 +502,43 @@ async fn on_text(
         (None, ClientMessage::Start(start)) => {
             let a = open(start, state, header_token).await?;
             let ready = a.ready(state);
-            send_text(socket, ServerMessage::Ready(Box::new(ready)).to_json(), state.config.write_timeout).await?;
+            send_text(
+                socket,
+                ServerMessage::Ready(Box::new(ready)).to_json(),
+                state.config.write_timeout,
+            )
+            .await?;
             *active = Some(a);
             Ok(())
         }
-        (None, other) => Err(Failure::new(ErrorCode::UnexpectedMessage, format!("`{}` before `start`", other.type_name()))),
-        (Some(_), ClientMessage::Start(_)) => Err(Failure::new(ErrorCode::UnexpectedMessage, "a second `start`")),
+        (None, other) => Err(Failure::new(
+            ErrorCode::UnexpectedMessage,
+            format!("`{}` before `start`", other.type_name()),
+        )),
+        (Some(_), ClientMessage::Start(_)) => Err(Failure::new(
+            ErrorCode::UnexpectedMessage,
+            "a second `start`",
+        )),
         (Some(a), ClientMessage::Words(words)) => {
-            let words: Vec<ModelWord> = words.into_iter().map(|w| ModelWord { word: w.word, start: w.start, end: w.end }).collect();
+            let words: Vec<ModelWord> = words
+                .into_iter()
+                .map(|w| ModelWord {
+                    word: w.word,
+                    start: w.start,
+                    end: w.end,
+                })
+                .collect();
             if words.is_empty() {
                 return Ok(());
             }
             Ok(a.handle.words(words).await?)
         }
         (Some(a), ClientMessage::Control(c)) => {
-            let speaker = c.speaker.as_ref().map(|s| speaker_id(s, "speaker")).transpose()?;
+            let speaker = c
+                .speaker
+                .as_ref()
+                .map(|s| speaker_id(s, "speaker"))
+                .transpose()?;
             Ok(a.handle.control(speaker, c.intensity).await?)
         }
         (Some(a), ClientMessage::Interrupt) => Ok(a.handle.interrupt().await?),
@@ -459,28 +555,51 @@ async fn on_text(
 fn speaker_id(speaker: &Speaker, field: &str) -> Result<u32, Failure> {
     match speaker {
         Speaker::Id(id) => Ok(*id),
-        Speaker::Name(name) => Err(Failure::new(ErrorCode::BadField, format!("invalid field `{field}`: unknown speaker name {name:?}"))),
+        Speaker::Name(name) => Err(Failure::new(
+            ErrorCode::BadField,
+            format!("invalid field `{field}`: unknown speaker name {name:?}"),
+        )),
     }
 }
 
 /// A client binary (audio) message.
-async fn on_binary(bytes: &[u8], state: &AppState, active: &mut Option<Active>, socket: &mut WebSocket) -> Result<(), Failure> {
+async fn on_binary(
+    bytes: &[u8],
+    state: &AppState,
+    active: &mut Option<Active>,
+    socket: &mut WebSocket,
+) -> Result<(), Failure> {
     let limit = state.config.max_message_bytes;
     if bytes.len() > limit {
-        return Err(Failure::new(ErrorCode::MessageTooLarge, format!("binary message of {} bytes exceeds {limit} bytes", bytes.len())));
+        return Err(Failure::new(
+            ErrorCode::MessageTooLarge,
+            format!(
+                "binary message of {} bytes exceeds {limit} bytes",
+                bytes.len()
+            ),
+        ));
     }
     let Some(a) = active.as_mut() else {
-        return Err(Failure::new(ErrorCode::AudioBeforeStart, "binary audio before `start`"));
+        return Err(Failure::new(
+            ErrorCode::AudioBeforeStart,
+            "binary audio before `start`",
+        ));
     };
     if a.ended {
-        return Err(Failure::new(ErrorCode::BinaryAfterEnd, "binary audio after `end`"));
+        return Err(Failure::new(
+            ErrorCode::BinaryAfterEnd,
+            "binary audio after `end`",
+        ));
     }
     let mono = a.start.audio.decode_mono(bytes)?;
     let rate = a.start.audio.sample_rate;
     a.received += mono.len() as u64;
     let max = u64::from(state.config.max_session_seconds) * u64::from(rate);
     if a.received > max {
-        return Err(Failure::new(ErrorCode::SessionTooLong, format!("more than {} s of audio", state.config.max_session_seconds)));
+        return Err(Failure::new(
+            ErrorCode::SessionTooLong,
+            format!("more than {} s of audio", state.config.max_session_seconds),
+        ));
     }
     let pcm = a.resampler.process(&mono)?;
     a.handle.pcm(pcm).await?;
@@ -490,18 +609,31 @@ async fn on_binary(bytes: &[u8], state: &AppState, active: &mut Option<Active>, 
 
 /// The bearer-token check of a `start` (header first, then `start.token`).
 fn authorize(start: &Start, state: &AppState, header_token: Option<&str>) -> Result<(), Failure> {
-    check_token(state.config.token.as_deref(), header_token.or(start.token.as_deref())).map_err(|e| Failure::new(ErrorCode::Unauthorized, e.to_string()))
+    check_token(
+        state.config.token.as_deref(),
+        header_token.or(start.token.as_deref()),
+    )
+    .map_err(|e| Failure::new(ErrorCode::Unauthorized, e.to_string()))
 }
 
 /// Claims a parked session for a `start` with `resume`: returns it and the first frame to
 /// send. A session still attached to an older connection is taken over (that connection is
 /// closed with 1001). A request that does not match the session leaves it parked.
-async fn resume(start: Start, state: &AppState, header_token: Option<&str>) -> Result<(Active, u64), Failure> {
+async fn resume(
+    start: Start,
+    state: &AppState,
+    header_token: Option<&str>,
+) -> Result<(Active, u64), Failure> {
     authorize(&start, state, header_token)?;
     let Some(request) = start.resume.clone() else {
         return Err(Failure::new(ErrorCode::Internal, "resume without `resume`"));
     };
-    let unknown = || Failure::new(ErrorCode::UnknownSession, "unknown, expired or finished session");
+    let unknown = || {
+        Failure::new(
+            ErrorCode::UnknownSession,
+            "unknown, expired or finished session",
+        )
+    };
     if state.config.resume_grace.is_zero() || state.shutdown.is_cancelled() {
         return Err(unknown());
     }
@@ -510,17 +642,31 @@ async fn resume(start: Start, state: &AppState, header_token: Option<&str>) -> R
         match state.resumable.take(&request.session_id) {
             Take::Parked(a, deadline) => break (*a, deadline),
             Take::Unknown => return Err(unknown()),
-            Take::Attached if Instant::now() < give_up => tokio::time::sleep(Duration::from_millis(20)).await,
-            Take::Attached => return Err(Failure::new(ErrorCode::BadResume, "the session is still attached to another connection")),
+            Take::Attached if Instant::now() < give_up => {
+                tokio::time::sleep(Duration::from_millis(20)).await
+            }
+            Take::Attached => {
+                return Err(Failure::new(
+                    ErrorCode::BadResume,
+                    "the session is still attached to another connection",
+                ));
+            }
         }
     };
     let next = request.next_frame();
     let problem = if a.start.audio != start.audio || a.start.output != start.output {
         Some("the resume parameters differ from the session's (sample_rate, channels, encoding, rotation, format and channel groups must match)".to_owned())
     } else if next > a.next_index {
-        Some(format!("last_frame {} was never sent (frames sent: {})", next.saturating_sub(1), a.next_index))
+        Some(format!(
+            "last_frame {} was never sent (frames sent: {})",
+            next.saturating_sub(1),
+            a.next_index
+        ))
     } else if next < a.next_index.saturating_sub(a.sent.len() as u64) {
-        Some(format!("frame {next} is no longer retained (oldest retained: {})", a.next_index - a.sent.len() as u64))
+        Some(format!(
+            "frame {next} is no longer retained (oldest retained: {})",
+            a.next_index - a.sent.len() as u64
+        ))
     } else {
         None
     };
@@ -536,14 +682,24 @@ async fn resume(start: Start, state: &AppState, header_token: Option<&str>) -> R
 }
 
 /// Validates a `start` and opens the session.
-async fn open(start: Start, state: &AppState, header_token: Option<&str>) -> Result<Active, Failure> {
+async fn open(
+    start: Start,
+    state: &AppState,
+    header_token: Option<&str>,
+) -> Result<Active, Failure> {
     authorize(&start, state, header_token)?;
-    let speaker = start.speaker.as_ref().map(|s| speaker_id(s, "speaker")).transpose()?.unwrap_or(0);
-    let permit = state
-        .slots
-        .clone()
-        .try_acquire_owned()
-        .map_err(|_| Failure::new(ErrorCode::TooManySessions, format!("all {} session slots are in use", state.config.max_sessions)))?;
+    let speaker = start
+        .speaker
+        .as_ref()
+        .map(|s| speaker_id(s, "speaker"))
+        .transpose()?
+        .unwrap_or(0);
+    let permit = state.slots.clone().try_acquire_owned().map_err(|_| {
+        Failure::new(
+            ErrorCode::TooManySessions,
+            format!("all {} session slots are in use", state.config.max_sessions),
+        )
+    })?;
     let config = SessionConfig {
         speaker,
         intensity: start.intensity.unwrap_or(1.0),
@@ -554,7 +710,11 @@ async fn open(start: Start, state: &AppState, header_token: Option<&str>) -> Res
     let resampler = StreamResampler::new(start.audio.sample_rate)?;
     let handle = state.pool.open(config).await?;
     let layout = start.output.layout();
-    let skeleton = start.output.channels.joint_positions.then(Skeleton::default_smplx);
+    let skeleton = start
+        .output
+        .channels
+        .joint_positions
+        .then(Skeleton::default_smplx);
     Ok(Active {
         session_id: uuid::Uuid::new_v4().to_string(),
         start,
@@ -585,8 +745,14 @@ impl Active {
         // window plus the resampler's delay and chunk.
         let extra = samples as u64 + self.resampler.latency_samples();
         let latency_frames = frames as u64 + (extra * 30).div_ceil(u64::from(MODEL_RATE));
-        let latency_ms = latency_frames as f64 * 1000.0 / 30.0 + f64::from(self.start.word_wait_ms.unwrap_or(0)) + COMPUTE_MARGIN_MS;
-        info!(rate = self.start.audio.sample_rate, format = self.start.output.format.as_str(), "session started");
+        let latency_ms = latency_frames as f64 * 1000.0 / 30.0
+            + f64::from(self.start.word_wait_ms.unwrap_or(0))
+            + COMPUTE_MARGIN_MS;
+        info!(
+            rate = self.start.audio.sample_rate,
+            format = self.start.output.format.as_str(),
+            "session started"
+        );
         let mut ready = Ready::new(
             session_id,
             info.id.clone(),
@@ -608,7 +774,11 @@ impl Active {
     }
 
     /// Frames from the worker: send those that exist on the client's clock, hold the rest.
-    async fn on_frames(&mut self, frames: Vec<Frame>, socket: &mut WebSocket) -> Result<(), Failure> {
+    async fn on_frames(
+        &mut self,
+        frames: Vec<Frame>,
+        socket: &mut WebSocket,
+    ) -> Result<(), Failure> {
         let n = frames.len();
         self.pending.extend(frames);
         let result = self.release(socket, false).await;
@@ -623,9 +793,15 @@ impl Active {
         let rate = self.start.audio.sample_rate;
         let total = frame_count(self.received, rate);
         if self.next_index != total {
-            return Err(Failure::new(ErrorCode::Internal, format!("the model produced {} of {total} frames", self.next_index)));
+            return Err(Failure::new(
+                ErrorCode::Internal,
+                format!("the model produced {} of {total} frames", self.next_index),
+            ));
         }
-        let done = ServerMessage::Done(Done { total_frames: total, total_samples: self.received });
+        let done = ServerMessage::Done(Done {
+            total_frames: total,
+            total_samples: self.received,
+        });
         send_text(socket, done.to_json(), self.write_timeout).await
     }
 
@@ -640,7 +816,13 @@ impl Active {
         }
         for chunk in frames.chunks(MAX_BATCH) {
             if chunk[0].index != self.next_index {
-                return Err(Failure::new(ErrorCode::Internal, format!("frame {} out of order (expected {})", chunk[0].index, self.next_index)));
+                return Err(Failure::new(
+                    ErrorCode::Internal,
+                    format!(
+                        "frame {} out of order (expected {})",
+                        chunk[0].index, self.next_index
+                    ),
+                ));
             }
             // Retained before the write: a frame lost with the connection is replayed.
             self.sent.extend(chunk.iter().cloned());
@@ -667,10 +849,20 @@ impl Active {
 
     /// One `frames` message of consecutive frames.
     async fn send_batch(&self, chunk: &[Frame], socket: &mut WebSocket) -> Result<(), Failure> {
-        let Some(first) = chunk.first() else { return Ok(()) };
-        let motion: Vec<MotionFrame> = chunk.iter().map(|f| motion_frame(f, self.skeleton.as_ref())).collect();
-        let batch = FrameBatch::from_motion(first.index, self.layout, self.start.audio.sample_rate, &motion)
-            .map_err(|e| Failure::new(ErrorCode::Internal, format!("frame encoding: {e}")))?;
+        let Some(first) = chunk.first() else {
+            return Ok(());
+        };
+        let motion: Vec<MotionFrame> = chunk
+            .iter()
+            .map(|f| motion_frame(f, self.skeleton.as_ref()))
+            .collect();
+        let batch = FrameBatch::from_motion(
+            first.index,
+            self.layout,
+            self.start.audio.sample_rate,
+            &motion,
+        )
+        .map_err(|e| Failure::new(ErrorCode::Internal, format!("frame encoding: {e}")))?;
         let msg = match batch.encode(self.start.output.format) {
             WsMessage::Text(t) => Message::Text(t.into()),
             WsMessage::Binary(b) => Message::Binary(b.into()),
@@ -688,7 +880,11 @@ pub(crate) fn motion_frame(f: &Frame, skeleton: Option<&Skeleton>) -> MotionFram
             out.pose[j] = [aa[0], aa[1], aa[2]];
         }
         if let Some(s) = skeleton {
-            for (dst, p) in out.joint_positions.iter_mut().zip(s.forward(&f.poses, f.trans)) {
+            for (dst, p) in out
+                .joint_positions
+                .iter_mut()
+                .zip(s.forward(&f.poses, f.trans))
+            {
                 *dst = p;
             }
         }

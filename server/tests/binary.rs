@@ -16,7 +16,11 @@ const DOCKERFILE: &str = include_str!("../../docker/Dockerfile");
 fn get(addr: &str, path: &str) -> Option<String> {
     let mut s = TcpStream::connect(addr).ok()?;
     s.set_read_timeout(Some(Duration::from_secs(5))).ok()?;
-    write!(s, "GET {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n").ok()?;
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n"
+    )
+    .ok()?;
     let mut out = String::new();
     s.read_to_string(&mut out).ok()?;
     Some(out)
@@ -24,7 +28,11 @@ fn get(addr: &str, path: &str) -> Option<String> {
 
 /// A free loopback address.
 fn free_addr() -> String {
-    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
     format!("127.0.0.1:{port}")
 }
 
@@ -42,7 +50,13 @@ fn wait_for(addr: &str, path: &str) -> String {
 
 /// Sends SIGTERM and asserts a clean exit.
 fn terminate(mut child: std::process::Child) {
-    assert!(Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success());
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &child.id().to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
     let deadline = Instant::now() + Duration::from_secs(30);
     let code = loop {
         if let Some(code) = child.try_wait().unwrap() {
@@ -70,21 +84,34 @@ fn serves_health_and_exits_cleanly_on_sigterm() {
     assert!(get(&addr, "/health").unwrap().starts_with("HTTP/1.1 200"));
     let models = get(&addr, "/v1/models").unwrap();
     // With no flags the binary serves the trained model compiled into it.
-    assert!(models.contains("\"trained\":true") && models.contains("mambatalk-stream-beat2-sample"), "{models}");
+    assert!(
+        models.contains("\"trained\":true") && models.contains("mambatalk-stream-beat2-sample"),
+        "{models}"
+    );
     let index = get(&addr, "/").unwrap();
-    assert!(index.starts_with("HTTP/1.1 200") && index.contains("<html"), "web client at /");
+    assert!(
+        index.starts_with("HTTP/1.1 200") && index.contains("<html"),
+        "web client at /"
+    );
     terminate(child);
 }
 
 /// `["a", "b"]` of an exec-form instruction.
 fn exec_form(line: &str) -> Vec<String> {
     let inner = line.trim().trim_start_matches('[').trim_end_matches(']');
-    inner.split(',').map(|s| s.trim().trim_matches('"').to_owned()).filter(|s| !s.is_empty()).collect()
+    inner
+        .split(',')
+        .map(|s| s.trim().trim_matches('"').to_owned())
+        .filter(|s| !s.is_empty())
+        .collect()
 }
 
 /// The runtime stage's ENV pairs, ENTRYPOINT, CMD and HEALTHCHECK command.
 fn runtime_stage() -> (Vec<(String, String)>, Vec<String>, Vec<String>, Vec<String>) {
-    let stage = DOCKERFILE.split("AS runtime").nth(1).expect("a runtime stage");
+    let stage = DOCKERFILE
+        .split("AS runtime")
+        .nth(1)
+        .expect("a runtime stage");
     let (mut env, mut entry, mut cmd, mut health) = (vec![], vec![], vec![], vec![]);
     for line in stage.lines() {
         if let Some(kv) = line.strip_prefix("ENV ") {
@@ -95,7 +122,11 @@ fn runtime_stage() -> (Vec<(String, String)>, Vec<String>, Vec<String>, Vec<Stri
         } else if let Some(rest) = line.strip_prefix("CMD ") {
             cmd = exec_form(rest);
         } else if line.starts_with("HEALTHCHECK ") {
-            health = exec_form(line.split(" CMD ").nth(1).expect("HEALTHCHECK ... CMD [...]"));
+            health = exec_form(
+                line.split(" CMD ")
+                    .nth(1)
+                    .expect("HEALTHCHECK ... CMD [...]"),
+            );
         }
     }
     (env, entry, cmd, health)
@@ -107,13 +138,18 @@ fn the_binary_starts_with_the_containers_entrypoint_command_and_environment() {
     let (env, entry, cmd, health) = runtime_stage();
     assert_eq!(entry, vec!["/usr/local/bin/mambatalk-server".to_owned()]);
     assert!(env.iter().any(|(k, _)| k == "MAMBATALK_BIND"));
-    let ready_url = health.iter().find(|a| a.starts_with("http://")).expect("healthcheck url");
+    let ready_url = health
+        .iter()
+        .find(|a| a.starts_with("http://"))
+        .expect("healthcheck url");
     let ready_path = &ready_url[ready_url.find("/ready").expect("healthcheck on /ready")..];
 
     let addr = free_addr();
     let web_root = concat!(env!("CARGO_MANIFEST_DIR"), "/../web_client");
     let mut command = Command::new(env!("CARGO_BIN_EXE_mambatalk-server"));
-    command.env_clear().env("PATH", std::env::var("PATH").unwrap_or_default());
+    command
+        .env_clear()
+        .env("PATH", std::env::var("PATH").unwrap_or_default());
     for (k, v) in &env {
         let v = match k.as_str() {
             "MAMBATALK_BIND" => addr.clone(),
@@ -122,10 +158,18 @@ fn the_binary_starts_with_the_containers_entrypoint_command_and_environment() {
         };
         command.env(k, v);
     }
-    let child = command.args(&cmd).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
+    let child = command
+        .args(&cmd)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
     let ready = wait_for(&addr, ready_path);
     assert!(ready.starts_with("HTTP/1.1 200"), "{ready}");
-    assert!(get(&addr, "/").unwrap().contains("<html"), "the web client from the container's web root");
+    assert!(
+        get(&addr, "/").unwrap().contains("<html"),
+        "the web client from the container's web root"
+    );
     let metrics = get(&addr, "/metrics").unwrap();
     assert!(metrics.starts_with("HTTP/1.1 200"), "{metrics}");
     terminate(child);
@@ -144,5 +188,8 @@ fn a_missing_model_file_is_named_in_the_error() {
         .unwrap();
     assert!(!out.status.success());
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(stderr.contains("missing.safetensors") && !stderr.contains("missing.safetensors.json"), "stderr: {stderr}");
+    assert!(
+        stderr.contains("missing.safetensors") && !stderr.contains("missing.safetensors.json"),
+        "stderr: {stderr}"
+    );
 }

@@ -12,8 +12,8 @@ use std::time::Duration;
 use futures_util::{SinkExt, StreamExt};
 use mambatalk_model::stream::session::{Frame, SessionConfig, StreamModel, StreamSession};
 use mambatalk_protocol::{
-    AudioEncoding, AudioFormat, ClientMessage, Done, ErrorMessage, FrameBatch, Ready, ServerMessage, Start, Status,
-    frame_count,
+    AudioEncoding, AudioFormat, ClientMessage, Done, ErrorMessage, FrameBatch, Ready,
+    ServerMessage, Start, Status, frame_count,
 };
 use mambatalk_server::resample::StreamResampler;
 use mambatalk_server::{Config, ModelSource, ServerError};
@@ -34,13 +34,19 @@ pub const RECV_TIMEOUT: Duration = Duration::from_secs(60);
 /// The seeded default stream model, built once per test binary.
 pub fn model() -> Arc<StreamModel> {
     static MODEL: OnceLock<Arc<StreamModel>> = OnceLock::new();
-    MODEL.get_or_init(|| Arc::new(mambatalk_server::config::seeded_model(7).unwrap())).clone()
+    MODEL
+        .get_or_init(|| Arc::new(mambatalk_server::config::seeded_model(7).unwrap()))
+        .clone()
 }
 
 /// A small test configuration: the shared model, 1 worker, short limits, no web root.
 pub fn test_config() -> Config {
     Config {
-        model: ModelSource::Loaded { model: model(), trained: false, id: "test-random".into() },
+        model: ModelSource::Loaded {
+            model: model(),
+            trained: false,
+            id: "test-random".into(),
+        },
         max_sessions: 8,
         max_message_bytes: 256 * 1024,
         max_session_seconds: 120,
@@ -82,7 +88,11 @@ impl TestServer {
         let handle = tokio::spawn(mambatalk_server::serve(listener, config, async move {
             let _ = rx.await;
         }));
-        TestServer { addr, stop: Some(stop), handle }
+        TestServer {
+            addr,
+            stop: Some(stop),
+            handle,
+        }
     }
 
     /// The websocket URL.
@@ -105,7 +115,10 @@ impl TestServer {
     /// Shuts down and returns what `serve` returned.
     pub async fn shutdown(mut self) -> Result<(), ServerError> {
         self.signal_shutdown();
-        tokio::time::timeout(Duration::from_secs(60), &mut self.handle).await.expect("serve did not return").unwrap()
+        tokio::time::timeout(Duration::from_secs(60), &mut self.handle)
+            .await
+            .expect("serve did not return")
+            .unwrap()
     }
 }
 
@@ -118,7 +131,8 @@ pub async fn connect(url: &str) -> Ws {
 pub async fn try_connect(url: &str, auth: Option<&str>) -> Result<Ws, tungstenite::Error> {
     let mut req = url.into_client_request()?;
     if let Some(auth) = auth {
-        req.headers_mut().insert("authorization", HeaderValue::from_str(auth).unwrap());
+        req.headers_mut()
+            .insert("authorization", HeaderValue::from_str(auth).unwrap());
     }
     let (ws, _) = tokio_tungstenite::connect_async(req).await?;
     Ok(ws)
@@ -153,13 +167,21 @@ pub enum Received {
 /// The next message from the server (panics on a malformed one or a timeout).
 pub async fn recv(ws: &mut Ws) -> Received {
     loop {
-        let next = tokio::time::timeout(RECV_TIMEOUT, ws.next()).await.expect("timed out waiting for the server");
+        let next = tokio::time::timeout(RECV_TIMEOUT, ws.next())
+            .await
+            .expect("timed out waiting for the server");
         match next {
             None => return Received::Closed(None),
             Some(Err(_)) => return Received::Closed(None),
-            Some(Ok(Message::Text(t))) => return Received::Msg(ServerMessage::from_json(t.as_str()).unwrap()),
-            Some(Ok(Message::Binary(b))) => return Received::Batch(FrameBatch::from_binary(&b).unwrap()),
-            Some(Ok(Message::Close(frame))) => return Received::Closed(frame.map(|f| u16::from(f.code))),
+            Some(Ok(Message::Text(t))) => {
+                return Received::Msg(ServerMessage::from_json(t.as_str()).unwrap());
+            }
+            Some(Ok(Message::Binary(b))) => {
+                return Received::Batch(FrameBatch::from_binary(&b).unwrap());
+            }
+            Some(Ok(Message::Close(frame))) => {
+                return Received::Closed(frame.map(|f| u16::from(f.code)));
+            }
             Some(Ok(_)) => continue,
         }
     }
@@ -192,12 +214,18 @@ impl Transcript {
 
     /// Time codes of every batch, in order.
     pub fn time_codes(&self) -> Vec<u64> {
-        self.batches.iter().flat_map(|b| b.time_codes().to_vec()).collect()
+        self.batches
+            .iter()
+            .flat_map(|b| b.time_codes().to_vec())
+            .collect()
     }
 
     /// Every frame's floats, in order.
     pub fn frames(&self) -> Vec<Vec<f32>> {
-        self.batches.iter().flat_map(|b| (0..b.count()).map(move |i| b.frame(i).unwrap().to_vec())).collect()
+        self.batches
+            .iter()
+            .flat_map(|b| (0..b.count()).map(move |i| b.frame(i).unwrap().to_vec()))
+            .collect()
     }
 }
 
@@ -209,7 +237,9 @@ pub async fn collect(ws: &mut Ws, t: &mut Transcript) {
                 t.close = code;
                 // Answer the close so the server does not linger.
                 // (tungstenite writes its queued close reply on the next read).
-                while let Ok(Some(Ok(_))) = tokio::time::timeout(Duration::from_secs(1), ws.next()).await {}
+                while let Ok(Some(Ok(_))) =
+                    tokio::time::timeout(Duration::from_secs(1), ws.next()).await
+                {}
                 return;
             }
             _ if t.status.is_some() => t.after_status += 1,
@@ -229,7 +259,10 @@ pub async fn collect(ws: &mut Ws, t: &mut Transcript) {
 pub async fn expect_error(ws: &mut Ws, code: &str, close: u16) -> Transcript {
     let mut t = Transcript::default();
     collect(ws, &mut t).await;
-    let error = t.error.as_ref().unwrap_or_else(|| panic!("no error message (expected {code}): {t:?}"));
+    let error = t
+        .error
+        .as_ref()
+        .unwrap_or_else(|| panic!("no error message (expected {code}): {t:?}"));
     assert_eq!(error.code.as_str(), code, "error code ({})", error.message);
     let status = t.status.as_ref().expect("no status");
     assert!(!status.ok);
@@ -241,16 +274,27 @@ pub async fn expect_error(ws: &mut Ws, code: &str, close: u16) -> Transcript {
 
 /// A `start` with the given audio format (everything else default).
 pub fn start(rate: u32, channels: u16, encoding: AudioEncoding) -> Start {
-    Start::new(AudioFormat { sample_rate: rate, channels, encoding })
+    Start::new(AudioFormat {
+        sample_rate: rate,
+        channels,
+        encoding,
+    })
 }
 
 /// The first `seconds` of the BEAT2 sample, 16 kHz mono.
 pub fn beat2_16k(seconds: f64) -> Vec<f32> {
-    let path = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/data/beat2/2_scott_0_1_1.wav"));
+    let path = PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/data/beat2/2_scott_0_1_1.wav"
+    ));
     let mut reader = hound::WavReader::open(path).unwrap();
     assert_eq!(reader.spec().sample_rate, 16_000);
     let n = (seconds * 16_000.0) as usize;
-    reader.samples::<f32>().take(n).map(Result::unwrap).collect()
+    reader
+        .samples::<f32>()
+        .take(n)
+        .map(Result::unwrap)
+        .collect()
 }
 
 /// Resamples by linear interpolation (test input only; quality does not matter).
@@ -312,7 +356,10 @@ pub fn max_diff(received: &[Vec<f32>], expected: &[Frame]) -> f32 {
         .map(|(r, e)| {
             let e = default_layout_values(e);
             assert_eq!(r.len(), e.len(), "floats per frame");
-            r.iter().zip(&e).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max)
+            r.iter()
+                .zip(&e)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max)
         })
         .fold(0.0, f32::max)
 }
@@ -334,9 +381,17 @@ pub fn check_completed(t: &Transcript, samples: u64, rate: u32) {
 /// `shutting_down`, close 1001.
 pub fn check_drained(t: &Transcript, samples: u64, rate: u32) {
     check_frames_and_done(t, samples, rate);
-    assert_eq!(t.error.as_ref().map(|e| e.code.as_str()), Some("shutting_down"), "error {:?}", t.error);
+    assert_eq!(
+        t.error.as_ref().map(|e| e.code.as_str()),
+        Some("shutting_down"),
+        "error {:?}",
+        t.error
+    );
     let status = t.status.as_ref().expect("no status");
-    assert!(!status.ok && status.reason == "shutting_down", "status {status:?}");
+    assert!(
+        !status.ok && status.reason == "shutting_down",
+        "status {status:?}"
+    );
     assert_eq!(t.after_status, 0);
     assert_eq!(t.close, Some(1001));
 }
@@ -346,13 +401,23 @@ fn check_frames_and_done(t: &Transcript, samples: u64, rate: u32) {
     let total = frame_count(samples, rate);
     let indices = t.indices();
     assert_eq!(indices.len() as u64, total, "frame count");
-    assert!(indices.iter().copied().eq(0..total), "indices are 0..{total}");
+    assert!(
+        indices.iter().copied().eq(0..total),
+        "indices are 0..{total}"
+    );
     let codes = t.time_codes();
     for (i, c) in codes.iter().enumerate() {
-        assert_eq!(*c, mambatalk_protocol::time_code(i as u64, rate), "time code of frame {i}");
+        assert_eq!(
+            *c,
+            mambatalk_protocol::time_code(i as u64, rate),
+            "time code of frame {i}"
+        );
         assert!(*c < samples.max(1), "frame {i} exists");
     }
-    assert!(codes.windows(2).all(|w| w[0] < w[1]), "time codes strictly increase");
+    assert!(
+        codes.windows(2).all(|w| w[0] < w[1]),
+        "time codes strictly increase"
+    );
     let done = t.done.as_ref().expect("no done");
     assert_eq!(done.total_frames, total);
     assert_eq!(done.total_samples, samples);
@@ -360,7 +425,12 @@ fn check_frames_and_done(t: &Transcript, samples: u64, rate: u32) {
 
 /// Streams `bytes` (already encoded client audio) in messages of `chunk_bytes`, then `end`,
 /// and collects the whole session.
-pub async fn stream_session(url: &str, start: &Start, bytes: &[u8], chunk_bytes: usize) -> Transcript {
+pub async fn stream_session(
+    url: &str,
+    start: &Start,
+    bytes: &[u8],
+    chunk_bytes: usize,
+) -> Transcript {
     let mut ws = connect(url).await;
     send_msg(&mut ws, &ClientMessage::Start(start.clone())).await;
     let mut t = Transcript::default();
@@ -373,18 +443,27 @@ pub async fn stream_session(url: &str, start: &Start, bytes: &[u8], chunk_bytes:
     let reader = tokio::spawn(async move {
         let mut t = t;
         loop {
-            let next = tokio::time::timeout(RECV_TIMEOUT, stream.next()).await.expect("timed out");
+            let next = tokio::time::timeout(RECV_TIMEOUT, stream.next())
+                .await
+                .expect("timed out");
             let got = match next {
                 None | Some(Err(_)) => Received::Closed(None),
-                Some(Ok(Message::Text(x))) => Received::Msg(ServerMessage::from_json(x.as_str()).unwrap()),
-                Some(Ok(Message::Binary(b))) => Received::Batch(FrameBatch::from_binary(&b).unwrap()),
+                Some(Ok(Message::Text(x))) => {
+                    Received::Msg(ServerMessage::from_json(x.as_str()).unwrap())
+                }
+                Some(Ok(Message::Binary(b))) => {
+                    Received::Batch(FrameBatch::from_binary(&b).unwrap())
+                }
                 Some(Ok(Message::Close(f))) => Received::Closed(f.map(|f| u16::from(f.code))),
                 Some(Ok(_)) => continue,
             };
             match got {
                 Received::Closed(code) => {
                     t.close = code;
-                    while let Ok(Some(Ok(_))) = tokio::time::timeout(Duration::from_secs(1), stream.next()).await {}
+                    while let Ok(Some(Ok(_))) =
+                        tokio::time::timeout(Duration::from_secs(1), stream.next()).await
+                    {
+                    }
                     return t;
                 }
                 _ if t.status.is_some() => t.after_status += 1,
@@ -397,9 +476,13 @@ pub async fn stream_session(url: &str, start: &Start, bytes: &[u8], chunk_bytes:
         }
     });
     for chunk in bytes.chunks(chunk_bytes.max(1)) {
-        sink.send(Message::Binary(chunk.to_vec().into())).await.unwrap();
+        sink.send(Message::Binary(chunk.to_vec().into()))
+            .await
+            .unwrap();
     }
-    sink.send(Message::Text(ClientMessage::End.to_json().into())).await.unwrap();
+    sink.send(Message::Text(ClientMessage::End.to_json().into()))
+        .await
+        .unwrap();
     let t = reader.await.unwrap();
     let _ = tokio::time::timeout(Duration::from_secs(1), sink.flush()).await;
     t
@@ -409,7 +492,11 @@ pub async fn stream_session(url: &str, start: &Start, bytes: &[u8], chunk_bytes:
 pub async fn http_get(addr: &SocketAddr, path: &str) -> String {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
     let mut s = TcpStream::connect(addr).await.unwrap();
-    s.write_all(format!("GET {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n").as_bytes()).await.unwrap();
+    s.write_all(
+        format!("GET {path} HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n").as_bytes(),
+    )
+    .await
+    .unwrap();
     let mut out = String::new();
     s.read_to_string(&mut out).await.unwrap();
     out

@@ -29,7 +29,10 @@ const TOKEN: &str = "browser-test-token";
 const WAV_SECONDS: f64 = 20.0;
 
 fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the tests crate sits in the repository").to_path_buf()
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("the tests crate sits in the repository")
+        .to_path_buf()
 }
 
 /// A temporary directory removed on drop.
@@ -37,8 +40,11 @@ struct TempDir(PathBuf);
 
 impl TempDir {
     fn new() -> Self {
-        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.subsec_nanos());
-        let dir = std::env::temp_dir().join(format!("mambatalk-browser-{}-{nanos}", std::process::id()));
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.subsec_nanos());
+        let dir =
+            std::env::temp_dir().join(format!("mambatalk-browser-{}-{nanos}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("create a temporary directory");
         TempDir(dir)
     }
@@ -52,10 +58,16 @@ impl Drop for TempDir {
 
 /// Writes the first `seconds` of the BEAT2 sample (16 kHz float) as 16 kHz mono PCM16.
 fn write_pcm16_wav(path: &Path, seconds: f64) {
-    let spec = hound::WavSpec { channels: 1, sample_rate: 16_000, bits_per_sample: 16, sample_format: hound::SampleFormat::Int };
+    let spec = hound::WavSpec {
+        channels: 1,
+        sample_rate: 16_000,
+        bits_per_sample: 16,
+        sample_format: hound::SampleFormat::Int,
+    };
     let mut w = hound::WavWriter::create(path, spec).expect("create the WAV");
     for s in beat2_16k(seconds) {
-        w.write_sample((s.clamp(-1.0, 1.0) * 32767.0).round() as i16).expect("write a sample");
+        w.write_sample((s.clamp(-1.0, 1.0) * 32767.0).round() as i16)
+            .expect("write a sample");
     }
     w.finalize().expect("finish the WAV");
 }
@@ -65,10 +77,19 @@ async fn missing_prerequisite(root: &Path) -> Option<String> {
     if !Path::new(CHROMIUM).exists() {
         return Some(format!("{CHROMIUM} is missing (apt-get install chromium)"));
     }
-    if !root.join("tests/browser/node_modules/playwright-core/package.json").exists() {
-        return Some("tests/browser/node_modules is missing (npm ci --prefix tests/browser)".into());
+    if !root
+        .join("tests/browser/node_modules/playwright-core/package.json")
+        .exists()
+    {
+        return Some(
+            "tests/browser/node_modules is missing (npm ci --prefix tests/browser)".into(),
+        );
     }
-    let node = tokio::process::Command::new("node").arg("--version").stdin(Stdio::null()).kill_on_drop(true).output();
+    let node = tokio::process::Command::new("node")
+        .arg("--version")
+        .stdin(Stdio::null())
+        .kill_on_drop(true)
+        .output();
     match tokio::time::timeout(Duration::from_secs(30), node).await {
         Ok(Ok(out)) if out.status.success() => None,
         Ok(Ok(out)) => Some(format!("`node --version` failed: {}", out.status)),
@@ -96,9 +117,14 @@ async fn run_node(root: &Path, args: &[String]) -> Output {
         Err(_) => {
             if let Some(pid) = pid {
                 // The whole group: node and anything it started that stayed in it.
-                let _ = std::process::Command::new("kill").args(["-KILL", "--", &format!("-{pid}")]).status();
+                let _ = std::process::Command::new("kill")
+                    .args(["-KILL", "--", &format!("-{pid}")])
+                    .status();
             }
-            panic!("the browser test did not finish within {} s (node killed)", NODE_TIMEOUT.as_secs());
+            panic!(
+                "the browser test did not finish within {} s (node killed)",
+                NODE_TIMEOUT.as_secs()
+            );
         }
     }
 }
@@ -126,7 +152,10 @@ async fn web_client_in_chromium() {
     write_pcm16_wav(&wav, WAV_SECONDS);
 
     let web_root = root.join("web_client");
-    assert!(web_root.join("index.html").is_file(), "web_client/index.html is missing");
+    assert!(
+        web_root.join("index.html").is_file(),
+        "web_client/index.html is missing"
+    );
     // The page against the trained default model (what a user sees, and the screenshot).
     let mut open = test_config();
     open.model = mambatalk_server::ModelSource::Embedded;
@@ -149,7 +178,9 @@ async fn web_client_in_chromium() {
         "--timeout-seconds".to_owned(),
         SCRIPT_TIMEOUT_SECONDS.to_string(),
     ];
-    let screenshot = std::env::var_os("MAMBATALK_SCREENSHOT").filter(|p| !p.is_empty()).map(|p| root.join(p));
+    let screenshot = std::env::var_os("MAMBATALK_SCREENSHOT")
+        .filter(|p| !p.is_empty())
+        .map(|p| root.join(p));
     if let Some(path) = &screenshot {
         args.push("--screenshot".to_owned());
         args.push(path.to_string_lossy().into_owned());
@@ -159,20 +190,61 @@ async fn web_client_in_chromium() {
     let out = run_node(&root, &args).await;
     let stdout = String::from_utf8_lossy(&out.stdout);
     let stderr = String::from_utf8_lossy(&out.stderr);
-    eprintln!("--- node stdout ---\n{stdout}--- node stderr ---\n{stderr}--- {:.1} s", started.elapsed().as_secs_f64());
+    eprintln!(
+        "--- node stdout ---\n{stdout}--- node stderr ---\n{stderr}--- {:.1} s",
+        started.elapsed().as_secs_f64()
+    );
 
     let failures: Vec<&str> = stdout.lines().filter(|l| l.starts_with("FAIL: ")).collect();
-    assert!(failures.is_empty(), "the browser test failed:\n{}", failures.join("\n"));
-    assert!(out.status.success(), "node exited with {} (stderr: {stderr})", out.status);
-    let result = stdout.lines().rev().find_map(|l| l.strip_prefix("RESULT ")).expect("no RESULT line from the script");
+    assert!(
+        failures.is_empty(),
+        "the browser test failed:\n{}",
+        failures.join("\n")
+    );
+    assert!(
+        out.status.success(),
+        "node exited with {} (stderr: {stderr})",
+        out.status
+    );
+    let result = stdout
+        .lines()
+        .rev()
+        .find_map(|l| l.strip_prefix("RESULT "))
+        .expect("no RESULT line from the script");
     let result: serde_json::Value = serde_json::from_str(result).expect("the RESULT line is JSON");
     assert_eq!(result["ok"], true, "result: {result}");
-    assert!(result["checks"].as_u64().unwrap_or(0) >= 30, "too few checks ran: {result}");
-    assert_eq!(result["consoleErrors"].as_array().map(Vec::len), Some(0), "console errors: {}", result["consoleErrors"]);
-    assert_eq!(result["pageErrors"].as_array().map(Vec::len), Some(0), "page errors: {}", result["pageErrors"]);
-    assert!(result["mic"]["framesReceived"].as_u64().unwrap_or(0) >= 60, "frames received: {}", result["mic"]);
-    assert!(result["canvasChangedPixels"].as_u64().unwrap_or(0) > 0, "canvas did not change: {result}");
-    assert!(result["emissionLatency"]["value"].as_str().and_then(|v| v.parse::<f64>().ok()).is_some(), "latency: {result}");
+    assert!(
+        result["checks"].as_u64().unwrap_or(0) >= 30,
+        "too few checks ran: {result}"
+    );
+    assert_eq!(
+        result["consoleErrors"].as_array().map(Vec::len),
+        Some(0),
+        "console errors: {}",
+        result["consoleErrors"]
+    );
+    assert_eq!(
+        result["pageErrors"].as_array().map(Vec::len),
+        Some(0),
+        "page errors: {}",
+        result["pageErrors"]
+    );
+    assert!(
+        result["mic"]["framesReceived"].as_u64().unwrap_or(0) >= 60,
+        "frames received: {}",
+        result["mic"]
+    );
+    assert!(
+        result["canvasChangedPixels"].as_u64().unwrap_or(0) > 0,
+        "canvas did not change: {result}"
+    );
+    assert!(
+        result["emissionLatency"]["value"]
+            .as_str()
+            .and_then(|v| v.parse::<f64>().ok())
+            .is_some(),
+        "latency: {result}"
+    );
     let auth = result["auth"].as_array().expect("auth results");
     assert_eq!(auth.len(), 2, "both token cases ran: {result}");
     for case in auth {
@@ -181,13 +253,22 @@ async fn web_client_in_chromium() {
     }
     if let Some(path) = &screenshot {
         let png = std::fs::read(path).expect("the screenshot was written");
-        assert!(png.starts_with(b"\x89PNG\r\n\x1a\n"), "the screenshot is a PNG");
+        assert!(
+            png.starts_with(b"\x89PNG\r\n\x1a\n"),
+            "the screenshot is a PNG"
+        );
         eprintln!("screenshot: {} ({} bytes)", path.display(), png.len());
     }
 
     tokio::time::timeout(Duration::from_secs(60), async {
-        server.shutdown().await.expect("the open server shuts down cleanly");
-        auth_server.shutdown().await.expect("the token server shuts down cleanly");
+        server
+            .shutdown()
+            .await
+            .expect("the open server shuts down cleanly");
+        auth_server
+            .shutdown()
+            .await
+            .expect("the token server shuts down cleanly");
     })
     .await
     .expect("the servers did not shut down within 60 s");

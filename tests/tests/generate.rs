@@ -11,7 +11,9 @@ use std::time::{Duration, Instant};
 use futures_util::StreamExt;
 use mambatalk_model::kinematics::Skeleton;
 use mambatalk_model::stream::session::SessionConfig;
-use mambatalk_protocol::{AudioEncoding, ChannelGroup, FrameBatch, OutputFormat, RotationFormat, frame_count, time_code};
+use mambatalk_protocol::{
+    AudioEncoding, ChannelGroup, FrameBatch, OutputFormat, RotationFormat, frame_count, time_code,
+};
 use mambatalk_tests::*;
 use reqwest::multipart::{Form, Part};
 use serde_json::Value;
@@ -19,8 +21,17 @@ use serde_json::Value;
 /// A WAV file of interleaved samples (written with hound): PCM of `bits` 16/24/32, quantised
 /// by rounding `s * 2^(bits-1)`, or 32-bit float when `float`.
 fn wav_file(samples: &[f32], rate: u32, channels: u16, bits: u16, float: bool) -> Vec<u8> {
-    let format = if float { hound::SampleFormat::Float } else { hound::SampleFormat::Int };
-    let spec = hound::WavSpec { channels, sample_rate: rate, bits_per_sample: bits, sample_format: format };
+    let format = if float {
+        hound::SampleFormat::Float
+    } else {
+        hound::SampleFormat::Int
+    };
+    let spec = hound::WavSpec {
+        channels,
+        sample_rate: rate,
+        bits_per_sample: bits,
+        sample_format: format,
+    };
     let mut out = Cursor::new(Vec::new());
     let mut w = hound::WavWriter::new(&mut out, spec).unwrap();
     let full = f64::from(1u32 << (bits - 1));
@@ -28,7 +39,12 @@ fn wav_file(samples: &[f32], rate: u32, channels: u16, bits: u16, float: bool) -
         if float {
             w.write_sample(s).unwrap();
         } else {
-            w.write_sample((f64::from(s.clamp(-1.0, 1.0)) * full).round().clamp(-full, full - 1.0) as i32).unwrap();
+            w.write_sample(
+                (f64::from(s.clamp(-1.0, 1.0)) * full)
+                    .round()
+                    .clamp(-full, full - 1.0) as i32,
+            )
+            .unwrap();
         }
     }
     w.finalize().unwrap();
@@ -37,7 +53,12 @@ fn wav_file(samples: &[f32], rate: u32, channels: u16, bits: u16, float: bool) -
 
 /// A PCM16 WAV of exactly the samples `AudioFormat::encode` turns `samples` into.
 fn wav_s16(samples: &[f32], rate: u32, channels: u16) -> Vec<u8> {
-    let s16: Vec<f32> = mambatalk_protocol::decode_pcm(&mambatalk_protocol::encode_pcm(samples, AudioEncoding::PcmS16le), AudioEncoding::PcmS16le, 1).unwrap();
+    let s16: Vec<f32> = mambatalk_protocol::decode_pcm(
+        &mambatalk_protocol::encode_pcm(samples, AudioEncoding::PcmS16le),
+        AudioEncoding::PcmS16le,
+        1,
+    )
+    .unwrap();
     wav_file(&s16, rate, channels, 16, false)
 }
 
@@ -45,12 +66,22 @@ fn wav_s16(samples: &[f32], rate: u32, channels: u16) -> Vec<u8> {
 /// 2 s of the BEAT2 sample, linearly resampled to `rate`, stereo if asked, quantised to PCM16.
 fn fixture_source(rate: u32, channels: u16) -> Vec<f32> {
     let mono = resample_linear(&beat2_16k(2.0), 16_000, rate);
-    let x = if channels == 2 { to_stereo(&mono) } else { mono };
-    mambatalk_protocol::decode_pcm(&mambatalk_protocol::encode_pcm(&x, AudioEncoding::PcmS16le), AudioEncoding::PcmS16le, 1).unwrap()
+    let x = if channels == 2 {
+        to_stereo(&mono)
+    } else {
+        mono
+    };
+    mambatalk_protocol::decode_pcm(
+        &mambatalk_protocol::encode_pcm(&x, AudioEncoding::PcmS16le),
+        AudioEncoding::PcmS16le,
+        1,
+    )
+    .unwrap()
 }
 
 fn audio_fixture(name: &str) -> Vec<u8> {
-    std::fs::read(PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/data/audio")).join(name)).unwrap()
+    std::fs::read(PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/data/audio")).join(name))
+        .unwrap()
 }
 
 /// Writes the PCM16 WAV sources of the fixtures into `$MAMBATALK_FIXTURE_DIR` (run once, by
@@ -58,18 +89,35 @@ fn audio_fixture(name: &str) -> Vec<u8> {
 #[test]
 #[ignore = "writes fixture sources; run by hand"]
 fn write_fixture_sources() {
-    let dir = PathBuf::from(std::env::var("MAMBATALK_FIXTURE_DIR").expect("set MAMBATALK_FIXTURE_DIR"));
-    for (name, rate, channels) in [("src_22050_mono.wav", 22_050, 1), ("src_44100_mono.wav", 44_100, 1), ("src_48000_stereo.wav", 48_000, 2)] {
-        std::fs::write(dir.join(name), wav_file(&fixture_source(rate, channels), rate, channels, 16, false)).unwrap();
+    let dir =
+        PathBuf::from(std::env::var("MAMBATALK_FIXTURE_DIR").expect("set MAMBATALK_FIXTURE_DIR"));
+    for (name, rate, channels) in [
+        ("src_22050_mono.wav", 22_050, 1),
+        ("src_44100_mono.wav", 44_100, 1),
+        ("src_48000_stereo.wav", 48_000, 2),
+    ] {
+        std::fs::write(
+            dir.join(name),
+            wav_file(&fixture_source(rate, channels), rate, channels, 16, false),
+        )
+        .unwrap();
     }
 }
 
 fn client() -> reqwest::Client {
-    reqwest::Client::builder().timeout(Duration::from_secs(300)).build().unwrap()
+    reqwest::Client::builder()
+        .timeout(Duration::from_secs(300))
+        .build()
+        .unwrap()
 }
 
 /// POSTs a raw audio body with a query string.
-async fn post_raw(server: &TestServer, query: &str, content_type: &str, body: Vec<u8>) -> reqwest::Response {
+async fn post_raw(
+    server: &TestServer,
+    query: &str,
+    content_type: &str,
+    body: Vec<u8>,
+) -> reqwest::Response {
     client()
         .post(server.http(&format!("/v1/generate{query}")))
         .header("content-type", content_type)
@@ -82,7 +130,10 @@ async fn post_raw(server: &TestServer, query: &str, content_type: &str, body: Ve
 /// Expects a JSON error with `status` and `code`.
 async fn expect_error(response: reqwest::Response, status: u16, code: &str) -> String {
     assert_eq!(response.status().as_u16(), status, "status");
-    assert_eq!(response.headers().get("content-type").unwrap(), "application/json");
+    assert_eq!(
+        response.headers().get("content-type").unwrap(),
+        "application/json"
+    );
     let v: Value = serde_json::from_str(&response.text().await.unwrap()).unwrap();
     assert_eq!(v["error"]["code"], code, "{v}");
     let message = v["error"]["message"].as_str().unwrap().to_owned();
@@ -93,19 +144,27 @@ async fn expect_error(response: reqwest::Response, status: u16, code: &str) -> S
 /// A JSON result: metadata and the frames of `batch`.
 async fn json_result(response: reqwest::Response) -> (Value, FrameBatch) {
     assert_eq!(response.status().as_u16(), 200, "status");
-    assert_eq!(response.headers().get("content-type").unwrap(), "application/json");
+    assert_eq!(
+        response.headers().get("content-type").unwrap(),
+        "application/json"
+    );
     let v: Value = serde_json::from_str(&response.text().await.unwrap()).unwrap();
     let batch = FrameBatch::from_json(&v["batch"].to_string()).unwrap();
     (v, batch)
 }
 
 fn batch_frames(b: &FrameBatch) -> Vec<Vec<f32>> {
-    (0..b.count()).map(|i| b.frame(i).unwrap().to_vec()).collect()
+    (0..b.count())
+        .map(|i| b.frame(i).unwrap().to_vec())
+        .collect()
 }
 
 fn max_abs_diff(a: &[Vec<f32>], b: &[Vec<f32>]) -> f32 {
     assert_eq!(a.len(), b.len(), "frame counts differ");
-    a.iter().zip(b).flat_map(|(x, y)| x.iter().zip(y).map(|(p, q)| (p - q).abs())).fold(0.0, f32::max)
+    a.iter()
+        .zip(b)
+        .flat_map(|(x, y)| x.iter().zip(y).map(|(p, q)| (p - q).abs()))
+        .fold(0.0, f32::max)
 }
 
 /// A small WAV (16 kHz mono PCM16) of the first `seconds` of the BEAT2 sample.
@@ -119,8 +178,14 @@ fn short_wav(seconds: f64) -> (Vec<f32>, Vec<u8>) {
 async fn assert_generates(server: &TestServer) {
     let (audio, wav) = short_wav(0.5);
     let (v, batch) = json_result(post_raw(server, "", "audio/wav", wav).await).await;
-    assert_eq!(v["total_frames"].as_u64(), Some(frame_count(audio.len() as u64, 16_000)));
-    assert_eq!(batch.count() as u64, frame_count(audio.len() as u64, 16_000));
+    assert_eq!(
+        v["total_frames"].as_u64(),
+        Some(frame_count(audio.len() as u64, 16_000))
+    );
+    assert_eq!(
+        batch.count() as u64,
+        frame_count(audio.len() as u64, 16_000)
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -139,16 +204,24 @@ async fn websocket_stream_equals_generate_on_the_same_wav() {
     check_completed(&t, n, 48_000);
 
     let t0 = Instant::now();
-    let (v, batch) = json_result(post_raw(&server, "", "audio/wav", wav_s16(&stereo, 48_000, 2)).await).await;
+    let (v, batch) =
+        json_result(post_raw(&server, "", "audio/wav", wav_s16(&stereo, 48_000, 2)).await).await;
     let http_seconds = t0.elapsed().as_secs_f64();
-    eprintln!("{:.1} s of 48 kHz stereo audio: websocket {ws_seconds:.2} s, POST /v1/generate {http_seconds:.2} s", n as f64 / 48_000.0);
+    eprintln!(
+        "{:.1} s of 48 kHz stereo audio: websocket {ws_seconds:.2} s, POST /v1/generate {http_seconds:.2} s",
+        n as f64 / 48_000.0
+    );
     assert_eq!(v["sample_rate"], 48_000);
     assert_eq!(v["channels"], 2);
     assert_eq!(v["total_samples"].as_u64(), Some(n));
     assert_eq!(v["total_frames"].as_u64(), Some(frame_count(n, 48_000)));
     assert_eq!(v["model"], "test-random");
     assert_eq!(batch.count() as u64, frame_count(n, 48_000), "frame count");
-    assert_eq!(batch.count(), t.indices().len(), "same frame count as the websocket");
+    assert_eq!(
+        batch.count(),
+        t.indices().len(),
+        "same frame count as the websocket"
+    );
     assert_eq!(batch.time_codes(), &t.time_codes()[..], "same time codes");
     let diff = max_abs_diff(&batch_frames(&batch), &t.frames());
     assert!(diff <= 1e-5, "max difference {diff}");
@@ -161,10 +234,20 @@ async fn json_npz_and_bvh_round_trip() {
     let (audio, wav) = short_wav(3.0);
     let n = audio.len() as u64;
     let total = frame_count(n, 16_000);
-    let expected = expected_frames(&mambatalk_protocol::decode_pcm(&mambatalk_protocol::encode_pcm(&audio, AudioEncoding::PcmS16le), AudioEncoding::PcmS16le, 1).unwrap(), 16_000, SessionConfig::default());
+    let expected = expected_frames(
+        &mambatalk_protocol::decode_pcm(
+            &mambatalk_protocol::encode_pcm(&audio, AudioEncoding::PcmS16le),
+            AudioEncoding::PcmS16le,
+            1,
+        )
+        .unwrap(),
+        16_000,
+        SessionConfig::default(),
+    );
 
     // json (default format), default layout: body, hands, face, trans in axis-angle.
-    let (v, batch) = json_result(post_raw(&server, "?format=json", "audio/wav", wav.clone()).await).await;
+    let (v, batch) =
+        json_result(post_raw(&server, "?format=json", "audio/wav", wav.clone()).await).await;
     assert_eq!(v["fps"], 30);
     assert_eq!(v["total_frames"].as_u64(), Some(total));
     assert_eq!(v["layout"]["floats_per_frame"], 75 + 90 + 100 + 3);
@@ -173,32 +256,83 @@ async fn json_npz_and_bvh_round_trip() {
     assert_eq!(v["rotation"], "axis_angle");
     assert_eq!(batch.first(), 0);
     assert_eq!(batch.count() as u64, total);
-    assert!(batch.time_codes().iter().enumerate().all(|(i, c)| *c == time_code(i as u64, 16_000)));
+    assert!(
+        batch
+            .time_codes()
+            .iter()
+            .enumerate()
+            .all(|(i, c)| *c == time_code(i as u64, 16_000))
+    );
     let diff = max_diff(&batch_frames(&batch), &expected);
     assert!(diff <= 1e-5, "max difference to a direct session {diff}");
 
     // json with quaternions, contacts and joint positions.
-    let (v, q) = json_result(post_raw(&server, "?rotation=quaternion&contacts=true&joint_positions=true&face=false", "audio/wav", wav.clone()).await).await;
+    let (v, q) = json_result(
+        post_raw(
+            &server,
+            "?rotation=quaternion&contacts=true&joint_positions=true&face=false",
+            "audio/wav",
+            wav.clone(),
+        )
+        .await,
+    )
+    .await;
     assert_eq!(v["layout"]["floats_per_frame"], 100 + 120 + 3 + 4 + 165);
     assert_eq!(q.count() as u64, total);
     for i in 0..q.count() {
         let body = q.group(i, ChannelGroup::Body).unwrap();
-        assert!(body.chunks_exact(4).all(|c| c[0] >= 0.0 && (c.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 1e-4));
-        assert!(q.group(i, ChannelGroup::JointPositions).unwrap().iter().all(|x| x.is_finite()));
+        assert!(
+            body.chunks_exact(4)
+                .all(|c| c[0] >= 0.0 && (c.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 1e-4)
+        );
+        assert!(
+            q.group(i, ChannelGroup::JointPositions)
+                .unwrap()
+                .iter()
+                .all(|x| x.is_finite())
+        );
     }
     assert_eq!(q.layout().rotation, RotationFormat::Quaternion);
 
     // npz: the BEAT2 keys, shapes and dtypes; poses/expressions/trans equal the JSON frames.
     let r = post_raw(&server, "?format=npz", "audio/wav", wav.clone()).await;
     assert_eq!(r.status().as_u16(), 200);
-    assert_eq!(r.headers().get("content-type").unwrap(), "application/octet-stream");
-    assert!(r.headers().get("content-disposition").unwrap().to_str().unwrap().contains(".npz"));
-    assert_eq!(r.headers().get("x-mambatalk-frames").unwrap().to_str().unwrap(), total.to_string());
+    assert_eq!(
+        r.headers().get("content-type").unwrap(),
+        "application/octet-stream"
+    );
+    assert!(
+        r.headers()
+            .get("content-disposition")
+            .unwrap()
+            .to_str()
+            .unwrap()
+            .contains(".npz")
+    );
+    assert_eq!(
+        r.headers()
+            .get("x-mambatalk-frames")
+            .unwrap()
+            .to_str()
+            .unwrap(),
+        total.to_string()
+    );
     let bytes = r.bytes().await.unwrap().to_vec();
     let mut npz = npyz::npz::NpzArchive::new(Cursor::new(bytes)).unwrap();
     let mut names: Vec<String> = npz.array_names().map(str::to_owned).collect();
     names.sort();
-    assert_eq!(names, ["betas", "expressions", "gender", "mocap_frame_rate", "model", "poses", "trans"]);
+    assert_eq!(
+        names,
+        [
+            "betas",
+            "expressions",
+            "gender",
+            "mocap_frame_rate",
+            "model",
+            "poses",
+            "trans"
+        ]
+    );
     let arr = npz.by_name("poses").unwrap().unwrap();
     assert_eq!(arr.shape(), &[total, 165]);
     let poses: Vec<f32> = arr.into_vec().unwrap();
@@ -211,15 +345,43 @@ async fn json_npz_and_bvh_round_trip() {
     let arr = npz.by_name("betas").unwrap().unwrap();
     assert_eq!(arr.shape(), &[300]);
     assert!(arr.into_vec::<f32>().unwrap().iter().all(|b| *b == 0.0));
-    assert_eq!(npz.by_name("model").unwrap().unwrap().into_vec::<String>().unwrap(), ["smplx2020"]);
-    assert_eq!(npz.by_name("gender").unwrap().unwrap().into_vec::<String>().unwrap(), ["neutral"]);
+    assert_eq!(
+        npz.by_name("model")
+            .unwrap()
+            .unwrap()
+            .into_vec::<String>()
+            .unwrap(),
+        ["smplx2020"]
+    );
+    assert_eq!(
+        npz.by_name("gender")
+            .unwrap()
+            .unwrap()
+            .into_vec::<String>()
+            .unwrap(),
+        ["neutral"]
+    );
     let rate = npz.by_name("mocap_frame_rate").unwrap().unwrap();
     assert_eq!(rate.shape(), &[] as &[u64]);
     assert_eq!(rate.into_vec::<i32>().unwrap(), [30]);
     for (i, f) in batch_frames(&batch).iter().enumerate() {
-        assert_eq!(&poses[i * 165..(i + 1) * 165], &f[..165], "poses of frame {i}");
-        assert!(expressions[i * 100..(i + 1) * 100].iter().zip(&f[165..265]).all(|(a, b)| *a as f32 == *b));
-        assert!(trans[i * 3..(i + 1) * 3].iter().zip(&f[265..268]).all(|(a, b)| *a as f32 == *b));
+        assert_eq!(
+            &poses[i * 165..(i + 1) * 165],
+            &f[..165],
+            "poses of frame {i}"
+        );
+        assert!(
+            expressions[i * 100..(i + 1) * 100]
+                .iter()
+                .zip(&f[165..265])
+                .all(|(a, b)| *a as f32 == *b)
+        );
+        assert!(
+            trans[i * 3..(i + 1) * 3]
+                .iter()
+                .zip(&f[265..268])
+                .all(|(a, b)| *a as f32 == *b)
+        );
     }
 
     // bvh: parses with the SMPL-X hierarchy, one motion line per frame.
@@ -236,7 +398,11 @@ async fn json_npz_and_bvh_round_trip() {
     assert_eq!(bvh.channels, 6 + 54 * 3);
     assert_eq!(bvh.frames.len() as u64, total);
     assert!((bvh.frame_time - 1.0 / 30.0).abs() < 1e-6);
-    assert!(bvh.frames.iter().all(|f| f.len() == bvh.channels && f.iter().all(|x| x.is_finite())));
+    assert!(
+        bvh.frames
+            .iter()
+            .all(|f| f.len() == bvh.channels && f.iter().all(|x| x.is_finite()))
+    );
     // The root position channels are the absolute pelvis position: rest + trans.
     let rest = Skeleton::default_smplx().rest()[0];
     for (k, f) in bvh.frames.iter().enumerate() {
@@ -278,7 +444,18 @@ impl Bvh {
                     let k: usize = tokens.next().unwrap().parse().unwrap();
                     for _ in 0..k {
                         let c = tokens.next().unwrap();
-                        assert!(["Xposition", "Yposition", "Zposition", "Xrotation", "Yrotation", "Zrotation"].contains(&c), "{c}");
+                        assert!(
+                            [
+                                "Xposition",
+                                "Yposition",
+                                "Zposition",
+                                "Xrotation",
+                                "Yrotation",
+                                "Zrotation"
+                            ]
+                            .contains(&c),
+                            "{c}"
+                        );
                     }
                     channels += k;
                 }
@@ -292,11 +469,33 @@ impl Bvh {
         }
         assert_eq!(depth, 0, "unbalanced braces");
         let mut lines = motion.lines();
-        let count: usize = lines.next().unwrap().strip_prefix("Frames:").unwrap().trim().parse().unwrap();
-        let frame_time: f64 = lines.next().unwrap().strip_prefix("Frame Time:").unwrap().trim().parse().unwrap();
-        let frames: Vec<Vec<f64>> = lines.filter(|l| !l.trim().is_empty()).map(|l| l.split_whitespace().map(|v| v.parse().unwrap()).collect()).collect();
+        let count: usize = lines
+            .next()
+            .unwrap()
+            .strip_prefix("Frames:")
+            .unwrap()
+            .trim()
+            .parse()
+            .unwrap();
+        let frame_time: f64 = lines
+            .next()
+            .unwrap()
+            .strip_prefix("Frame Time:")
+            .unwrap()
+            .trim()
+            .parse()
+            .unwrap();
+        let frames: Vec<Vec<f64>> = lines
+            .filter(|l| !l.trim().is_empty())
+            .map(|l| l.split_whitespace().map(|v| v.parse().unwrap()).collect())
+            .collect();
         assert_eq!(frames.len(), count, "Frames: line");
-        Bvh { joints, channels, frame_time, frames }
+        Bvh {
+            joints,
+            channels,
+            frame_time,
+            frames,
+        }
     }
 }
 
@@ -324,29 +523,76 @@ async fn flac_mp3_and_ogg_fixtures_decode() {
     let server = TestServer::start(test_config()).await;
     // FLAC is lossless: the same frames as the PCM16 WAV it was encoded from.
     let source = fixture_source(22_050, 1);
-    let (_, wav) = json_result(post_raw(&server, "", "audio/wav", wav_file(&source, 22_050, 1, 16, false)).await).await;
-    let (v, flac) = json_result(post_raw(&server, "", "audio/flac", audio_fixture("speech_22050_mono.flac")).await).await;
-    assert_eq!((v["sample_rate"].as_u64(), v["channels"].as_u64(), v["codec"].as_str()), (Some(22_050), Some(1), Some("flac")));
+    let (_, wav) = json_result(
+        post_raw(
+            &server,
+            "",
+            "audio/wav",
+            wav_file(&source, 22_050, 1, 16, false),
+        )
+        .await,
+    )
+    .await;
+    let (v, flac) = json_result(
+        post_raw(
+            &server,
+            "",
+            "audio/flac",
+            audio_fixture("speech_22050_mono.flac"),
+        )
+        .await,
+    )
+    .await;
+    assert_eq!(
+        (
+            v["sample_rate"].as_u64(),
+            v["channels"].as_u64(),
+            v["codec"].as_str()
+        ),
+        (Some(22_050), Some(1), Some("flac"))
+    );
     assert_eq!(v["total_samples"].as_u64(), Some(source.len() as u64));
     assert_eq!(max_abs_diff(&batch_frames(&flac), &batch_frames(&wav)), 0.0);
 
     // Lossy codecs: the right rate, channels and duration (within the codecs' padding).
-    for (name, content_type, rate, channels) in
-        [("speech_44100_mono.mp3", "audio/mpeg", 44_100u64, 1u64), ("speech_48000_stereo.ogg", "audio/ogg", 48_000, 2)]
-    {
+    for (name, content_type, rate, channels) in [
+        ("speech_44100_mono.mp3", "audio/mpeg", 44_100u64, 1u64),
+        ("speech_48000_stereo.ogg", "audio/ogg", 48_000, 2),
+    ] {
         // Raw body with its media type, and multipart with only a file name as hint.
-        let (v, batch) = json_result(post_raw(&server, "", content_type, audio_fixture(name)).await).await;
-        assert_eq!((v["sample_rate"].as_u64(), v["channels"].as_u64()), (Some(rate), Some(channels)), "{name}");
+        let (v, batch) =
+            json_result(post_raw(&server, "", content_type, audio_fixture(name)).await).await;
+        assert_eq!(
+            (v["sample_rate"].as_u64(), v["channels"].as_u64()),
+            (Some(rate), Some(channels)),
+            "{name}"
+        );
         let seconds = v["duration_seconds"].as_f64().unwrap();
         assert!((seconds - 2.0).abs() < 0.1, "{name}: {seconds} s");
         let samples = v["total_samples"].as_u64().unwrap();
-        assert_eq!(batch.count() as u64, frame_count(samples, rate as u32), "{name}");
+        assert_eq!(
+            batch.count() as u64,
+            frame_count(samples, rate as u32),
+            "{name}"
+        );
         assert!(batch.values().iter().all(|x| x.is_finite()));
-        let form = Form::new().part("audio", Part::bytes(audio_fixture(name)).file_name(name.to_owned()));
-        let r = client().post(server.http("/v1/generate")).multipart(form).send().await.unwrap();
+        let form = Form::new().part(
+            "audio",
+            Part::bytes(audio_fixture(name)).file_name(name.to_owned()),
+        );
+        let r = client()
+            .post(server.http("/v1/generate"))
+            .multipart(form)
+            .send()
+            .await
+            .unwrap();
         let (v2, batch2) = json_result(r).await;
         assert_eq!(v2["total_samples"], v["total_samples"], "{name}");
-        assert_eq!(max_abs_diff(&batch_frames(&batch2), &batch_frames(&batch)), 0.0, "{name}");
+        assert_eq!(
+            max_abs_diff(&batch_frames(&batch2), &batch_frames(&batch)),
+            0.0,
+            "{name}"
+        );
     }
     server.shutdown().await.unwrap();
 }
@@ -354,7 +600,10 @@ async fn flac_mp3_and_ogg_fixtures_decode() {
 /// Reads an NDJSON response into its lines.
 async fn ndjson_lines(response: reqwest::Response) -> Vec<Value> {
     assert_eq!(response.status().as_u16(), 200);
-    assert_eq!(response.headers().get("content-type").unwrap(), "application/x-ndjson");
+    assert_eq!(
+        response.headers().get("content-type").unwrap(),
+        "application/x-ndjson"
+    );
     let mut lines = Vec::new();
     let mut pending = Vec::new();
     let mut stream = response.bytes_stream();
@@ -375,9 +624,16 @@ async fn ndjson_streams_progress_and_the_same_frames() {
     let (audio, wav) = short_wav(4.5);
     let total = frame_count(audio.len() as u64, 16_000);
     let (_, whole) = json_result(post_raw(&server, "", "audio/wav", wav.clone()).await).await;
-    let by_param = ndjson_lines(post_raw(&server, "?stream=true", "audio/wav", wav.clone()).await).await;
+    let by_param =
+        ndjson_lines(post_raw(&server, "?stream=true", "audio/wav", wav.clone()).await).await;
     let by_accept = ndjson_lines(
-        client().post(server.http("/v1/generate")).header("accept", "application/x-ndjson").body(wav).send().await.unwrap(),
+        client()
+            .post(server.http("/v1/generate"))
+            .header("accept", "application/x-ndjson")
+            .body(wav)
+            .send()
+            .await
+            .unwrap(),
     )
     .await;
     for lines in [by_param, by_accept] {
@@ -387,11 +643,23 @@ async fn ndjson_streams_progress_and_the_same_frames() {
         assert_eq!(last["type"], "done", "{last}");
         assert_eq!(last["total_frames"].as_u64(), Some(total));
         assert_eq!(last["total_samples"].as_u64(), Some(audio.len() as u64));
-        let progress: Vec<u64> = lines.iter().filter(|l| l["type"] == "progress").map(|l| l["frames"].as_u64().unwrap()).collect();
-        assert!(progress.len() >= 4, "one progress line per second of audio: {progress:?}");
+        let progress: Vec<u64> = lines
+            .iter()
+            .filter(|l| l["type"] == "progress")
+            .map(|l| l["frames"].as_u64().unwrap())
+            .collect();
+        assert!(
+            progress.len() >= 4,
+            "one progress line per second of audio: {progress:?}"
+        );
         assert!(progress.windows(2).all(|w| w[0] < w[1]));
         assert_eq!(progress.last().copied(), Some(total));
-        assert!(lines.iter().filter(|l| l["type"] == "progress").all(|l| l["total"].as_u64() == Some(total)));
+        assert!(
+            lines
+                .iter()
+                .filter(|l| l["type"] == "progress")
+                .all(|l| l["total"].as_u64() == Some(total))
+        );
         let mut frames = Vec::new();
         let mut next = 0;
         for l in lines.iter().filter(|l| l["type"] == "frames") {
@@ -415,7 +683,12 @@ async fn multipart_with_words_textgrid_and_parameters() {
     let server = TestServer::start(test_config()).await;
     let (audio, wav) = short_wav(1.5);
     let total = frame_count(audio.len() as u64, 16_000);
-    let audio_part = || Part::bytes(wav.clone()).file_name("take 1.wav").mime_str("audio/wav").unwrap();
+    let audio_part = || {
+        Part::bytes(wav.clone())
+            .file_name("take 1.wav")
+            .mime_str("audio/wav")
+            .unwrap()
+    };
     let shapes = [
         r#"[{"word":"hello","start":0.2,"end":0.7},{"word":"there","start":0.7,"end":1.5}]"#,
         r#"{"words":[{"word":"hello","start":0.2,"end":0.7}],"offset":0.1}"#,
@@ -423,17 +696,42 @@ async fn multipart_with_words_textgrid_and_parameters() {
         "{\"time\":200,\"type\":\"word\",\"value\":\"hello\"}\n{\"time\":700,\"type\":\"word\",\"value\":\"there\"}",
     ];
     for words in shapes {
-        let form = Form::new().part("audio", audio_part()).text("words", words).text("speaker", "2");
-        let (v, batch) = json_result(client().post(server.http("/v1/generate")).multipart(form).send().await.unwrap()).await;
+        let form = Form::new()
+            .part("audio", audio_part())
+            .text("words", words)
+            .text("speaker", "2");
+        let (v, batch) = json_result(
+            client()
+                .post(server.http("/v1/generate"))
+                .multipart(form)
+                .send()
+                .await
+                .unwrap(),
+        )
+        .await;
         assert!(v["words"].as_u64().unwrap() >= 1, "{words}");
         assert_eq!(v["speaker"], 2);
         assert_eq!(batch.count() as u64, total);
     }
-    let form = Form::new().part("audio", audio_part()).text("textgrid", TEXTGRID).text("format", "bvh");
-    let r = client().post(server.http("/v1/generate?intensity=0.5&model=test-random")).multipart(form).send().await.unwrap();
+    let form = Form::new()
+        .part("audio", audio_part())
+        .text("textgrid", TEXTGRID)
+        .text("format", "bvh");
+    let r = client()
+        .post(server.http("/v1/generate?intensity=0.5&model=test-random"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 200);
-    assert_eq!(r.headers().get("content-disposition").unwrap(), "attachment; filename=\"take1.bvh\"");
-    assert_eq!(Bvh::parse(&r.text().await.unwrap()).frames.len() as u64, total);
+    assert_eq!(
+        r.headers().get("content-disposition").unwrap(),
+        "attachment; filename=\"take1.bvh\""
+    );
+    assert_eq!(
+        Bvh::parse(&r.text().await.unwrap()).frames.len() as u64,
+        total
+    );
     server.shutdown().await.unwrap();
 }
 
@@ -460,15 +758,35 @@ async fn words_and_textgrid_together_and_too_many_words() {
     let (_, wav) = short_wav(1.0);
     let form = Form::new()
         .part("audio", Part::bytes(wav.clone()).file_name("a.wav"))
-        .part("words", Part::text(r#"[{"word":"hi","start":0.1,"end":0.4}]"#))
+        .part(
+            "words",
+            Part::text(r#"[{"word":"hi","start":0.1,"end":0.4}]"#),
+        )
         .part("textgrid", Part::text("not a textgrid"));
-    let r = client().post(server.http("/v1/generate")).multipart(form).send().await.unwrap();
+    let r = client()
+        .post(server.http("/v1/generate"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
     expect_error(r, 400, "bad_multipart").await;
-    let many: Vec<String> = (0..=MAX_PENDING_WORDS).map(|k| format!(r#"{{"word":"w","start":{k}.0,"end":{k}.5}}"#)).collect();
-    let form = Form::new().part("audio", Part::bytes(wav).file_name("a.wav")).part("words", Part::text(format!("[{}]", many.join(","))));
-    let r = client().post(server.http("/v1/generate")).multipart(form).send().await.unwrap();
+    let many: Vec<String> = (0..=MAX_PENDING_WORDS)
+        .map(|k| format!(r#"{{"word":"w","start":{k}.0,"end":{k}.5}}"#))
+        .collect();
+    let form = Form::new()
+        .part("audio", Part::bytes(wav).file_name("a.wav"))
+        .part("words", Part::text(format!("[{}]", many.join(","))));
+    let r = client()
+        .post(server.http("/v1/generate"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
     let message = expect_error(r, 400, "bad_words").await;
-    assert!(message.contains(&MAX_PENDING_WORDS.to_string()), "{message}");
+    assert!(
+        message.contains(&MAX_PENDING_WORDS.to_string()),
+        "{message}"
+    );
     server.shutdown().await.unwrap();
 }
 
@@ -477,9 +795,24 @@ async fn words_and_textgrid_together_and_too_many_words() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn other_methods_get_a_405_json() {
     let server = TestServer::start(test_config()).await;
-    for method in [reqwest::Method::GET, reqwest::Method::PUT, reqwest::Method::DELETE] {
-        let response = client().request(method.clone(), server.http("/v1/generate")).send().await.unwrap();
-        assert_eq!(response.headers().get("allow").map(|v| v.to_str().unwrap().to_owned()), Some("POST".to_owned()), "{method}");
+    for method in [
+        reqwest::Method::GET,
+        reqwest::Method::PUT,
+        reqwest::Method::DELETE,
+    ] {
+        let response = client()
+            .request(method.clone(), server.http("/v1/generate"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(
+            response
+                .headers()
+                .get("allow")
+                .map(|v| v.to_str().unwrap().to_owned()),
+            Some("POST".to_owned()),
+            "{method}"
+        );
         let message = expect_error(response, 405, "method_not_allowed").await;
         assert!(message.contains(method.as_str()), "{message}");
     }
@@ -493,16 +826,33 @@ async fn oversized_bodies_get_a_413_json() {
     let server = TestServer::start(config).await;
     let big = vec![0u8; 3 << 20];
     // With a Content-Length.
-    let message = expect_error(post_raw(&server, "", "audio/wav", big.clone()).await, 413, "body_too_large").await;
+    let message = expect_error(
+        post_raw(&server, "", "audio/wav", big.clone()).await,
+        413,
+        "body_too_large",
+    )
+    .await;
     assert!(message.contains("1048576"), "{message}");
     // Chunked (no length): refused once the limit is crossed.
-    let chunks: Vec<Result<Vec<u8>, std::io::Error>> = big.chunks(64 * 1024).map(|c| Ok(c.to_vec())).collect();
+    let chunks: Vec<Result<Vec<u8>, std::io::Error>> =
+        big.chunks(64 * 1024).map(|c| Ok(c.to_vec())).collect();
     let body = reqwest::Body::wrap_stream(futures_util::stream::iter(chunks));
-    let r = client().post(server.http("/v1/generate")).header("content-type", "audio/wav").body(body).send().await.unwrap();
+    let r = client()
+        .post(server.http("/v1/generate"))
+        .header("content-type", "audio/wav")
+        .body(body)
+        .send()
+        .await
+        .unwrap();
     expect_error(r, 413, "body_too_large").await;
     // A multipart body over the limit.
     let form = Form::new().part("audio", Part::bytes(big).file_name("a.wav"));
-    let r = client().post(server.http("/v1/generate")).multipart(form).send().await.unwrap();
+    let r = client()
+        .post(server.http("/v1/generate"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
     expect_error(r, 413, "body_too_large").await;
     assert_generates(&server).await;
     server.shutdown().await.unwrap();
@@ -512,17 +862,69 @@ async fn oversized_bodies_get_a_413_json() {
 async fn undecodable_audio_gets_a_415_json() {
     let server = TestServer::start(test_config()).await;
     let garbage = b"this is certainly not an audio file; ".repeat(300);
-    expect_error(post_raw(&server, "", "application/octet-stream", garbage.clone()).await, 415, "unsupported_media").await;
-    expect_error(post_raw(&server, "", "audio/mpeg", garbage.clone()).await, 415, "unsupported_media").await;
+    expect_error(
+        post_raw(&server, "", "application/octet-stream", garbage.clone()).await,
+        415,
+        "unsupported_media",
+    )
+    .await;
+    expect_error(
+        post_raw(&server, "", "audio/mpeg", garbage.clone()).await,
+        415,
+        "unsupported_media",
+    )
+    .await;
     let form = Form::new().part("audio", Part::bytes(garbage).file_name("x.ogg"));
-    expect_error(client().post(server.http("/v1/generate")).multipart(form).send().await.unwrap(), 415, "unsupported_media").await;
+    expect_error(
+        client()
+            .post(server.http("/v1/generate"))
+            .multipart(form)
+            .send()
+            .await
+            .unwrap(),
+        415,
+        "unsupported_media",
+    )
+    .await;
     // A WAV cut inside its header; a WAV at an unsupported rate.
     let (_, wav) = short_wav(0.5);
-    expect_error(post_raw(&server, "", "audio/wav", wav[..40].to_vec()).await, 415, "unsupported_media").await;
-    expect_error(post_raw(&server, "", "audio/wav", wav_file(&[0.0; 400], 2_000, 1, 16, false)).await, 415, "unsupported_media").await;
+    expect_error(
+        post_raw(&server, "", "audio/wav", wav[..40].to_vec()).await,
+        415,
+        "unsupported_media",
+    )
+    .await;
+    expect_error(
+        post_raw(
+            &server,
+            "",
+            "audio/wav",
+            wav_file(&[0.0; 400], 2_000, 1, 16, false),
+        )
+        .await,
+        415,
+        "unsupported_media",
+    )
+    .await;
     // No audio at all.
-    expect_error(post_raw(&server, "", "audio/wav", Vec::new()).await, 400, "empty_audio").await;
-    expect_error(post_raw(&server, "", "audio/wav", wav_file(&[], 16_000, 1, 16, false)).await, 400, "empty_audio").await;
+    expect_error(
+        post_raw(&server, "", "audio/wav", Vec::new()).await,
+        400,
+        "empty_audio",
+    )
+    .await;
+    expect_error(
+        post_raw(
+            &server,
+            "",
+            "audio/wav",
+            wav_file(&[], 16_000, 1, 16, false),
+        )
+        .await,
+        400,
+        "empty_audio",
+    )
+    .await;
     assert_generates(&server).await;
     server.shutdown().await.unwrap();
 }
@@ -533,7 +935,12 @@ async fn too_long_audio_gets_a_413_json() {
     config.max_audio_seconds = 2;
     let server = TestServer::start(config).await;
     let (_, wav) = short_wav(3.0);
-    let message = expect_error(post_raw(&server, "", "audio/wav", wav).await, 413, "audio_too_long").await;
+    let message = expect_error(
+        post_raw(&server, "", "audio/wav", wav).await,
+        413,
+        "audio_too_long",
+    )
+    .await;
     assert!(message.contains("2 s"), "{message}");
     assert_generates(&server).await;
     server.shutdown().await.unwrap();
@@ -543,25 +950,116 @@ async fn too_long_audio_gets_a_413_json() {
 async fn bad_parameters_words_and_textgrids_get_a_400_json() {
     let server = TestServer::start(test_config()).await;
     let (_, wav) = short_wav(0.5);
-    for query in ["?format=mp4", "?format=npz&rotation=quaternion", "?format=bvh&stream=true", "?speaker=99", "?intensity=-1", "?fromat=npz", "?format=npz&format=bvh", "?body=maybe", "?stream=%zz"] {
-        expect_error(post_raw(&server, query, "audio/wav", wav.clone()).await, 400, "bad_parameter").await;
+    for query in [
+        "?format=mp4",
+        "?format=npz&rotation=quaternion",
+        "?format=bvh&stream=true",
+        "?speaker=99",
+        "?intensity=-1",
+        "?fromat=npz",
+        "?format=npz&format=bvh",
+        "?body=maybe",
+        "?stream=%zz",
+    ] {
+        expect_error(
+            post_raw(&server, query, "audio/wav", wav.clone()).await,
+            400,
+            "bad_parameter",
+        )
+        .await;
     }
-    expect_error(post_raw(&server, "?model=another-model", "audio/wav", wav.clone()).await, 400, "unknown_model").await;
+    expect_error(
+        post_raw(&server, "?model=another-model", "audio/wav", wav.clone()).await,
+        400,
+        "unknown_model",
+    )
+    .await;
     let part = || Part::bytes(wav.clone()).file_name("a.wav");
-    for words in [r#"[{"word":"x","start":1.0,"end":0.5}]"#, r#"[{"word":"x","start":-0.5,"end":0.5}]"#, "{not json", r#"{"alignment":{"chars":["a"],"charStartTimesMs":[0,1],"charDurationsMs":[1]}}"#] {
+    for words in [
+        r#"[{"word":"x","start":1.0,"end":0.5}]"#,
+        r#"[{"word":"x","start":-0.5,"end":0.5}]"#,
+        "{not json",
+        r#"{"alignment":{"chars":["a"],"charStartTimesMs":[0,1],"charDurationsMs":[1]}}"#,
+    ] {
         let form = Form::new().part("audio", part()).text("words", words);
-        expect_error(client().post(server.http("/v1/generate")).multipart(form).send().await.unwrap(), 400, "bad_words").await;
+        expect_error(
+            client()
+                .post(server.http("/v1/generate"))
+                .multipart(form)
+                .send()
+                .await
+                .unwrap(),
+            400,
+            "bad_words",
+        )
+        .await;
     }
-    let form = Form::new().part("audio", part()).text("textgrid", "File type = \"ooTextFile\"\nObject class = \"Nope\"\n");
-    expect_error(client().post(server.http("/v1/generate")).multipart(form).send().await.unwrap(), 400, "bad_textgrid").await;
-    let form = Form::new().part("audio", part()).text("words", "[]").text("textgrid", TEXTGRID);
-    expect_error(client().post(server.http("/v1/generate")).multipart(form).send().await.unwrap(), 400, "bad_multipart").await;
+    let form = Form::new().part("audio", part()).text(
+        "textgrid",
+        "File type = \"ooTextFile\"\nObject class = \"Nope\"\n",
+    );
+    expect_error(
+        client()
+            .post(server.http("/v1/generate"))
+            .multipart(form)
+            .send()
+            .await
+            .unwrap(),
+        400,
+        "bad_textgrid",
+    )
+    .await;
+    let form = Form::new()
+        .part("audio", part())
+        .text("words", "[]")
+        .text("textgrid", TEXTGRID);
+    expect_error(
+        client()
+            .post(server.http("/v1/generate"))
+            .multipart(form)
+            .send()
+            .await
+            .unwrap(),
+        400,
+        "bad_multipart",
+    )
+    .await;
     let form = Form::new().part("audio", part()).text("colour", "blue");
-    expect_error(client().post(server.http("/v1/generate")).multipart(form).send().await.unwrap(), 400, "bad_multipart").await;
+    expect_error(
+        client()
+            .post(server.http("/v1/generate"))
+            .multipart(form)
+            .send()
+            .await
+            .unwrap(),
+        400,
+        "bad_multipart",
+    )
+    .await;
     let form = Form::new().part("audio", part()).text("format", "npz");
-    expect_error(client().post(server.http("/v1/generate?format=json")).multipart(form).send().await.unwrap(), 400, "bad_parameter").await;
+    expect_error(
+        client()
+            .post(server.http("/v1/generate?format=json"))
+            .multipart(form)
+            .send()
+            .await
+            .unwrap(),
+        400,
+        "bad_parameter",
+    )
+    .await;
     let form = Form::new().text("words", "[]");
-    expect_error(client().post(server.http("/v1/generate")).multipart(form).send().await.unwrap(), 400, "empty_audio").await;
+    expect_error(
+        client()
+            .post(server.http("/v1/generate"))
+            .multipart(form)
+            .send()
+            .await
+            .unwrap(),
+        400,
+        "empty_audio",
+    )
+    .await;
     assert_generates(&server).await;
     server.shutdown().await.unwrap();
 }
@@ -574,7 +1072,10 @@ async fn token_and_origin_are_checked() {
     let server = TestServer::start(config).await;
     let (_, wav) = short_wav(0.5);
     let post = |auth: Option<&str>, origin: Option<&str>| {
-        let mut r = client().post(server.http("/v1/generate")).header("content-type", "audio/wav").body(wav.clone());
+        let mut r = client()
+            .post(server.http("/v1/generate"))
+            .header("content-type", "audio/wav")
+            .body(wav.clone());
         if let Some(a) = auth {
             r = r.header("authorization", a);
         }
@@ -586,11 +1087,45 @@ async fn token_and_origin_are_checked() {
     let r = post(None, None).await.unwrap();
     assert_eq!(r.headers().get("www-authenticate").unwrap(), "Bearer");
     assert_eq!(expect_error(r, 401, "unauthorized").await, "missing token");
-    assert_eq!(expect_error(post(Some("Bearer nope"), None).await.unwrap(), 401, "unauthorized").await, "invalid token");
-    expect_error(post(Some("Basic czNjcmV0"), None).await.unwrap(), 401, "unauthorized").await;
-    expect_error(post(Some("Bearer s3cret"), Some("https://evil.example")).await.unwrap(), 403, "forbidden_origin").await;
-    assert_eq!(post(Some("Bearer s3cret"), Some("https://app.example")).await.unwrap().status().as_u16(), 200);
-    assert_eq!(post(Some("Bearer s3cret"), None).await.unwrap().status().as_u16(), 200);
+    assert_eq!(
+        expect_error(
+            post(Some("Bearer nope"), None).await.unwrap(),
+            401,
+            "unauthorized"
+        )
+        .await,
+        "invalid token"
+    );
+    expect_error(
+        post(Some("Basic czNjcmV0"), None).await.unwrap(),
+        401,
+        "unauthorized",
+    )
+    .await;
+    expect_error(
+        post(Some("Bearer s3cret"), Some("https://evil.example"))
+            .await
+            .unwrap(),
+        403,
+        "forbidden_origin",
+    )
+    .await;
+    assert_eq!(
+        post(Some("Bearer s3cret"), Some("https://app.example"))
+            .await
+            .unwrap()
+            .status()
+            .as_u16(),
+        200
+    );
+    assert_eq!(
+        post(Some("Bearer s3cret"), None)
+            .await
+            .unwrap()
+            .status()
+            .as_u16(),
+        200
+    );
     server.shutdown().await.unwrap();
 }
 
@@ -601,12 +1136,21 @@ async fn busy_gets_a_429_json_and_a_slot_frees_when_the_client_leaves() {
     let server = TestServer::start(config).await;
     let (_, long) = short_wav(40.0);
     // A streamed job that we stop reading after its first line holds the only slot.
-    let r = post_raw(&server, "?stream=true&joint_positions=true", "audio/wav", long).await;
+    let r = post_raw(
+        &server,
+        "?stream=true&joint_positions=true",
+        "audio/wav",
+        long,
+    )
+    .await;
     assert_eq!(r.status().as_u16(), 200);
     let mut stream = r.bytes_stream();
     let first = stream.next().await.unwrap().unwrap();
     let line = first.split(|b| *b == b'\n').next().unwrap();
-    assert_eq!(serde_json::from_slice::<Value>(line).unwrap()["type"], "metadata");
+    assert_eq!(
+        serde_json::from_slice::<Value>(line).unwrap()["type"],
+        "metadata"
+    );
     let (_, wav) = short_wav(0.5);
     let busy = post_raw(&server, "", "audio/wav", wav.clone()).await;
     assert_eq!(busy.headers().get("retry-after").unwrap(), "1");
@@ -623,8 +1167,18 @@ async fn busy_gets_a_429_json_and_a_slot_frees_when_the_client_leaves() {
         assert!(Instant::now() < deadline, "the slot was never freed");
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
-    let metrics = client().get(server.http("/metrics")).send().await.unwrap().text().await.unwrap();
-    assert!(metrics.contains("mambatalk_generate_requests_total{outcome=\"busy\"}"), "{metrics}");
+    let metrics = client()
+        .get(server.http("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(
+        metrics.contains("mambatalk_generate_requests_total{outcome=\"busy\"}"),
+        "{metrics}"
+    );
     assert!(metrics.contains("mambatalk_generate_requests_total{outcome=\"ok\"}"));
     server.shutdown().await.unwrap();
 }

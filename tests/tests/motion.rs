@@ -35,7 +35,14 @@ fn shipped() -> &'static StreamModel {
 
 /// A fresh session over 16 kHz `audio`, words first, finished.
 fn generate(model: &StreamModel, audio: &[f32], words: &[Word]) -> Vec<Frame> {
-    let mut s = StreamSession::new(model, SessionConfig { vocab: model.config().vocab_map(), ..SessionConfig::default() }).unwrap();
+    let mut s = StreamSession::new(
+        model,
+        SessionConfig {
+            vocab: model.config().vocab_map(),
+            ..SessionConfig::default()
+        },
+    )
+    .unwrap();
     let mut out = s.push_words(words).unwrap();
     for c in audio.chunks(1600) {
         out.extend(s.push_pcm(c).unwrap());
@@ -45,22 +52,35 @@ fn generate(model: &StreamModel, audio: &[f32], words: &[Word]) -> Vec<Frame> {
 }
 
 fn frame_figures(frames: &[Frame], audio: &[f32]) -> Figures {
-    let poses: Vec<f32> = frames.iter().flat_map(|f| f.poses.iter().copied()).collect();
-    let expr: Vec<f32> = frames.iter().flat_map(|f| f.expressions.iter().copied()).collect();
+    let poses: Vec<f32> = frames
+        .iter()
+        .flat_map(|f| f.poses.iter().copied())
+        .collect();
+    let expr: Vec<f32> = frames
+        .iter()
+        .flat_map(|f| f.expressions.iter().copied())
+        .collect();
     figures(&poses, &expr, audio)
 }
 
 /// The held-out audio and its words (times from the span's start).
 fn held_out() -> (Vec<f32>, Vec<Word>) {
     let audio = wav("beat2/2_scott_0_1_1.wav");
-    let (a, b) = ((TEST_FRAMES.start * 1600 / 3) as usize, (TEST_FRAMES.end * 1600 / 3) as usize);
+    let (a, b) = (
+        (TEST_FRAMES.start * 1600 / 3) as usize,
+        (TEST_FRAMES.end * 1600 / 3) as usize,
+    );
     let (t0, t1) = (a as f64 / 16000.0, b as f64 / 16000.0);
     let grid = TextGrid::read(data("beat2/2_scott_0_1_1.TextGrid")).unwrap();
     let words = grid.tiers[0]
         .intervals
         .iter()
         .filter(|i| !i.text.trim().is_empty() && i.xmax > t0 && i.xmin < t1)
-        .map(|i| Word { word: i.text.trim().to_lowercase(), start: (i.xmin - t0).max(0.0), end: (i.xmax - t0).min(t1 - t0) })
+        .map(|i| Word {
+            word: i.text.trim().to_lowercase(),
+            start: (i.xmin - t0).max(0.0),
+            end: (i.xmax - t0).min(t1 - t0),
+        })
         .collect();
     (audio[a..b].to_vec(), words)
 }
@@ -74,21 +94,41 @@ fn assert_lively(name: &str, f: &Figures, expr_min: f64) {
     assert!(f.jaw_r >= 0.25, "{name}: jaw_r {:.3} < 0.25", f.jaw_r);
     assert!(f.frozen <= 0.05, "{name}: frozen {:.3} > 0.05", f.frozen);
     assert!(f.snap <= 0.01, "{name}: snap {:.3} > 0.01", f.snap);
-    assert!((0.33..=0.98).contains(&f.upper_speed), "{name}: upper_speed {:.3} outside 0.33..0.98", f.upper_speed);
-    assert!(f.jaw_std >= 0.0068, "{name}: jaw_std {:.4} < 0.0068", f.jaw_std);
-    assert!(f.expr_std >= expr_min, "{name}: expr_std {:.3} < {expr_min}", f.expr_std);
+    assert!(
+        (0.33..=0.98).contains(&f.upper_speed),
+        "{name}: upper_speed {:.3} outside 0.33..0.98",
+        f.upper_speed
+    );
+    assert!(
+        f.jaw_std >= 0.0068,
+        "{name}: jaw_std {:.4} < 0.0068",
+        f.jaw_std
+    );
+    assert!(
+        f.expr_std >= expr_min,
+        "{name}: expr_std {:.3} < {expr_min}",
+        f.expr_std
+    );
 }
 
 fn assert_contacts(frames: &[Frame]) {
     for f in frames {
-        assert!(f.contacts.iter().all(|c| (0.0..=1.0).contains(c)), "frame {}: contacts {:?}", f.index, f.contacts);
+        assert!(
+            f.contacts.iter().all(|c| (0.0..=1.0).contains(c)),
+            "frame {}: contacts {:?}",
+            f.index,
+            f.contacts
+        );
     }
 }
 
 #[test]
 fn the_default_model_is_lively_on_held_out_speech_with_and_without_words() {
     let model = shipped();
-    assert!(model.config().uses_words(), "the default model is word-conditioned");
+    assert!(
+        model.config().uses_words(),
+        "the default model is word-conditioned"
+    );
     let (audio, words) = held_out();
     assert!(words.len() > 10);
     let without = generate(model, &audio, &[]);
@@ -102,7 +142,12 @@ fn the_default_model_is_lively_on_held_out_speech_with_and_without_words() {
     assert_lively("held out, no words", &f0, 0.21);
     assert_lively("held out, with words", &f1, 0.21);
     // Words are no worse than none.
-    assert!(f1.jaw_r >= f0.jaw_r - 0.02 && f1.expr_std >= f0.expr_std - 0.01 && f1.frozen <= f0.frozen + 0.01, "{f0:?} vs {f1:?}");
+    assert!(
+        f1.jaw_r >= f0.jaw_r - 0.02
+            && f1.expr_std >= f0.expr_std - 0.01
+            && f1.frozen <= f0.frozen + 0.01,
+        "{f0:?} vs {f1:?}"
+    );
 }
 
 #[test]
@@ -136,25 +181,46 @@ fn motion_does_not_depend_on_the_client_sample_rate() {
         let via = generate(shipped(), &pcm, &[]);
         let n = direct.len().min(via.len());
         assert!(n + 2 >= direct.len());
-        let a: Vec<f32> = direct[..n].iter().flat_map(|f| f.poses.iter().copied()).collect();
-        let b: Vec<f32> = via[..n].iter().flat_map(|f| f.poses.iter().copied()).collect();
+        let a: Vec<f32> = direct[..n]
+            .iter()
+            .flat_map(|f| f.poses.iter().copied())
+            .collect();
+        let b: Vec<f32> = via[..n]
+            .iter()
+            .flat_map(|f| f.poses.iter().copied())
+            .collect();
         let d = upper_angle_differences(&a, &b);
         let p99 = percentile(&d, 99.0);
-        println!("{name}: upper-body angle difference p99 {p99:.4} rad, max {:.4}", d.iter().copied().fold(0.0, f64::max));
+        println!(
+            "{name}: upper-body angle difference p99 {p99:.4} rad, max {:.4}",
+            d.iter().copied().fold(0.0, f64::max)
+        );
         assert!(p99 <= 0.1, "{name}: p99 {p99}");
     }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ready_and_models_say_the_default_model_uses_words() {
-    let server = TestServer::start(mambatalk_server::Config { model: ModelSource::Embedded, ..test_config() }).await;
+    let server = TestServer::start(mambatalk_server::Config {
+        model: ModelSource::Embedded,
+        ..test_config()
+    })
+    .await;
     let response = http_get(&server.addr, "/v1/models").await;
     let body = response.split("\r\n\r\n").nth(1).unwrap();
     let models: serde_json::Value = serde_json::from_str(body).unwrap();
-    assert_eq!(models["models"][0]["uses_words"], serde_json::json!(true), "{models}");
+    assert_eq!(
+        models["models"][0]["uses_words"],
+        serde_json::json!(true),
+        "{models}"
+    );
     assert!(models["models"][0]["vocabulary_size"].as_u64().unwrap() > 10);
     let mut ws = connect(&server.url()).await;
-    send_msg(&mut ws, &mambatalk_protocol::ClientMessage::Start(start(16_000, 1, AudioEncoding::PcmS16le))).await;
+    send_msg(
+        &mut ws,
+        &mambatalk_protocol::ClientMessage::Start(start(16_000, 1, AudioEncoding::PcmS16le)),
+    )
+    .await;
     match recv(&mut ws).await {
         Received::Msg(ServerMessage::Ready(r)) => assert!(r.uses_words),
         other => panic!("expected ready, got {other:?}"),

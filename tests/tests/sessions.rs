@@ -45,7 +45,11 @@ async fn a_misbehaving_session_does_not_disturb_another() {
     assert!(bad.ready.is_some());
     let good = good.await.unwrap();
     check_completed(&good, good_audio.len() as u64, 16_000);
-    let expected = expected_frames(&decoded_mono(&good_start.audio, &good_bytes), 16_000, SessionConfig::default());
+    let expected = expected_frames(
+        &decoded_mono(&good_start.audio, &good_bytes),
+        16_000,
+        SessionConfig::default(),
+    );
     let diff = max_diff(&good.frames(), &expected);
     assert!(diff <= 1e-5, "max difference {diff}");
     server.shutdown().await.unwrap();
@@ -106,7 +110,10 @@ async fn a_dropped_connection_frees_its_slot() {
     let mut ws = connect(&server.url()).await;
     send_msg(&mut ws, &ClientMessage::Start(s.clone())).await;
     send_binary(&mut ws, s.audio.encode(&beat2_16k(1.0))).await;
-    assert!(matches!(recv(&mut ws).await, Received::Msg(ServerMessage::Ready(_))));
+    assert!(matches!(
+        recv(&mut ws).await,
+        Received::Msg(ServerMessage::Ready(_))
+    ));
     drop(ws); // no close handshake
     // The slot comes back once the server notices.
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
@@ -140,12 +147,22 @@ async fn a_client_that_does_not_read_is_a_slow_consumer() {
     let ws = connect(&server.url()).await;
     let (mut sink, mut stream) = futures_util::StreamExt::split(ws);
     use futures_util::SinkExt;
-    sink.send(tokio_tungstenite::tungstenite::Message::Text(ClientMessage::Start(s.clone()).to_json().into())).await.unwrap();
+    sink.send(tokio_tungstenite::tungstenite::Message::Text(
+        ClientMessage::Start(s.clone()).to_json().into(),
+    ))
+    .await
+    .unwrap();
     // Send silence (cheap to make) without reading, until the server stops taking it.
     let sender = tokio::spawn(async move {
         let chunk = s.audio.encode(&vec![0.0; 16_000]);
         for _ in 0..600 {
-            if sink.send(tokio_tungstenite::tungstenite::Message::Binary(chunk.clone().into())).await.is_err() {
+            if sink
+                .send(tokio_tungstenite::tungstenite::Message::Binary(
+                    chunk.clone().into(),
+                ))
+                .await
+                .is_err()
+            {
                 break;
             }
         }
@@ -153,19 +170,29 @@ async fn a_client_that_does_not_read_is_a_slow_consumer() {
     });
     // Only once the server has given up on us, read: everything queued, then the error.
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
-    while !http_get(&server.addr, "/metrics").await.contains("reason=\"slow_consumer\"") {
+    while !http_get(&server.addr, "/metrics")
+        .await
+        .contains("reason=\"slow_consumer\"")
+    {
         assert!(std::time::Instant::now() < deadline, "no slow_consumer");
         tokio::time::sleep(std::time::Duration::from_millis(100)).await;
     }
     let mut t = Transcript::default();
     let mut code = None;
-    while let Ok(Some(msg)) = tokio::time::timeout(std::time::Duration::from_secs(20), futures_util::StreamExt::next(&mut stream)).await {
+    while let Ok(Some(msg)) = tokio::time::timeout(
+        std::time::Duration::from_secs(20),
+        futures_util::StreamExt::next(&mut stream),
+    )
+    .await
+    {
         match msg {
-            Ok(tokio_tungstenite::tungstenite::Message::Text(x)) => match ServerMessage::from_json(x.as_str()).unwrap() {
-                ServerMessage::Error(e) => t.error = Some(e),
-                ServerMessage::Status(st) => t.status = Some(st),
-                _ => {}
-            },
+            Ok(tokio_tungstenite::tungstenite::Message::Text(x)) => {
+                match ServerMessage::from_json(x.as_str()).unwrap() {
+                    ServerMessage::Error(e) => t.error = Some(e),
+                    ServerMessage::Status(st) => t.status = Some(st),
+                    _ => {}
+                }
+            }
             Ok(tokio_tungstenite::tungstenite::Message::Close(f)) => {
                 code = f.map(|f| u16::from(f.code));
                 break;
@@ -180,4 +207,3 @@ async fn a_client_that_does_not_read_is_a_slow_consumer() {
     sender.abort();
     server.shutdown().await.unwrap();
 }
-

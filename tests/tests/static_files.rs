@@ -9,7 +9,11 @@ use std::time::Duration;
 use mambatalk_tests::*;
 
 fn status(response: &str) -> u16 {
-    response.split(' ').nth(1).and_then(|c| c.parse().ok()).unwrap_or(0)
+    response
+        .split(' ')
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0)
 }
 
 #[cfg(unix)]
@@ -26,11 +30,25 @@ async fn only_regular_files_inside_the_web_root_are_served() {
     std::fs::write(dir.join("outside.txt"), "outside").unwrap();
     std::os::unix::fs::symlink(dir.join("outside.txt"), root.join("out.txt")).unwrap();
     std::os::unix::fs::symlink(root.join("app.js"), root.join("alias.js")).unwrap();
-    assert!(std::process::Command::new("mkfifo").arg(root.join("pipe")).status().unwrap().success());
-    let server = TestServer::start(mambatalk_server::Config { web_root: Some(root.clone()), ..test_config() }).await;
+    assert!(
+        std::process::Command::new("mkfifo")
+            .arg(root.join("pipe"))
+            .status()
+            .unwrap()
+            .success()
+    );
+    let server = TestServer::start(mambatalk_server::Config {
+        web_root: Some(root.clone()),
+        ..test_config()
+    })
+    .await;
     let get = |path: &'static str| {
         let addr = server.addr;
-        async move { tokio::time::timeout(Duration::from_secs(10), http_get(&addr, path)).await.unwrap_or_else(|_| panic!("GET {path} hung")) }
+        async move {
+            tokio::time::timeout(Duration::from_secs(10), http_get(&addr, path))
+                .await
+                .unwrap_or_else(|_| panic!("GET {path} hung"))
+        }
     };
     for (path, code) in [
         ("/", 200),
@@ -47,7 +65,12 @@ async fn only_regular_files_inside_the_web_root_are_served() {
         ("/missing.js", 404),
     ] {
         let r = get(path).await;
-        assert_eq!(status(&r), code, "GET {path}: {}", r.lines().next().unwrap_or(""));
+        assert_eq!(
+            status(&r),
+            code,
+            "GET {path}: {}",
+            r.lines().next().unwrap_or("")
+        );
     }
     assert!(get("/").await.contains("<html>index</html>"));
     assert!(!get("/out.txt").await.contains("outside"));

@@ -27,7 +27,11 @@ async fn stream_48k_stereo_s16_in_20ms_chunks_matches_direct_session() {
     assert_eq!(ready.fps, 30);
     assert_eq!(ready.joint_names.len(), 55);
     assert_eq!(ready.expression_names.len(), 100);
-    let expected = expected_frames(&decoded_mono(&s.audio, &bytes), 48_000, SessionConfig::default());
+    let expected = expected_frames(
+        &decoded_mono(&s.audio, &bytes),
+        48_000,
+        SessionConfig::default(),
+    );
     let diff = max_diff(&t.frames(), &expected);
     assert!(diff <= 1e-5, "max difference {diff}");
     server.shutdown().await.unwrap();
@@ -57,7 +61,11 @@ async fn stream_8k_in_1_sample_messages() {
     let bytes = s.audio.encode(&audio);
     let t = stream_session(&server.url(), &s, &bytes, 2).await;
     check_completed(&t, audio.len() as u64, 8_000);
-    let expected = expected_frames(&decoded_mono(&s.audio, &bytes), 8_000, SessionConfig::default());
+    let expected = expected_frames(
+        &decoded_mono(&s.audio, &bytes),
+        8_000,
+        SessionConfig::default(),
+    );
     let diff = max_diff(&t.frames(), &expected);
     assert!(diff <= 1e-5, "max difference {diff}");
     server.shutdown().await.unwrap();
@@ -75,7 +83,11 @@ async fn stream_44k1_in_uneven_chunks_with_all_channels() {
     let bytes = s.audio.encode(&audio);
     // Uneven chunks of 17..4000 sample frames (deterministic).
     let mut ws = connect(&server.url()).await;
-    send_msg(&mut ws, &mambatalk_protocol::ClientMessage::Start(s.clone())).await;
+    send_msg(
+        &mut ws,
+        &mambatalk_protocol::ClientMessage::Start(s.clone()),
+    )
+    .await;
     let mut offset = 0;
     let mut k: usize = 1;
     while offset < bytes.len() {
@@ -92,14 +104,22 @@ async fn stream_44k1_in_uneven_chunks_with_all_channels() {
     assert_eq!(layout.floats_per_frame(), 100 + 120 + 100 + 3 + 4 + 165);
     let expected = expected_frames(&audio, 44_100, SessionConfig::default());
     assert_eq!(t.indices().len(), expected.len());
-    for (b, e) in t.batches.iter().flat_map(|b| (0..b.count()).map(move |i| (b, i))).zip(&expected) {
+    for (b, e) in t
+        .batches
+        .iter()
+        .flat_map(|b| (0..b.count()).map(move |i| (b, i)))
+        .zip(&expected)
+    {
         let (batch, i) = b;
         let trans = batch.group(i, ChannelGroup::Trans).unwrap();
         for (a, x) in trans.iter().zip(e.trans) {
             assert!((a - x).abs() <= 1e-5);
         }
         let quat = batch.group(i, ChannelGroup::Body).unwrap();
-        assert!(quat.chunks_exact(4).all(|q| q[0] >= 0.0 && (q.iter().map(|v| v * v).sum::<f32>() - 1.0).abs() < 1e-4));
+        assert!(
+            quat.chunks_exact(4)
+                .all(|q| q[0] >= 0.0 && (q.iter().map(|v| v * v).sum::<f32>() - 1.0).abs() < 1e-4)
+        );
         let pos = batch.group(i, ChannelGroup::JointPositions).unwrap();
         assert_eq!(pos.len(), 165);
         assert!(pos.iter().all(|v| v.is_finite()));
@@ -118,10 +138,17 @@ async fn whole_utterance_in_one_message_with_a_small_output_queue() {
     // Two messages of 3.75 s each, ~112 frames each: far above the 30-frame queue.
     let t = stream_session(&server.url(), &s, &bytes, bytes.len() / 2).await;
     check_completed(&t, audio.len() as u64, 16_000);
-    let expected = expected_frames(&decoded_mono(&s.audio, &bytes), 16_000, SessionConfig::default());
+    let expected = expected_frames(
+        &decoded_mono(&s.audio, &bytes),
+        16_000,
+        SessionConfig::default(),
+    );
     let diff = max_diff(&t.frames(), &expected);
     assert!(diff <= 1e-5, "max difference {diff}");
-    assert!(t.batches.iter().all(|b| b.count() <= 40), "batches stay within the budget");
+    assert!(
+        t.batches.iter().all(|b| b.count() <= 40),
+        "batches stay within the budget"
+    );
     server.shutdown().await.unwrap();
 }
 
@@ -131,7 +158,11 @@ async fn words_control_interrupt_and_ping_mid_stream() {
     let audio = beat2_16k(3.0);
     let s = start(16_000, 1, AudioEncoding::PcmS16le);
     let mut ws = connect(&server.url()).await;
-    send_msg(&mut ws, &mambatalk_protocol::ClientMessage::Start(s.clone())).await;
+    send_msg(
+        &mut ws,
+        &mambatalk_protocol::ClientMessage::Start(s.clone()),
+    )
+    .await;
     for (k, chunk) in audio.chunks(1600).enumerate() {
         send_binary(&mut ws, s.audio.encode(chunk)).await;
         match k {
@@ -165,7 +196,11 @@ async fn a_ping_before_start_gets_its_pong_before_ready() {
         Received::Msg(ServerMessage::Pong { id }) => assert_eq!(id, Some(7)),
         other => panic!("expected pong, got {other:?}"),
     }
-    send_msg(&mut ws, &ClientMessage::Start(start(16_000, 1, AudioEncoding::PcmS16le))).await;
+    send_msg(
+        &mut ws,
+        &ClientMessage::Start(start(16_000, 1, AudioEncoding::PcmS16le)),
+    )
+    .await;
     send_text(&mut ws, r#"{"type":"ping","id":8}"#).await;
     match recv(&mut ws).await {
         Received::Msg(ServerMessage::Ready(_)) => {}

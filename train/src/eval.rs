@@ -29,12 +29,13 @@ use clap::Parser;
 use mambatalk_model::data::beat2::{Beat2, LoadOptions};
 use mambatalk_model::kinematics::Skeleton;
 use mambatalk_model::rotation::{Mat3, rot6d_to_matrix};
-use mambatalk_model::skeleton::{JAW, NUM_EXPRESSIONS, NUM_JOINTS, POSE_AA_DIMS, Part, UPPER_JOINTS};
+use mambatalk_model::skeleton::{
+    JAW, NUM_EXPRESSIONS, NUM_JOINTS, POSE_AA_DIMS, Part, UPPER_JOINTS,
+};
 use mambatalk_model::stream::session::{Frame, SessionConfig, StreamModelConfig, StreamSession};
 use serde::Serialize;
 
 use crate::{MODEL_FILE, build, list_ids};
-
 
 /// `mambatalk-train eval`: held-out figures of a checkpoint.
 #[derive(Clone, Debug, Parser)]
@@ -150,31 +151,53 @@ impl Report {
     /// The report as Markdown tables.
     pub fn markdown(&self) -> String {
         let mut s = String::new();
-        s.push_str(&format!("Held out: the last {} s of each take.\n\n", self.val_seconds));
+        s.push_str(&format!(
+            "Held out: the last {} s of each take.\n\n",
+            self.val_seconds
+        ));
         s.push_str("| part | rotation error (deg / joint) | expression MSE | codes used |\n| --- | --- | --- | --- |\n");
         for r in &self.reconstruction {
             let e = r.expression_mse.map_or("".into(), |e| format!("{e:.4}"));
-            s.push_str(&format!("| {} | {:.2} | {e} | {} |\n", r.part, r.rotation_error_deg, r.codes_used));
+            s.push_str(&format!(
+                "| {} | {:.2} | {e} | {} |\n",
+                r.part, r.rotation_error_deg, r.codes_used
+            ));
         }
         s.push_str("\n| take | frames (speech) | jaw-envelope r (GT r) | mean speed m/s (GT) | ratio | upper speed speech / silence (GT) | longest frozen speech |\n| --- | --- | --- | --- | --- | --- | --- |\n");
         for g in &self.generation {
-            let silence = g.upper_speed_silence.map_or("n/a".into(), |v| format!("{v:.3}"));
-            let silence_gt = g.upper_speed_silence_gt.map_or("n/a".into(), |v| format!("{v:.3}"));
+            let silence = g
+                .upper_speed_silence
+                .map_or("n/a".into(), |v| format!("{v:.3}"));
+            let silence_gt = g
+                .upper_speed_silence_gt
+                .map_or("n/a".into(), |v| format!("{v:.3}"));
             s.push_str(&format!(
                 "| {} | {} ({}) | {:.2} ({:.2}) | {:.3} ({:.3}) | {:.2} | {:.3} / {silence} ({:.3} / {silence_gt}) | {:.2} s |\n",
                 g.id, g.frames, g.speech_frames, g.jaw_envelope_r, g.jaw_envelope_r_gt, g.mean_speed, g.mean_speed_gt, g.speed_ratio, g.upper_speed_speech, g.upper_speed_speech_gt, g.longest_frozen_speech_s
             ));
         }
-        s.push_str(&format!("\nMotion-quality figures (takes: the last {} s; voices: whole clips):\n\n", self.test_seconds));
+        s.push_str(&format!(
+            "\nMotion-quality figures (takes: the last {} s; voices: whole clips):\n\n",
+            self.test_seconds
+        ));
         s.push_str("| clip | words | jaw_r | frozen | snap | upper_speed | jaw_std | expr_std |\n| --- | --- | --- | --- | --- | --- | --- | --- |\n");
-        let row = |s: &mut String, clip: &str, words: &str, f: &mambatalk_model::quality::Figures| {
-            s.push_str(&format!("| {clip} | {words} | {:.3} | {:.3} | {:.3} | {:.3} | {:.4} | {:.3} |\n", f.jaw_r, f.frozen, f.snap, f.upper_speed, f.jaw_std, f.expr_std));
-        };
+        let row =
+            |s: &mut String, clip: &str, words: &str, f: &mambatalk_model::quality::Figures| {
+                s.push_str(&format!(
+                    "| {clip} | {words} | {:.3} | {:.3} | {:.3} | {:.3} | {:.4} | {:.3} |\n",
+                    f.jaw_r, f.frozen, f.snap, f.upper_speed, f.jaw_std, f.expr_std
+                ));
+            };
         for r in &self.figures {
             if let Some(gt) = r.ground_truth.as_ref().filter(|_| !r.words) {
                 row(&mut s, &r.clip, "ground truth", gt);
             }
-            row(&mut s, &r.clip, if r.words { "yes" } else { "no" }, &r.figures);
+            row(
+                &mut s,
+                &r.clip,
+                if r.words { "yes" } else { "no" },
+                &r.figures,
+            );
         }
         let q = &self.silence;
         s.push_str(&format!(
@@ -188,7 +211,10 @@ impl Report {
 /// Runs the evaluation and writes the JSON report.
 pub fn run_eval(args: &EvalArgs) -> Result<Report> {
     let dev = Device::Cpu;
-    let model_path = args.model.clone().unwrap_or_else(|| args.out.join(MODEL_FILE));
+    let model_path = args
+        .model
+        .clone()
+        .unwrap_or_else(|| args.out.join(MODEL_FILE));
     let cfg = StreamModelConfig::read_sidecar(&model_path)?;
     let varmap = VarMap::new();
     build(&cfg, &varmap, &dev)?;
@@ -196,7 +222,11 @@ pub fn run_eval(args: &EvalArgs) -> Result<Report> {
     let nets = build(&cfg, &varmap, &dev)?;
 
     let ds = Beat2::new(&args.data);
-    let ids = if args.ids.is_empty() { list_ids(&ds)? } else { args.ids.clone() };
+    let ids = if args.ids.is_empty() {
+        list_ids(&ds)?
+    } else {
+        args.ids.clone()
+    };
     let loaded = ds.load(&ids, &LoadOptions::default())?;
     if loaded.sequences.is_empty() {
         bail!("no takes to evaluate in {}", args.data.display());
@@ -228,11 +258,18 @@ pub fn run_eval(args: &EvalArgs) -> Result<Report> {
             };
             for (r, g) in rec.chunks_exact(dims).zip(gt.chunks_exact(dims)) {
                 for j in 0..joints {
-                    angle_sum += geodesic_deg(&rot6d_to_matrix(six(&r[6 * j..])), &rot6d_to_matrix(six(&g[6 * j..])));
+                    angle_sum += geodesic_deg(
+                        &rot6d_to_matrix(six(&r[6 * j..])),
+                        &rot6d_to_matrix(six(&g[6 * j..])),
+                    );
                     angle_n += 1;
                 }
                 if part == Part::Face {
-                    expr_sum += r[6..6 + NUM_EXPRESSIONS].iter().zip(&g[6..6 + NUM_EXPRESSIONS]).map(|(a, b)| ((a - b) as f64).powi(2)).sum::<f64>();
+                    expr_sum += r[6..6 + NUM_EXPRESSIONS]
+                        .iter()
+                        .zip(&g[6..6 + NUM_EXPRESSIONS])
+                        .map(|(a, b)| ((a - b) as f64).powi(2))
+                        .sum::<f64>();
                     expr_n += NUM_EXPRESSIONS;
                 }
             }
@@ -268,10 +305,17 @@ pub fn run_eval(args: &EvalArgs) -> Result<Report> {
         if t < 30 {
             bail!("{}: only {t} held-out frames", seq.id);
         }
-        let poses: Vec<f32> = frames[..t].iter().flat_map(|f| f.poses.iter().copied()).collect();
+        let poses: Vec<f32> = frames[..t]
+            .iter()
+            .flat_map(|f| f.poses.iter().copied())
+            .collect();
         let env = &env_all[start..start + t];
         let speech = sustained_speech(env, threshold);
-        let jaw = |p: &[f32]| -> Vec<f64> { p.chunks_exact(POSE_AA_DIMS).map(|f| norm3(&f[3 * JAW..3 * JAW + 3])).collect() };
+        let jaw = |p: &[f32]| -> Vec<f64> {
+            p.chunks_exact(POSE_AA_DIMS)
+                .map(|f| norm3(&f[3 * JAW..3 * JAW + 3]))
+                .collect()
+        };
         let gt_poses = &seq.poses_aa[start * POSE_AA_DIMS..(start + t) * POSE_AA_DIMS];
         let speed = joint_speeds(&skeleton, &poses, 0..t, None)?;
         let upper = joint_speeds(&skeleton, &poses, 0..t, Some(&UPPER_JOINTS))?;
@@ -288,7 +332,12 @@ pub fn run_eval(args: &EvalArgs) -> Result<Report> {
                 run = 0;
             }
         }
-        let pick = |v: &[f64], want: bool| -> Vec<f64> { (1..t).filter(|&i| speech[i] == want).map(|i| v[i]).collect() };
+        let pick = |v: &[f64], want: bool| -> Vec<f64> {
+            (1..t)
+                .filter(|&i| speech[i] == want)
+                .map(|i| v[i])
+                .collect()
+        };
         let silence_upper = pick(&upper, false);
         let silence_upper_gt = pick(&upper_gt, false);
         generation.push(Generation {
@@ -311,25 +360,65 @@ pub fn run_eval(args: &EvalArgs) -> Result<Report> {
     // Idle motion from digital silence.
     let zeros = vec![0f32; (args.silence_seconds * 16000.0) as usize];
     let frames = generate(&nets, &zeros)?;
-    let poses: Vec<f32> = frames.iter().flat_map(|f| f.poses.iter().copied()).collect();
-    let finite = frames.iter().all(|f| f.poses.iter().chain(&f.expressions).chain(&f.trans).all(|x| x.is_finite()));
+    let poses: Vec<f32> = frames
+        .iter()
+        .flat_map(|f| f.poses.iter().copied())
+        .collect();
+    let finite = frames.iter().all(|f| {
+        f.poses
+            .iter()
+            .chain(&f.expressions)
+            .chain(&f.trans)
+            .all(|x| x.is_finite())
+    });
     let speed = joint_speeds(&skeleton, &poses, 0..frames.len(), None)?;
-    let mean_speed = if speed.len() > 1 { mean(&speed[1..]) } else { 0.0 };
+    let mean_speed = if speed.len() > 1 {
+        mean(&speed[1..])
+    } else {
+        0.0
+    };
     let upper = joint_speeds(&skeleton, &poses, 0..frames.len(), Some(&UPPER_JOINTS))?;
-    let upper_speed = if upper.len() > 1 { mean(&upper[1..]) } else { 0.0 };
+    let upper_speed = if upper.len() > 1 {
+        mean(&upper[1..])
+    } else {
+        0.0
+    };
     let gt_silent = mean(&silent_speeds);
-    let silence = Silence { seconds: args.silence_seconds, mean_speed, upper_speed, gt_silent_mean_speed: gt_silent, calm: mean_speed < 2.0 * gt_silent, finite };
+    let silence = Silence {
+        seconds: args.silence_seconds,
+        mean_speed,
+        upper_speed,
+        gt_silent_mean_speed: gt_silent,
+        calm: mean_speed < 2.0 * gt_silent,
+        finite,
+    };
 
     let figures = figure_rows(args, &nets, &loaded.sequences, &ds)?;
-    let report = Report { val_seconds: args.val_seconds, reconstruction, generation, silence, test_seconds: args.test_seconds, figures };
-    let path = args.report.clone().unwrap_or_else(|| args.out.join("eval.json"));
-    std::fs::write(&path, serde_json::to_string_pretty(&report)?).with_context(|| format!("writing {}", path.display()))?;
+    let report = Report {
+        val_seconds: args.val_seconds,
+        reconstruction,
+        generation,
+        silence,
+        test_seconds: args.test_seconds,
+        figures,
+    };
+    let path = args
+        .report
+        .clone()
+        .unwrap_or_else(|| args.out.join("eval.json"));
+    std::fs::write(&path, serde_json::to_string_pretty(&report)?)
+        .with_context(|| format!("writing {}", path.display()))?;
     Ok(report)
 }
 
 /// The motion-quality figures: the last `test_seconds` of each take (with its words too,
 /// where `textgrid/<id>.TextGrid` exists), its ground truth, and every voice.
-fn figure_rows(args: &EvalArgs, nets: &crate::Nets, sequences: &[mambatalk_model::data::beat2::Sequence], ds: &Beat2) -> Result<Vec<FigureRow>> {
+fn figure_rows(
+    args: &EvalArgs,
+    nets: &crate::Nets,
+    sequences: &[mambatalk_model::data::beat2::Sequence],
+    ds: &Beat2,
+) -> Result<Vec<FigureRow>> {
     use crate::figures::{frame_figures, generate as generate_with, textgrid_words};
     use mambatalk_model::data::textgrid::TextGrid;
     use mambatalk_model::quality::figures;
@@ -339,27 +428,59 @@ fn figure_rows(args: &EvalArgs, nets: &crate::Nets, sequences: &[mambatalk_model
     for seq in sequences {
         let n = seq.frames();
         let start = n.saturating_sub(frames);
-        let (a0, a1) = ((start as u64 * 1600 / 3) as usize, ((n as u64 * 1600 / 3) as usize).min(seq.audio.len()));
+        let (a0, a1) = (
+            (start as u64 * 1600 / 3) as usize,
+            ((n as u64 * 1600 / 3) as usize).min(seq.audio.len()),
+        );
         let audio = &seq.audio[a0.min(a1)..a1];
-        let gt = figures(&seq.poses_aa[start * POSE_AA_DIMS..n * POSE_AA_DIMS], &seq.expressions[start * NUM_EXPRESSIONS..n * NUM_EXPRESSIONS], audio);
+        let gt = figures(
+            &seq.poses_aa[start * POSE_AA_DIMS..n * POSE_AA_DIMS],
+            &seq.expressions[start * NUM_EXPRESSIONS..n * NUM_EXPRESSIONS],
+            audio,
+        );
         let mut runs = vec![(false, Vec::new())];
         let tg = ds.textgrid_path(&seq.id);
         if tg.exists() {
-            runs.push((true, textgrid_words(&TextGrid::read(&tg)?, a0 as f64 / 16000.0, a1 as f64 / 16000.0)));
+            runs.push((
+                true,
+                textgrid_words(
+                    &TextGrid::read(&tg)?,
+                    a0 as f64 / 16000.0,
+                    a1 as f64 / 16000.0,
+                ),
+            ));
         }
         for (words, w) in runs {
             let out = generate_with(&nets.model, &vocab, audio, &w)?;
-            rows.push(FigureRow { clip: seq.id.clone(), words, figures: frame_figures(&out, audio), ground_truth: Some(gt.clone()) });
+            rows.push(FigureRow {
+                clip: seq.id.clone(),
+                words,
+                figures: frame_figures(&out, audio),
+                ground_truth: Some(gt.clone()),
+            });
         }
     }
     if let Some(dir) = &args.voices {
-        let mut wavs: Vec<PathBuf> = std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))?.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "wav")).collect();
+        let mut wavs: Vec<PathBuf> = std::fs::read_dir(dir)
+            .with_context(|| format!("reading {}", dir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "wav"))
+            .collect();
         wavs.sort();
         for wav in wavs {
             let audio = mambatalk_model::data::wav::read_wav_16k_mono(&wav)?;
             let out = generate_with(&nets.model, &vocab, &audio, &[])?;
-            let clip = wav.file_stem().and_then(|s| s.to_str()).unwrap_or("voice").to_string();
-            rows.push(FigureRow { clip, words: false, figures: frame_figures(&out, &audio), ground_truth: None });
+            let clip = wav
+                .file_stem()
+                .and_then(|s| s.to_str())
+                .unwrap_or("voice")
+                .to_string();
+            rows.push(FigureRow {
+                clip,
+                words: false,
+                figures: frame_figures(&out, &audio),
+                ground_truth: None,
+            });
         }
     }
     Ok(rows)
@@ -395,13 +516,19 @@ fn norm3(v: &[f32]) -> f64 {
 }
 
 fn mean(v: &[f64]) -> f64 {
-    if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 }
+    if v.is_empty() {
+        0.0
+    } else {
+        v.iter().sum::<f64>() / v.len() as f64
+    }
 }
 
 fn percentile(v: &[f64], q: f64) -> f64 {
     let mut s = v.to_vec();
     s.sort_by(|a, b| a.total_cmp(b));
-    s.get(((s.len() as f64 - 1.0) * q).round() as usize).copied().unwrap_or(0.0)
+    s.get(((s.len() as f64 - 1.0) * q).round() as usize)
+        .copied()
+        .unwrap_or(0.0)
 }
 
 fn pearson(a: &[f64], b: &[f64]) -> f64 {
@@ -414,7 +541,11 @@ fn pearson(a: &[f64], b: &[f64]) -> f64 {
         saa += x * x;
         sbb += y * y;
     }
-    if saa <= 0.0 || sbb <= 0.0 { 0.0 } else { sab / (saa * sbb).sqrt() }
+    if saa <= 0.0 || sbb <= 0.0 {
+        0.0
+    } else {
+        sab / (saa * sbb).sqrt()
+    }
 }
 
 /// Speech per frame: silence is a run of at least [`MIN_SILENCE_FRAMES`] frames whose
@@ -447,7 +578,12 @@ fn envelope(audio: &[f32], frames: usize) -> Vec<f64> {
         .map(|t| {
             let a = (t as u64 * 1600 / 3) as usize;
             let b = (((t + 1) as u64 * 1600 / 3) as usize).min(audio.len());
-            if a >= b { 0.0 } else { (audio[a..b].iter().map(|x| (*x as f64).powi(2)).sum::<f64>() / (b - a) as f64).sqrt() }
+            if a >= b {
+                0.0
+            } else {
+                (audio[a..b].iter().map(|x| (*x as f64).powi(2)).sum::<f64>() / (b - a) as f64)
+                    .sqrt()
+            }
         })
         .collect()
 }
@@ -455,17 +591,36 @@ fn envelope(audio: &[f32], frames: usize) -> Vec<f64> {
 /// Per-frame mean joint speed (m/s) of axis-angle `poses [frames, 165]` over `range`, with the
 /// root fixed at the origin: the mean over `joints` (all 55 when `None`) of the distance a
 /// joint moved since the previous frame times 30. Frame 0 gets 0.
-fn joint_speeds(skeleton: &Skeleton, poses: &[f32], range: std::ops::Range<usize>, joints: Option<&[usize]>) -> Result<Vec<f64>> {
+fn joint_speeds(
+    skeleton: &Skeleton,
+    poses: &[f32],
+    range: std::ops::Range<usize>,
+    joints: Option<&[usize]>,
+) -> Result<Vec<f64>> {
     let all: Vec<usize> = (0..NUM_JOINTS).collect();
     let joints = joints.unwrap_or(&all);
     let mut prev: Option<Vec<[f32; 3]>> = None;
     let mut out = Vec::with_capacity(range.len());
     for t in range {
-        let p = poses.get(t * POSE_AA_DIMS..(t + 1) * POSE_AA_DIMS).context("pose frame out of range")?;
+        let p = poses
+            .get(t * POSE_AA_DIMS..(t + 1) * POSE_AA_DIMS)
+            .context("pose frame out of range")?;
         let pos = skeleton.forward(p, [0.0; 3]);
         out.push(match &prev {
             None => 0.0,
-            Some(q) => joints.iter().map(|&j| (0..3).map(|k| ((pos[j][k] - q[j][k]) as f64).powi(2)).sum::<f64>().sqrt()).sum::<f64>() / joints.len() as f64 * 30.0,
+            Some(q) => {
+                joints
+                    .iter()
+                    .map(|&j| {
+                        (0..3)
+                            .map(|k| ((pos[j][k] - q[j][k]) as f64).powi(2))
+                            .sum::<f64>()
+                            .sqrt()
+                    })
+                    .sum::<f64>()
+                    / joints.len() as f64
+                    * 30.0
+            }
         });
         prev = Some(pos);
     }

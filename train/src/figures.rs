@@ -12,7 +12,9 @@ use mambatalk_model::data::textgrid::TextGrid;
 use mambatalk_model::data::wav::read_wav_16k_mono;
 use mambatalk_model::generator::{CodeChoice, FaceChoice};
 use mambatalk_model::quality::{Figures, figures};
-use mambatalk_model::stream::session::{Frame, SessionConfig, StreamModel, StreamModelConfig, StreamSession, Word};
+use mambatalk_model::stream::session::{
+    Frame, SessionConfig, StreamModel, StreamModelConfig, StreamSession, Word,
+};
 use mambatalk_model::weights::Weights;
 use serde::Serialize;
 
@@ -76,7 +78,9 @@ pub struct ClipFigures {
 
 /// Applies the overrides of `args` to `cfg`.
 fn configure(cfg: &mut StreamModelConfig, args: &FiguresArgs) -> Result<()> {
-    let Some(s) = cfg.generator.stream.as_mut() else { bail!("not a stream model") };
+    let Some(s) = cfg.generator.stream.as_mut() else {
+        bail!("not a stream model")
+    };
     if let Some(v) = args.body_codes {
         s.body_codes = v;
     }
@@ -103,7 +107,11 @@ pub fn load_model(path: &Path, args: &FiguresArgs) -> Result<StreamModel> {
     let dev = Device::Cpu;
     let mut cfg = StreamModelConfig::read_sidecar(path)?;
     configure(&mut cfg, args)?;
-    Ok(StreamModel::from_weights(cfg, &Weights::from_file(path, &dev)?, &dev)?)
+    Ok(StreamModel::from_weights(
+        cfg,
+        &Weights::from_file(path, &dev)?,
+        &dev,
+    )?)
 }
 
 /// The words of a TextGrid's first tier inside `[start, end)`, shifted to start at 0.
@@ -114,15 +122,30 @@ pub fn textgrid_words(grid: &TextGrid, start: f64, end: f64) -> Vec<Word> {
             t.intervals
                 .iter()
                 .filter(|i| !i.text.trim().is_empty() && i.xmax > start && i.xmin < end)
-                .map(|i| Word { word: i.text.trim().to_lowercase(), start: (i.xmin - start).max(0.0), end: (i.xmax - start).min(end - start) })
+                .map(|i| Word {
+                    word: i.text.trim().to_lowercase(),
+                    start: (i.xmin - start).max(0.0),
+                    end: (i.xmax - start).min(end - start),
+                })
                 .collect()
         })
         .unwrap_or_default()
 }
 
 /// A fresh session over 16 kHz `audio` with `words` sent first, finished: every frame.
-pub fn generate(model: &StreamModel, vocab: &HashMap<String, u32>, audio: &[f32], words: &[Word]) -> Result<Vec<Frame>> {
-    let mut session = StreamSession::new(model, SessionConfig { vocab: vocab.clone(), ..SessionConfig::default() })?;
+pub fn generate(
+    model: &StreamModel,
+    vocab: &HashMap<String, u32>,
+    audio: &[f32],
+    words: &[Word],
+) -> Result<Vec<Frame>> {
+    let mut session = StreamSession::new(
+        model,
+        SessionConfig {
+            vocab: vocab.clone(),
+            ..SessionConfig::default()
+        },
+    )?;
     let mut frames = session.push_words(words)?;
     for chunk in audio.chunks(1600) {
         frames.extend(session.push_pcm(chunk)?);
@@ -133,8 +156,14 @@ pub fn generate(model: &StreamModel, vocab: &HashMap<String, u32>, audio: &[f32]
 
 /// The figures of `frames` against `audio`.
 pub fn frame_figures(frames: &[Frame], audio: &[f32]) -> Figures {
-    let poses: Vec<f32> = frames.iter().flat_map(|f| f.poses.iter().copied()).collect();
-    let expr: Vec<f32> = frames.iter().flat_map(|f| f.expressions.iter().copied()).collect();
+    let poses: Vec<f32> = frames
+        .iter()
+        .flat_map(|f| f.poses.iter().copied())
+        .collect();
+    let expr: Vec<f32> = frames
+        .iter()
+        .flat_map(|f| f.expressions.iter().copied())
+        .collect();
     figures(&poses, &expr, audio)
 }
 
@@ -145,8 +174,14 @@ pub fn run_figures(args: &FiguresArgs) -> Result<Vec<ClipFigures>> {
     let mut out = Vec::new();
     for wav in &args.wav {
         let audio = read_wav_16k_mono(wav).with_context(|| format!("reading {}", wav.display()))?;
-        let stem = wav.file_stem().and_then(|s| s.to_str()).unwrap_or("clip").to_string();
-        let end = args.end.map_or(audio.len(), |e| ((e * 16000.0) as usize).min(audio.len()));
+        let stem = wav
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .unwrap_or("clip")
+            .to_string();
+        let end = args
+            .end
+            .map_or(audio.len(), |e| ((e * 16000.0) as usize).min(audio.len()));
         let start = ((args.start * 16000.0) as usize).min(end);
         let clip = &audio[start..end];
         let mut runs = vec![(false, Vec::new())];
@@ -154,7 +189,10 @@ pub fn run_figures(args: &FiguresArgs) -> Result<Vec<ClipFigures>> {
             let p = dir.join(format!("{stem}.TextGrid"));
             if p.exists() {
                 let grid = TextGrid::read(&p)?;
-                runs.push((true, textgrid_words(&grid, start as f64 / 16000.0, end as f64 / 16000.0)));
+                runs.push((
+                    true,
+                    textgrid_words(&grid, start as f64 / 16000.0, end as f64 / 16000.0),
+                ));
             }
         }
         for (with_words, words) in runs {
@@ -162,12 +200,25 @@ pub fn run_figures(args: &FiguresArgs) -> Result<Vec<ClipFigures>> {
             let f = frame_figures(&frames, clip);
             if let Some(dir) = &args.dump {
                 std::fs::create_dir_all(dir)?;
-                let name = if with_words { format!("{stem}_words.json") } else { format!("{stem}.json") };
+                let name = if with_words {
+                    format!("{stem}_words.json")
+                } else {
+                    format!("{stem}.json")
+                };
                 let poses: Vec<&[f32]> = frames.iter().map(|f| f.poses.as_slice()).collect();
                 let expr: Vec<&[f32]> = frames.iter().map(|f| f.expressions.as_slice()).collect();
-                std::fs::write(dir.join(name), serde_json::to_string(&serde_json::json!({"poses": poses, "expressions": expr}))?)?;
+                std::fs::write(
+                    dir.join(name),
+                    serde_json::to_string(
+                        &serde_json::json!({"poses": poses, "expressions": expr}),
+                    )?,
+                )?;
             }
-            out.push(ClipFigures { clip: stem.clone(), words: with_words, figures: f });
+            out.push(ClipFigures {
+                clip: stem.clone(),
+                words: with_words,
+                figures: f,
+            });
         }
     }
     Ok(out)

@@ -36,10 +36,15 @@ use mambatalk_model::data::beat2::{Beat2, LoadOptions, Split};
 use mambatalk_model::skeleton::Part;
 use mambatalk_model::stream::frontend::FrontEnd;
 use mambatalk_model::stream::session::{StreamModel, StreamModelConfig};
-use mambatalk_model::train::batch::{Batch, Clip, Rng, WindowRef, feature_stats, mask_ratio, window_starts};
+use mambatalk_model::train::batch::{
+    Batch, Clip, Rng, WindowRef, feature_stats, mask_ratio, window_starts,
+};
 use mambatalk_model::train::losses::{CodebookUsage, LossTerms};
 use mambatalk_model::train::optim::{Adam, AdamConfig, clip_grad_norm};
-use mambatalk_model::train::{Stage1Options, Stage2Options, VqNets, init, part_targets, revive_codes, stage1_loss, stage2_loss};
+use mambatalk_model::train::{
+    Stage1Options, Stage2Options, VqNets, init, part_targets, revive_codes, stage1_loss,
+    stage2_loss,
+};
 use serde::{Deserialize, Serialize};
 
 pub mod eval;
@@ -59,7 +64,11 @@ pub enum StageArg {
 
 /// Command line.
 #[derive(Clone, Debug, Parser)]
-#[command(name = "mambatalk-train", version, about = "Trains the mambatalk stream model (stage 1: VQ-VAEs, stage 2: generator)")]
+#[command(
+    name = "mambatalk-train",
+    version,
+    about = "Trains the mambatalk stream model (stage 1: VQ-VAEs, stage 2: generator)"
+)]
 pub struct Args {
     /// stage1, stage2 or all.
     #[arg(value_enum)]
@@ -225,17 +234,31 @@ pub struct Summary {
 
 impl fmt::Display for Summary {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        writeln!(f, "training summary ({} training windows, {} validation windows) -> {}", self.train_windows, self.val_windows, self.out.display())?;
+        writeln!(
+            f,
+            "training summary ({} training windows, {} validation windows) -> {}",
+            self.train_windows,
+            self.val_windows,
+            self.out.display()
+        )?;
         for s in &self.stages {
             let first = s.losses.first().copied().unwrap_or(f32::NAN);
             let last = s.losses.last().copied().unwrap_or(f32::NAN);
-            write!(f, "  stage {}: steps {}..{} ({} per epoch) in {:.1} s, loss {first:.4} -> {last:.4}", s.stage, s.start_step, s.end_step, s.steps_per_epoch, s.seconds)?;
+            write!(
+                f,
+                "  stage {}: steps {}..{} ({} per epoch) in {:.1} s, loss {first:.4} -> {last:.4}",
+                s.stage, s.start_step, s.end_step, s.steps_per_epoch, s.seconds
+            )?;
             if let Some((_, v)) = s.val_losses.last() {
                 write!(f, ", validation {v:.4}")?;
             }
             writeln!(f)?;
             for u in &s.usage {
-                writeln!(f, "    {:<5} codes used {:>4}, dead {:>4}, perplexity {:.1}", u.part, u.used, u.dead, u.perplexity)?;
+                writeln!(
+                    f,
+                    "    {:<5} codes used {:>4}, dead {:>4}, perplexity {:.1}",
+                    u.part, u.used, u.dead, u.perplexity
+                )?;
             }
         }
         Ok(())
@@ -264,7 +287,9 @@ fn stage_vars(stage: u8, name: &str) -> bool {
         return false;
     }
     match stage {
-        1 => ["face.", "upper.", "hands.", "lower.", "global."].iter().any(|p| name.starts_with(p)),
+        1 => ["face.", "upper.", "hands.", "lower.", "global."]
+            .iter()
+            .any(|p| name.starts_with(p)),
         _ => name.starts_with("generator."),
     }
 }
@@ -285,11 +310,18 @@ pub(crate) fn build(cfg: &StreamModelConfig, varmap: &VarMap, dev: &Device) -> R
 /// Sets every variable of `varmap` from a safetensors file of any float dtype (strict: a
 /// missing or extra tensor, or a shape mismatch, is an error).
 pub(crate) fn load_into(varmap: &VarMap, path: &Path) -> Result<()> {
-    let tensors = candle_core::safetensors::load(path, &Device::Cpu).with_context(|| format!("loading {}", path.display()))?;
-    let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("poisoned var map"))?;
+    let tensors = candle_core::safetensors::load(path, &Device::Cpu)
+        .with_context(|| format!("loading {}", path.display()))?;
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("poisoned var map"))?;
     for (name, var) in data.iter() {
-        let t = tensors.get(name).with_context(|| format!("{}: no tensor `{name}`", path.display()))?;
-        var.set(&t.to_dtype(var.dtype())?).with_context(|| format!("{}: tensor `{name}`", path.display()))?;
+        let t = tensors
+            .get(name)
+            .with_context(|| format!("{}: no tensor `{name}`", path.display()))?;
+        var.set(&t.to_dtype(var.dtype())?)
+            .with_context(|| format!("{}: tensor `{name}`", path.display()))?;
     }
     if let Some(extra) = tensors.keys().find(|k| !data.contains_key(*k)) {
         bail!("{}: unexpected tensor `{extra}`", path.display());
@@ -300,11 +332,18 @@ pub(crate) fn load_into(varmap: &VarMap, path: &Path) -> Result<()> {
 /// Sets every stage-1 variable (the part VQ-VAEs and the global-motion autoencoder) of
 /// `varmap` from the model file `path` (any float dtype; shapes must match).
 fn copy_stage1(varmap: &VarMap, path: &Path) -> Result<()> {
-    let tensors = candle_core::safetensors::load(path, &Device::Cpu).with_context(|| format!("loading {}", path.display()))?;
-    let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("poisoned var map"))?;
+    let tensors = candle_core::safetensors::load(path, &Device::Cpu)
+        .with_context(|| format!("loading {}", path.display()))?;
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("poisoned var map"))?;
     for (name, var) in data.iter().filter(|(n, _)| stage_vars(1, n)) {
-        let t = tensors.get(name).with_context(|| format!("{}: no tensor `{name}`", path.display()))?;
-        var.set(&t.to_dtype(var.dtype())?).with_context(|| format!("{}: tensor `{name}`", path.display()))?;
+        let t = tensors
+            .get(name)
+            .with_context(|| format!("{}: no tensor `{name}`", path.display()))?;
+        var.set(&t.to_dtype(var.dtype())?)
+            .with_context(|| format!("{}: tensor `{name}`", path.display()))?;
     }
     Ok(())
 }
@@ -340,16 +379,24 @@ pub fn export(args: &ExportArgs) -> Result<u64> {
             None => bail!("--smoothing needs a stream model"),
         }
     }
-    let tensors = candle_core::safetensors::load(&src, &Device::Cpu).with_context(|| format!("loading {}", src.display()))?;
+    let tensors = candle_core::safetensors::load(&src, &Device::Cpu)
+        .with_context(|| format!("loading {}", src.display()))?;
     let dtype = if args.f32 { DType::F32 } else { DType::F16 };
-    let converted: std::collections::HashMap<String, Tensor> = tensors.into_iter().map(|(k, v)| Ok((k, v.to_dtype(dtype)?))).collect::<Result<_>>()?;
+    let converted: std::collections::HashMap<String, Tensor> = tensors
+        .into_iter()
+        .map(|(k, v)| Ok((k, v.to_dtype(dtype)?)))
+        .collect::<Result<_>>()?;
     if let Some(dir) = args.to.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir)?;
     }
     candle_core::safetensors::save(&converted, &args.to)?;
-    std::fs::write(StreamModelConfig::sidecar_path(&args.to), serde_json::to_string_pretty(&cfg)?)?;
+    std::fs::write(
+        StreamModelConfig::sidecar_path(&args.to),
+        serde_json::to_string_pretty(&cfg)?,
+    )?;
     // The server's loader must accept it.
-    StreamModel::from_checkpoint(&args.to, &Device::Cpu).with_context(|| format!("{} does not load as a stream model", args.to.display()))?;
+    StreamModel::from_checkpoint(&args.to, &Device::Cpu)
+        .with_context(|| format!("{} does not load as a stream model", args.to.display()))?;
     Ok(std::fs::metadata(&args.to)?.len())
 }
 
@@ -370,28 +417,51 @@ pub(crate) fn list_ids(ds: &Beat2) -> Result<Vec<String>> {
     let mut ids: Vec<String> = std::fs::read_dir(&dir)
         .with_context(|| format!("reading {}", dir.display()))?
         .filter_map(|e| e.ok())
-        .filter_map(|e| e.path().file_name().and_then(|n| n.to_str()).and_then(|n| n.strip_suffix(".npz")).map(str::to_owned))
+        .filter_map(|e| {
+            e.path()
+                .file_name()
+                .and_then(|n| n.to_str())
+                .and_then(|n| n.strip_suffix(".npz"))
+                .map(str::to_owned)
+        })
         .filter(|id| ds.wav_path(id).exists())
         .collect();
     ids.sort();
     Ok(ids)
 }
 
-fn load_data(args: &Args, front_end: &FrontEnd, window: usize, stride: usize, known_words: &[String], log: &dyn Fn(String)) -> Result<Data> {
+fn load_data(
+    args: &Args,
+    front_end: &FrontEnd,
+    window: usize,
+    stride: usize,
+    known_words: &[String],
+    log: &dyn Fn(String),
+) -> Result<Data> {
     let ds = Beat2::new(&args.data);
     let split = ds.split_path().exists().then(|| ds.split()).transpose()?;
     let exists = |id: &String| ds.npz_path(id).exists() && ds.wav_path(id).exists();
     let train_ids: Vec<String> = if !args.ids.is_empty() {
         args.ids.clone()
     } else if let Some(split) = &split {
-        split.iter().filter(|e| e.split == Split::Train).map(|e| e.id.clone()).filter(exists).collect()
+        split
+            .iter()
+            .filter(|e| e.split == Split::Train)
+            .map(|e| e.id.clone())
+            .filter(exists)
+            .collect()
     } else {
         list_ids(&ds)?
     };
     let mut val_ids: Vec<String> = if !args.val_ids.is_empty() {
         args.val_ids.clone()
     } else if let Some(split) = &split {
-        split.iter().filter(|e| e.split == Split::Val).map(|e| e.id.clone()).filter(exists).collect()
+        split
+            .iter()
+            .filter(|e| e.split == Split::Val)
+            .map(|e| e.id.clone())
+            .filter(exists)
+            .collect()
     } else {
         Vec::new()
     };
@@ -399,7 +469,10 @@ fn load_data(args: &Args, front_end: &FrontEnd, window: usize, stride: usize, kn
     if train_ids.is_empty() {
         bail!("no training takes in {}", args.data.display());
     }
-    let opts = LoadOptions { skip_bad: true, ..Default::default() };
+    let opts = LoadOptions {
+        skip_bad: true,
+        ..Default::default()
+    };
     let max_frames = args.max_seconds.map(|s| (s * 30.0).round() as usize);
     let mut clips = Vec::new();
     let mut train_ranges = Vec::new();
@@ -434,37 +507,86 @@ fn load_data(args: &Args, front_end: &FrontEnd, window: usize, stride: usize, kn
             clips.push(clip);
         }
     }
-    let vocab = if args.words { word_ids(&ds, &mut clips, &train_ranges, known_words)? } else { Vec::new() };
-    let train: Vec<WindowRef> = train_ranges.iter().flat_map(|(c, r)| window_starts(r.clone(), window, stride).into_iter().map(|start| WindowRef { clip: *c, start })).collect();
+    let vocab = if args.words {
+        word_ids(&ds, &mut clips, &train_ranges, known_words)?
+    } else {
+        Vec::new()
+    };
+    let train: Vec<WindowRef> = train_ranges
+        .iter()
+        .flat_map(|(c, r)| {
+            window_starts(r.clone(), window, stride)
+                .into_iter()
+                .map(|start| WindowRef { clip: *c, start })
+        })
+        .collect();
     if train.is_empty() {
         bail!("no training window of {window} frames fits the training takes");
     }
-    let val_len = val_ranges.iter().map(|(_, r)| r.len()).filter(|&l| l >= 8).min().unwrap_or(0).min(window);
-    let val: Vec<WindowRef> =
-        if val_len == 0 { vec![] } else { val_ranges.iter().flat_map(|(c, r)| window_starts(r.clone(), val_len, val_len).into_iter().map(|start| WindowRef { clip: *c, start })).collect() };
-    Ok(Data { clips, train, val, val_len, train_ranges, vocab })
+    let val_len = val_ranges
+        .iter()
+        .map(|(_, r)| r.len())
+        .filter(|&l| l >= 8)
+        .min()
+        .unwrap_or(0)
+        .min(window);
+    let val: Vec<WindowRef> = if val_len == 0 {
+        vec![]
+    } else {
+        val_ranges
+            .iter()
+            .flat_map(|(c, r)| {
+                window_starts(r.clone(), val_len, val_len)
+                    .into_iter()
+                    .map(|start| WindowRef { clip: *c, start })
+            })
+            .collect()
+    };
+    Ok(Data {
+        clips,
+        train,
+        val,
+        val_len,
+        train_ranges,
+        vocab,
+    })
 }
 
 /// `--words`: builds the vocabulary from the words of the training spans (in order of first
 /// appearance; `known` instead when resuming a word model) and sets every clip's per-frame
 /// ids: the first interval holding the frame's instant gives its word, silence and frames
 /// outside every interval are PAD, words outside the vocabulary UNK.
-fn word_ids(ds: &Beat2, clips: &mut [Clip], train_ranges: &[(usize, Range<usize>)], known: &[String]) -> Result<Vec<String>> {
+fn word_ids(
+    ds: &Beat2,
+    clips: &mut [Clip],
+    train_ranges: &[(usize, Range<usize>)],
+    known: &[String],
+) -> Result<Vec<String>> {
     use mambatalk_model::data::textgrid::TextGrid;
     use mambatalk_model::data::vocab::{PAD, UNK};
     let fps = 30.0;
     let mut grids = Vec::with_capacity(clips.len());
     for clip in clips.iter() {
         let path = ds.textgrid_path(&clip.seq.id);
-        grids.push(if path.exists() { Some(TextGrid::read(&path)?) } else { None });
+        grids.push(if path.exists() {
+            Some(TextGrid::read(&path)?)
+        } else {
+            None
+        });
     }
     let mut vocab: Vec<String> = known.to_vec();
     if vocab.is_empty() {
         for (c, r) in train_ranges {
-            let Some(tier) = grids[*c].as_ref().and_then(|g| g.tiers.first()) else { continue };
+            let Some(tier) = grids[*c].as_ref().and_then(|g| g.tiers.first()) else {
+                continue;
+            };
             for iv in &tier.intervals {
                 let w = iv.text.trim().to_lowercase();
-                if !w.is_empty() && iv.xmax > r.start as f64 / fps && iv.xmin < r.end as f64 / fps && !vocab.contains(&w) {
+                if !w.is_empty()
+                    && iv.xmax > r.start as f64 / fps
+                    && iv.xmin < r.end as f64 / fps
+                    && !vocab.contains(&w)
+                {
                     vocab.push(w);
                 }
             }
@@ -473,15 +595,26 @@ fn word_ids(ds: &Beat2, clips: &mut [Clip], train_ranges: &[(usize, Range<usize>
     if vocab.is_empty() {
         bail!("--words: no words in the training spans (no textgrid/<id>.TextGrid?)");
     }
-    let index: std::collections::HashMap<&str, u32> = vocab.iter().enumerate().map(|(i, w)| (w.as_str(), i as u32 + 4)).collect();
+    let index: std::collections::HashMap<&str, u32> = vocab
+        .iter()
+        .enumerate()
+        .map(|(i, w)| (w.as_str(), i as u32 + 4))
+        .collect();
     for (clip, grid) in clips.iter_mut().zip(&grids) {
         let tier = grid.as_ref().and_then(|g| g.tiers.first());
         clip.seq.words = (0..clip.seq.words.len())
             .map(|i| {
                 let t = i as f64 / fps;
-                match tier.and_then(|tier| tier.intervals.iter().find(|iv| iv.xmin <= t && t <= iv.xmax)) {
+                match tier.and_then(|tier| {
+                    tier.intervals
+                        .iter()
+                        .find(|iv| iv.xmin <= t && t <= iv.xmax)
+                }) {
                     Some(iv) if iv.text.trim().is_empty() => PAD,
-                    Some(iv) => index.get(iv.text.trim().to_lowercase().as_str()).copied().unwrap_or(UNK),
+                    Some(iv) => index
+                        .get(iv.text.trim().to_lowercase().as_str())
+                        .copied()
+                        .unwrap_or(UNK),
                     None => PAD,
                 }
             })
@@ -525,24 +658,43 @@ fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<
     Ok(())
 }
 
-fn save_checkpoint(out: &Path, varmap: &VarMap, cfg: &StreamModelConfig, adam: &Adam, state: &State) -> Result<()> {
+fn save_checkpoint(
+    out: &Path,
+    varmap: &VarMap,
+    cfg: &StreamModelConfig,
+    adam: &Adam,
+    state: &State,
+) -> Result<()> {
     write_atomic(&out.join(MODEL_FILE), |p| Ok(varmap.save(p)?))?;
-    write_atomic(&StreamModelConfig::sidecar_path(&out.join(MODEL_FILE)), |p| Ok(std::fs::write(p, serde_json::to_string_pretty(cfg)?)?))?;
+    write_atomic(
+        &StreamModelConfig::sidecar_path(&out.join(MODEL_FILE)),
+        |p| Ok(std::fs::write(p, serde_json::to_string_pretty(cfg)?)?),
+    )?;
     write_atomic(&out.join(OPTIMIZER_FILE), |p| Ok(adam.save(p)?))?;
-    write_atomic(&out.join(STATE_FILE), |p| Ok(std::fs::write(p, serde_json::to_string_pretty(state)?)?))?;
+    write_atomic(&out.join(STATE_FILE), |p| {
+        Ok(std::fs::write(p, serde_json::to_string_pretty(state)?)?)
+    })?;
     Ok(())
 }
 
 /// Keeps the history lines of other stages and of this stage's steps before `step`.
 fn truncate_history(path: &Path, stage: u8, step: usize) -> Result<()> {
-    let Ok(text) = std::fs::read_to_string(path) else { return Ok(()) };
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
     let kept: Vec<&str> = text
         .lines()
         .filter(|l| {
-            serde_json::from_str::<serde_json::Value>(l).is_ok_and(|v| v["stage"].as_u64() != Some(stage as u64) || v["step"].as_u64().is_some_and(|s| (s as usize) < step))
+            serde_json::from_str::<serde_json::Value>(l).is_ok_and(|v| {
+                v["stage"].as_u64() != Some(stage as u64)
+                    || v["step"].as_u64().is_some_and(|s| (s as usize) < step)
+            })
         })
         .collect();
-    std::fs::write(path, kept.iter().map(|l| format!("{l}\n")).collect::<String>())?;
+    std::fs::write(
+        path,
+        kept.iter().map(|l| format!("{l}\n")).collect::<String>(),
+    )?;
     Ok(())
 }
 
@@ -551,8 +703,14 @@ fn set_feature_stats(varmap: &mut VarMap, data: &Data, dev: &Device) -> Result<(
     let (mean, std) = feature_stats(&data.clips, &data.train_ranges);
     let n = mean.len();
     for enc in ["audio_pre_encoder_face", "audio_pre_encoder_body"] {
-        varmap.set_one(format!("generator.{enc}.norm.mean"), Tensor::from_vec(mean.clone(), n, dev)?)?;
-        varmap.set_one(format!("generator.{enc}.norm.std"), Tensor::from_vec(std.clone(), n, dev)?)?;
+        varmap.set_one(
+            format!("generator.{enc}.norm.mean"),
+            Tensor::from_vec(mean.clone(), n, dev)?,
+        )?;
+        varmap.set_one(
+            format!("generator.{enc}.norm.std"),
+            Tensor::from_vec(std.clone(), n, dev)?,
+        )?;
     }
     Ok(())
 }
@@ -561,7 +719,12 @@ fn set_feature_stats(varmap: &mut VarMap, data: &Data, dev: &Device) -> Result<(
 /// of each part decoder is the mean of the part's training vectors, so reconstructions
 /// start at the mean pose instead of random rotations; the global-motion decoder's starts at
 /// the mean height and contact rate (velocities 0).
-fn set_decoder_biases(varmap: &mut VarMap, cfg: &StreamModelConfig, data: &Data, dev: &Device) -> Result<()> {
+fn set_decoder_biases(
+    varmap: &mut VarMap,
+    cfg: &StreamModelConfig,
+    data: &Data,
+    dev: &Device,
+) -> Result<()> {
     for part in Part::ALL {
         let dims = part.vq_dims();
         let mut sum = vec![0f64; dims + 1];
@@ -575,22 +738,38 @@ fn set_decoder_biases(varmap: &mut VarMap, cfg: &StreamModelConfig, data: &Data,
                 n += 1;
             }
             if part == Part::Lower {
-                sum[dims] += data.clips[*c].seq.trans.chunks_exact(3).skip(r.start).take(r.len()).map(|t| t[1] as f64).sum::<f64>();
+                sum[dims] += data.clips[*c]
+                    .seq
+                    .trans
+                    .chunks_exact(3)
+                    .skip(r.start)
+                    .take(r.len())
+                    .map(|t| t[1] as f64)
+                    .sum::<f64>();
             }
         }
-        let mean: Vec<f32> = sum[..dims].iter().map(|s| (s / n.max(1) as f64) as f32).collect();
+        let mean: Vec<f32> = sum[..dims]
+            .iter()
+            .map(|s| (s / n.max(1) as f64) as f32)
+            .collect();
         let vq = match part {
             Part::Face => &cfg.face,
             Part::Upper => &cfg.upper,
             Part::Hands => &cfg.hands,
             Part::Lower => &cfg.lower,
         };
-        varmap.set_one(format!("{}.decoder.main.{}.bias", part.name(), 2 + 2 * vq.layers), Tensor::from_vec(mean.clone(), dims, dev)?)?;
+        varmap.set_one(
+            format!("{}.decoder.main.{}.bias", part.name(), 2 + 2 * vq.layers),
+            Tensor::from_vec(mean.clone(), dims, dev)?,
+        )?;
         if part == Part::Lower {
             let mut g = vec![0f32; 61];
             g[55] = (sum[dims] / n.max(1) as f64) as f32;
             g[57..61].copy_from_slice(&mean[57..61]);
-            varmap.set_one(format!("global.decoder.main.{}.bias", 2 + 2 * cfg.global.layers), Tensor::from_vec(g, 61, dev)?)?;
+            varmap.set_one(
+                format!("global.decoder.main.{}.bias", 2 + 2 * cfg.global.layers),
+                Tensor::from_vec(g, 61, dev)?,
+            )?;
         }
     }
     Ok(())
@@ -611,7 +790,14 @@ struct Ctx<'a> {
 
 impl Ctx<'_> {
     fn batch(&self, windows: &[WindowRef], length: usize) -> Result<Batch> {
-        Ok(Batch::new(&self.data.clips, windows, length, self.lookahead, &self.pad, self.dev)?)
+        Ok(Batch::new(
+            &self.data.clips,
+            windows,
+            length,
+            self.lookahead,
+            &self.pad,
+            self.dev,
+        )?)
     }
 
     fn steps_per_epoch(&self) -> usize {
@@ -628,7 +814,12 @@ impl Ctx<'_> {
     }
 
     /// The windows of `step`: epoch `step / spe`'s seeded permutation, chunk `step % spe`.
-    fn step_windows(&self, stage: u8, step: usize, perm: &mut Option<(usize, Vec<usize>)>) -> Vec<WindowRef> {
+    fn step_windows(
+        &self,
+        stage: u8,
+        step: usize,
+        perm: &mut Option<(usize, Vec<usize>)>,
+    ) -> Vec<WindowRef> {
         let spe = self.steps_per_epoch();
         let (epoch, k) = (step / spe, step % spe);
         if perm.as_ref().is_none_or(|(e, _)| *e != epoch) {
@@ -638,16 +829,32 @@ impl Ctx<'_> {
         }
         let b = self.batch_size();
         let p = perm.as_ref().map(|(_, p)| p.as_slice()).unwrap_or_default();
-        p[k * b..(k + 1) * b].iter().map(|&i| self.data.train[i]).collect()
+        p[k * b..(k + 1) * b]
+            .iter()
+            .map(|&i| self.data.train[i])
+            .collect()
     }
 }
 
 fn stage2_options(ctx: &Ctx, epoch: usize) -> Stage2Options {
-    Stage2Options { mask_ratio: mask_ratio(epoch, ctx.args.mask_epochs), masked_passes: ctx.args.masked_weight, face_motion_weight: ctx.args.face_motion_weight, ..Default::default() }
+    Stage2Options {
+        mask_ratio: mask_ratio(epoch, ctx.args.mask_epochs),
+        masked_passes: ctx.args.masked_weight,
+        face_motion_weight: ctx.args.face_motion_weight,
+        ..Default::default()
+    }
 }
 
 /// One step's loss terms.
-fn step_loss(ctx: &Ctx, nets: &Nets, stage: u8, batch: &Batch, epoch: usize, mask_rng: &mut Rng, usage: Option<&mut [CodebookUsage; 4]>) -> Result<LossTerms> {
+fn step_loss(
+    ctx: &Ctx,
+    nets: &Nets,
+    stage: u8,
+    batch: &Batch,
+    epoch: usize,
+    mask_rng: &mut Rng,
+    usage: Option<&mut [CodebookUsage; 4]>,
+) -> Result<LossTerms> {
     if stage == 1 {
         let out = stage1_loss(&nets.vq, batch, &Stage1Options::default())?;
         if let Some(usage) = usage {
@@ -658,7 +865,14 @@ fn step_loss(ctx: &Ctx, nets: &Nets, stage: u8, batch: &Batch, epoch: usize, mas
         Ok(out.terms)
     } else {
         let targets = part_targets(&nets.vq, batch)?;
-        Ok(stage2_loss(nets.model.generator(), Some(nets.vq.part(Part::Face)), &targets, batch, &stage2_options(ctx, epoch), mask_rng)?)
+        Ok(stage2_loss(
+            nets.model.generator(),
+            Some(nets.vq.part(Part::Face)),
+            &targets,
+            batch,
+            &stage2_options(ctx, epoch),
+            mask_rng,
+        )?)
     }
 }
 
@@ -669,7 +883,11 @@ fn revive(ctx: &Ctx, nets: &Nets, varmap: &VarMap, epoch: usize) -> Result<[usiz
     let mut rng = Rng::derive(ctx.args.seed, &[1, RNG_REVIVE, epoch as u64]);
     let mut order: Vec<usize> = (0..ctx.data.train.len()).collect();
     rng.shuffle(&mut order);
-    let windows: Vec<WindowRef> = order.iter().take(2 * ctx.batch_size()).map(|&i| ctx.data.train[i]).collect();
+    let windows: Vec<WindowRef> = order
+        .iter()
+        .take(2 * ctx.batch_size())
+        .map(|&i| ctx.data.train[i])
+        .collect();
     let batch = ctx.batch(&windows, ctx.window)?;
     let mut counts = [0usize; 4];
     for (k, part) in Part::ALL.iter().enumerate() {
@@ -678,11 +896,21 @@ fn revive(ctx: &Ctx, nets: &Nets, varmap: &VarMap, epoch: usize) -> Result<[usiz
         let (b, t, w) = z.dims3()?;
         let mut usage = CodebookUsage::new(vq.quantizer().codebook().dim(0)?);
         usage.add(&vq.quantizer().map2index(&z)?)?;
-        let (codebook, n) = revive_codes(vq.quantizer().codebook(), &usage, &z.reshape((b * t, w))?, &mut rng)?;
+        let (codebook, n) = revive_codes(
+            vq.quantizer().codebook(),
+            &usage,
+            &z.reshape((b * t, w))?,
+            &mut rng,
+        )?;
         if n > 0 {
             let name = format!("{}.quantizer.embedding.weight", part.name());
-            let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("poisoned var map"))?;
-            data.get(&name).with_context(|| format!("no variable {name}"))?.set(&codebook)?;
+            let data = varmap
+                .data()
+                .lock()
+                .map_err(|_| anyhow::anyhow!("poisoned var map"))?;
+            data.get(&name)
+                .with_context(|| format!("no variable {name}"))?
+                .set(&codebook)?;
         }
         counts[k] = n;
     }
@@ -694,7 +922,8 @@ fn validate(ctx: &Ctx, nets: &Nets, stage: u8, epoch: usize) -> Result<Option<(f
     if ctx.data.val.is_empty() {
         return Ok(None);
     }
-    let mut usage: [CodebookUsage; 4] = std::array::from_fn(|_| CodebookUsage::new(ctx.cfg.generator.vae_codebook_size));
+    let mut usage: [CodebookUsage; 4] =
+        std::array::from_fn(|_| CodebookUsage::new(ctx.cfg.generator.vae_codebook_size));
     let (mut sum, mut n) = (0f64, 0usize);
     for (i, chunk) in ctx.data.val.chunks(ctx.args.batch.max(1)).enumerate() {
         let batch = ctx.batch(chunk, ctx.data.val_len)?;
@@ -704,7 +933,16 @@ fn validate(ctx: &Ctx, nets: &Nets, stage: u8, epoch: usize) -> Result<Option<(f
         n += chunk.len();
     }
     let usage = if stage == 1 {
-        Part::ALL.iter().zip(&usage).map(|(p, u)| Usage { part: p.name(), used: u.used(), dead: u.dead(), perplexity: u.perplexity() }).collect()
+        Part::ALL
+            .iter()
+            .zip(&usage)
+            .map(|(p, u)| Usage {
+                part: p.name(),
+                used: u.used(),
+                dead: u.dead(),
+                perplexity: u.perplexity(),
+            })
+            .collect()
     } else {
         vec![]
     };
@@ -716,48 +954,100 @@ fn read_state(out: &Path) -> Result<Option<State>> {
     if !path.exists() {
         return Ok(None);
     }
-    Ok(Some(serde_json::from_str(&std::fs::read_to_string(&path)?).with_context(|| format!("reading {}", path.display()))?))
+    Ok(Some(
+        serde_json::from_str(&std::fs::read_to_string(&path)?)
+            .with_context(|| format!("reading {}", path.display()))?,
+    ))
 }
 
 /// Runs one stage from `start` (a resumed state of this stage, or a fresh start).
-fn run_stage(ctx: &Ctx, stage: u8, varmap: &VarMap, nets: &Nets, resume: Option<&State>) -> Result<StageSummary> {
+fn run_stage(
+    ctx: &Ctx,
+    stage: u8,
+    varmap: &VarMap,
+    nets: &Nets,
+    resume: Option<&State>,
+) -> Result<StageSummary> {
     let args = ctx.args;
     let lr = args.lr.unwrap_or(if stage == 1 { 1.5e-4 } else { 2.5e-4 });
-    let mut adam = Adam::from_var_map(varmap, |n| stage_vars(stage, n), AdamConfig { lr, ..Default::default() })?;
+    let mut adam = Adam::from_var_map(
+        varmap,
+        |n| stage_vars(stage, n),
+        AdamConfig {
+            lr,
+            ..Default::default()
+        },
+    )?;
     let start = resume.map_or(0, |s| s.step);
     if resume.is_some() {
-        adam.load(args.out.join(OPTIMIZER_FILE)).context("restoring the optimiser")?;
+        adam.load(args.out.join(OPTIMIZER_FILE))
+            .context("restoring the optimiser")?;
         if adam.steps() as usize != start {
-            bail!("the optimiser has {} steps, the state {start}", adam.steps());
+            bail!(
+                "the optimiser has {} steps, the state {start}",
+                adam.steps()
+            );
         }
     }
     let history = args.out.join(HISTORY_FILE);
     truncate_history(&history, stage, start)?;
-    let mut hist = std::fs::OpenOptions::new().create(true).append(true).open(&history)?;
+    let mut hist = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&history)?;
     let spe = ctx.steps_per_epoch();
     let total = ctx.total_steps();
     let vars: Vec<candle_core::Var> = adam.vars().map(|(_, v)| v.clone()).collect();
-    let pb = if args.quiet { ProgressBar::hidden() } else { ProgressBar::with_draw_target(Some((total - start.min(total)) as u64), ProgressDrawTarget::stderr()) };
-    pb.set_style(ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg} (ETA {eta})").map_err(|e| anyhow::anyhow!("{e}"))?.progress_chars("=> "));
+    let pb = if args.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::with_draw_target(
+            Some((total - start.min(total)) as u64),
+            ProgressDrawTarget::stderr(),
+        )
+    };
+    pb.set_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg} (ETA {eta})")
+            .map_err(|e| anyhow::anyhow!("{e}"))?
+            .progress_chars("=> "),
+    );
     pb.set_prefix(format!("stage {stage}"));
     let say = |s: String| pb.suspend(|| (ctx.log)(s));
-    say(format!("stage {stage}: {} windows, {spe} steps per epoch, steps {start}..{total}, lr {lr:e}", ctx.data.train.len()));
+    say(format!(
+        "stage {stage}: {} windows, {spe} steps per epoch, steps {start}..{total}, lr {lr:e}",
+        ctx.data.train.len()
+    ));
     let t0 = Instant::now();
     let mut losses = Vec::new();
     let mut val_losses = Vec::new();
     let mut usage = Vec::new();
     let mut perm = None;
     let mut last_val_step = None;
-    let mut state = State { stage, step: start, epoch: start / spe, seed: args.seed, batch: args.batch, window: ctx.window, stride: ctx.stride, val_loss: resume.and_then(|s| s.val_loss) };
+    let mut state = State {
+        stage,
+        step: start,
+        epoch: start / spe,
+        seed: args.seed,
+        batch: args.batch,
+        window: ctx.window,
+        stride: ctx.stride,
+        val_loss: resume.and_then(|s| s.val_loss),
+    };
     let mut epoch_loss = (0f64, 0usize);
     if stage == 1 && !args.no_revive_codes && start == 0 && total > 0 {
         // Codebooks start on encoder outputs: random codes far from the data never win.
         let n = revive(ctx, nets, varmap, usize::MAX)?;
-        say(format!("stage 1: codebooks started on encoder outputs ({n:?} codes replaced)"));
+        say(format!(
+            "stage 1: codebooks started on encoder outputs ({n:?} codes replaced)"
+        ));
     }
     for step in start..total {
         let epoch = step / spe;
-        adam.set_lr(if args.lr_decay_epoch.is_some_and(|d| epoch >= d) { lr * 0.1 } else { lr });
+        adam.set_lr(if args.lr_decay_epoch.is_some_and(|d| epoch >= d) {
+            lr * 0.1
+        } else {
+            lr
+        });
         let windows = ctx.step_windows(stage, step, &mut perm);
         let mut batch = ctx.batch(&windows, ctx.window)?;
         if stage == 2 && args.words {
@@ -773,26 +1063,49 @@ fn run_stage(ctx: &Ctx, stage: u8, varmap: &VarMap, nets: &Nets, resume: Option<
         }
         let mut grads = loss.backward()?;
         let clip = if stage == 2 { args.clip } else { 0.0 };
-        let grad_norm = clip_grad_norm(&mut grads, vars.iter(), if clip > 0.0 { clip } else { f64::INFINITY })?;
+        let grad_norm = clip_grad_norm(
+            &mut grads,
+            vars.iter(),
+            if clip > 0.0 { clip } else { f64::INFINITY },
+        )?;
         adam.step(&grads)?;
         losses.push(loss_value);
         epoch_loss = (epoch_loss.0 + loss_value as f64, epoch_loss.1 + 1);
-        let terms_json: serde_json::Map<String, serde_json::Value> = terms.values()?.into_iter().map(|(k, v)| (k, serde_json::json!(v))).collect();
-        writeln!(hist, "{}", serde_json::json!({ "stage": stage, "step": step, "epoch": epoch, "loss": loss_value, "grad_norm": grad_norm, "terms": terms_json }))?;
+        let terms_json: serde_json::Map<String, serde_json::Value> = terms
+            .values()?
+            .into_iter()
+            .map(|(k, v)| (k, serde_json::json!(v)))
+            .collect();
+        writeln!(
+            hist,
+            "{}",
+            serde_json::json!({ "stage": stage, "step": step, "epoch": epoch, "loss": loss_value, "grad_norm": grad_norm, "terms": terms_json })
+        )?;
         pb.inc(1);
         pb.set_message(format!("epoch {} loss {loss_value:.4}", epoch + 1));
         state.step = step + 1;
         state.epoch = (step + 1) / spe;
-        if args.save_every.is_some_and(|k| k > 0 && (step + 1) % k == 0) {
+        if args
+            .save_every
+            .is_some_and(|k| k > 0 && (step + 1) % k == 0)
+        {
             let dir = args.out.join("steps");
             std::fs::create_dir_all(&dir)?;
             let path = dir.join(format!("step_{}.safetensors", step + 1));
             varmap.save(&path)?;
-            std::fs::write(StreamModelConfig::sidecar_path(&path), serde_json::to_string_pretty(ctx.cfg)?)?;
+            std::fs::write(
+                StreamModelConfig::sidecar_path(&path),
+                serde_json::to_string_pretty(ctx.cfg)?,
+            )?;
         }
         let epoch_end = (step + 1) % spe == 0;
         if epoch_end || step + 1 == total {
-            let mut line = format!("stage {stage} epoch {} step {}: train {:.4}", epoch + 1, step + 1, epoch_loss.0 / epoch_loss.1.max(1) as f64);
+            let mut line = format!(
+                "stage {stage} epoch {} step {}: train {:.4}",
+                epoch + 1,
+                step + 1,
+                epoch_loss.0 / epoch_loss.1.max(1) as f64
+            );
             if stage == 1 && epoch_end && !args.no_revive_codes {
                 let n = revive(ctx, nets, varmap, epoch)?;
                 line.push_str(&format!(", revived codes {n:?}"));
@@ -801,10 +1114,20 @@ fn run_stage(ctx: &Ctx, stage: u8, varmap: &VarMap, nets: &Nets, resume: Option<
             if let Some((val, u)) = v {
                 line.push_str(&format!(", validation {val:.4}"));
                 for x in &u {
-                    line.push_str(&format!(", {} {}/{} codes (ppl {:.1})", x.part, x.used, x.used + x.dead, x.perplexity));
+                    line.push_str(&format!(
+                        ", {} {}/{} codes (ppl {:.1})",
+                        x.part,
+                        x.used,
+                        x.used + x.dead,
+                        x.perplexity
+                    ));
                 }
                 val_losses.push((step + 1, val));
-                writeln!(hist, "{}", serde_json::json!({ "stage": stage, "step": step, "epoch": epoch, "val_loss": val }))?;
+                writeln!(
+                    hist,
+                    "{}",
+                    serde_json::json!({ "stage": stage, "step": step, "epoch": epoch, "val_loss": val })
+                )?;
                 state.val_loss = Some(val);
                 usage = u;
             }
@@ -819,19 +1142,35 @@ fn run_stage(ctx: &Ctx, stage: u8, varmap: &VarMap, nets: &Nets, resume: Option<
     if last_val_step.is_none() && start >= total {
         say(format!("stage {stage}: already at step {start} of {total}"));
     }
-    Ok(StageSummary { stage, start_step: start, end_step: total.max(start), steps_per_epoch: spe, losses, val_losses, usage, seconds: t0.elapsed().as_secs_f64() })
+    Ok(StageSummary {
+        stage,
+        start_step: start,
+        end_step: total.max(start),
+        steps_per_epoch: spe,
+        losses,
+        val_losses,
+        usage,
+        seconds: t0.elapsed().as_secs_f64(),
+    })
 }
 
 /// Runs the stages `args` asks for. Logs go to stderr; the summary is returned.
 pub fn run(args: &Args) -> Result<Summary> {
     if let Some(n) = args.threads {
         // Fails when a pool exists already (several runs in one process): keep that one.
-        let _ = rayon::ThreadPoolBuilder::new().num_threads(n.max(1)).build_global();
+        let _ = rayon::ThreadPoolBuilder::new()
+            .num_threads(n.max(1))
+            .build_global();
     }
     let log = |s: String| eprintln!("{s}");
     let dev = Device::Cpu;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let state = if args.resume { read_state(&args.out)? } else { None };
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let state = if args.resume {
+        read_state(&args.out)?
+    } else {
+        None
+    };
     if args.resume && state.is_none() {
         bail!("--resume: no {STATE_FILE} in {}", args.out.display());
     }
@@ -844,31 +1183,68 @@ pub fn run(args: &Args) -> Result<Summary> {
         if let Some(path) = &args.config {
             let given: StreamModelConfig = serde_json::from_str(&std::fs::read_to_string(path)?)?;
             if given != c {
-                bail!("--config differs from the checkpoint's {}", ckpt_cfg.display());
+                bail!(
+                    "--config differs from the checkpoint's {}",
+                    ckpt_cfg.display()
+                );
             }
         }
         c
     } else if let Some(path) = &args.config {
-        serde_json::from_str(&std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?).with_context(|| format!("parsing {}", path.display()))?
+        serde_json::from_str(
+            &std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?,
+        )
+        .with_context(|| format!("parsing {}", path.display()))?
     } else {
         StreamModelConfig::default_stream()
     };
     let window = args.window;
     let stride = args.stride.unwrap_or(window.div_ceil(4)).max(1);
     if let Some(s) = &state
-        && (s.batch != args.batch || s.window != window || s.stride != stride || s.seed != args.seed)
+        && (s.batch != args.batch
+            || s.window != window
+            || s.stride != stride
+            || s.seed != args.seed)
     {
-        bail!("--resume with batch {} window {window} stride {stride} seed {}, the checkpoint has {} {} {} {}", args.batch, args.seed, s.batch, s.window, s.stride, s.seed);
+        bail!(
+            "--resume with batch {} window {window} stride {stride} seed {}, the checkpoint has {} {} {} {}",
+            args.batch,
+            args.seed,
+            s.batch,
+            s.window,
+            s.stride,
+            s.seed
+        );
     }
-    let front = FrontEnd::new(cfg.generator.stream.as_ref().map(|s| s.front_end.clone()).unwrap_or_default())?;
-    let known = if state.is_some() { cfg.words.clone() } else { Vec::new() };
+    let front = FrontEnd::new(
+        cfg.generator
+            .stream
+            .as_ref()
+            .map(|s| s.front_end.clone())
+            .unwrap_or_default(),
+    )?;
+    let known = if state.is_some() {
+        cfg.words.clone()
+    } else {
+        Vec::new()
+    };
     let data = load_data(args, &front, window, stride, &known, &log)?;
     if args.words {
         cfg.words = data.vocab.clone();
         cfg.generator.word_index_num = 4 + cfg.words.len();
-        log(format!("words: a vocabulary of {} words from the training spans", cfg.words.len()));
+        log(format!(
+            "words: a vocabulary of {} words from the training spans",
+            cfg.words.len()
+        ));
     }
-    log(format!("data: {} takes, {} training windows of {window} frames, {} validation windows of {}", data.clips.len(), data.train.len(), data.val.len(), data.val_len));
+    log(format!(
+        "data: {} takes, {} training windows of {window} frames, {} validation windows of {}",
+        data.clips.len(),
+        data.train.len(),
+        data.val.len(),
+        data.val_len
+    ));
 
     let mut varmap = VarMap::new();
     build(&cfg, &varmap, &dev)?;
@@ -880,9 +1256,14 @@ pub fn run(args: &Args) -> Result<Summary> {
     };
     if state.is_some() || (stage2_only && args.init_from.is_none()) {
         if !model_path.exists() {
-            bail!("{} is missing (stage 2 needs the stage-1 networks: run stage1 first)", model_path.display());
+            bail!(
+                "{} is missing (stage 2 needs the stage-1 networks: run stage1 first)",
+                model_path.display()
+            );
         }
-        varmap.load(&model_path).with_context(|| format!("loading {}", model_path.display()))?;
+        varmap
+            .load(&model_path)
+            .with_context(|| format!("loading {}", model_path.display()))?;
     } else {
         init::init_var_map(&varmap, args.seed, |_| true)?;
         set_feature_stats(&mut varmap, &data, &dev)?;
@@ -897,17 +1278,39 @@ pub fn run(args: &Args) -> Result<Summary> {
     let mut nets = build(&cfg, &varmap, &dev)?;
     // Feature rows past a take's end: the model's feature mean (zeros once normalised).
     let pad = {
-        let data = varmap.data().lock().map_err(|_| anyhow::anyhow!("poisoned var map"))?;
-        let mean = data.get("generator.audio_pre_encoder_face.norm.mean").context("the model has no audio feature statistics")?;
+        let data = varmap
+            .data()
+            .lock()
+            .map_err(|_| anyhow::anyhow!("poisoned var map"))?;
+        let mean = data
+            .get("generator.audio_pre_encoder_face.norm.mean")
+            .context("the model has no audio feature statistics")?;
         mean.as_tensor().to_vec1::<f32>()?
     };
-    let lookahead = cfg.generator.stream.as_ref().map_or(0, |s| s.audio_lookahead);
-    let ctx = Ctx { args, cfg: &cfg, dev: &dev, data: &data, window, stride, pad, lookahead, log: &log };
+    let lookahead = cfg
+        .generator
+        .stream
+        .as_ref()
+        .map_or(0, |s| s.audio_lookahead);
+    let ctx = Ctx {
+        args,
+        cfg: &cfg,
+        dev: &dev,
+        data: &data,
+        window,
+        stride,
+        pad,
+        lookahead,
+        log: &log,
+    };
     let mut summaries = Vec::new();
     for &stage in &stages {
         let resume = state.as_ref().filter(|s| s.stage == stage);
         if state.as_ref().is_some_and(|s| s.stage > stage) {
-            log(format!("stage {stage}: done (the checkpoint is in stage {})", state.as_ref().map_or(0, |s| s.stage)));
+            log(format!(
+                "stage {stage}: done (the checkpoint is in stage {})",
+                state.as_ref().map_or(0, |s| s.stage)
+            ));
             continue;
         }
         if stage == 2 && resume.is_none() {
@@ -918,5 +1321,10 @@ pub fn run(args: &Args) -> Result<Summary> {
         }
         summaries.push(run_stage(&ctx, stage, &varmap, &nets, resume)?);
     }
-    Ok(Summary { stages: summaries, train_windows: data.train.len(), val_windows: data.val.len(), out: args.out.clone() })
+    Ok(Summary {
+        stages: summaries,
+        train_windows: data.train.len(),
+        val_windows: data.val.len(),
+        out: args.out.clone(),
+    })
 }

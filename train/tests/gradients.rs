@@ -17,10 +17,14 @@ use mambatalk_model::data::beat2::{Beat2, LoadOptions};
 use mambatalk_model::stream::frontend::FrontEnd;
 use mambatalk_model::stream::session::StreamModel;
 use mambatalk_model::train::batch::{Batch, Clip, Rng, WindowRef};
-use mambatalk_model::train::{Stage1Options, Stage2Options, VqNets, init, part_targets, stage1_loss, stage2_loss};
+use mambatalk_model::train::{
+    Stage1Options, Stage2Options, VqNets, init, part_targets, stage1_loss, stage2_loss,
+};
 
 fn unused(name: &str) -> bool {
-    name.starts_with("generator.global_scan.face_q_self_attn.") || name.ends_with(".norm.mean") || name.ends_with(".norm.std")
+    name.starts_with("generator.global_scan.face_q_self_attn.")
+        || name.ends_with(".norm.mean")
+        || name.ends_with(".norm.std")
 }
 
 /// Names under `prefixes` with no or an all-zero gradient.
@@ -29,7 +33,17 @@ fn without_gradient(varmap: &VarMap, grads: &GradStore, prefixes: &[&str]) -> Ve
     let mut out: Vec<String> = data
         .iter()
         .filter(|(n, _)| prefixes.iter().any(|p| n.starts_with(p)))
-        .filter(|(_, v)| grads.get(v.as_tensor()).is_none_or(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() == 0.0))
+        .filter(|(_, v)| {
+            grads.get(v.as_tensor()).is_none_or(|g| {
+                g.abs()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+                    == 0.0
+            })
+        })
         .map(|(n, _)| n.clone())
         .collect();
     out.sort();
@@ -43,39 +57,90 @@ fn every_used_parameter_gets_a_gradient() {
     let cfg = small_config();
     let dev = Device::Cpu;
     let varmap = VarMap::new();
-    StreamModel::from_var_builder(cfg.clone(), VarBuilder::from_varmap(&varmap, DType::F32, &dev)).unwrap();
+    StreamModel::from_var_builder(
+        cfg.clone(),
+        VarBuilder::from_varmap(&varmap, DType::F32, &dev),
+    )
+    .unwrap();
     init::init_var_map(&varmap, 3, |_| true).unwrap();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
     let model = StreamModel::from_var_builder(cfg.clone(), vb.clone()).unwrap();
     let nets = VqNets::new(&cfg, vb).unwrap();
-    let seq = Beat2::new(&root).load_sequence(ID, &LoadOptions::default()).unwrap();
+    let seq = Beat2::new(&root)
+        .load_sequence(ID, &LoadOptions::default())
+        .unwrap();
     let front = FrontEnd::new(Default::default()).unwrap();
     let clip = Clip::new(seq, &front, Some(300));
-    let windows = [WindowRef { clip: 0, start: 30 }, WindowRef { clip: 0, start: 200 }];
+    let windows = [
+        WindowRef { clip: 0, start: 30 },
+        WindowRef {
+            clip: 0,
+            start: 200,
+        },
+    ];
     let batch = Batch::new(&[clip], &windows, 40, 3, &[0.0; 42], &dev).unwrap();
 
     let out = stage1_loss(&nets, &batch, &Stage1Options::default()).unwrap();
     let grads = out.terms.total().unwrap().backward().unwrap();
-    let missing = without_gradient(&varmap, &grads, &["face.", "upper.", "hands.", "lower.", "global."]);
+    let missing = without_gradient(
+        &varmap,
+        &grads,
+        &["face.", "upper.", "hands.", "lower.", "global."],
+    );
     assert!(missing.is_empty(), "stage 1: no gradient for {missing:?}");
 
     let targets = part_targets(&nets, &batch).unwrap();
-    let terms = stage2_loss(model.generator(), None, &targets, &batch, &Stage2Options { mask_ratio: 0.3, ..Default::default() }, &mut Rng::new(1)).unwrap();
+    let terms = stage2_loss(
+        model.generator(),
+        None,
+        &targets,
+        &batch,
+        &Stage2Options {
+            mask_ratio: 0.3,
+            ..Default::default()
+        },
+        &mut Rng::new(1),
+    )
+    .unwrap();
     let grads = terms.total().unwrap().backward().unwrap();
     let missing = without_gradient(&varmap, &grads, &["generator."]);
     let unexpected: Vec<&String> = missing.iter().filter(|n| !unused(n)).collect();
-    assert!(unexpected.is_empty(), "stage 2: no gradient for {unexpected:?}");
+    assert!(
+        unexpected.is_empty(),
+        "stage 2: no gradient for {unexpected:?}"
+    );
     // The exceptions really are unused, and stage 2 leaves the frozen VQ networks alone.
     let expected: Vec<String> = {
         let data = varmap.data().lock().unwrap();
-        let mut v: Vec<String> = data.keys().filter(|n| n.starts_with("generator.") && unused(n)).cloned().collect();
+        let mut v: Vec<String> = data
+            .keys()
+            .filter(|n| n.starts_with("generator.") && unused(n))
+            .cloned()
+            .collect();
         v.sort();
         v
     };
     assert_eq!(missing, expected);
-    println!("stage 2: {} generator tensors without gradient (unused by the architecture): {expected:?}", expected.len());
-    let vq_missing = without_gradient(&varmap, &grads, &["face.", "upper.", "hands.", "lower.", "global."]);
-    let vq_total = varmap.data().lock().unwrap().keys().filter(|n| !n.starts_with("generator.")).count();
-    assert_eq!(vq_missing.len(), vq_total, "stage 2 must not train the VQ networks");
+    println!(
+        "stage 2: {} generator tensors without gradient (unused by the architecture): {expected:?}",
+        expected.len()
+    );
+    let vq_missing = without_gradient(
+        &varmap,
+        &grads,
+        &["face.", "upper.", "hands.", "lower.", "global."],
+    );
+    let vq_total = varmap
+        .data()
+        .lock()
+        .unwrap()
+        .keys()
+        .filter(|n| !n.starts_with("generator."))
+        .count();
+    assert_eq!(
+        vq_missing.len(),
+        vq_total,
+        "stage 2 must not train the VQ networks"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

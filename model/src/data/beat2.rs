@@ -18,7 +18,10 @@ use super::{ArrayIssue, DataError, Result};
 use crate::kinematics::{Skeleton, foot_contacts};
 use crate::pipeline::{FPS, SAMPLE_RATE};
 use crate::rotation::axis_angle_to_rot6d;
-use crate::skeleton::{JOINT_NAMES, MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, NUM_JOINTS, POSE_6D_DIMS, POSE_AA_DIMS, Part};
+use crate::skeleton::{
+    JOINT_NAMES, MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, NUM_JOINTS, POSE_6D_DIMS,
+    POSE_AA_DIMS, Part,
+};
 
 /// Training window length in frames (`pose_length`).
 pub const WINDOW_LENGTH: usize = 64;
@@ -80,22 +83,55 @@ pub struct SplitEntry {
 /// short row or an unknown type.
 pub fn read_split_csv(path: impl AsRef<Path>) -> Result<Vec<SplitEntry>> {
     let path = path.as_ref();
-    let text = std::fs::read_to_string(path).map_err(|e| DataError::Read { path: path.to_path_buf(), reason: e.to_string() })?;
-    let split_err = |line: usize, reason: String| DataError::Split { path: path.to_path_buf(), line, reason };
-    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
-    let Some((_, header)) = lines.next() else { return Err(split_err(1, "empty file (expected a header `id,type`)".into())) };
-    let columns: Vec<&str> = header.split(',').map(|c| c.trim().trim_start_matches('\u{feff}')).collect();
-    let column =
-        |name: &str| columns.iter().position(|c| *c == name).ok_or_else(|| split_err(1, format!("no `{name}` column in the header `{header}`")));
+    let text = std::fs::read_to_string(path).map_err(|e| DataError::Read {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    let split_err = |line: usize, reason: String| DataError::Split {
+        path: path.to_path_buf(),
+        line,
+        reason,
+    };
+    let mut lines = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty());
+    let Some((_, header)) = lines.next() else {
+        return Err(split_err(
+            1,
+            "empty file (expected a header `id,type`)".into(),
+        ));
+    };
+    let columns: Vec<&str> = header
+        .split(',')
+        .map(|c| c.trim().trim_start_matches('\u{feff}'))
+        .collect();
+    let column = |name: &str| {
+        columns
+            .iter()
+            .position(|c| *c == name)
+            .ok_or_else(|| split_err(1, format!("no `{name}` column in the header `{header}`")))
+    };
     let (id_col, type_col) = (column("id")?, column("type")?);
     let mut entries = Vec::new();
     for (i, line) in lines {
         let fields: Vec<&str> = line.split(',').map(str::trim).collect();
         let (Some(id), Some(kind)) = (fields.get(id_col), fields.get(type_col)) else {
-            return Err(split_err(i + 1, format!("expected {} columns, found {}", columns.len(), fields.len())));
+            return Err(split_err(
+                i + 1,
+                format!("expected {} columns, found {}", columns.len(), fields.len()),
+            ));
         };
-        let split = Split::parse(kind).ok_or_else(|| split_err(i + 1, format!("unknown type `{kind}` (expected train, val, test or additional)")))?;
-        entries.push(SplitEntry { id: (*id).to_owned(), split });
+        let split = Split::parse(kind).ok_or_else(|| {
+            split_err(
+                i + 1,
+                format!("unknown type `{kind}` (expected train, val, test or additional)"),
+            )
+        })?;
+        entries.push(SplitEntry {
+            id: (*id).to_owned(),
+            split,
+        });
     }
     Ok(entries)
 }
@@ -106,7 +142,10 @@ pub fn read_split_csv(path: impl AsRef<Path>) -> Result<Vec<SplitEntry>> {
 /// [`DataError::BadId`] if that field is not a number.
 pub fn speaker_number(id: &str) -> Result<u32> {
     let first = id.split('_').next().unwrap_or_default();
-    first.parse().map_err(|_| DataError::BadId { id: id.to_owned(), reason: format!("`{first}` is not a speaker number") })
+    first.parse().map_err(|_| DataError::BadId {
+        id: id.to_owned(),
+        reason: format!("`{first}` is not a speaker number"),
+    })
 }
 
 /// The model's speaker id of a BEAT2 speaker number (REFERENCE §1.9: 30 -> 8, 28 -> 14,
@@ -144,29 +183,61 @@ pub struct SmplxMotion {
 /// NaN/Inf), [`DataError::LengthMismatch`], [`DataError::FrameRate`] (present and not 30).
 pub fn read_smplx_npz(path: impl AsRef<Path>) -> Result<SmplxMotion> {
     let mut npz = Npz::open(path)?;
-    let poses = npz.require("poses", &[None, Some(POSE_AA_DIMS)]).map_err(|i| npz.error(i))?;
-    let expressions = npz.require("expressions", &[None, Some(NUM_EXPRESSIONS)]).map_err(|i| npz.error(i))?;
-    let trans = npz.require("trans", &[None, Some(3)]).map_err(|i| npz.error(i))?;
-    let betas = npz.get("betas").map_err(|i| npz.error(i))?.ok_or_else(|| npz.error(ArrayIssue::Missing("betas".into())))?;
-    let betas_shape_ok = matches!(betas.shape.as_slice(), [n] if *n > 0) || matches!(betas.shape.as_slice(), [1, n] if *n > 0);
+    let poses = npz
+        .require("poses", &[None, Some(POSE_AA_DIMS)])
+        .map_err(|i| npz.error(i))?;
+    let expressions = npz
+        .require("expressions", &[None, Some(NUM_EXPRESSIONS)])
+        .map_err(|i| npz.error(i))?;
+    let trans = npz
+        .require("trans", &[None, Some(3)])
+        .map_err(|i| npz.error(i))?;
+    let betas = npz
+        .get("betas")
+        .map_err(|i| npz.error(i))?
+        .ok_or_else(|| npz.error(ArrayIssue::Missing("betas".into())))?;
+    let betas_shape_ok = matches!(betas.shape.as_slice(), [n] if *n > 0)
+        || matches!(betas.shape.as_slice(), [1, n] if *n > 0);
     if !betas_shape_ok {
-        return Err(npz.error(ArrayIssue::Shape { key: "betas".into(), expected: "[B] or [1, B]".into(), found: betas.shape }));
+        return Err(npz.error(ArrayIssue::Shape {
+            key: "betas".into(),
+            expected: "[B] or [1, B]".into(),
+            found: betas.shape,
+        }));
     }
     betas.check_finite("betas").map_err(|i| npz.error(i))?;
     if let Some(rate) = npz.get("mocap_frame_rate").map_err(|i| npz.error(i))?
         && rate.data != [FPS as f32]
     {
-        return Err(DataError::FrameRate { path: npz.path().to_path_buf(), found: rate.data.first().copied().unwrap_or(f32::NAN) });
+        return Err(DataError::FrameRate {
+            path: npz.path().to_path_buf(),
+            found: rate.data.first().copied().unwrap_or(f32::NAN),
+        });
     }
     let frames = poses.shape[0];
     if frames == 0 {
-        return Err(npz.error(ArrayIssue::Shape { key: "poses".into(), expected: "[N >= 1, 165]".into(), found: poses.shape }));
+        return Err(npz.error(ArrayIssue::Shape {
+            key: "poses".into(),
+            expected: "[N >= 1, 165]".into(),
+            found: poses.shape,
+        }));
     }
     let (n_expr, n_trans) = (expressions.shape[0], trans.shape[0]);
     if n_expr != frames || n_trans != frames {
-        return Err(DataError::LengthMismatch { path: npz.path().to_path_buf(), poses: frames, expressions: n_expr, trans: n_trans });
+        return Err(DataError::LengthMismatch {
+            path: npz.path().to_path_buf(),
+            poses: frames,
+            expressions: n_expr,
+            trans: n_trans,
+        });
     }
-    Ok(SmplxMotion { frames, poses: poses.data, expressions: expressions.data, trans: trans.data, betas: betas.data })
+    Ok(SmplxMotion {
+        frames,
+        poses: poses.data,
+        expressions: expressions.data,
+        trans: trans.data,
+        betas: betas.data,
+    })
 }
 
 /// One BEAT2 take, ready for training.
@@ -228,7 +299,11 @@ impl Sequence {
             .map(|index| {
                 let start = index * stride;
                 let audio_start = start * SAMPLE_RATE / FPS;
-                Window { index, frames: start..start + length, audio: audio_start..audio_start + audio_len }
+                Window {
+                    index,
+                    frames: start..start + length,
+                    audio: audio_start..audio_start + audio_len,
+                }
             })
             .collect()
     }
@@ -236,7 +311,11 @@ impl Sequence {
     /// The test sample: frames `[0, 30 S)` and audio `[0, 16000 S)`.
     pub fn test_window(&self) -> Window {
         let s = self.usable_seconds();
-        Window { index: 0, frames: 0..FPS * s, audio: 0..SAMPLE_RATE * s }
+        Window {
+            index: 0,
+            frames: 0..FPS * s,
+            audio: 0..SAMPLE_RATE * s,
+        }
     }
 
     fn rot6d(&self, t: usize, j: usize) -> [f32; 6] {
@@ -263,9 +342,13 @@ impl Sequence {
     pub fn part(&self, part: Part, frames: Range<usize>) -> Vec<f32> {
         let mut out = Vec::with_capacity(frames.len() * part.vq_dims());
         for t in frames {
-            part.joints().iter().for_each(|&j| out.extend(self.rot6d(t, j)));
+            part.joints()
+                .iter()
+                .for_each(|&j| out.extend(self.rot6d(t, j)));
             match part {
-                Part::Face => out.extend_from_slice(&self.expressions[NUM_EXPRESSIONS * t..NUM_EXPRESSIONS * (t + 1)]),
+                Part::Face => out.extend_from_slice(
+                    &self.expressions[NUM_EXPRESSIONS * t..NUM_EXPRESSIONS * (t + 1)],
+                ),
                 Part::Lower => {
                     out.extend_from_slice(&self.trans[3 * t..3 * t + 3]);
                     out.extend_from_slice(&self.contacts[NUM_CONTACTS * t..NUM_CONTACTS * (t + 1)]);
@@ -295,8 +378,17 @@ impl Sequence {
     pub fn mirrored(&self) -> Sequence {
         let mut trans = self.trans.clone();
         trans.chunks_exact_mut(3).for_each(|t| t[0] = -t[0]);
-        let contacts = self.contacts.chunks_exact(NUM_CONTACTS).flat_map(|c| [c[1], c[0], c[3], c[2]]).collect();
-        Sequence { poses_aa: mirror_poses(&self.poses_aa), trans, contacts, ..self.clone() }
+        let contacts = self
+            .contacts
+            .chunks_exact(NUM_CONTACTS)
+            .flat_map(|c| [c[1], c[0], c[3], c[2]])
+            .collect();
+        Sequence {
+            poses_aa: mirror_poses(&self.poses_aa),
+            trans,
+            contacts,
+            ..self.clone()
+        }
     }
 }
 
@@ -412,7 +504,12 @@ impl Beat2 {
     /// # Errors
     /// As [`Beat2::split`].
     pub fn ids(&self, split: Split) -> Result<Vec<String>> {
-        Ok(self.split()?.into_iter().filter(|e| e.split == split).map(|e| e.id).collect())
+        Ok(self
+            .split()?
+            .into_iter()
+            .filter(|e| e.split == split)
+            .map(|e| e.id)
+            .collect())
     }
 
     /// Builds a vocabulary from the TextGrids of `ids` that exist ([`Vocab::build_from_textgrids`]).
@@ -439,8 +536,10 @@ impl Beat2 {
     /// tiers is a [`DataError::TextGrid`]).
     pub fn load_sequence(&self, id: &str, opts: &LoadOptions) -> Result<Sequence> {
         let speaker = speaker_number(id)?;
-        let speaker_id = speaker_id(speaker)
-            .ok_or_else(|| DataError::BadId { id: id.to_owned(), reason: format!("speaker {speaker} has no model speaker id") })?;
+        let speaker_id = speaker_id(speaker).ok_or_else(|| DataError::BadId {
+            id: id.to_owned(),
+            reason: format!("speaker {speaker} has no model speaker id"),
+        })?;
         let motion = read_smplx_npz(self.npz_path(id))?;
         let audio = read_wav_16k_mono(self.wav_path(id))?;
         let tg_path = self.textgrid_path(id);
@@ -460,7 +559,12 @@ impl Beat2 {
             .poses
             .chunks_exact(POSE_AA_DIMS)
             .zip(motion.trans.chunks_exact(3))
-            .flat_map(|(pose, t)| opts.skeleton.forward(pose, [t[0], t[1], t[2]]).into_iter().flatten())
+            .flat_map(|(pose, t)| {
+                opts.skeleton
+                    .forward(pose, [t[0], t[1], t[2]])
+                    .into_iter()
+                    .flatten()
+            })
             .collect();
         let contacts = foot_contacts(&positions, motion.frames);
         Ok(Sequence {
@@ -487,7 +591,10 @@ impl Beat2 {
             let id = id.as_ref();
             match self.load_sequence(id, opts) {
                 Ok(seq) => loaded.sequences.push(seq),
-                Err(error) if opts.skip_bad => loaded.skipped.push(Skipped { id: id.to_owned(), error }),
+                Err(error) if opts.skip_bad => loaded.skipped.push(Skipped {
+                    id: id.to_owned(),
+                    error,
+                }),
                 Err(error) => return Err(error),
             }
         }
@@ -510,7 +617,10 @@ mod tests {
         assert_eq!(speaker_id(0), None);
         assert_eq!(speaker_id(26), None);
         assert_eq!(speaker_number("2_scott_0_1_1").unwrap(), 2);
-        assert!(matches!(speaker_number("scott_2"), Err(DataError::BadId { .. })));
+        assert!(matches!(
+            speaker_number("scott_2"),
+            Err(DataError::BadId { .. })
+        ));
     }
 
     #[test]

@@ -27,18 +27,34 @@ pub struct Array {
 impl Array {
     /// Checks the shape against a pattern (`None` = any size), e.g. `[None, Some(165)]`.
     pub fn check_shape(&self, key: &str, pattern: &[Option<usize>]) -> Result<(), ArrayIssue> {
-        let fits = self.shape.len() == pattern.len() && self.shape.iter().zip(pattern).all(|(&d, p)| p.is_none_or(|p| p == d));
+        let fits = self.shape.len() == pattern.len()
+            && self
+                .shape
+                .iter()
+                .zip(pattern)
+                .all(|(&d, p)| p.is_none_or(|p| p == d));
         if fits {
             return Ok(());
         }
-        let dims: Vec<String> = pattern.iter().map(|p| p.map_or_else(|| "N".to_owned(), |d| d.to_string())).collect();
-        Err(ArrayIssue::Shape { key: key.to_owned(), expected: format!("[{}]", dims.join(", ")), found: self.shape.clone() })
+        let dims: Vec<String> = pattern
+            .iter()
+            .map(|p| p.map_or_else(|| "N".to_owned(), |d| d.to_string()))
+            .collect();
+        Err(ArrayIssue::Shape {
+            key: key.to_owned(),
+            expected: format!("[{}]", dims.join(", ")),
+            found: self.shape.clone(),
+        })
     }
 
     /// Fails on the first NaN or infinity.
     pub fn check_finite(&self, key: &str) -> Result<(), ArrayIssue> {
         match self.data.iter().position(|v| !v.is_finite()) {
-            Some(index) => Err(ArrayIssue::NonFinite { key: key.to_owned(), index, value: self.data[index] }),
+            Some(index) => Err(ArrayIssue::NonFinite {
+                key: key.to_owned(),
+                index,
+                value: self.data[index],
+            }),
             None => Ok(()),
         }
     }
@@ -52,7 +68,9 @@ pub struct Npz {
 
 impl std::fmt::Debug for Npz {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Npz").field("path", &self.path).finish_non_exhaustive()
+        f.debug_struct("Npz")
+            .field("path", &self.path)
+            .finish_non_exhaustive()
     }
 }
 
@@ -65,7 +83,10 @@ impl Npz {
         let path = path.as_ref().to_path_buf();
         match NpzArchive::open(&path) {
             Ok(archive) => Ok(Self { path, archive }),
-            Err(e) => Err(DataError::Read { path, reason: format!("not a readable npz archive: {e}") }),
+            Err(e) => Err(DataError::Read {
+                path,
+                reason: format!("not a readable npz archive: {e}"),
+            }),
         }
     }
 
@@ -82,7 +103,10 @@ impl Npz {
     /// Reads entry `key` as `f32` (any float, integer or bool dtype, either memory order);
     /// `Ok(None)` if there is no such entry. Values are not checked for finiteness.
     pub fn get(&mut self, key: &str) -> Result<Option<Array>, ArrayIssue> {
-        let read_err = |e: std::io::Error| ArrayIssue::Read { key: key.to_owned(), reason: e.to_string() };
+        let read_err = |e: std::io::Error| ArrayIssue::Read {
+            key: key.to_owned(),
+            reason: e.to_string(),
+        };
         match self.archive.by_name(key).map_err(read_err)? {
             Some(file) => read_numeric(file, key).map(Some),
             None => Ok(None),
@@ -92,7 +116,9 @@ impl Npz {
     /// Reads a required entry, checks its shape against `pattern` (`None` = any size) and
     /// that every value is finite.
     pub fn require(&mut self, key: &str, pattern: &[Option<usize>]) -> Result<Array, ArrayIssue> {
-        let array = self.get(key)?.ok_or_else(|| ArrayIssue::Missing(key.to_owned()))?;
+        let array = self
+            .get(key)?
+            .ok_or_else(|| ArrayIssue::Missing(key.to_owned()))?;
         array.check_shape(key, pattern)?;
         array.check_finite(key)?;
         Ok(array)
@@ -100,7 +126,10 @@ impl Npz {
 
     /// Wraps an issue of one of this archive's entries into a [`DataError`] naming the file.
     pub fn error(&self, issue: ArrayIssue) -> DataError {
-        DataError::Array { path: self.path.clone(), issue }
+        DataError::Array {
+            path: self.path.clone(),
+            issue,
+        }
     }
 }
 
@@ -111,10 +140,24 @@ impl Npz {
 /// a non-numeric dtype.
 pub fn read_npy(path: impl AsRef<Path>) -> Result<Array, DataError> {
     let path = path.as_ref();
-    let file = File::open(path).map_err(|e| DataError::Read { path: path.to_path_buf(), reason: e.to_string() })?;
-    let key = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-    let array_err = |issue| DataError::Array { path: path.to_path_buf(), issue };
-    let npy = NpyFile::new(BufReader::new(file)).map_err(|e| array_err(ArrayIssue::Read { key: key.clone(), reason: e.to_string() }))?;
+    let file = File::open(path).map_err(|e| DataError::Read {
+        path: path.to_path_buf(),
+        reason: e.to_string(),
+    })?;
+    let key = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let array_err = |issue| DataError::Array {
+        path: path.to_path_buf(),
+        issue,
+    };
+    let npy = NpyFile::new(BufReader::new(file)).map_err(|e| {
+        array_err(ArrayIssue::Read {
+            key: key.clone(),
+            reason: e.to_string(),
+        })
+    })?;
     read_numeric(npy, &key).map_err(array_err)
 }
 
@@ -127,13 +170,25 @@ fn read_numeric<R: Read>(file: NpyFile<R>, key: &str) -> Result<Array, ArrayIssu
             DType::Plain(ts) => ts.to_string(),
             other => other.descr(),
         };
-        ArrayIssue::Dtype { key: key.to_owned(), dtype }
+        ArrayIssue::Dtype {
+            key: key.to_owned(),
+            dtype,
+        }
     };
-    let DType::Plain(ts) = &dtype else { return Err(bad_dtype()) };
-    let read_err = |e: std::io::Error| ArrayIssue::Read { key: key.to_owned(), reason: e.to_string() };
+    let DType::Plain(ts) = &dtype else {
+        return Err(bad_dtype());
+    };
+    let read_err = |e: std::io::Error| ArrayIssue::Read {
+        key: key.to_owned(),
+        reason: e.to_string(),
+    };
     macro_rules! as_f32 {
         ($t:ty) => {
-            file.into_vec::<$t>().map_err(read_err)?.into_iter().map(|v| v as f32).collect()
+            file.into_vec::<$t>()
+                .map_err(read_err)?
+                .into_iter()
+                .map(|v| v as f32)
+                .collect()
         };
     }
     let data: Vec<f32> = match (ts.type_char(), ts.size_field()) {
@@ -147,13 +202,25 @@ fn read_numeric<R: Read>(file: NpyFile<R>, key: &str) -> Result<Array, ArrayIssu
         (TypeChar::Uint, 2) => as_f32!(u16),
         (TypeChar::Uint, 4) => as_f32!(u32),
         (TypeChar::Uint, 8) => as_f32!(u64),
-        (TypeChar::Bool, 1) => file.into_vec::<bool>().map_err(read_err)?.into_iter().map(|b| if b { 1.0 } else { 0.0 }).collect(),
+        (TypeChar::Bool, 1) => file
+            .into_vec::<bool>()
+            .map_err(read_err)?
+            .into_iter()
+            .map(|b| if b { 1.0 } else { 0.0 })
+            .collect(),
         _ => return Err(bad_dtype()),
     };
     if shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d)) != Some(data.len()) {
-        return Err(ArrayIssue::Read { key: key.to_owned(), reason: format!("{} values for shape {shape:?}", data.len()) });
+        return Err(ArrayIssue::Read {
+            key: key.to_owned(),
+            reason: format!("{} values for shape {shape:?}", data.len()),
+        });
     }
-    let data = if order == Order::Fortran && shape.len() > 1 { fortran_to_c(&data, &shape) } else { data };
+    let data = if order == Order::Fortran && shape.len() > 1 {
+        fortran_to_c(&data, &shape)
+    } else {
+        data
+    };
     Ok(Array { shape, data })
 }
 
@@ -190,14 +257,23 @@ mod tests {
     fn fortran_order_is_transposed() {
         // [[0, 1, 2], [3, 4, 5]] stored column-major.
         let f = [0.0, 3.0, 1.0, 4.0, 2.0, 5.0];
-        assert_eq!(fortran_to_c(&f, &[2, 3]), vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0]);
+        assert_eq!(
+            fortran_to_c(&f, &[2, 3]),
+            vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+        );
     }
 
     #[test]
     fn shape_patterns() {
-        let a = Array { shape: vec![4, 165], data: vec![0.0; 660] };
+        let a = Array {
+            shape: vec![4, 165],
+            data: vec![0.0; 660],
+        };
         assert!(a.check_shape("poses", &[None, Some(165)]).is_ok());
         let err = a.check_shape("poses", &[None, Some(100)]).unwrap_err();
-        assert_eq!(err.to_string(), "array `poses` has shape [4, 165], expected [N, 100]");
+        assert_eq!(
+            err.to_string(),
+            "array `poses` has shape [4, 165], expected [N, 100]"
+        );
     }
 }

@@ -84,8 +84,15 @@ impl TextGrid {
     /// parse.
     pub fn read(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|e| DataError::Read { path: path.to_path_buf(), reason: e.to_string() })?;
-        Self::parse_bytes(&bytes).map_err(|e| DataError::TextGrid { path: path.to_path_buf(), line: e.line, reason: e.reason })
+        let bytes = std::fs::read(path).map_err(|e| DataError::Read {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+        Self::parse_bytes(&bytes).map_err(|e| DataError::TextGrid {
+            path: path.to_path_buf(),
+            line: e.line,
+            reason: e.reason,
+        })
     }
 
     /// Parses the raw bytes of a TextGrid file (UTF-8 or UTF-16, see the module docs).
@@ -95,20 +102,38 @@ impl TextGrid {
 
     /// Parses TextGrid text (long or short format).
     pub fn parse(text: &str) -> std::result::Result<Self, ParseError> {
-        let mut p = Parser { tokens: tokenize(text)?, pos: 0, last_line: text.lines().count().max(1) };
+        let mut p = Parser {
+            tokens: tokenize(text)?,
+            pos: 0,
+            last_line: text.lines().count().max(1),
+        };
         let file_type = p.string("the file type")?;
         if !file_type.starts_with("ooTextFile") {
-            return Err(p.error_prev(format!("file type is \"{file_type}\", expected \"ooTextFile\"")));
+            return Err(p.error_prev(format!(
+                "file type is \"{file_type}\", expected \"ooTextFile\""
+            )));
         }
         let class = p.string("the object class")?;
         if class != "TextGrid" {
-            return Err(p.error_prev(format!("object class is \"{class}\", expected \"TextGrid\"")));
+            return Err(p.error_prev(format!(
+                "object class is \"{class}\", expected \"TextGrid\""
+            )));
         }
         let (xmin, xmax) = (p.number("xmin")?, p.number("xmax")?);
         let n_tiers = match p.next() {
-            Some(Token { value: Value::Flag(true), .. }) => p.count("the number of tiers")?,
-            Some(Token { value: Value::Flag(false), .. }) => 0,
-            _ => return Err(p.error_prev("expected <exists> or <absent> after the time range".into())),
+            Some(Token {
+                value: Value::Flag(true),
+                ..
+            }) => p.count("the number of tiers")?,
+            Some(Token {
+                value: Value::Flag(false),
+                ..
+            }) => 0,
+            _ => {
+                return Err(
+                    p.error_prev("expected <exists> or <absent> after the time range".into())
+                );
+            }
         };
         let mut tiers = Vec::with_capacity(n_tiers.min(64));
         for _ in 0..n_tiers {
@@ -127,21 +152,40 @@ impl TextGrid {
                     TierKind::Interval => {
                         let (a, b) = (p.number("interval xmin")?, p.number("interval xmax")?);
                         if b < a {
-                            return Err(p.error_prev(format!("interval ends ({b}) before it starts ({a})")));
+                            return Err(p.error_prev(format!(
+                                "interval ends ({b}) before it starts ({a})"
+                            )));
                         }
-                        Interval { xmin: a, xmax: b, text: p.string("interval text")? }
+                        Interval {
+                            xmin: a,
+                            xmax: b,
+                            text: p.string("interval text")?,
+                        }
                     }
                     TierKind::Point => {
                         let t = p.number("point time")?;
-                        Interval { xmin: t, xmax: t, text: p.string("point mark")? }
+                        Interval {
+                            xmin: t,
+                            xmax: t,
+                            text: p.string("point mark")?,
+                        }
                     }
                 };
                 intervals.push(interval);
             }
-            tiers.push(Tier { name, kind, xmin: t_min, xmax: t_max, intervals });
+            tiers.push(Tier {
+                name,
+                kind,
+                xmin: t_min,
+                xmax: t_max,
+                intervals,
+            });
         }
         if let Some(t) = p.next() {
-            return Err(ParseError { line: t.line, reason: "unexpected value after the last tier".into() });
+            return Err(ParseError {
+                line: t.line,
+                reason: "unexpected value after the last tier".into(),
+            });
         }
         Ok(TextGrid { xmin, xmax, tiers })
     }
@@ -150,10 +194,19 @@ impl TextGrid {
 /// Decodes UTF-8 / UTF-16 (BOM or zero-byte detection) into a string without BOM.
 fn decode(bytes: &[u8]) -> std::result::Result<String, ParseError> {
     let utf16 = |bytes: &[u8], little: bool| -> std::result::Result<String, ParseError> {
-        let units = bytes.chunks_exact(2).map(|c| if little { u16::from_le_bytes([c[0], c[1]]) } else { u16::from_be_bytes([c[0], c[1]]) });
+        let units = bytes.chunks_exact(2).map(|c| {
+            if little {
+                u16::from_le_bytes([c[0], c[1]])
+            } else {
+                u16::from_be_bytes([c[0], c[1]])
+            }
+        });
         char::decode_utf16(units)
             .collect::<std::result::Result<String, _>>()
-            .map_err(|e| ParseError { line: 1, reason: format!("invalid UTF-16: {e}") })
+            .map_err(|e| ParseError {
+                line: 1,
+                reason: format!("invalid UTF-16: {e}"),
+            })
     };
     match bytes {
         [0xEF, 0xBB, 0xBF, rest @ ..] => utf8(rest),
@@ -167,8 +220,14 @@ fn decode(bytes: &[u8]) -> std::result::Result<String, ParseError> {
 
 fn utf8(bytes: &[u8]) -> std::result::Result<String, ParseError> {
     std::str::from_utf8(bytes).map(str::to_owned).map_err(|e| {
-        let line = 1 + bytes[..e.valid_up_to()].iter().filter(|&&b| b == b'\n').count();
-        ParseError { line, reason: format!("invalid UTF-8: {e}") }
+        let line = 1 + bytes[..e.valid_up_to()]
+            .iter()
+            .filter(|&&b| b == b'\n')
+            .count();
+        ParseError {
+            line,
+            reason: format!("invalid UTF-8: {e}"),
+        }
     })
 }
 
@@ -216,10 +275,18 @@ fn tokenize(text: &str) -> std::result::Result<Vec<Token>, ParseError> {
                             }
                             s.push(ch);
                         }
-                        None => return Err(ParseError { line: start, reason: "unterminated string".into() }),
+                        None => {
+                            return Err(ParseError {
+                                line: start,
+                                reason: "unterminated string".into(),
+                            });
+                        }
                     }
                 }
-                tokens.push(Token { value: Value::Str(s), line: start });
+                tokens.push(Token {
+                    value: Value::Str(s),
+                    line: start,
+                });
             }
             '[' => {
                 // Array indices such as `item [1]:` or `intervals [12]:`.
@@ -250,7 +317,11 @@ fn tokenize(text: &str) -> std::result::Result<Vec<Token>, ParseError> {
                 let value = match word.as_str() {
                     "<exists>" => Some(Value::Flag(true)),
                     "<absent>" => Some(Value::Flag(false)),
-                    w => w.parse::<f64>().ok().filter(|v| v.is_finite()).map(Value::Number),
+                    w => w
+                        .parse::<f64>()
+                        .ok()
+                        .filter(|v| v.is_finite())
+                        .map(Value::Number),
                 };
                 if let Some(value) = value {
                     tokens.push(Token { value, line });
@@ -275,23 +346,43 @@ impl Parser {
     }
 
     fn error_prev(&self, reason: String) -> ParseError {
-        let line = self.tokens.get(self.pos.saturating_sub(1)).map_or(self.last_line, |t| t.line);
+        let line = self
+            .tokens
+            .get(self.pos.saturating_sub(1))
+            .map_or(self.last_line, |t| t.line);
         ParseError { line, reason }
     }
 
     fn unexpected(&self, what: &str) -> ParseError {
         let found = match self.tokens.get(self.pos.saturating_sub(1)) {
-            Some(Token { value: Value::Number(v), .. }) => format!("the number {v}"),
-            Some(Token { value: Value::Str(s), .. }) => format!("the string \"{s}\""),
-            Some(Token { value: Value::Flag(_), .. }) => "a flag".to_owned(),
-            None => return ParseError { line: self.last_line, reason: format!("unexpected end of file, expected {what}") },
+            Some(Token {
+                value: Value::Number(v),
+                ..
+            }) => format!("the number {v}"),
+            Some(Token {
+                value: Value::Str(s),
+                ..
+            }) => format!("the string \"{s}\""),
+            Some(Token {
+                value: Value::Flag(_),
+                ..
+            }) => "a flag".to_owned(),
+            None => {
+                return ParseError {
+                    line: self.last_line,
+                    reason: format!("unexpected end of file, expected {what}"),
+                };
+            }
         };
         self.error_prev(format!("expected {what}, found {found}"))
     }
 
     fn number(&mut self, what: &str) -> std::result::Result<f64, ParseError> {
         match self.next() {
-            Some(Token { value: Value::Number(v), .. }) => Ok(*v),
+            Some(Token {
+                value: Value::Number(v),
+                ..
+            }) => Ok(*v),
             _ => Err(self.unexpected(what)),
         }
     }
@@ -299,14 +390,19 @@ impl Parser {
     fn count(&mut self, what: &str) -> std::result::Result<usize, ParseError> {
         let v = self.number(what)?;
         if v < 0.0 || v.fract() != 0.0 {
-            return Err(self.error_prev(format!("{what} must be a non-negative integer, found {v}")));
+            return Err(
+                self.error_prev(format!("{what} must be a non-negative integer, found {v}"))
+            );
         }
         Ok(v as usize)
     }
 
     fn string(&mut self, what: &str) -> std::result::Result<String, ParseError> {
         match self.next() {
-            Some(Token { value: Value::Str(s), .. }) => Ok(s.clone()),
+            Some(Token {
+                value: Value::Str(s),
+                ..
+            }) => Ok(s.clone()),
             _ => Err(self.unexpected(what)),
         }
     }
@@ -388,12 +484,25 @@ Object class = "TextGrid"
         assert_eq!((tg.xmin, tg.xmax), (0.0, 2.5));
         assert_eq!(tg.tiers.len(), 2);
         let words = &tg.tiers[0];
-        assert_eq!((words.name.as_str(), words.kind), ("words", TierKind::Interval));
+        assert_eq!(
+            (words.name.as_str(), words.kind),
+            ("words", TierKind::Interval)
+        );
         let texts: Vec<&str> = words.intervals.iter().map(|i| i.text.as_str()).collect();
         assert_eq!(texts, ["", "say \"hi\"", "end"]);
-        assert_eq!((words.intervals[1].xmin, words.intervals[1].xmax), (0.8, 1.6));
+        assert_eq!(
+            (words.intervals[1].xmin, words.intervals[1].xmax),
+            (0.8, 1.6)
+        );
         assert_eq!(tg.tiers[1].kind, TierKind::Point);
-        assert_eq!(tg.tiers[1].intervals, vec![Interval { xmin: 1.25, xmax: 1.25, text: "b".into() }]);
+        assert_eq!(
+            tg.tiers[1].intervals,
+            vec![Interval {
+                xmin: 1.25,
+                xmax: 1.25,
+                text: "b".into()
+            }]
+        );
     }
 
     #[test]
@@ -431,18 +540,30 @@ Object class = "TextGrid"
     fn truncated_file_names_the_missing_value() {
         let cut = &LONG[..LONG.find("intervals [3]").unwrap()];
         let err = TextGrid::parse(cut).unwrap_err();
-        assert!(err.reason.contains("unexpected end of file, expected interval xmin"), "{err}");
+        assert!(
+            err.reason
+                .contains("unexpected end of file, expected interval xmin"),
+            "{err}"
+        );
     }
 
     #[test]
     fn wrong_header_and_bad_values() {
-        let err = TextGrid::parse("File type = \"ooBinaryFile\"\nObject class = \"TextGrid\"\n").unwrap_err();
+        let err = TextGrid::parse("File type = \"ooBinaryFile\"\nObject class = \"TextGrid\"\n")
+            .unwrap_err();
         assert_eq!(err.line, 1);
         let err = TextGrid::parse(&LONG.replace("xmax = 1.6", "xmax = 0.5")).unwrap_err();
         assert!(err.reason.contains("ends"), "{err}");
         let err = TextGrid::parse(&LONG.replace("text = \"end\"", "text = 3")).unwrap_err();
-        assert!(err.reason.contains("expected interval text, found the number 3"), "{err}");
+        assert!(
+            err.reason
+                .contains("expected interval text, found the number 3"),
+            "{err}"
+        );
         let err = TextGrid::parse(&LONG.replace("\"say \"\"hi\"\"\"", "\"open")).unwrap_err();
-        assert!(err.reason.contains("expected") || err.reason.contains("unterminated"), "{err}");
+        assert!(
+            err.reason.contains("expected") || err.reason.contains("unterminated"),
+            "{err}"
+        );
     }
 }

@@ -43,7 +43,10 @@ impl Default for Vocab {
 impl Vocab {
     /// A vocabulary holding only the special tokens.
     pub fn new() -> Self {
-        Self { word2index: HashMap::new(), index2word: SPECIAL_TOKENS.iter().map(|s| (*s).to_owned()).collect() }
+        Self {
+            word2index: HashMap::new(),
+            index2word: SPECIAL_TOKENS.iter().map(|s| (*s).to_owned()).collect(),
+        }
     }
 
     /// Number of indices in use, special tokens included (the official `n_words`).
@@ -88,8 +91,14 @@ impl Vocab {
     /// an object.
     pub fn from_json(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|e| DataError::Read { path: path.to_path_buf(), reason: e.to_string() })?;
-        Self::from_json_str(&text).map_err(|reason| DataError::Vocab { path: path.to_path_buf(), reason })
+        let text = std::fs::read_to_string(path).map_err(|e| DataError::Read {
+            path: path.to_path_buf(),
+            reason: e.to_string(),
+        })?;
+        Self::from_json_str(&text).map_err(|reason| DataError::Vocab {
+            path: path.to_path_buf(),
+            reason,
+        })
     }
 
     /// Parses the JSON form described in [`Vocab::from_json`]; the error is a description.
@@ -106,10 +115,16 @@ impl Vocab {
         }
         let mut words = Vec::with_capacity(map.len());
         for (word, index) in map {
-            let index = index.as_u64().ok_or_else(|| format!("index of `{word}` is not a non-negative integer: {index}"))?;
+            let index = index.as_u64().ok_or_else(|| {
+                format!("index of `{word}` is not a non-negative integer: {index}")
+            })?;
             match SPECIAL_TOKENS.get(index as usize) {
                 Some(&special) if special == word => {}
-                Some(&special) => return Err(format!("`{word}` has index {index}, reserved for {special}")),
+                Some(&special) => {
+                    return Err(format!(
+                        "`{word}` has index {index}, reserved for {special}"
+                    ));
+                }
                 None => words.push((word, index)),
             }
         }
@@ -123,7 +138,10 @@ impl Vocab {
                 format!("index {index} of `{word}` is out of range: {} words must use the indices 4..{end}", end - SPECIAL_TOKENS.len())
             })?;
             if std::mem::replace(&mut used[slot], true) {
-                return Err(format!("index {index} is used twice (`{}` and `{word}`)", vocab.index2word[slot]));
+                return Err(format!(
+                    "index {index} is used twice (`{}` and `{word}`)",
+                    vocab.index2word[slot]
+                ));
             }
             vocab.index2word[slot] = word.clone();
             vocab.word2index.insert(word, slot as u32);
@@ -135,8 +153,15 @@ impl Vocab {
     pub fn to_json_string(&self) -> String {
         let mut words: Vec<(&String, u32)> = self.word2index.iter().map(|(w, &i)| (w, i)).collect();
         words.sort_by_key(|&(_, i)| i);
-        let lines: Vec<String> = words.iter().map(|(w, i)| format!("  {}: {i}", serde_json::Value::String((*w).clone()))).collect();
-        if lines.is_empty() { "{}\n".to_owned() } else { format!("{{\n{}\n}}\n", lines.join(",\n")) }
+        let lines: Vec<String> = words
+            .iter()
+            .map(|(w, i)| format!("  {}: {i}", serde_json::Value::String((*w).clone())))
+            .collect();
+        if lines.is_empty() {
+            "{}\n".to_owned()
+        } else {
+            format!("{{\n{}\n}}\n", lines.join(",\n"))
+        }
     }
 
     /// Writes [`Vocab::to_json_string`] to `path`.
@@ -145,7 +170,10 @@ impl Vocab {
     /// [`DataError::Read`] naming the file if it cannot be written.
     pub fn to_json(&self, path: impl AsRef<Path>) -> Result<()> {
         let path = path.as_ref();
-        std::fs::write(path, self.to_json_string()).map_err(|e| DataError::Read { path: path.to_path_buf(), reason: format!("cannot write: {e}") })
+        std::fs::write(path, self.to_json_string()).map_err(|e| DataError::Read {
+            path: path.to_path_buf(),
+            reason: format!("cannot write: {e}"),
+        })
     }
 }
 
@@ -174,7 +202,11 @@ mod tests {
     use super::*;
 
     fn iv(xmin: f64, xmax: f64, text: &str) -> Interval {
-        Interval { xmin, xmax, text: text.into() }
+        Interval {
+            xmin,
+            xmax,
+            text: text.into(),
+        }
     }
 
     #[test]
@@ -183,7 +215,12 @@ mod tests {
         let hello = vocab.add_word("hello");
         let silence = vocab.add_word("");
         // Frame 15 is t = 0.5: on the boundary, the earlier interval wins.
-        let ivs = [iv(0.0, 0.5, ""), iv(0.5, 1.0, "hello"), iv(1.0, 1.1, " "), iv(1.1, 1.2, "Hello")];
+        let ivs = [
+            iv(0.0, 0.5, ""),
+            iv(0.5, 1.0, "hello"),
+            iv(1.0, 1.1, " "),
+            iv(1.1, 1.2, "Hello"),
+        ];
         let w = align_words(&ivs, &vocab, 40);
         assert_eq!(w[0], silence);
         assert_eq!(w[15], silence);
@@ -204,10 +241,26 @@ mod tests {
         assert_eq!(back, vocab);
         let wrapped = Vocab::from_json_str(r#"{"word2index": {"x": 4, "<PAD>": 0}}"#).unwrap();
         assert_eq!(wrapped.index("x"), 4);
-        assert!(Vocab::from_json_str(r#"{"x": 6}"#).unwrap_err().contains("out of range"));
-        assert!(Vocab::from_json_str(r#"{"": 4, "y": 4}"#).unwrap_err().contains("twice"));
-        assert!(Vocab::from_json_str(r#"{"x": 2}"#).unwrap_err().contains("reserved"));
-        assert!(Vocab::from_json_str(r#"{"x": 5, "y": 5}"#).unwrap_err().contains("twice"));
+        assert!(
+            Vocab::from_json_str(r#"{"x": 6}"#)
+                .unwrap_err()
+                .contains("out of range")
+        );
+        assert!(
+            Vocab::from_json_str(r#"{"": 4, "y": 4}"#)
+                .unwrap_err()
+                .contains("twice")
+        );
+        assert!(
+            Vocab::from_json_str(r#"{"x": 2}"#)
+                .unwrap_err()
+                .contains("reserved")
+        );
+        assert!(
+            Vocab::from_json_str(r#"{"x": 5, "y": 5}"#)
+                .unwrap_err()
+                .contains("twice")
+        );
         assert!(Vocab::from_json_str("[1]").is_err());
         assert!(Vocab::from_json_str(r#"{"x": -1}"#).is_err());
     }

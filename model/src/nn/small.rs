@@ -46,7 +46,10 @@ impl Isa {
             if std::arch::is_x86_feature_detected!("avx512f") {
                 out.push(Isa::Avx512);
             }
-            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") && std::arch::is_x86_feature_detected!("f16c") {
+            if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+                && std::arch::is_x86_feature_detected!("f16c")
+            {
                 out.push(Isa::Avx2);
             }
         }
@@ -92,11 +95,31 @@ pub unsafe fn try_run(g: &Gemm, scale: f32) -> bool {
 /// # Safety
 /// As [`super::sgemm`], and `isa` must be one of [`Isa::available`].
 pub unsafe fn try_run_with(isa: Isa, g: &Gemm, scale: f32) -> bool {
-    if g.m == 0 || g.m > isa.max_rows() || g.n == 0 || g.k == 0 || g.rhs_cs != 1 || g.rhs_rs < g.n as isize {
+    if g.m == 0
+        || g.m > isa.max_rows()
+        || g.n == 0
+        || g.k == 0
+        || g.rhs_cs != 1
+        || g.rhs_rs < g.n as isize
+    {
         return false;
     }
-    let p = Product { m: g.m, n: g.n, k: g.k, lhs: g.lhs, lhs_rs: g.lhs_rs, dst: g.dst, dst_rs: g.dst_rs, accumulate: g.accumulate, scale };
-    let w = Weight { ptr: g.rhs as *const u8, stride: g.rhs_rs as usize, half: false };
+    let p = Product {
+        m: g.m,
+        n: g.n,
+        k: g.k,
+        lhs: g.lhs,
+        lhs_rs: g.lhs_rs,
+        dst: g.dst,
+        dst_rs: g.dst_rs,
+        accumulate: g.accumulate,
+        scale,
+    };
+    let w = Weight {
+        ptr: g.rhs as *const u8,
+        stride: g.rhs_rs as usize,
+        half: false,
+    };
     // SAFETY: forwarded.
     unsafe { run(isa, &p, w) };
     true
@@ -138,7 +161,15 @@ impl HalfWeight {
 ///
 /// # Safety
 /// `lhs` and `dst` must hold the rows described; `dst` must not overlap `lhs`.
-pub unsafe fn run_half(m: usize, lhs: *const f32, lhs_rs: usize, w: &HalfWeight, dst: *mut f32, dst_rs: usize, accumulate: bool) -> bool {
+pub unsafe fn run_half(
+    m: usize,
+    lhs: *const f32,
+    lhs_rs: usize,
+    w: &HalfWeight,
+    dst: *mut f32,
+    dst_rs: usize,
+    accumulate: bool,
+) -> bool {
     match Isa::best() {
         // SAFETY: forwarded; the ISA is the CPU's.
         Some(isa) => unsafe { run_half_with(isa, m, lhs, lhs_rs, w, dst, dst_rs, accumulate) },
@@ -151,13 +182,42 @@ pub unsafe fn run_half(m: usize, lhs: *const f32, lhs_rs: usize, w: &HalfWeight,
 /// # Safety
 /// As [`run_half`], and `isa` must be one of [`Isa::available`].
 #[allow(clippy::too_many_arguments)]
-pub unsafe fn run_half_with(isa: Isa, m: usize, lhs: *const f32, lhs_rs: usize, w: &HalfWeight, dst: *mut f32, dst_rs: usize, accumulate: bool) -> bool {
+pub unsafe fn run_half_with(
+    isa: Isa,
+    m: usize,
+    lhs: *const f32,
+    lhs_rs: usize,
+    w: &HalfWeight,
+    dst: *mut f32,
+    dst_rs: usize,
+    accumulate: bool,
+) -> bool {
     if m == 0 || m > isa.max_rows() {
         return false;
     }
-    let p = Product { m, n: w.n, k: w.k, lhs, lhs_rs, dst, dst_rs, accumulate, scale: 1.0 };
+    let p = Product {
+        m,
+        n: w.n,
+        k: w.k,
+        lhs,
+        lhs_rs,
+        dst,
+        dst_rs,
+        accumulate,
+        scale: 1.0,
+    };
     // SAFETY: forwarded; the f16 rows hold `stride >= n` values.
-    unsafe { run(isa, &p, Weight { ptr: w.data.as_ptr() as *const u8, stride: w.stride, half: true }) };
+    unsafe {
+        run(
+            isa,
+            &p,
+            Weight {
+                ptr: w.data.as_ptr() as *const u8,
+                stride: w.stride,
+                half: true,
+            },
+        )
+    };
     true
 }
 
@@ -196,7 +256,13 @@ impl Weight {
     unsafe fn at(&self, kk: usize, j: usize) -> f32 {
         let i = kk * self.stride + j;
         // SAFETY: forwarded.
-        unsafe { if self.half { half::f16::from_bits(*(self.ptr as *const u16).add(i)).to_f32() } else { *(self.ptr as *const f32).add(i) } }
+        unsafe {
+            if self.half {
+                half::f16::from_bits(*(self.ptr as *const u16).add(i)).to_f32()
+            } else {
+                *(self.ptr as *const f32).add(i)
+            }
+        }
     }
 }
 
@@ -233,7 +299,11 @@ unsafe fn scalar_columns(p: &Product, w: Weight, j0: usize) {
                     acc = (*p.lhs.add(i * p.lhs_rs + kk)).mul_add(w.at(kk, j), acc);
                 }
                 let d = p.dst.add(i * p.dst_rs + j);
-                *d = if p.accumulate { p.scale.mul_add(acc, *d) } else { p.scale * acc };
+                *d = if p.accumulate {
+                    p.scale.mul_add(acc, *d)
+                } else {
+                    p.scale * acc
+                };
             }
         }
     }
@@ -288,7 +358,14 @@ mod x86 {
     }
 
     #[target_feature(enable = "avx512f")]
-    unsafe fn rows512<const V: usize>(p: &Product, w: Weight, i0: usize, j0: usize, cols: usize, r: usize) {
+    unsafe fn rows512<const V: usize>(
+        p: &Product,
+        w: Weight,
+        i0: usize,
+        j0: usize,
+        cols: usize,
+        r: usize,
+    ) {
         // SAFETY: forwarded.
         unsafe {
             match r {
@@ -308,20 +385,40 @@ mod x86 {
     /// past `cols` are masked (f32) or stay inside the padded row (f16).
     #[target_feature(enable = "avx512f")]
     #[inline]
-    unsafe fn tile512<const R: usize, const V: usize>(p: &Product, w: Weight, i0: usize, j0: usize, cols: usize) {
+    unsafe fn tile512<const R: usize, const V: usize>(
+        p: &Product,
+        w: Weight,
+        i0: usize,
+        j0: usize,
+        cols: usize,
+    ) {
         // SAFETY: forwarded.
         unsafe {
-            if w.half { tile512_of::<R, V, true>(p, w, i0, j0, cols) } else { tile512_of::<R, V, false>(p, w, i0, j0, cols) }
+            if w.half {
+                tile512_of::<R, V, true>(p, w, i0, j0, cols)
+            } else {
+                tile512_of::<R, V, false>(p, w, i0, j0, cols)
+            }
         }
     }
 
     /// [`tile512`] for f16 (`HALF`) or f32 weights.
     #[target_feature(enable = "avx512f")]
     #[inline]
-    unsafe fn tile512_of<const R: usize, const V: usize, const HALF: bool>(p: &Product, w: Weight, i0: usize, j0: usize, cols: usize) {
+    unsafe fn tile512_of<const R: usize, const V: usize, const HALF: bool>(
+        p: &Product,
+        w: Weight,
+        i0: usize,
+        j0: usize,
+        cols: usize,
+    ) {
         let masks: [__mmask16; V] = std::array::from_fn(|v| {
             let lanes = cols.saturating_sub(16 * v).min(16);
-            if lanes == 16 { 0xffff } else { ((1u32 << lanes) - 1) as __mmask16 }
+            if lanes == 16 {
+                0xffff
+            } else {
+                ((1u32 << lanes) - 1) as __mmask16
+            }
         });
         let elem = w.elem();
         let mut acc = [[_mm512_setzero_ps(); V]; R];
@@ -353,7 +450,11 @@ mod x86 {
                 let d = p.dst.add((i0 + i) * p.dst_rs + j0);
                 for v in 0..V {
                     let q = d.add(16 * v);
-                    let y = if p.accumulate { _mm512_fmadd_ps(sv, a[v], _mm512_maskz_loadu_ps(masks[v], q)) } else { _mm512_mul_ps(sv, a[v]) };
+                    let y = if p.accumulate {
+                        _mm512_fmadd_ps(sv, a[v], _mm512_maskz_loadu_ps(masks[v], q))
+                    } else {
+                        _mm512_mul_ps(sv, a[v])
+                    };
                     _mm512_mask_storeu_ps(q, masks[v], y);
                 }
             }
@@ -404,17 +505,31 @@ mod x86 {
     /// Rows `[i0, i0 + R)` times the `8 V` columns from `j0` (all inside the product).
     #[target_feature(enable = "avx2,fma,f16c")]
     #[inline]
-    unsafe fn tile256<const R: usize, const V: usize>(p: &Product, w: Weight, i0: usize, j0: usize) {
+    unsafe fn tile256<const R: usize, const V: usize>(
+        p: &Product,
+        w: Weight,
+        i0: usize,
+        j0: usize,
+    ) {
         // SAFETY: forwarded.
         unsafe {
-            if w.half { tile256_of::<R, V, true>(p, w, i0, j0) } else { tile256_of::<R, V, false>(p, w, i0, j0) }
+            if w.half {
+                tile256_of::<R, V, true>(p, w, i0, j0)
+            } else {
+                tile256_of::<R, V, false>(p, w, i0, j0)
+            }
         }
     }
 
     /// [`tile256`] for f16 (`HALF`) or f32 weights.
     #[target_feature(enable = "avx2,fma,f16c")]
     #[inline]
-    unsafe fn tile256_of<const R: usize, const V: usize, const HALF: bool>(p: &Product, w: Weight, i0: usize, j0: usize) {
+    unsafe fn tile256_of<const R: usize, const V: usize, const HALF: bool>(
+        p: &Product,
+        w: Weight,
+        i0: usize,
+        j0: usize,
+    ) {
         let elem = w.elem();
         let mut acc = [[_mm256_setzero_ps(); V]; R];
         // SAFETY (whole body): lhs rows i0..i0+R hold k values; the 8 V columns from j0
@@ -444,7 +559,11 @@ mod x86 {
                 let d = p.dst.add((i0 + i) * p.dst_rs + j0);
                 for (v, &av) in a.iter().enumerate() {
                     let q = d.add(8 * v);
-                    let y = if p.accumulate { _mm256_fmadd_ps(sv, av, _mm256_loadu_ps(q)) } else { _mm256_mul_ps(sv, av) };
+                    let y = if p.accumulate {
+                        _mm256_fmadd_ps(sv, av, _mm256_loadu_ps(q))
+                    } else {
+                        _mm256_mul_ps(sv, av)
+                    };
                     _mm256_storeu_ps(q, y);
                 }
             }

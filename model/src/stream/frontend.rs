@@ -42,7 +42,13 @@ pub struct FrontEndConfig {
 
 impl Default for FrontEndConfig {
     fn default() -> Self {
-        Self { n_fft: 512, n_mels: 40, f_min: 40.0, f_max: 7600.0, level: None }
+        Self {
+            n_fft: 512,
+            n_mels: 40,
+            f_min: 40.0,
+            f_max: 7600.0,
+            level: None,
+        }
     }
 }
 
@@ -62,7 +68,12 @@ pub struct LevelConfig {
 
 impl Default for LevelConfig {
     fn default() -> Self {
-        Self { release_db_per_s: 6.0, floor_db: -70.0, target_db: -20.0, max_gain_db: 30.0 }
+        Self {
+            release_db_per_s: 6.0,
+            floor_db: -70.0,
+            target_db: -20.0,
+            max_gain_db: 30.0,
+        }
     }
 }
 
@@ -73,7 +84,9 @@ impl LevelConfig {
         let db = 10.0 / std::f32::consts::LN_10;
         let floor = self.floor_db / db;
         let release = self.release_db_per_s / FPS as f32 / db;
-        let l = level.map_or(log_power, |l| (l - release).max(log_power)).max(floor);
+        let l = level
+            .map_or(log_power, |l| (l - release).max(log_power))
+            .max(floor);
         *level = Some(l);
         (self.target_db / db - l).min(self.max_gain_db / db)
     }
@@ -95,7 +108,10 @@ impl FrontEndConfig {
             return Err(format!("n_fft {} must be even and at least 64", self.n_fft));
         }
         if self.n_mels == 0 || !(0.0..self.f_max).contains(&self.f_min) || self.f_max > 8000.0 {
-            return Err(format!("mel bands {} over {}..{} Hz are invalid", self.n_mels, self.f_min, self.f_max));
+            return Err(format!(
+                "mel bands {} over {}..{} Hz are invalid",
+                self.n_mels, self.f_min, self.f_max
+            ));
         }
         Ok(())
     }
@@ -124,7 +140,9 @@ pub struct FrontEnd {
 
 impl std::fmt::Debug for FrontEnd {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("FrontEnd").field("cfg", &self.cfg).finish_non_exhaustive()
+        f.debug_struct("FrontEnd")
+            .field("cfg", &self.cfg)
+            .finish_non_exhaustive()
     }
 }
 
@@ -143,10 +161,17 @@ impl FrontEnd {
         let n = cfg.n_fft;
         let fft = RealFftPlanner::<f32>::new().plan_fft_forward(n);
         // Periodic Hann window.
-        let window = (0..n).map(|k| 0.5 - 0.5 * (std::f32::consts::TAU * k as f32 / n as f32).cos()).collect();
+        let window = (0..n)
+            .map(|k| 0.5 - 0.5 * (std::f32::consts::TAU * k as f32 / n as f32).cos())
+            .collect();
         let bins = n / 2 + 1;
         let (lo, hi) = (hz_to_mel(cfg.f_min), hz_to_mel(cfg.f_max));
-        let points: Vec<f32> = (0..cfg.n_mels + 2).map(|j| mel_to_hz(lo + (hi - lo) * j as f32 / (cfg.n_mels + 1) as f32) * n as f32 / SAMPLE_RATE as f32).collect();
+        let points: Vec<f32> = (0..cfg.n_mels + 2)
+            .map(|j| {
+                mel_to_hz(lo + (hi - lo) * j as f32 / (cfg.n_mels + 1) as f32) * n as f32
+                    / SAMPLE_RATE as f32
+            })
+            .collect();
         let filters = (0..cfg.n_mels)
             .map(|j| {
                 let (l, c, r) = (points[j], points[j + 1], points[j + 2]);
@@ -155,13 +180,22 @@ impl FrontEnd {
                 let w = (first..=last.max(first))
                     .map(|k| {
                         let f = k as f32;
-                        if f <= c { ((f - l) / (c - l)).max(0.0) } else { ((r - f) / (r - c)).max(0.0) }
+                        if f <= c {
+                            ((f - l) / (c - l)).max(0.0)
+                        } else {
+                            ((r - f) / (r - c)).max(0.0)
+                        }
                     })
                     .collect();
                 (first, w)
             })
             .collect();
-        Ok(Self { cfg, fft, window, filters })
+        Ok(Self {
+            cfg,
+            fft,
+            window,
+            filters,
+        })
     }
 
     /// The configuration.
@@ -173,14 +207,21 @@ impl FrontEnd {
     pub fn features(&self, samples: &[f32], out: &mut Vec<f32>) {
         let n = self.cfg.n_fft;
         debug_assert_eq!(samples.len(), n);
-        let mut input: Vec<f32> = samples.iter().zip(&self.window).map(|(x, w)| x * w).collect();
+        let mut input: Vec<f32> = samples
+            .iter()
+            .zip(&self.window)
+            .map(|(x, w)| x * w)
+            .collect();
         let mut spectrum = self.fft.make_output_vec();
         // The buffers have exactly the planned lengths, so the FFT cannot fail.
         if self.fft.process(&mut input, &mut spectrum).is_err() {
             out.extend(std::iter::repeat_n(0.0, self.cfg.dims()));
             return;
         }
-        let power: Vec<f32> = spectrum.iter().map(|c| (c.re * c.re + c.im * c.im) / n as f32).collect();
+        let power: Vec<f32> = spectrum
+            .iter()
+            .map(|c| (c.re * c.re + c.im * c.im) / n as f32)
+            .collect();
         for (first, w) in &self.filters {
             let e: f32 = w.iter().zip(&power[*first..]).map(|(a, b)| a * b).sum();
             out.push((e + 1e-8).ln());
@@ -298,9 +339,10 @@ impl FrontEndState {
         for (k, w) in window.iter_mut().enumerate() {
             let pos = centre as i64 - half as i64 + k as i64;
             if pos >= self.start as i64
-                && let Some(&v) = self.buffer.get((pos - self.start as i64) as usize) {
-                    *w = v;
-                }
+                && let Some(&v) = self.buffer.get((pos - self.start as i64) as usize)
+            {
+                *w = v;
+            }
         }
         let at = out.len();
         fe.features(&window, out);
@@ -329,7 +371,13 @@ mod tests {
     use super::*;
 
     fn speechy(n: usize) -> Vec<f32> {
-        (0..n).map(|i| ((i as f32 * 0.031).sin() * (i as f32 * 0.0007).sin() + 0.1 * (i as f32 * 0.9).cos()) * 0.3).collect()
+        (0..n)
+            .map(|i| {
+                ((i as f32 * 0.031).sin() * (i as f32 * 0.0007).sin()
+                    + 0.1 * (i as f32 * 0.9).cos())
+                    * 0.3
+            })
+            .collect()
     }
 
     #[test]
@@ -355,7 +403,10 @@ mod tests {
         let fe = FrontEnd::new(FrontEndConfig::default()).expect("front-end");
         let x = speechy(16000 * 2 + 123);
         let whole = fe.clip_features(&x);
-        assert_eq!(whole.len() as u64, frames_for_samples(x.len() as u64) * fe.config().dims() as u64);
+        assert_eq!(
+            whole.len() as u64,
+            frames_for_samples(x.len() as u64) * fe.config().dims() as u64
+        );
         for chunk in [1usize, 7, 333, 1601, 320, 1600] {
             let mut st = FrontEndState::default();
             let mut out = Vec::new();
@@ -370,7 +421,11 @@ mod tests {
 
     #[test]
     fn level_normalisation_removes_a_gain_and_keeps_chunking_invariance() {
-        let fe = FrontEnd::new(FrontEndConfig { level: Some(LevelConfig::default()), ..FrontEndConfig::default() }).expect("front-end");
+        let fe = FrontEnd::new(FrontEndConfig {
+            level: Some(LevelConfig::default()),
+            ..FrontEndConfig::default()
+        })
+        .expect("front-end");
         let x = speechy(16000 * 3);
         let quiet: Vec<f32> = x.iter().map(|v| v * 0.1).collect();
         let (a, b) = (fe.clip_features(&x), fe.clip_features(&quiet));

@@ -19,10 +19,15 @@ use candle_core::{D, DType, Device, Tensor};
 
 use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
-use crate::generator::{CodeChoice, FaceChoice, Generator, GeneratorConfig, GeneratorState, NUM_SPEAKERS, StepInput};
+use crate::generator::{
+    CodeChoice, FaceChoice, Generator, GeneratorConfig, GeneratorState, NUM_SPEAKERS, StepInput,
+};
 use crate::pipeline::{Integrator, Seed, global_input_row};
 use crate::rotation as rot;
-use crate::skeleton::{HAND_JOINTS, JAW, LOWER_JOINTS, MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, POSE_AA_DIMS, UPPER_JOINTS, scatter_joints};
+use crate::skeleton::{
+    HAND_JOINTS, JAW, LOWER_JOINTS, MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, POSE_AA_DIMS,
+    UPPER_JOINTS, scatter_joints,
+};
 use crate::stream::frontend::{FPS, FrontEnd, FrontEndState, SAMPLE_RATE, frame_centre};
 use crate::vq::{ConvStackState, Vae, VqVae};
 use crate::weights::Weights;
@@ -61,10 +66,18 @@ impl StreamModel {
     pub fn from_var_builder(cfg: StreamModelConfig, vb: candle_nn::VarBuilder) -> Result<Self> {
         cfg.validate()?;
         if !cfg.is_stream() {
-            return Err(ModelError::Config("a stream model needs a generator with `stream` options".into()));
+            return Err(ModelError::Config(
+                "a stream model needs a generator with `stream` options".into(),
+            ));
         }
         let device = vb.device().clone();
-        let front_end = FrontEnd::new(cfg.generator.stream.as_ref().map(|s| s.front_end.clone()).unwrap_or_default())?;
+        let front_end = FrontEnd::new(
+            cfg.generator
+                .stream
+                .as_ref()
+                .map(|s| s.front_end.clone())
+                .unwrap_or_default(),
+        )?;
         Ok(Self {
             generator: Generator::new(cfg.generator.clone(), vb.pp("generator"))?,
             face: VqVae::new(cfg.face, vb.pp("face"))?,
@@ -79,8 +92,14 @@ impl StreamModel {
     }
 
     /// Loads a checkpoint strictly (every tensor used, every tensor present).
-    pub fn from_weights(cfg: StreamModelConfig, weights: &Weights, device: &Device) -> Result<Self> {
-        weights.build(DType::F32, device, |vb| Self::from_var_builder(cfg, vb).map_err(|e| candle_core::Error::Msg(e.to_string())))
+    pub fn from_weights(
+        cfg: StreamModelConfig,
+        weights: &Weights,
+        device: &Device,
+    ) -> Result<Self> {
+        weights.build(DType::F32, device, |vb| {
+            Self::from_var_builder(cfg, vb).map_err(|e| candle_core::Error::Msg(e.to_string()))
+        })
     }
 
     /// Loads a checkpoint file (safetensors or PyTorch) strictly, with its configuration
@@ -112,17 +131,28 @@ impl StreamModel {
     /// Declared algorithmic latency: `(frames of audio look-ahead, extra samples)`. Frame `i`
     /// can be emitted once samples up to `frame_centre(i + frames) + samples` have arrived.
     pub fn latency(&self) -> (usize, usize) {
-        (self.generator.audio_lookahead(), self.front_end.config().lookahead_samples())
+        (
+            self.generator.audio_lookahead(),
+            self.front_end.config().lookahead_samples(),
+        )
     }
 
     /// Output smoothing ([`crate::generator::StreamOptions::smoothing`]).
     pub fn smoothing(&self) -> f32 {
-        self.cfg.generator.stream.as_ref().map_or(0.0, |s| s.smoothing.clamp(0.0, 0.99))
+        self.cfg
+            .generator
+            .stream
+            .as_ref()
+            .map_or(0.0, |s| s.smoothing.clamp(0.0, 0.99))
     }
 
     /// How body-part codes are chosen ([`CodeChoice`]).
     pub fn body_codes(&self) -> CodeChoice {
-        self.cfg.generator.stream.as_ref().map_or_else(CodeChoice::default, |s| s.body_codes)
+        self.cfg
+            .generator
+            .stream
+            .as_ref()
+            .map_or_else(CodeChoice::default, |s| s.body_codes)
     }
 
     /// The declared latency in milliseconds.
@@ -162,7 +192,14 @@ pub struct SessionConfig {
 
 impl Default for SessionConfig {
     fn default() -> Self {
-        Self { speaker: 0, intensity: 1.0, word_wait_ms: 0, vocab: Default::default(), seed: None, noise_seed: 0 }
+        Self {
+            speaker: 0,
+            intensity: 1.0,
+            word_wait_ms: 0,
+            vocab: Default::default(),
+            seed: None,
+            noise_seed: 0,
+        }
     }
 }
 
@@ -226,19 +263,32 @@ impl<'m> StreamSession<'m> {
     /// A new session at the start of a stream.
     pub fn new(model: &'m StreamModel, cfg: SessionConfig) -> Result<Self> {
         if cfg.speaker as usize >= NUM_SPEAKERS {
-            return Err(ModelError::Input(format!("speaker id {} is out of range (0..{NUM_SPEAKERS})", cfg.speaker)));
+            return Err(ModelError::Input(format!(
+                "speaker id {} is out of range (0..{NUM_SPEAKERS})",
+                cfg.speaker
+            )));
         }
         if !cfg.intensity.is_finite() || !(0.0..=2.0).contains(&cfg.intensity) {
-            return Err(ModelError::Input(format!("intensity {} must be within 0..=2", cfg.intensity)));
+            return Err(ModelError::Input(format!(
+                "intensity {} must be within 0..=2",
+                cfg.intensity
+            )));
         }
         let vocab_size = model.cfg.generator.word_index_num;
         if let Some((w, id)) = cfg.vocab.iter().find(|(_, id)| **id as usize >= vocab_size) {
-            return Err(ModelError::Input(format!("vocabulary maps `{w}` to {id}, outside the model's {vocab_size} words")));
+            return Err(ModelError::Input(format!(
+                "vocabulary maps `{w}` to {id}, outside the model's {vocab_size} words"
+            )));
         }
         let pre = model.cfg.generator.pre_frames;
         let seed = cfg.seed.clone().unwrap_or_else(|| Seed::rest(pre));
-        if seed.poses.len() < pre * POSE_AA_DIMS || seed.trans.len() < 3 * pre || seed.contacts.len() < NUM_CONTACTS * pre {
-            return Err(ModelError::Input(format!("the seed needs {pre} frames of poses, translation and contacts")));
+        if seed.poses.len() < pre * POSE_AA_DIMS
+            || seed.trans.len() < 3 * pre
+            || seed.contacts.len() < NUM_CONTACTS * pre
+        {
+            return Err(ModelError::Input(format!(
+                "the seed needs {pre} frames of poses, translation and contacts"
+            )));
         }
         let seed_rows = crate::pipeline::seed_motion(&seed, pre);
         Ok(Self {
@@ -248,7 +298,12 @@ impl<'m> StreamSession<'m> {
             flush: 0,
             encoded: VecDeque::new(),
             generator: model.generator.stream_state()?,
-            decoders: [model.face.decoder().stream_state()?, model.upper.decoder().stream_state()?, model.hands.decoder().stream_state()?, model.lower.decoder().stream_state()?],
+            decoders: [
+                model.face.decoder().stream_state()?,
+                model.upper.decoder().stream_state()?,
+                model.hands.decoder().stream_state()?,
+                model.lower.decoder().stream_state()?,
+            ],
             global_encoder: model.global.encoder().stream_state()?,
             global_decoder: model.global.decoder().stream_state()?,
             seed_rows,
@@ -256,7 +311,10 @@ impl<'m> StreamSession<'m> {
             words_until: None,
             words_released: false,
             next_frame: 0,
-            motion: MotionState::new([seed.trans[0], seed.trans[1], seed.trans[2]], model.smoothing()),
+            motion: MotionState::new(
+                [seed.trans[0], seed.trans[1], seed.trans[2]],
+                model.smoothing(),
+            ),
             noise: SamplerNoise::default(),
             finished: false,
             cfg,
@@ -285,10 +343,19 @@ impl<'m> StreamSession<'m> {
 
     /// Bytes of mutable state held (bounded; independent of the stream length).
     pub fn state_bytes(&self) -> usize {
-        let queued: usize = self.features.iter().map(|f| f.len()).sum::<usize>() + self.encoded.iter().map(|(a, b)| a.len() + b.len()).sum::<usize>();
+        let queued: usize = self.features.iter().map(|f| f.len()).sum::<usize>()
+            + self
+                .encoded
+                .iter()
+                .map(|(a, b)| a.len() + b.len())
+                .sum::<usize>();
         self.front.size_bytes()
             + self.generator.size_bytes()
-            + self.decoders.iter().map(ConvStackState::size_bytes).sum::<usize>()
+            + self
+                .decoders
+                .iter()
+                .map(ConvStackState::size_bytes)
+                .sum::<usize>()
             + self.global_encoder.size_bytes()
             + self.global_decoder.size_bytes()
             + (queued + self.seed_rows.len()) * std::mem::size_of::<f32>()
@@ -303,7 +370,9 @@ impl<'m> StreamSession<'m> {
             return Err(ModelError::Input("audio after finish".into()));
         }
         if let Some(i) = pcm.iter().position(|v| !v.is_finite()) {
-            return Err(ModelError::Input(format!("sample {i} of the chunk is not finite")));
+            return Err(ModelError::Input(format!(
+                "sample {i} of the chunk is not finite"
+            )));
         }
         let mut out = Vec::new();
         let n = self.front.push(&self.model.front_end, pcm, &mut out);
@@ -327,25 +396,42 @@ impl<'m> StreamSession<'m> {
     pub fn push_words(&mut self, words: &[Word]) -> Result<Vec<Frame>> {
         for w in words {
             if !(w.start.is_finite() && w.end.is_finite()) || w.start < 0.0 || w.end < w.start {
-                return Err(ModelError::Input(format!("word `{}` has invalid times {}..{}", w.word, w.start, w.end)));
+                return Err(ModelError::Input(format!(
+                    "word `{}` has invalid times {}..{}",
+                    w.word, w.start, w.end
+                )));
             }
         }
         // UNK (3) only exists in vocabularies of more than the special tokens.
-        let unk = if self.model.cfg.generator.word_index_num > 3 { 3 } else { 0 };
+        let unk = if self.model.cfg.generator.word_index_num > 3 {
+            3
+        } else {
+            0
+        };
         let now = self.next_frame as f64 / FPS as f64;
         let mut held = self.words.clone();
         let mut until = self.words_until;
         for w in words {
-            let id = if w.word == " " { 0 } else { self.cfg.vocab.get(&w.word).copied().unwrap_or(unk) };
+            let id = if w.word == " " {
+                0
+            } else {
+                self.cfg.vocab.get(&w.word).copied().unwrap_or(unk)
+            };
             until = Some(until.map_or(w.end, |u: f64| u.max(w.end)));
             if w.end < now {
                 continue;
             }
             let at = held.partition_point(|h| h.1 <= w.start);
-            let duplicate = held.range(..at).rev().take_while(|h| h.1 == w.start).any(|h| h.0 == id && h.2 == w.end);
+            let duplicate = held
+                .range(..at)
+                .rev()
+                .take_while(|h| h.1 == w.start)
+                .any(|h| h.0 == id && h.2 == w.end);
             if !duplicate {
                 if held.len() == MAX_PENDING_WORDS {
-                    return Err(ModelError::TooManyWords { limit: MAX_PENDING_WORDS });
+                    return Err(ModelError::TooManyWords {
+                        limit: MAX_PENDING_WORDS,
+                    });
                 }
                 held.insert(at, (id, w.start, w.end));
             }
@@ -359,13 +445,17 @@ impl<'m> StreamSession<'m> {
     pub fn set_control(&mut self, speaker: Option<u32>, intensity: Option<f32>) -> Result<()> {
         if let Some(s) = speaker {
             if s as usize >= NUM_SPEAKERS {
-                return Err(ModelError::Input(format!("speaker id {s} is out of range (0..{NUM_SPEAKERS})")));
+                return Err(ModelError::Input(format!(
+                    "speaker id {s} is out of range (0..{NUM_SPEAKERS})"
+                )));
             }
             self.cfg.speaker = s;
         }
         if let Some(i) = intensity {
             if !i.is_finite() || !(0.0..=2.0).contains(&i) {
-                return Err(ModelError::Input(format!("intensity {i} must be within 0..=2")));
+                return Err(ModelError::Input(format!(
+                    "intensity {i} must be within 0..=2"
+                )));
             }
             self.cfg.intensity = i;
         }
@@ -383,7 +473,11 @@ impl<'m> StreamSession<'m> {
     /// in over [`INTERRUPT_FRAMES`] frames from the first frame of newer audio.
     pub fn interrupt(&mut self) -> Result<Vec<Frame>> {
         let resume_at = crate::stream::frontend::frames_for_samples(self.front.received());
-        self.motion.interrupt = Some(Interrupt { step: 0, resume_at, returning: false });
+        self.motion.interrupt = Some(Interrupt {
+            step: 0,
+            resume_at,
+            returning: false,
+        });
         self.advance()
     }
 
@@ -420,7 +514,9 @@ impl<'m> StreamSession<'m> {
             return true;
         }
         let (la, extra) = self.model.latency();
-        let needed = frame_centre(self.next_frame + la as u64) + extra as u64 + self.cfg.word_wait_ms as u64 * SAMPLE_RATE / 1000;
+        let needed = frame_centre(self.next_frame + la as u64)
+            + extra as u64
+            + self.cfg.word_wait_ms as u64 * SAMPLE_RATE / 1000;
         self.front.received() >= needed
     }
 
@@ -432,16 +528,25 @@ impl<'m> StreamSession<'m> {
         while self.words.front().is_some_and(|w| w.2 < t) {
             self.words.pop_front();
         }
-        self.words.iter().take_while(|(_, s, _)| *s <= t).find(|(_, _, e)| t <= *e).map_or(0, |w| w.0)
+        self.words
+            .iter()
+            .take_while(|(_, s, _)| *s <= t)
+            .find(|(_, _, e)| t <= *e)
+            .map_or(0, |w| w.0)
     }
 }
 
 /// Advances every session as far as its input allows, batching their steps: each round runs
 /// one audio-encoder step for every session with pending features, then one generator step
 /// for every session with an encoded frame ready. Returns the new frames of each session.
-pub fn advance_sessions(model: &StreamModel, sessions: &mut [&mut StreamSession]) -> Result<Vec<Vec<Frame>>> {
+pub fn advance_sessions(
+    model: &StreamModel,
+    sessions: &mut [&mut StreamSession],
+) -> Result<Vec<Vec<Frame>>> {
     if sessions.iter().any(|s| !std::ptr::eq(s.model, model)) {
-        return Err(ModelError::Input("all sessions must belong to the model".into()));
+        return Err(ModelError::Input(
+            "all sessions must belong to the model".into(),
+        ));
     }
     let mut frames: Vec<Vec<Frame>> = vec![Vec::new(); sessions.len()];
     loop {
@@ -449,7 +554,13 @@ pub fn advance_sessions(model: &StreamModel, sessions: &mut [&mut StreamSession]
         // Audio encoders: sessions with features, then sessions flushing the look-ahead.
         for flush in [false, true] {
             let idx: Vec<usize> = (0..sessions.len())
-                .filter(|&i| if flush { sessions[i].features.is_empty() && sessions[i].flush > 0 } else { !sessions[i].features.is_empty() })
+                .filter(|&i| {
+                    if flush {
+                        sessions[i].features.is_empty() && sessions[i].flush > 0
+                    } else {
+                        !sessions[i].features.is_empty()
+                    }
+                })
                 .collect();
             if idx.is_empty() {
                 continue;
@@ -467,16 +578,22 @@ pub fn advance_sessions(model: &StreamModel, sessions: &mut [&mut StreamSession]
                     sessions[i].flush -= 1;
                 }
             }
-                    let mut states = select(sessions, &idx, |s| &mut s.generator);
-            let (face, body, ready) = model.generator.step_audio(if flush { None } else { Some(&rows) }, &mut states)?;
+            let mut states = select(sessions, &idx, |s| &mut s.generator);
+            let (face, body, ready) = model
+                .generator
+                .step_audio(if flush { None } else { Some(&rows) }, &mut states)?;
             let face = face.to_vec2::<f32>()?;
             let body = body.to_vec2::<f32>()?;
             for (k, &r) in ready.iter().enumerate() {
-                sessions[idx[r]].encoded.push_back((face[k].clone(), body[k].clone()));
+                sessions[idx[r]]
+                    .encoded
+                    .push_back((face[k].clone(), body[k].clone()));
             }
         }
         // Generator + decoders for every session with a frame ready.
-        let idx: Vec<usize> = (0..sessions.len()).filter(|&i| !sessions[i].encoded.is_empty() && sessions[i].words_ready()).collect();
+        let idx: Vec<usize> = (0..sessions.len())
+            .filter(|&i| !sessions[i].encoded.is_empty() && sessions[i].words_ready())
+            .collect();
         if !idx.is_empty() {
             progressed = true;
             let new = core_step(model, sessions, &idx)?;
@@ -491,24 +608,42 @@ pub fn advance_sessions(model: &StreamModel, sessions: &mut [&mut StreamSession]
 }
 
 /// One generator + decoder step for the sessions `idx`.
-fn core_step(model: &StreamModel, sessions: &mut [&mut StreamSession], idx: &[usize]) -> Result<Vec<Frame>> {
+fn core_step(
+    model: &StreamModel,
+    sessions: &mut [&mut StreamSession],
+    idx: &[usize],
+) -> Result<Vec<Frame>> {
     let pre = model.cfg.generator.pre_frames as u64;
-    let encoded: Vec<(Vec<f32>, Vec<f32>)> = idx.iter().map(|&i| sessions[i].encoded.pop_front().unwrap_or_default()).collect();
-    let words: Vec<u32> = idx.iter().map(|&i| {
-        let s = &mut *sessions[i];
-        s.word_at(s.next_frame)
-    }).collect();
+    let encoded: Vec<(Vec<f32>, Vec<f32>)> = idx
+        .iter()
+        .map(|&i| sessions[i].encoded.pop_front().unwrap_or_default())
+        .collect();
+    let words: Vec<u32> = idx
+        .iter()
+        .map(|&i| {
+            let s = &mut *sessions[i];
+            s.word_at(s.next_frame)
+        })
+        .collect();
     // Copies of what the step reads from the sessions, so their states can be borrowed.
     let seeds: Vec<Option<Vec<f32>>> = idx
         .iter()
         .map(|&i| {
             let (s, f) = (&sessions[i], sessions[i].next_frame);
-            (f < pre).then(|| s.seed_rows[f as usize * MOTION_DIMS..(f as usize + 1) * MOTION_DIMS].to_vec())
+            (f < pre).then(|| {
+                s.seed_rows[f as usize * MOTION_DIMS..(f as usize + 1) * MOTION_DIMS].to_vec()
+            })
         })
         .collect();
     let speakers: Vec<u32> = idx.iter().map(|&i| sessions[i].cfg.speaker).collect();
     let inputs: Vec<StepInput> = (0..idx.len())
-        .map(|k| StepInput { audio_face: &encoded[k].0, audio_body: &encoded[k].1, word: words[k], speaker: speakers[k], motion: seeds[k].as_deref() })
+        .map(|k| StepInput {
+            audio_face: &encoded[k].0,
+            audio_body: &encoded[k].1,
+            word: words[k],
+            speaker: speakers[k],
+            motion: seeds[k].as_deref(),
+        })
         .collect();
     let mut states = select(sessions, idx, |s| &mut s.generator);
     let out = model.generator.step(&inputs, &mut states)?;
@@ -523,7 +658,11 @@ fn core_step(model: &StreamModel, sessions: &mut [&mut StreamSession], idx: &[us
         })
         .collect();
     let [face_z, up_z, hd_z, lo_z] = model.part_latents(&out, &noise)?;
-    let decode = |vq: &VqVae, z: &[f32], part: usize, sessions: &mut [&mut StreamSession]| -> Result<Vec<f32>> {
+    let decode = |vq: &VqVae,
+                  z: &[f32],
+                  part: usize,
+                  sessions: &mut [&mut StreamSession]|
+     -> Result<Vec<f32>> {
         let mut st = select(sessions, idx, |s| &mut s.decoders[part]);
         Ok(vq.decoder().step_multi(z, &mut st)?)
     };
@@ -547,7 +686,13 @@ fn core_step(model: &StreamModel, sessions: &mut [&mut StreamSession], idx: &[us
         let s = &mut *sessions[i];
         let index = s.next_frame;
         s.next_frame += 1;
-        let parts = Decoded { upper: &up[k * 78..(k + 1) * 78], hands: &hd[k * 180..(k + 1) * 180], lower: &lo[k * 61..(k + 1) * 61], face: &face[k * 106..(k + 1) * 106], global: &g_out[k * 61..(k + 1) * 61] };
+        let parts = Decoded {
+            upper: &up[k * 78..(k + 1) * 78],
+            hands: &hd[k * 180..(k + 1) * 180],
+            lower: &lo[k * 61..(k + 1) * 61],
+            face: &face[k * 106..(k + 1) * 106],
+            global: &g_out[k * 61..(k + 1) * 61],
+        };
         let intensity = s.cfg.intensity;
         frames.push(s.motion.frame(index, &parts, intensity));
     }
@@ -582,17 +727,28 @@ impl StreamModel {
     /// sampler noise ([`SamplerNoise::at`]: `[3 * codes]`, or empty without noise); it is a
     /// function of the row's noise seed and frame index alone, so a row's latent does not
     /// depend on the batch or the chunking.
-    fn part_latents(&self, out: &crate::generator::GeneratorOutput, noise: &[Vec<f32>]) -> Result<[Vec<f32>; 4]> {
+    fn part_latents(
+        &self,
+        out: &crate::generator::GeneratorOutput,
+        noise: &[Vec<f32>],
+    ) -> Result<[Vec<f32>; 4]> {
         let opts = self.stream_options();
         let flat = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
-        let nearest = |vq: &VqVae, rec: &Tensor| -> Result<Vec<f32>> { flat(&vq.quantizer().get_codebook_entry(&vq.quantizer().map2index(rec)?)?) };
+        let nearest = |vq: &VqVae, rec: &Tensor| -> Result<Vec<f32>> {
+            flat(
+                &vq.quantizer()
+                    .get_codebook_entry(&vq.quantizer().map2index(rec)?)?,
+            )
+        };
         let face = match opts.face_codes {
             FaceChoice::Nearest => nearest(&self.face, &out.rec_face)?,
             FaceChoice::Continuous => flat(&out.rec_face)?,
         };
         let body = |part: usize, vq: &VqVae, cls: &Tensor, rec: &Tensor| -> Result<Vec<f32>> {
             match opts.body_codes {
-                CodeChoice::Classifier => flat(&vq.quantizer().get_codebook_entry(&cls.argmax(D::Minus1)?)?),
+                CodeChoice::Classifier => {
+                    flat(&vq.quantizer().get_codebook_entry(&cls.argmax(D::Minus1)?)?)
+                }
                 CodeChoice::Latent => nearest(vq, rec),
                 CodeChoice::Continuous => flat(rec),
                 CodeChoice::Soft => soft_latents(vq, &flat(cls)?, noise, part, opts.temperature),
@@ -610,7 +766,11 @@ impl StreamModel {
     fn stream_options(&self) -> std::borrow::Cow<'_, crate::generator::StreamOptions> {
         match &self.cfg.generator.stream {
             Some(o) => std::borrow::Cow::Borrowed(o),
-            None => std::borrow::Cow::Owned(GeneratorConfig::stream_default().stream.unwrap_or_else(|| unreachable!("the default is a stream config"))),
+            None => std::borrow::Cow::Owned(
+                GeneratorConfig::stream_default()
+                    .stream
+                    .unwrap_or_else(|| unreachable!("the default is a stream config")),
+            ),
         }
     }
 }
@@ -618,7 +778,13 @@ impl StreamModel {
 /// [`CodeChoice::Soft`]: per row, `softmax((logits + noise) / temperature)` times the
 /// codebook of body part `part` (0 upper, 1 hands, 2 lower). `logits` is `[rows, codes]`
 /// row-major; `noise[row]` is `[3 * codes]` (empty: none).
-fn soft_latents(vq: &VqVae, logits: &[f32], noise: &[Vec<f32>], part: usize, temperature: f32) -> Result<Vec<f32>> {
+fn soft_latents(
+    vq: &VqVae,
+    logits: &[f32],
+    noise: &[Vec<f32>],
+    part: usize,
+    temperature: f32,
+) -> Result<Vec<f32>> {
     let book = vq.quantizer().codebook().flatten_all()?.to_vec1::<f32>()?;
     let k = vq.quantizer().codebook().dim(0)?;
     let w = book.len() / k.max(1);
@@ -694,19 +860,32 @@ impl SamplerNoise {
         let s = off as f32 / period as f32;
         let s = s * s * (3.0 - 2.0 * s);
         let (a, b) = self.values.split_at(n);
-        a.iter().zip(b).map(|(a, b)| opts.noise * (a + (b - a) * s)).collect()
+        a.iter()
+            .zip(b)
+            .map(|(a, b)| opts.noise * (a + (b - a) * s))
+            .collect()
     }
 }
 
 impl MotionState {
     fn new(init: [f32; 3], smoothing: f32) -> Self {
-        Self { integrator: Integrator::new(init), interrupt: None, smoothing, smoothed: Vec::new() }
+        Self {
+            integrator: Integrator::new(init),
+            interrupt: None,
+            smoothing,
+            smoothed: Vec::new(),
+        }
     }
 
     /// Low-passes `p`'s rotation and face vectors into `self.smoothed` (upper, hands, leg 6D,
     /// face; a plain copy when smoothing is off or on the first frame).
     fn smooth(&mut self, p: &Decoded) {
-        let x = p.upper.iter().chain(p.hands).chain(&p.lower[..54]).chain(p.face);
+        let x = p
+            .upper
+            .iter()
+            .chain(p.hands)
+            .chain(&p.lower[..54])
+            .chain(p.face);
         let a = self.smoothing;
         if a > 0.0 && !self.smoothed.is_empty() {
             for (s, v) in self.smoothed.iter_mut().zip(x) {
@@ -724,14 +903,23 @@ impl MotionState {
         let (hands, rest) = rest.split_at(180);
         let (legs, face) = rest.split_at(54);
         let mut poses = vec![0f32; POSE_AA_DIMS];
-        for (joints, six6) in [(&UPPER_JOINTS[..], upper), (&HAND_JOINTS[..], hands), (&LOWER_JOINTS[..], legs)] {
-            let aa: Vec<f32> = six6.chunks_exact(6).flat_map(|d| rot::rot6d_to_axis_angle_stable(six(d))).collect();
+        for (joints, six6) in [
+            (&UPPER_JOINTS[..], upper),
+            (&HAND_JOINTS[..], hands),
+            (&LOWER_JOINTS[..], legs),
+        ] {
+            let aa: Vec<f32> = six6
+                .chunks_exact(6)
+                .flat_map(|d| rot::rot6d_to_axis_angle_stable(six(d)))
+                .collect();
             scatter_joints(&mut poses, joints, 3, &aa);
         }
-        poses[3 * JAW..3 * JAW + 3].copy_from_slice(&rot::rot6d_to_axis_angle_stable(six(&face[0..6])));
+        poses[3 * JAW..3 * JAW + 3]
+            .copy_from_slice(&rot::rot6d_to_axis_angle_stable(six(&face[0..6])));
         let mut expressions = face[6..6 + NUM_EXPRESSIONS].to_vec();
         // Contacts are probabilities: the regressed values are clamped to 0..=1.
-        let contacts = [raw.lower[57], raw.lower[58], raw.lower[59], raw.lower[60]].map(|c| if c.is_nan() { c } else { c.clamp(0.0, 1.0) });
+        let contacts = [raw.lower[57], raw.lower[58], raw.lower[59], raw.lower[60]]
+            .map(|c| if c.is_nan() { c } else { c.clamp(0.0, 1.0) });
         // Translation: forward Euler with the previous frame's velocity (x, z), height as is.
         let trans = self.integrator.next(raw.global);
         // Intensity and interrupt blending scale rotations (towards identity along the
@@ -745,12 +933,21 @@ impl MotionState {
                 *v *= scale;
             }
         }
-        Frame { index, time_code: frame_centre(index), poses, expressions, trans, contacts }
+        Frame {
+            index,
+            time_code: frame_centre(index),
+            poses,
+            expressions,
+            trans,
+            contacts,
+        }
     }
 
     /// Rest weight of frame `index` (0 = live motion, 1 = rest), advancing the interrupt.
     fn interrupt_weight(&mut self, index: u64) -> f32 {
-        let Some(int) = &mut self.interrupt else { return 0.0 };
+        let Some(int) = &mut self.interrupt else {
+            return 0.0;
+        };
         let ramp = INTERRUPT_FRAMES as f32;
         if !int.returning {
             int.step += 1;
@@ -794,13 +991,24 @@ impl StreamModel {
         let speakers = Tensor::full(cfg.speaker, (1, t), dev)?;
         let motion = Tensor::from_vec(motion, (1, t, MOTION_DIMS), dev)?;
         let mask = Tensor::from_vec(mask, (1, t, MOTION_DIMS), dev)?;
-        let out = self.generator.forward(&crate::generator::GeneratorInput { audio: &audio, words: &words, speakers: &speakers, motion: &motion, mask: &mask })?;
+        let out = self.generator.forward(&crate::generator::GeneratorInput {
+            audio: &audio,
+            words: &words,
+            speakers: &speakers,
+            motion: &motion,
+            mask: &mask,
+        })?;
         let mut cache = SamplerNoise::default();
-        let noise: Vec<Vec<f32>> = (0..t as u64).map(|k| cache.at(self, cfg.noise_seed, k)).collect();
+        let noise: Vec<Vec<f32>> = (0..t as u64)
+            .map(|k| cache.at(self, cfg.noise_seed, k))
+            .collect();
         let [face_z, up_z, hd_z, lo_z] = self.part_latents(&out, &noise)?;
         let dec = |vq: &VqVae, z: Vec<f32>| -> Result<Vec<f32>> {
             let w = vq.quantizer().codebook().dim(1)?;
-            Ok(vq.decode_latent(&Tensor::from_vec(z, (1, t, w), dev)?)?.flatten_all()?.to_vec1::<f32>()?)
+            Ok(vq
+                .decode_latent(&Tensor::from_vec(z, (1, t, w), dev)?)?
+                .flatten_all()?
+                .to_vec1::<f32>()?)
         };
         let face = dec(&self.face, face_z)?;
         let up = dec(&self.upper, up_z)?;
@@ -810,11 +1018,21 @@ impl StreamModel {
         for k in 0..t {
             global_input_row(&lo[k * 61..(k + 1) * 61], &mut g_in);
         }
-        let g = self.global.forward(&Tensor::from_vec(g_in, (1, t, 61), dev)?)?.flatten_all()?.to_vec1::<f32>()?;
+        let g = self
+            .global
+            .forward(&Tensor::from_vec(g_in, (1, t, 61), dev)?)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
         let mut state = session.motion.clone();
         Ok((0..t)
             .map(|k| {
-                let parts = Decoded { upper: &up[k * 78..(k + 1) * 78], hands: &hd[k * 180..(k + 1) * 180], lower: &lo[k * 61..(k + 1) * 61], face: &face[k * 106..(k + 1) * 106], global: &g[k * 61..(k + 1) * 61] };
+                let parts = Decoded {
+                    upper: &up[k * 78..(k + 1) * 78],
+                    hands: &hd[k * 180..(k + 1) * 180],
+                    lower: &lo[k * 61..(k + 1) * 61],
+                    face: &face[k * 106..(k + 1) * 106],
+                    global: &g[k * 61..(k + 1) * 61],
+                };
                 state.frame(k as u64, &parts, cfg.intensity)
             })
             .collect())
@@ -826,6 +1044,15 @@ fn six(v: &[f32]) -> [f32; 6] {
 }
 
 /// Mutable references to one part of the state of the sessions `idx` (ascending), in order.
-fn select<'a, 'm: 'a, T: 'a>(sessions: &'a mut [&mut StreamSession<'m>], idx: &[usize], part: impl Fn(&'a mut StreamSession<'m>) -> &'a mut T) -> Vec<&'a mut T> {
-    sessions.iter_mut().enumerate().filter(|(i, _)| idx.contains(i)).map(|(_, s)| part(s)).collect()
+fn select<'a, 'm: 'a, T: 'a>(
+    sessions: &'a mut [&mut StreamSession<'m>],
+    idx: &[usize],
+    part: impl Fn(&'a mut StreamSession<'m>) -> &'a mut T,
+) -> Vec<&'a mut T> {
+    sessions
+        .iter_mut()
+        .enumerate()
+        .filter(|(i, _)| idx.contains(i))
+        .map(|(_, s)| part(s))
+        .collect()
 }

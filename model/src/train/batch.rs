@@ -28,13 +28,17 @@ fn mix(mut z: u64) -> u64 {
 
 /// FNV-1a of a string, to derive streams from names.
 pub fn hash_str(s: &str) -> u64 {
-    s.bytes().fold(0xCBF2_9CE4_8422_2325, |h, b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01B3))
+    s.bytes().fold(0xCBF2_9CE4_8422_2325, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01B3)
+    })
 }
 
 impl Rng {
     /// A generator seeded with `seed`.
     pub fn new(seed: u64) -> Self {
-        Self { state: mix(seed ^ 0x9E37_79B9_7F4A_7C15) }
+        Self {
+            state: mix(seed ^ 0x9E37_79B9_7F4A_7C15),
+        }
     }
 
     /// An independent stream for `seed` and the labels `path` (e.g. `[stage, epoch]`).
@@ -108,8 +112,16 @@ impl Clip {
         let features = front_end.clip_features(&seq.audio);
         let dims = front_end.config().dims();
         let audio_frames = seq.audio.len() * 30 / 16_000;
-        let frames = seq.frames().min(audio_frames).min(max_frames.unwrap_or(usize::MAX));
-        Self { seq, features, dims, frames }
+        let frames = seq
+            .frames()
+            .min(audio_frames)
+            .min(max_frames.unwrap_or(usize::MAX));
+        Self {
+            seq,
+            features,
+            dims,
+            frames,
+        }
     }
 
     /// Number of feature rows.
@@ -142,7 +154,9 @@ pub fn window_starts(frames: Range<usize>, length: usize, stride: usize) -> Vec<
     if length == 0 || stride == 0 || frames.len() < length {
         return Vec::new();
     }
-    (frames.start..=frames.end - length).step_by(stride).collect()
+    (frames.start..=frames.end - length)
+        .step_by(stride)
+        .collect()
 }
 
 /// Per-dimension mean and standard deviation of the features of `ranges` (clip index, frame
@@ -167,7 +181,12 @@ pub fn feature_stats(clips: &[Clip], ranges: &[(usize, Range<usize>)]) -> (Vec<f
         return (vec![0.0; dims], vec![1.0; dims]);
     }
     let mean: Vec<f64> = sum.iter().map(|s| s / n as f64).collect();
-    let std = sq.iter().zip(&mean).map(|(s, m)| ((s / n as f64 - m * m).max(0.0)).sqrt()).map(|s| if s > 1e-6 { s as f32 } else { 1.0 }).collect();
+    let std = sq
+        .iter()
+        .zip(&mean)
+        .map(|(s, m)| ((s / n as f64 - m * m).max(0.0)).sqrt())
+        .map(|s| if s > 1e-6 { s as f32 } else { 1.0 })
+        .collect();
     (mean.into_iter().map(|m| m as f32).collect(), std)
 }
 
@@ -196,29 +215,47 @@ impl Batch {
     /// Assembles `windows` (each `length` frames) of `clips`. `lookahead` extra feature rows
     /// follow each window; rows past a take's end are `pad` (the features' mean, i.e. zeros
     /// once normalised, as the audio encoders pad).
-    pub fn new(clips: &[Clip], windows: &[WindowRef], length: usize, lookahead: usize, pad: &[f32], dev: &Device) -> Result<Self> {
+    pub fn new(
+        clips: &[Clip],
+        windows: &[WindowRef],
+        length: usize,
+        lookahead: usize,
+        pad: &[f32],
+        dev: &Device,
+    ) -> Result<Self> {
         let b = windows.len();
         if b == 0 || length == 0 {
             candle_core::bail!("an empty batch");
         }
         let dims = clips[windows[0].clip].dims;
         if pad.len() != dims {
-            candle_core::bail!("feature padding has {} values, features have {dims}", pad.len());
+            candle_core::bail!(
+                "feature padding has {} values, features have {dims}",
+                pad.len()
+            );
         }
         let mut parts: [Vec<f32>; 4] = Default::default();
-        let (mut motion, mut trans, mut contacts, mut audio, mut words, mut speakers) = (vec![], vec![], vec![], vec![], vec![], vec![]);
+        let (mut motion, mut trans, mut contacts, mut audio, mut words, mut speakers) =
+            (vec![], vec![], vec![], vec![], vec![], vec![]);
         for w in windows {
             let clip = &clips[w.clip];
             let r = w.start..w.start + length;
             if r.end > clip.seq.frames() {
-                candle_core::bail!("window {:?} of clip {} reaches past its {} frames", r, clip.seq.id, clip.seq.frames());
+                candle_core::bail!(
+                    "window {:?} of clip {} reaches past its {} frames",
+                    r,
+                    clip.seq.id,
+                    clip.seq.frames()
+                );
             }
             for (k, p) in Part::ALL.iter().enumerate() {
                 parts[k].extend(clip.seq.part(*p, r.clone()));
             }
             motion.extend(clip.seq.motion(r.clone()));
             trans.extend_from_slice(&clip.seq.trans[3 * r.start..3 * r.end]);
-            contacts.extend_from_slice(&clip.seq.contacts[NUM_CONTACTS * r.start..NUM_CONTACTS * r.end]);
+            contacts.extend_from_slice(
+                &clip.seq.contacts[NUM_CONTACTS * r.start..NUM_CONTACTS * r.end],
+            );
             clip.feature_rows(r.start, length + lookahead, pad, &mut audio);
             words.extend_from_slice(&clip.seq.words[r.clone()]);
             speakers.extend(std::iter::repeat_n(clip.seq.speaker_id, length));
@@ -226,7 +263,12 @@ impl Batch {
         let [pf, pu, ph, pl] = parts;
         let part = |v: Vec<f32>, p: Part| Tensor::from_vec(v, (b, length, p.vq_dims()), dev);
         Ok(Self {
-            parts: [part(pf, Part::Face)?, part(pu, Part::Upper)?, part(ph, Part::Hands)?, part(pl, Part::Lower)?],
+            parts: [
+                part(pf, Part::Face)?,
+                part(pu, Part::Upper)?,
+                part(ph, Part::Hands)?,
+                part(pl, Part::Lower)?,
+            ],
             motion: Tensor::from_vec(motion, (b, length, MOTION_DIMS), dev)?,
             trans: Tensor::from_vec(trans, (b, length, 3), dev)?,
             contacts: Tensor::from_vec(contacts, (b, length, NUM_CONTACTS), dev)?,
@@ -271,7 +313,15 @@ pub fn seed_mask(b: usize, t: usize, pre: usize, dev: &Device) -> Result<Tensor>
 /// The masked pass's mask `[b, t, 337]`: each element 1 with probability `ratio` (per
 /// element, not per frame, as the reference).
 pub fn random_mask(b: usize, t: usize, ratio: f64, rng: &mut Rng, dev: &Device) -> Result<Tensor> {
-    let m: Vec<f32> = (0..b * t * MOTION_DIMS).map(|_| if (rng.uniform() as f64) < ratio { 1.0 } else { 0.0 }).collect();
+    let m: Vec<f32> = (0..b * t * MOTION_DIMS)
+        .map(|_| {
+            if (rng.uniform() as f64) < ratio {
+                1.0
+            } else {
+                0.0
+            }
+        })
+        .collect();
     Tensor::from_vec(m, (b, t, MOTION_DIMS), dev)
 }
 
@@ -286,11 +336,12 @@ mod tests {
 
     #[test]
     fn rng_is_deterministic_and_streams_differ() {
-        let a: Vec<u64> = (0..4).map({
-            let mut r = Rng::derive(7, &[1, 2]);
-            move |_| r.next_u64()
-        })
-        .collect();
+        let a: Vec<u64> = (0..4)
+            .map({
+                let mut r = Rng::derive(7, &[1, 2]);
+                move |_| r.next_u64()
+            })
+            .collect();
         let mut r = Rng::derive(7, &[1, 2]);
         assert_eq!(a, (0..4).map(|_| r.next_u64()).collect::<Vec<_>>());
         assert_ne!(Rng::derive(7, &[1, 3]).next_u64(), a[0]);
@@ -299,7 +350,10 @@ mod tests {
         let xs: Vec<f64> = (0..n).map(|_| r.normal()).collect();
         let mean = xs.iter().sum::<f64>() / n as f64;
         let var = xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n as f64;
-        assert!(mean.abs() < 0.03 && (var - 1.0).abs() < 0.05, "{mean} {var}");
+        assert!(
+            mean.abs() < 0.03 && (var - 1.0).abs() < 0.05,
+            "{mean} {var}"
+        );
         let mut v: Vec<usize> = (0..50).collect();
         r.shuffle(&mut v);
         let mut s = v.clone();
@@ -314,10 +368,16 @@ mod tests {
         assert!(window_starts(0..63, 64, 20).is_empty());
         let dev = Device::Cpu;
         let m = seed_mask(2, 6, 4, &dev).unwrap_or_else(|e| panic!("{e}"));
-        let v = m.sum((0, 2)).and_then(|s| s.to_vec1::<f32>()).unwrap_or_else(|e| panic!("{e}"));
+        let v = m
+            .sum((0, 2))
+            .and_then(|s| s.to_vec1::<f32>())
+            .unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(v, vec![0.0, 0.0, 0.0, 0.0, 2.0 * 337.0, 2.0 * 337.0]);
         let r = random_mask(4, 64, 0.3, &mut Rng::new(1), &dev).unwrap_or_else(|e| panic!("{e}"));
-        let frac = r.mean_all().and_then(|s| s.to_scalar::<f32>()).unwrap_or_else(|e| panic!("{e}"));
+        let frac = r
+            .mean_all()
+            .and_then(|s| s.to_scalar::<f32>())
+            .unwrap_or_else(|e| panic!("{e}"));
         assert!((frac - 0.3).abs() < 0.01, "{frac}");
         assert!((mask_ratio(0, 200) - 0.05).abs() < 1e-12 && mask_ratio(400, 200) == 1.0);
     }

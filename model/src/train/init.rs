@@ -24,9 +24,20 @@ use super::batch::{Rng, hash_str};
 /// Networks initialised with the VQ-VAE rules.
 const VQ_NETWORKS: [&str; 5] = ["face", "upper", "hands", "lower", "global"];
 /// Module names of the generator's Mamba scans (`MambaScan` / `MambaModel`).
-const MAMBA_SCANS: [&str; 5] = ["face_scan", "body_scan", "upper_scan", "hands_scan", "lower_scan"];
+const MAMBA_SCANS: [&str; 5] = [
+    "face_scan",
+    "body_scan",
+    "upper_scan",
+    "hands_scan",
+    "lower_scan",
+];
 /// Module names of the generator's embedding tables.
-const EMBEDDINGS: [&str; 4] = ["text_pre_encoder_face", "text_pre_encoder_body", "speaker_encoder_face", "speaker_encoder_body"];
+const EMBEDDINGS: [&str; 4] = [
+    "text_pre_encoder_face",
+    "text_pre_encoder_body",
+    "speaker_encoder_face",
+    "speaker_encoder_body",
+];
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Rule {
@@ -46,7 +57,11 @@ fn rule(name: &str, shape: &[usize], shapes: &BTreeMap<String, Vec<usize>>) -> O
     let net = segments[0];
     let sibling_weight = shapes.get(&format!("{parent}.weight")).map(Vec::as_slice);
     let fan_in = |w: &[usize]| w[1..].iter().product::<usize>().max(1) as f64;
-    let scan = if net == "generator" { segments.iter().position(|s| MAMBA_SCANS.contains(s)) } else { None };
+    let scan = if net == "generator" {
+        segments.iter().position(|s| MAMBA_SCANS.contains(s))
+    } else {
+        None
+    };
 
     if parent.ends_with("norm") && leaf == "mean" && shape.len() == 1 {
         return Some(Rule::Const(0.0));
@@ -58,7 +73,9 @@ fn rule(name: &str, shape: &[usize], shapes: &BTreeMap<String, Vec<usize>>) -> O
         "A_log" => return Some(Rule::ALog),
         "D" if shape.len() == 1 => return Some(Rule::Const(1.0)),
         "learnable_query" => return Some(Rule::Const(0.0)),
-        "in_proj_weight" if shape.len() == 2 => return Some(Rule::Uniform((6.0 / (shape[0] + shape[1]) as f64).sqrt())),
+        "in_proj_weight" if shape.len() == 2 => {
+            return Some(Rule::Uniform((6.0 / (shape[0] + shape[1]) as f64).sqrt()));
+        }
         "in_proj_bias" => return Some(Rule::Const(0.0)),
         _ => {}
     }
@@ -71,8 +88,12 @@ fn rule(name: &str, shape: &[usize], shapes: &BTreeMap<String, Vec<usize>>) -> O
     }
     if VQ_NETWORKS.contains(&net) {
         return match (leaf, shape.len()) {
-            ("weight", 2) if parent.ends_with("quantizer.embedding") => Some(Rule::Uniform(1.0 / shape[0] as f64)),
-            ("weight", 3) => Some(Rule::Normal((2.0 / ((shape[0] + shape[1]) * shape[2]) as f64).sqrt())),
+            ("weight", 2) if parent.ends_with("quantizer.embedding") => {
+                Some(Rule::Uniform(1.0 / shape[0] as f64))
+            }
+            ("weight", 3) => Some(Rule::Normal(
+                (2.0 / ((shape[0] + shape[1]) * shape[2]) as f64).sqrt(),
+            )),
             ("bias", 1) => Some(Rule::Const(0.0)),
             _ => None,
         };
@@ -83,16 +104,30 @@ fn rule(name: &str, shape: &[usize], shapes: &BTreeMap<String, Vec<usize>>) -> O
     match (leaf, shape.len(), sibling_weight.map(<[usize]>::len)) {
         ("weight", 1, _) => Some(Rule::Const(1.0)),
         ("bias", 1, Some(1)) => Some(Rule::Const(0.0)),
-        ("bias", 1, Some(_)) if parent.ends_with("self_attn.out_proj") || parent.ends_with("multihead_attn.out_proj") => Some(Rule::Const(0.0)),
+        ("bias", 1, Some(_))
+            if parent.ends_with("self_attn.out_proj")
+                || parent.ends_with("multihead_attn.out_proj") =>
+        {
+            Some(Rule::Const(0.0))
+        }
         // Mamba's depthwise conv is a conv, not a Linear: PyTorch default.
-        ("weight" | "bias", _, Some(3)) if parent.ends_with("mixer.conv1d") => sibling_weight.map(|w| Rule::Uniform(1.0 / fan_in(w).sqrt())),
+        ("weight" | "bias", _, Some(3)) if parent.ends_with("mixer.conv1d") => {
+            sibling_weight.map(|w| Rule::Uniform(1.0 / fan_in(w).sqrt()))
+        }
         ("bias", 1, Some(2)) if scan.is_some() => Some(Rule::Const(0.0)),
-        ("weight", 2, _) if scan.is_some() && (parent.ends_with("out_proj") || parent.ends_with("fc2")) => {
+        ("weight", 2, _)
+            if scan.is_some() && (parent.ends_with("out_proj") || parent.ends_with("fc2")) =>
+        {
             let scan_prefix = segments[..=scan.unwrap_or(0)].join(".");
-            let layers: BTreeSet<&str> =
-                shapes.keys().filter_map(|k| k.strip_prefix(&format!("{scan_prefix}.layers."))).filter_map(|rest| rest.split('.').next()).collect();
+            let layers: BTreeSet<&str> = shapes
+                .keys()
+                .filter_map(|k| k.strip_prefix(&format!("{scan_prefix}.layers.")))
+                .filter_map(|rest| rest.split('.').next())
+                .collect();
             let n_layer = layers.len().max(1) as f64;
-            Some(Rule::Uniform(1.0 / fan_in(shape).sqrt() / (2.0 * n_layer).sqrt()))
+            Some(Rule::Uniform(
+                1.0 / fan_in(shape).sqrt() / (2.0 * n_layer).sqrt(),
+            ))
         }
         ("weight", 2 | 3, _) => Some(Rule::Uniform(1.0 / fan_in(shape).sqrt())),
         ("bias", 1, Some(2 | 3)) => sibling_weight.map(|w| Rule::Uniform(1.0 / fan_in(w).sqrt())),
@@ -125,14 +160,22 @@ fn draw(rule: Rule, shape: &[usize], rng: &mut Rng) -> Vec<f32> {
 /// # Errors
 /// A variable no rule covers (a new module type: add its rule here).
 pub fn init_var_map(varmap: &VarMap, seed: u64, select: impl Fn(&str) -> bool) -> Result<usize> {
-    let data = varmap.data().lock().map_err(|_| candle_core::Error::Msg("poisoned var map".into()))?;
-    let shapes: BTreeMap<String, Vec<usize>> = data.iter().map(|(k, v)| (k.clone(), v.dims().to_vec())).collect();
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| candle_core::Error::Msg("poisoned var map".into()))?;
+    let shapes: BTreeMap<String, Vec<usize>> = data
+        .iter()
+        .map(|(k, v)| (k.clone(), v.dims().to_vec()))
+        .collect();
     let mut count = 0;
     for (name, shape) in &shapes {
         if !select(name) {
             continue;
         }
-        let r = rule(name, shape, &shapes).ok_or_else(|| candle_core::Error::Msg(format!("no initialisation rule for `{name}` {shape:?}")))?;
+        let r = rule(name, shape, &shapes).ok_or_else(|| {
+            candle_core::Error::Msg(format!("no initialisation rule for `{name}` {shape:?}"))
+        })?;
         let values = draw(r, shape, &mut Rng::derive(seed, &[hash_str(name)]));
         let var = &data[name];
         var.set(&Tensor::from_vec(values, shape.as_slice(), var.device())?.to_dtype(var.dtype())?)?;

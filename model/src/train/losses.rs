@@ -53,13 +53,21 @@ pub struct LossTerms {
 impl LossTerms {
     /// Adds `weight * value` (terms of weight 0 are kept out of the graph but still reported).
     pub fn push(&mut self, name: impl Into<String>, weight: f64, value: Tensor) {
-        self.terms.push(Term { name: name.into(), weight, value });
+        self.terms.push(Term {
+            name: name.into(),
+            weight,
+            value,
+        });
     }
 
     /// Appends `other`'s terms with `prefix.` before their names and their weights scaled.
     pub fn extend_scaled(&mut self, prefix: &str, scale: f64, other: LossTerms) {
         for t in other.terms {
-            self.terms.push(Term { name: format!("{prefix}.{}", t.name), weight: t.weight * scale, value: t.value });
+            self.terms.push(Term {
+                name: format!("{prefix}.{}", t.name),
+                weight: t.weight * scale,
+                value: t.value,
+            });
         }
     }
 
@@ -81,7 +89,15 @@ impl LossTerms {
 
     /// `(name, weight * value)` of every term.
     pub fn values(&self) -> Result<Vec<(String, f32)>> {
-        self.terms.iter().map(|t| Ok((t.name.clone(), t.value.to_scalar::<f32>()? * t.weight as f32))).collect()
+        self.terms
+            .iter()
+            .map(|t| {
+                Ok((
+                    t.name.clone(),
+                    t.value.to_scalar::<f32>()? * t.weight as f32,
+                ))
+            })
+            .collect()
     }
 }
 
@@ -94,7 +110,9 @@ impl CustomOp1 for Acos {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let Some((start, end)) = layout.contiguous_offsets() else { candle_core::bail!("acos needs a contiguous input") };
+        let Some((start, end)) = layout.contiguous_offsets() else {
+            candle_core::bail!("acos needs a contiguous input")
+        };
         let out = match storage {
             CpuStorage::F32(v) => CpuStorage::F32(v[start..end].iter().map(|x| x.acos()).collect()),
             CpuStorage::F64(v) => CpuStorage::F64(v[start..end].iter().map(|x| x.acos()).collect()),
@@ -164,20 +182,46 @@ fn rotation_terms(terms: &mut LossTerms, rec6: &Tensor, gt6: &Tensor, squared: b
 
 /// The stage-1 loss of one part's VQ-VAE from its reconstruction `rec [B, T, dims]`, the
 /// ground truth `gt` and the quantizer's `embedding_loss` (codebook + commitment).
-pub fn part_vq_loss(part: Part, rec: &Tensor, gt: &Tensor, embedding_loss: &Tensor) -> Result<LossTerms> {
+pub fn part_vq_loss(
+    part: Part,
+    rec: &Tensor,
+    gt: &Tensor,
+    embedding_loss: &Tensor,
+) -> Result<LossTerms> {
     let mut terms = LossTerms::default();
     match part {
         Part::Face => {
-            rotation_terms(&mut terms, &rec.narrow(2, 0, 6)?, &gt.narrow(2, 0, 6)?, true)?;
-            let (e, e_gt) = (rec.narrow(2, 6, NUM_EXPRESSIONS)?, gt.narrow(2, 6, NUM_EXPRESSIONS)?);
+            rotation_terms(
+                &mut terms,
+                &rec.narrow(2, 0, 6)?,
+                &gt.narrow(2, 0, 6)?,
+                true,
+            )?;
+            let (e, e_gt) = (
+                rec.narrow(2, 6, NUM_EXPRESSIONS)?,
+                gt.narrow(2, 6, NUM_EXPRESSIONS)?,
+            );
             terms.push("expr", 1.0, mse(&e, &e_gt)?);
             terms.push("expr_vel", 1.0, mse(&velocity(&e)?, &velocity(&e_gt)?)?);
-            terms.push("expr_acc", 1.0, mse(&acceleration(&e)?, &acceleration(&e_gt)?)?);
+            terms.push(
+                "expr_acc",
+                1.0,
+                mse(&acceleration(&e)?, &acceleration(&e_gt)?)?,
+            );
         }
         Part::Upper | Part::Hands => rotation_terms(&mut terms, rec, gt, false)?,
         Part::Lower => {
-            rotation_terms(&mut terms, &rec.narrow(2, 0, 54)?, &gt.narrow(2, 0, 54)?, false)?;
-            terms.push("contact", 1.0, mse(&rec.narrow(2, 57, 4)?, &gt.narrow(2, 57, 4)?)?);
+            rotation_terms(
+                &mut terms,
+                &rec.narrow(2, 0, 54)?,
+                &gt.narrow(2, 0, 54)?,
+                false,
+            )?;
+            terms.push(
+                "contact",
+                1.0,
+                mse(&rec.narrow(2, 57, 4)?, &gt.narrow(2, 57, 4)?)?,
+            );
         }
     }
     terms.push("embedding", 1.0, embedding_loss.clone());
@@ -202,7 +246,10 @@ pub fn linear_velocity(x: &Tensor, dt: f64) -> Result<Tensor> {
 pub fn integrate(v: &Tensor, init: &Tensor, dt: f64) -> Result<Tensor> {
     let (b, t, c) = v.dims3()?;
     let csum = (v.narrow(1, 0, t - 1)?.cumsum(1)? * dt)?;
-    let steps = Tensor::cat(&[&Tensor::zeros((b, 1, c), v.dtype(), v.device())?, &csum], 1)?;
+    let steps = Tensor::cat(
+        &[&Tensor::zeros((b, 1, c), v.dtype(), v.device())?, &csum],
+        1,
+    )?;
     steps.broadcast_add(init)
 }
 
@@ -220,13 +267,21 @@ pub fn global_vae_loss(out: &Tensor, trans: &Tensor, contacts: &Tensor) -> Resul
     let v = Tensor::cat(&[&vx, &vz], 2)?;
     let v_gt = Tensor::cat(&[&vx_gt, &vz_gt], 2)?;
     terms.push("vel_vel", 5.0, l1(&velocity(&v)?, &velocity(&v_gt)?)?);
-    terms.push("vel_acc", 5.0, l1(&acceleration(&v)?, &acceleration(&v_gt)?)?);
+    terms.push(
+        "vel_acc",
+        5.0,
+        l1(&acceleration(&v)?, &acceleration(&v_gt)?)?,
+    );
     let init = |c: usize| trans.narrow(1, 0, 1)?.narrow(2, c, 1);
     let px = integrate(&vx, &init(0)?, DT)?;
     let pz = integrate(&vz, &init(2)?, DT)?;
     let p = Tensor::cat(&[&px, &out.narrow(2, 55, 1)?, &pz], 2)?;
     terms.push("pos_vel", 5.0, l1(&velocity(&p)?, &velocity(trans)?)?);
-    terms.push("pos_acc", 5.0, l1(&acceleration(&p)?, &acceleration(trans)?)?);
+    terms.push(
+        "pos_acc",
+        5.0,
+        l1(&acceleration(&p)?, &acceleration(trans)?)?,
+    );
     terms.push("pos", 1.0, l1(&p, trans)?);
     Ok(terms)
 }
@@ -249,13 +304,31 @@ pub fn code_nll(logits: &Tensor, index: &Tensor) -> Result<Tensor> {
 
 /// One generator pass: `latent_weight * MSE(rec_X, lat_X) + cls_weights[X] * NLL(cls_X,
 /// idx_X)` for X in face, upper, hands, lower (the order of `targets` and `cls_weights`).
-pub fn generator_pass(out: &GeneratorOutput, targets: &[PartTargets; 4], latent_weight: f64, cls_weights: [f64; 4]) -> Result<LossTerms> {
+pub fn generator_pass(
+    out: &GeneratorOutput,
+    targets: &[PartTargets; 4],
+    latent_weight: f64,
+    cls_weights: [f64; 4],
+) -> Result<LossTerms> {
     let mut terms = LossTerms::default();
-    let outputs = [(&out.rec_face, &out.cls_face), (&out.rec_upper, &out.cls_upper), (&out.rec_hands, &out.cls_hands), (&out.rec_lower, &out.cls_lower)];
+    let outputs = [
+        (&out.rec_face, &out.cls_face),
+        (&out.rec_upper, &out.cls_upper),
+        (&out.rec_hands, &out.cls_hands),
+        (&out.rec_lower, &out.cls_lower),
+    ];
     for (k, part) in Part::ALL.iter().enumerate() {
         let (rec, cls) = outputs[k];
-        terms.push(format!("latent_{}", part.name()), latent_weight, mse(rec, &targets[k].latent)?);
-        terms.push(format!("nll_{}", part.name()), cls_weights[k], code_nll(cls, &targets[k].index)?);
+        terms.push(
+            format!("latent_{}", part.name()),
+            latent_weight,
+            mse(rec, &targets[k].latent)?,
+        );
+        terms.push(
+            format!("nll_{}", part.name()),
+            cls_weights[k],
+            code_nll(cls, &targets[k].index)?,
+        );
     }
     Ok(terms)
 }
@@ -270,7 +343,9 @@ pub struct CodebookUsage {
 impl CodebookUsage {
     /// No codes seen yet, for a codebook of `codes` entries.
     pub fn new(codes: usize) -> Self {
-        Self { counts: vec![0; codes] }
+        Self {
+            counts: vec![0; codes],
+        }
     }
 
     /// Counts the code indices of `indices` (any shape, u32).
@@ -305,7 +380,13 @@ impl CodebookUsage {
         if n == 0.0 {
             return 0.0;
         }
-        let h: f64 = self.counts.iter().filter(|&&c| c > 0).map(|&c| c as f64 / n).map(|p| -p * p.ln()).sum();
+        let h: f64 = self
+            .counts
+            .iter()
+            .filter(|&&c| c > 0)
+            .map(|&c| c as f64 / n)
+            .map(|p| -p * p.ln())
+            .sum();
         h.exp()
     }
 }
@@ -339,7 +420,13 @@ mod tests {
         let (c, s) = (0.5f32.cos(), 0.5f32.sin());
         let rec = Tensor::new(&[[[c, -s, 0.0, s, c, 0.0]]], &dev).unwrap();
         let gt = Tensor::new(&[[[1f32, 0.0, 0.0, 0.0, 1.0, 0.0]]], &dev).unwrap();
-        let g = geodesic(&rotation_matrices(&rec).unwrap(), &rotation_matrices(&gt).unwrap()).unwrap().to_scalar::<f32>().unwrap();
+        let g = geodesic(
+            &rotation_matrices(&rec).unwrap(),
+            &rotation_matrices(&gt).unwrap(),
+        )
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
         assert!((g - 0.5).abs() < 1e-4, "{g}");
     }
 
@@ -347,18 +434,37 @@ mod tests {
     fn velocity_targets_and_integration() {
         let dev = Device::Cpu;
         let x = Tensor::new(&[[[0f32], [1.0], [4.0], [9.0]]], &dev).unwrap();
-        let v = linear_velocity(&x, 1.0).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let v = linear_velocity(&x, 1.0)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         assert_eq!(v, vec![1.0, 2.0, 4.0, 5.0]);
-        let p = integrate(&Tensor::new(&[[[1f32], [2.0], [3.0], [4.0]]], &dev).unwrap(), &Tensor::new(&[[[10f32]]], &dev).unwrap(), 0.5).unwrap();
-        assert_eq!(p.flatten_all().unwrap().to_vec1::<f32>().unwrap(), vec![10.0, 10.5, 11.5, 13.0]);
-        let a = acceleration(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let p = integrate(
+            &Tensor::new(&[[[1f32], [2.0], [3.0], [4.0]]], &dev).unwrap(),
+            &Tensor::new(&[[[10f32]]], &dev).unwrap(),
+            0.5,
+        )
+        .unwrap();
+        assert_eq!(
+            p.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            vec![10.0, 10.5, 11.5, 13.0]
+        );
+        let a = acceleration(&x)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
         assert_eq!(a, vec![2.0, 2.0]);
     }
 
     #[test]
     fn usage_counts() {
         let mut u = CodebookUsage::new(4);
-        u.add(&Tensor::new(&[0u32, 0, 1, 1], &Device::Cpu).unwrap()).unwrap();
+        u.add(&Tensor::new(&[0u32, 0, 1, 1], &Device::Cpu).unwrap())
+            .unwrap();
         assert_eq!((u.used(), u.dead()), (2, 2));
         assert!((u.perplexity() - 2.0).abs() < 1e-9);
     }

@@ -76,7 +76,9 @@ pub struct Stage1Options {
 
 impl Default for Stage1Options {
     fn default() -> Self {
-        Self { global_contacts: true }
+        Self {
+            global_contacts: true,
+        }
     }
 }
 
@@ -96,7 +98,11 @@ pub struct Stage1Output {
 pub fn global_input(lower: &Tensor, contacts: bool) -> Result<Tensor> {
     let (b, t, _) = lower.dims3()?;
     let zeros = Tensor::zeros((b, t, 3), lower.dtype(), lower.device())?;
-    let c = if contacts { lower.narrow(2, 57, 4)? } else { Tensor::zeros((b, t, 4), lower.dtype(), lower.device())? };
+    let c = if contacts {
+        lower.narrow(2, 57, 4)?
+    } else {
+        Tensor::zeros((b, t, 4), lower.dtype(), lower.device())?
+    };
     Tensor::cat(&[&lower.narrow(2, 0, 54)?, &zeros, &c], 2)
 }
 
@@ -111,14 +117,31 @@ pub fn stage1_loss(nets: &VqNets, batch: &Batch, opts: &Stage1Options) -> Result
         let z = vq.encode(gt)?;
         let q = vq.quantizer().forward(&z)?;
         let rec = vq.decode_latent(&q.z_q)?;
-        terms.extend_scaled(part.name(), 1.0, losses::part_vq_loss(*part, &rec, gt, &q.embedding_loss)?);
+        terms.extend_scaled(
+            part.name(),
+            1.0,
+            losses::part_vq_loss(*part, &rec, gt, &q.embedding_loss)?,
+        );
         codes.push(q.indices);
         perplexity[k] = q.perplexity.to_scalar::<f32>()?;
     }
-    let g_out = nets.global.forward(&global_input(batch.part(Part::Lower), opts.global_contacts)?)?;
-    terms.extend_scaled("global", 1.0, losses::global_vae_loss(&g_out, &batch.trans, &batch.contacts)?);
-    let codes: [Tensor; 4] = codes.try_into().map_err(|_| candle_core::Error::Msg("four parts".into()))?;
-    Ok(Stage1Output { terms, codes, perplexity })
+    let g_out = nets.global.forward(&global_input(
+        batch.part(Part::Lower),
+        opts.global_contacts,
+    )?)?;
+    terms.extend_scaled(
+        "global",
+        1.0,
+        losses::global_vae_loss(&g_out, &batch.trans, &batch.contacts)?,
+    );
+    let codes: [Tensor; 4] = codes
+        .try_into()
+        .map_err(|_| candle_core::Error::Msg("four parts".into()))?;
+    Ok(Stage1Output {
+        terms,
+        codes,
+        perplexity,
+    })
 }
 
 /// Stage-2 targets from the frozen part VQ-VAEs: per part (order of [`Part::ALL`]) the
@@ -131,7 +154,12 @@ pub fn part_targets(nets: &VqNets, batch: &Batch) -> Result<[PartTargets; 4]> {
         let latent = vq.quantizer().get_codebook_entry(&index)?.detach();
         Ok(PartTargets { index, latent })
     };
-    Ok([t(Part::Face)?, t(Part::Upper)?, t(Part::Hands)?, t(Part::Lower)?])
+    Ok([
+        t(Part::Face)?,
+        t(Part::Upper)?,
+        t(Part::Hands)?,
+        t(Part::Lower)?,
+    ])
 }
 
 /// Stage-2 options (REFERENCE §5.4).
@@ -172,7 +200,14 @@ pub fn face_motion_loss(face: &crate::vq::VqVae, rec_face: &Tensor, gt: &Tensor)
 
 impl Default for Stage2Options {
     fn default() -> Self {
-        Self { latent_weight: 3.0, seeded_cls: [0.0, 1.0, 1.0, 1.0], masked_cls: [1.0; 4], masked_passes: 2.0, mask_ratio: 0.05, face_motion_weight: 0.0 }
+        Self {
+            latent_weight: 3.0,
+            seeded_cls: [0.0, 1.0, 1.0, 1.0],
+            masked_cls: [1.0; 4],
+            masked_passes: 2.0,
+            mask_ratio: 0.05,
+            face_motion_weight: 0.0,
+        }
     }
 }
 
@@ -181,22 +216,48 @@ impl Default for Stage2Options {
 /// `opts.mask_ratio`, drawn from `rng`). Both share one speech encoding. Words are the
 /// batch's (PAD without transcripts).
 /// `face` (the frozen face VQ-VAE) is needed when `opts.face_motion_weight > 0`.
-pub fn stage2_loss(generator: &Generator, face: Option<&crate::vq::VqVae>, targets: &[PartTargets; 4], batch: &Batch, opts: &Stage2Options, rng: &mut Rng) -> Result<LossTerms> {
+pub fn stage2_loss(
+    generator: &Generator,
+    face: Option<&crate::vq::VqVae>,
+    targets: &[PartTargets; 4],
+    batch: &Batch,
+    opts: &Stage2Options,
+    rng: &mut Rng,
+) -> Result<LossTerms> {
     let (b, t) = (batch.len(), batch.frames());
     let dev = batch.motion.device();
     let pre = generator.config().pre_frames;
     let speech = generator.encode_speech(&batch.audio, &batch.words)?;
     let mut terms = LossTerms::default();
-    let seeded = generator.forward_speech(&speech, &batch.speakers, &batch.motion, &batch::seed_mask(b, t, pre, dev)?)?;
-    terms.extend_scaled("seeded", 1.0, losses::generator_pass(&seeded, targets, opts.latent_weight, opts.seeded_cls)?);
+    let seeded = generator.forward_speech(
+        &speech,
+        &batch.speakers,
+        &batch.motion,
+        &batch::seed_mask(b, t, pre, dev)?,
+    )?;
+    terms.extend_scaled(
+        "seeded",
+        1.0,
+        losses::generator_pass(&seeded, targets, opts.latent_weight, opts.seeded_cls)?,
+    );
     if opts.face_motion_weight > 0.0 {
-        let Some(face) = face else { candle_core::bail!("face_motion_weight needs the face VQ-VAE") };
-        terms.push("seeded.face_motion", opts.face_motion_weight, face_motion_loss(face, &seeded.rec_face, batch.part(Part::Face))?);
+        let Some(face) = face else {
+            candle_core::bail!("face_motion_weight needs the face VQ-VAE")
+        };
+        terms.push(
+            "seeded.face_motion",
+            opts.face_motion_weight,
+            face_motion_loss(face, &seeded.rec_face, batch.part(Part::Face))?,
+        );
     }
     if opts.masked_passes > 0.0 {
         let mask = batch::random_mask(b, t, opts.mask_ratio, rng, dev)?;
         let masked = generator.forward_speech(&speech, &batch.speakers, &batch.motion, &mask)?;
-        terms.extend_scaled("masked", opts.masked_passes, losses::generator_pass(&masked, targets, opts.latent_weight, opts.masked_cls)?);
+        terms.extend_scaled(
+            "masked",
+            opts.masked_passes,
+            losses::generator_pass(&masked, targets, opts.latent_weight, opts.masked_cls)?,
+        );
     }
     Ok(terms)
 }
@@ -204,20 +265,39 @@ pub fn stage2_loss(generator: &Generator, face: Option<&crate::vq::VqVae>, targe
 /// The whole-sequence generator input of a batch with the given mask (for evaluation code
 /// that calls [`Generator::forward`] directly).
 pub fn generator_input<'a>(batch: &'a Batch, mask: &'a Tensor) -> GeneratorInput<'a> {
-    GeneratorInput { audio: &batch.audio, words: &batch.words, speakers: &batch.speakers, motion: &batch.motion, mask }
+    GeneratorInput {
+        audio: &batch.audio,
+        words: &batch.words,
+        speakers: &batch.speakers,
+        motion: &batch.motion,
+        mask,
+    }
 }
 
 /// Dead-code revival (not in the reference, which has none): the codes of `codebook`
 /// `[K, W]` that `usage` never saw are replaced by encoder outputs drawn at random (with
 /// `rng`) from `z` `[N, W]`. Returns the new codebook and how many codes were replaced.
-pub fn revive_codes(codebook: &Tensor, usage: &losses::CodebookUsage, z: &Tensor, rng: &mut Rng) -> Result<(Tensor, usize)> {
+pub fn revive_codes(
+    codebook: &Tensor,
+    usage: &losses::CodebookUsage,
+    z: &Tensor,
+    rng: &mut Rng,
+) -> Result<(Tensor, usize)> {
     let (k, w) = codebook.dims2()?;
     let n = z.dim(0)?;
     if n == 0 || usage.counts.len() != k {
         return Ok((codebook.clone(), 0));
     }
-    let mut rows = codebook.detach().to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
-    let zs = z.detach().to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+    let mut rows = codebook
+        .detach()
+        .to_dtype(candle_core::DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let zs = z
+        .detach()
+        .to_dtype(candle_core::DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
     let mut revived = 0;
     for (code, &count) in usage.counts.iter().enumerate() {
         if count == 0 {
@@ -226,7 +306,10 @@ pub fn revive_codes(codebook: &Tensor, usage: &losses::CodebookUsage, z: &Tensor
             revived += 1;
         }
     }
-    Ok((Tensor::from_vec(rows, (k, w), codebook.device())?.to_dtype(codebook.dtype())?, revived))
+    Ok((
+        Tensor::from_vec(rows, (k, w), codebook.device())?.to_dtype(codebook.dtype())?,
+        revived,
+    ))
 }
 
 /// A reduced `stream` model of the default block structure: generator width `hidden`
@@ -240,7 +323,12 @@ pub fn small_stream_config(hidden: usize, codebook: usize) -> StreamModelConfig 
     g.motion_f = (hidden / 2).max(1);
     g.vae_codebook_size = codebook;
     g.word_dims = 16;
-    for vq in [&mut cfg.face, &mut cfg.upper, &mut cfg.hands, &mut cfg.lower] {
+    for vq in [
+        &mut cfg.face,
+        &mut cfg.upper,
+        &mut cfg.hands,
+        &mut cfg.lower,
+    ] {
         vq.width = codebook;
         vq.codebook = codebook;
     }
@@ -259,7 +347,19 @@ mod tests {
 
     fn values(varmap: &VarMap) -> Vec<(String, Vec<f32>)> {
         let data = varmap.data().lock().unwrap();
-        let mut v: Vec<(String, Vec<f32>)> = data.iter().map(|(k, t)| (k.clone(), t.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap())).collect();
+        let mut v: Vec<(String, Vec<f32>)> = data
+            .iter()
+            .map(|(k, t)| {
+                (
+                    k.clone(),
+                    t.as_tensor()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap(),
+                )
+            })
+            .collect();
         v.sort_by(|a, b| a.0.cmp(&b.0));
         v
     }
@@ -273,7 +373,11 @@ mod tests {
         let maps: Vec<VarMap> = (0..2)
             .map(|_| {
                 let vm = VarMap::new();
-                StreamModel::from_var_builder(cfg.clone(), VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+                StreamModel::from_var_builder(
+                    cfg.clone(),
+                    VarBuilder::from_varmap(&vm, DType::F32, &dev),
+                )
+                .unwrap();
                 let n = init::init_var_map(&vm, 5, |_| true).unwrap();
                 assert_eq!(n, vm.all_vars().len());
                 vm
@@ -281,15 +385,33 @@ mod tests {
             .collect();
         let (a, b) = (values(&maps[0]), values(&maps[1]));
         assert_eq!(a, b);
-        let get = |name: &str| a.iter().find(|(k, _)| k == name).map(|(_, v)| v.clone()).unwrap_or_else(|| panic!("{name}"));
+        let get = |name: &str| {
+            a.iter()
+                .find(|(k, _)| k == name)
+                .map(|(_, v)| v.clone())
+                .unwrap_or_else(|| panic!("{name}"))
+        };
         let a_log = get("generator.local_scan.face_scan.layers.0.mixer.A_log");
         assert!((a_log[1] - 2f32.ln()).abs() < 1e-6 && a_log[0] == 0.0);
-        assert!(get("generator.local_scan.upper_scan.layers.0.mixer.in_proj.weight").iter().any(|&x| x != 0.0));
+        assert!(
+            get("generator.local_scan.upper_scan.layers.0.mixer.in_proj.weight")
+                .iter()
+                .any(|&x| x != 0.0)
+        );
         assert!(get("face.encoder.main.0.bias").iter().all(|&x| x == 0.0));
-        assert!(get("generator.global_scan.out.bias").iter().any(|&x| x != 0.0));
-        assert!(get("generator.global_scan.body_scan.out.bias").iter().all(|&x| x == 0.0));
+        assert!(
+            get("generator.global_scan.out.bias")
+                .iter()
+                .any(|&x| x != 0.0)
+        );
+        assert!(
+            get("generator.global_scan.body_scan.out.bias")
+                .iter()
+                .all(|&x| x == 0.0)
+        );
         let other = VarMap::new();
-        StreamModel::from_var_builder(cfg, VarBuilder::from_varmap(&other, DType::F32, &dev)).unwrap();
+        StreamModel::from_var_builder(cfg, VarBuilder::from_varmap(&other, DType::F32, &dev))
+            .unwrap();
         init::init_var_map(&other, 6, |_| true).unwrap();
         assert_ne!(values(&other), a);
     }

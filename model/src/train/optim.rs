@@ -27,7 +27,12 @@ pub struct AdamConfig {
 impl Default for AdamConfig {
     /// The reference's stage-2 settings: lr 2.5e-4, betas (0.5, 0.999), eps 1e-8.
     fn default() -> Self {
-        Self { lr: 2.5e-4, beta1: 0.5, beta2: 0.999, eps: 1e-8 }
+        Self {
+            lr: 2.5e-4,
+            beta1: 0.5,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
     }
 }
 
@@ -54,14 +59,28 @@ impl Adam {
             })
             .collect::<Result<Vec<_>>>()?;
         slots.sort_by(|a, b| a.0.cmp(&b.0));
-        Ok(Self { cfg, slots, step: 0 })
+        Ok(Self {
+            cfg,
+            slots,
+            step: 0,
+        })
     }
 
     /// Over the variables of `varmap` whose names satisfy `select`.
-    pub fn from_var_map(varmap: &VarMap, select: impl Fn(&str) -> bool, cfg: AdamConfig) -> Result<Self> {
+    pub fn from_var_map(
+        varmap: &VarMap,
+        select: impl Fn(&str) -> bool,
+        cfg: AdamConfig,
+    ) -> Result<Self> {
         let vars = {
-            let data = varmap.data().lock().map_err(|_| candle_core::Error::Msg("poisoned var map".into()))?;
-            data.iter().filter(|(n, _)| select(n)).map(|(n, v)| (n.clone(), v.clone())).collect::<Vec<_>>()
+            let data = varmap
+                .data()
+                .lock()
+                .map_err(|_| candle_core::Error::Msg("poisoned var map".into()))?;
+            data.iter()
+                .filter(|(n, _)| select(n))
+                .map(|(n, v)| (n.clone(), v.clone()))
+                .collect::<Vec<_>>()
         };
         Self::new(vars, cfg)
     }
@@ -89,12 +108,19 @@ impl Adam {
     /// One update from `grads`.
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
         self.step += 1;
-        let AdamConfig { lr, beta1: b1, beta2: b2, eps } = self.cfg;
+        let AdamConfig {
+            lr,
+            beta1: b1,
+            beta2: b2,
+            eps,
+        } = self.cfg;
         let t = self.step as i32;
         let step_size = lr / (1.0 - b1.powi(t));
         let bc2_sqrt = (1.0 - b2.powi(t)).sqrt();
         for (_, var, m, v) in self.slots.iter_mut() {
-            let Some(g) = grads.get(var.as_tensor()) else { continue };
+            let Some(g) = grads.get(var.as_tensor()) else {
+                continue;
+            };
             let g = g.to_dtype(DType::F32)?;
             *m = ((&*m * b1)? + (&g * (1.0 - b1))?)?;
             *v = ((&*v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
@@ -113,7 +139,10 @@ impl Adam {
             map.insert(format!("adam.m.{name}"), m.clone());
             map.insert(format!("adam.v.{name}"), v.clone());
         }
-        let dev = self.slots.first().map_or(Device::Cpu, |s| s.1.device().clone());
+        let dev = self
+            .slots
+            .first()
+            .map_or(Device::Cpu, |s| s.1.device().clone());
         map.insert(STEP_KEY.into(), Tensor::new(&[self.step as i64], &dev)?);
         candle_core::safetensors::save(&map, path)
     }
@@ -121,18 +150,43 @@ impl Adam {
     /// Restores what [`Self::save`] wrote: every variable's moments must be present with its
     /// shape; extra entries are an error too (a different variable set).
     pub fn load(&mut self, path: impl AsRef<Path>) -> Result<()> {
-        let dev = self.slots.first().map_or(Device::Cpu, |s| s.1.device().clone());
+        let dev = self
+            .slots
+            .first()
+            .map_or(Device::Cpu, |s| s.1.device().clone());
         let map = candle_core::safetensors::load(path.as_ref(), &dev)?;
-        let step = map.get(STEP_KEY).ok_or_else(|| candle_core::Error::Msg(format!("{}: no `{STEP_KEY}`", path.as_ref().display())))?;
-        let step = step.flatten_all()?.to_vec1::<i64>()?.first().copied().unwrap_or(0);
+        let step = map.get(STEP_KEY).ok_or_else(|| {
+            candle_core::Error::Msg(format!("{}: no `{STEP_KEY}`", path.as_ref().display()))
+        })?;
+        let step = step
+            .flatten_all()?
+            .to_vec1::<i64>()?
+            .first()
+            .copied()
+            .unwrap_or(0);
         if map.len() != 2 * self.slots.len() + 1 {
-            candle_core::bail!("{}: {} moment tensors for {} variables", path.as_ref().display(), map.len() - 1, self.slots.len());
+            candle_core::bail!(
+                "{}: {} moment tensors for {} variables",
+                path.as_ref().display(),
+                map.len() - 1,
+                self.slots.len()
+            );
         }
         for (name, var, m, v) in self.slots.iter_mut() {
-            for (key, slot) in [(format!("adam.m.{name}"), &mut *m), (format!("adam.v.{name}"), &mut *v)] {
-                let t = map.get(&key).ok_or_else(|| candle_core::Error::Msg(format!("{}: missing `{key}`", path.as_ref().display())))?;
+            for (key, slot) in [
+                (format!("adam.m.{name}"), &mut *m),
+                (format!("adam.v.{name}"), &mut *v),
+            ] {
+                let t = map.get(&key).ok_or_else(|| {
+                    candle_core::Error::Msg(format!("{}: missing `{key}`", path.as_ref().display()))
+                })?;
                 if t.shape() != var.shape() {
-                    candle_core::bail!("{}: `{key}` has shape {:?}, the variable {:?}", path.as_ref().display(), t.shape(), var.shape());
+                    candle_core::bail!(
+                        "{}: `{key}` has shape {:?}, the variable {:?}",
+                        path.as_ref().display(),
+                        t.shape(),
+                        var.shape()
+                    );
                 }
                 *slot = t.to_dtype(DType::F32)?;
             }
@@ -145,11 +199,19 @@ impl Adam {
 /// The global L2 norm of the gradients of `vars`; when it exceeds `max_norm` every gradient
 /// is scaled by `max_norm / (norm + 1e-6)` (PyTorch's `clip_grad_norm_`). Returns the norm
 /// before clipping.
-pub fn clip_grad_norm<'a>(grads: &mut GradStore, vars: impl IntoIterator<Item = &'a Var> + Clone, max_norm: f64) -> Result<f64> {
+pub fn clip_grad_norm<'a>(
+    grads: &mut GradStore,
+    vars: impl IntoIterator<Item = &'a Var> + Clone,
+    max_norm: f64,
+) -> Result<f64> {
     let mut sq = 0f64;
     for v in vars.clone() {
         if let Some(g) = grads.get(v.as_tensor()) {
-            sq += g.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>()?;
+            sq += g
+                .to_dtype(DType::F64)?
+                .sqr()?
+                .sum_all()?
+                .to_scalar::<f64>()?;
         }
     }
     let norm = sq.sqrt();
@@ -175,8 +237,22 @@ mod tests {
     fn first_step_moves_by_lr_and_state_round_trips() {
         let dev = Device::Cpu;
         let x = Var::new(&[1f32, -2.0, 3.0], &dev).unwrap();
-        let mut opt = Adam::new(vec![("x".into(), x.clone())], AdamConfig { lr: 0.1, ..Default::default() }).unwrap();
-        let grads = x.as_tensor().sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let mut opt = Adam::new(
+            vec![("x".into(), x.clone())],
+            AdamConfig {
+                lr: 0.1,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let grads = x
+            .as_tensor()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
         opt.step(&grads).unwrap();
         let v = x.as_tensor().to_vec1::<f32>().unwrap();
         for (a, b) in v.iter().zip([0.9f32, -1.9, 2.9]) {
@@ -192,12 +268,29 @@ mod tests {
         opt2.load(&path).unwrap();
         assert_eq!(opt2.steps(), 1);
         for _ in 0..3 {
-            let g1 = x.as_tensor().sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            let g1 = x
+                .as_tensor()
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
             opt.step(&g1).unwrap();
-            let g2 = y.as_tensor().sqr().unwrap().sum_all().unwrap().backward().unwrap();
+            let g2 = y
+                .as_tensor()
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
             opt2.step(&g2).unwrap();
         }
-        assert_eq!(x.as_tensor().to_vec1::<f32>().unwrap(), y.as_tensor().to_vec1::<f32>().unwrap());
+        assert_eq!(
+            x.as_tensor().to_vec1::<f32>().unwrap(),
+            y.as_tensor().to_vec1::<f32>().unwrap()
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 
@@ -207,7 +300,10 @@ mod tests {
         let a = Var::new(&[3f32], &dev).unwrap();
         let b = Var::new(&[4f32], &dev).unwrap();
         // d/da (a^2/2) = 3, d/db = 4: norm 5.
-        let loss = ((a.as_tensor().sqr().unwrap() + b.as_tensor().sqr().unwrap()).unwrap() * 0.5).unwrap().sum_all().unwrap();
+        let loss = ((a.as_tensor().sqr().unwrap() + b.as_tensor().sqr().unwrap()).unwrap() * 0.5)
+            .unwrap()
+            .sum_all()
+            .unwrap();
         let mut grads = loss.backward().unwrap();
         let norm = clip_grad_norm(&mut grads, [&a, &b], 1.0).unwrap();
         assert!((norm - 5.0).abs() < 1e-6);

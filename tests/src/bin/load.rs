@@ -16,7 +16,9 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use clap::Parser;
 use futures_util::{SinkExt, StreamExt};
-use mambatalk_protocol::{AudioEncoding, ClientMessage, FrameBatch, ServerMessage, encode_pcm, frame_count};
+use mambatalk_protocol::{
+    AudioEncoding, ClientMessage, FrameBatch, ServerMessage, encode_pcm, frame_count,
+};
 use mambatalk_tests::start;
 use tokio_tungstenite::tungstenite::Message;
 
@@ -56,7 +58,8 @@ struct SessionResult {
 }
 
 fn read_wav(path: &PathBuf, seconds: f64) -> anyhow::Result<Vec<f32>> {
-    let mut r = hound::WavReader::open(path).with_context(|| format!("cannot open {}", path.display()))?;
+    let mut r =
+        hound::WavReader::open(path).with_context(|| format!("cannot open {}", path.display()))?;
     let spec = r.spec();
     if spec.sample_rate != 16_000 || spec.channels != 1 {
         bail!("{} must be 16 kHz mono", path.display());
@@ -66,15 +69,26 @@ fn read_wav(path: &PathBuf, seconds: f64) -> anyhow::Result<Vec<f32>> {
         hound::SampleFormat::Float => r.samples::<f32>().take(n).collect::<Result<_, _>>()?,
         hound::SampleFormat::Int => {
             let scale = 1.0 / (1u64 << (spec.bits_per_sample - 1)) as f32;
-            r.samples::<i32>().take(n).map(|s| s.map(|v| v as f32 * scale)).collect::<Result<_, _>>()?
+            r.samples::<i32>()
+                .take(n)
+                .map(|s| s.map(|v| v as f32 * scale))
+                .collect::<Result<_, _>>()?
         }
     };
     Ok(x)
 }
 
-async fn session(url: String, pcm: std::sync::Arc<Vec<f32>>, realtime: bool, delay: Duration) -> SessionResult {
+async fn session(
+    url: String,
+    pcm: std::sync::Arc<Vec<f32>>,
+    realtime: bool,
+    delay: Duration,
+) -> SessionResult {
     tokio::time::sleep(delay).await;
-    let mut res = SessionResult { expected: frame_count(pcm.len() as u64, 16_000), ..Default::default() };
+    let mut res = SessionResult {
+        expected: frame_count(pcm.len() as u64, 16_000),
+        ..Default::default()
+    };
     let (ws, _) = match tokio_tungstenite::connect_async(url.as_str()).await {
         Ok(c) => c,
         Err(e) => {
@@ -97,11 +111,19 @@ async fn session(url: String, pcm: std::sync::Arc<Vec<f32>>, realtime: bool, del
                     let due = t0 + Duration::from_millis(20 * k as u64);
                     tokio::time::sleep_until(due.into()).await;
                 }
-                if tx.send(Message::Binary(encode_pcm(chunk, AudioEncoding::PcmS16le).into())).await.is_err() {
+                if tx
+                    .send(Message::Binary(
+                        encode_pcm(chunk, AudioEncoding::PcmS16le).into(),
+                    ))
+                    .await
+                    .is_err()
+                {
                     return;
                 }
             }
-            let _ = tx.send(Message::Text(ClientMessage::End.to_json().into())).await;
+            let _ = tx
+                .send(Message::Text(ClientMessage::End.to_json().into()))
+                .await;
             // Keep the sink alive until the reader is done.
             tokio::time::sleep(Duration::from_secs(600)).await;
         })
@@ -137,7 +159,8 @@ async fn session(url: String, pcm: std::sync::Arc<Vec<f32>>, realtime: bool, del
                 next = idx + 1;
                 res.frames += 1;
                 // The audio of this instant was due at tc / 16000 s after the start.
-                res.latencies_ms.push((now - *tc as f64 / 16_000.0) * 1000.0);
+                res.latencies_ms
+                    .push((now - *tc as f64 / 16_000.0) * 1000.0);
             }
         }
     }
@@ -155,7 +178,13 @@ fn proc_cpu_ticks(pid: u32) -> Option<u64> {
 
 fn proc_rss_kib(pid: u32) -> Option<u64> {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
-    status.lines().find(|l| l.starts_with("VmRSS:"))?.split_whitespace().nth(1)?.parse().ok()
+    status
+        .lines()
+        .find(|l| l.starts_with("VmRSS:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -168,25 +197,45 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 #[tokio::main(flavor = "multi_thread", worker_threads = 1)]
 async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
-    let wav = args.wav.clone().unwrap_or_else(|| PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/data/beat2/2_scott_0_1_1.wav")));
+    let wav = args.wav.clone().unwrap_or_else(|| {
+        PathBuf::from(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/data/beat2/2_scott_0_1_1.wav"
+        ))
+    });
     let pcm = std::sync::Arc::new(read_wav(&wav, args.seconds)?);
     let mut child = None;
     let mut url = args.url.clone();
     let mut pid = args.server_pid;
     if args.spawn_server {
         let exe = std::env::current_exe()?.with_file_name("mambatalk-server");
-        let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+        let port = std::net::TcpListener::bind("127.0.0.1:0")?
+            .local_addr()?
+            .port();
         let c = tokio::process::Command::new(&exe)
-            .args(["--bind", &format!("127.0.0.1:{port}"), "--max-sessions", &args.sessions.max(1).to_string()])
+            .args([
+                "--bind",
+                &format!("127.0.0.1:{port}"),
+                "--max-sessions",
+                &args.sessions.max(1).to_string(),
+            ])
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null())
             .spawn()
-            .with_context(|| format!("cannot start {} (build it with cargo build --release -p mambatalk-server)", exe.display()))?;
+            .with_context(|| {
+                format!(
+                    "cannot start {} (build it with cargo build --release -p mambatalk-server)",
+                    exe.display()
+                )
+            })?;
         pid = c.id();
         child = Some(c);
         url = format!("ws://127.0.0.1:{port}/v1/stream");
         let deadline = Instant::now() + Duration::from_secs(30);
-        while tokio::net::TcpStream::connect(("127.0.0.1", port)).await.is_err() {
+        while tokio::net::TcpStream::connect(("127.0.0.1", port))
+            .await
+            .is_err()
+        {
             if Instant::now() > deadline {
                 bail!("server did not start");
             }
@@ -210,7 +259,14 @@ async fn main() -> anyhow::Result<()> {
         })
     });
     let tasks: Vec<_> = (0..args.sessions)
-        .map(|i| tokio::spawn(session(url.clone(), pcm.clone(), args.realtime, Duration::from_millis((i as u64 * 997) % 1000))))
+        .map(|i| {
+            tokio::spawn(session(
+                url.clone(),
+                pcm.clone(),
+                args.realtime,
+                Duration::from_millis((i as u64 * 997) % 1000),
+            ))
+        })
         .collect();
     let mut results = Vec::new();
     for t in tasks {
@@ -225,8 +281,14 @@ async fn main() -> anyhow::Result<()> {
         s.abort();
     }
     let sustained = results.iter().filter(|r| r.ok).count();
-    let lost: u64 = results.iter().map(|r| r.expected.saturating_sub(r.frames)).sum();
-    let mut lat: Vec<f64> = results.iter().flat_map(|r| r.latencies_ms.iter().copied()).collect();
+    let lost: u64 = results
+        .iter()
+        .map(|r| r.expected.saturating_sub(r.frames))
+        .sum();
+    let mut lat: Vec<f64> = results
+        .iter()
+        .flat_map(|r| r.latencies_ms.iter().copied())
+        .collect();
     lat.sort_by(f64::total_cmp);
     println!(
         "sessions {} sustained {} | emission latency p50 {:.0} ms p95 {:.0} ms p99 {:.0} ms | frames {} lost {} | server CPU {} RSS {}",
@@ -244,7 +306,10 @@ async fn main() -> anyhow::Result<()> {
         }
     );
     for (i, r) in results.iter().enumerate().filter(|(_, r)| !r.ok).take(5) {
-        println!("  session {i}: {} of {} frames, error {:?}", r.frames, r.expected, r.error);
+        println!(
+            "  session {i}: {} of {} frames, error {:?}",
+            r.frames, r.expected, r.error
+        );
     }
     if let Some(mut c) = child {
         let _ = c.start_kill();

@@ -34,11 +34,24 @@ pub fn dataset(dir: &Path) -> PathBuf {
     for sub in ["smplxflame_30", "wave16k"] {
         std::fs::create_dir_all(root.join(sub)).unwrap();
     }
-    link(&Path::new(SAMPLE_DIR).join(format!("{ID}.npz")), &root.join("smplxflame_30").join(format!("{ID}.npz")));
-    link(&Path::new(SAMPLE_DIR).join(format!("{ID}.wav")), &root.join("wave16k").join(format!("{ID}.wav")));
-    std::fs::write(root.join("train_test_split.csv"), format!("id,type\n{ID},train\n")).unwrap();
+    link(
+        &Path::new(SAMPLE_DIR).join(format!("{ID}.npz")),
+        &root.join("smplxflame_30").join(format!("{ID}.npz")),
+    );
+    link(
+        &Path::new(SAMPLE_DIR).join(format!("{ID}.wav")),
+        &root.join("wave16k").join(format!("{ID}.wav")),
+    );
+    std::fs::write(
+        root.join("train_test_split.csv"),
+        format!("id,type\n{ID},train\n"),
+    )
+    .unwrap();
     std::fs::create_dir_all(root.join("textgrid")).unwrap();
-    link(&Path::new(SAMPLE_DIR).join(format!("{ID}.TextGrid")), &root.join("textgrid").join(format!("{ID}.TextGrid")));
+    link(
+        &Path::new(SAMPLE_DIR).join(format!("{ID}.TextGrid")),
+        &root.join("textgrid").join(format!("{ID}.TextGrid")),
+    );
     root
 }
 
@@ -50,7 +63,11 @@ pub fn small_config() -> StreamModelConfig {
 /// Writes the test config as JSON under `dir`.
 pub fn config_file(dir: &Path) -> PathBuf {
     let path = dir.join("config.json");
-    std::fs::write(&path, serde_json::to_string_pretty(&small_config()).unwrap()).unwrap();
+    std::fs::write(
+        &path,
+        serde_json::to_string_pretty(&small_config()).unwrap(),
+    )
+    .unwrap();
     path
 }
 
