@@ -168,6 +168,19 @@ pub fn jaw_r(jaw: &[f64], rms: &[f64]) -> f64 {
         .fold(f64::NAN, f64::max)
 }
 
+/// The figures of stream frames against the 16 kHz mono `audio` they were made from.
+pub fn frame_figures(frames: &[crate::stream::session::Frame], audio: &[f32]) -> Figures {
+    let poses: Vec<f32> = frames
+        .iter()
+        .flat_map(|f| f.poses.iter().copied())
+        .collect();
+    let expressions: Vec<f32> = frames
+        .iter()
+        .flat_map(|f| f.expressions.iter().copied())
+        .collect();
+    figures(&poses, &expressions, audio)
+}
+
 /// The figures of `poses [T, 165]`, `expressions [T, 100]` against 16 kHz mono `audio`.
 pub fn figures(poses: &[f32], expressions: &[f32], audio: &[f32]) -> Figures {
     let t = (poses.len() / POSE_AA_DIMS).min(expressions.len() / NUM_EXPRESSIONS);

@@ -9,8 +9,8 @@
 use std::path::PathBuf;
 
 use mambatalk_model::data::textgrid::TextGrid;
-use mambatalk_model::quality::{Figures, figures, percentile, upper_angle_differences};
-use mambatalk_model::stream::session::{Frame, SessionConfig, StreamModel, StreamSession, Word};
+use mambatalk_model::quality::{Figures, frame_figures, percentile, upper_angle_differences};
+use mambatalk_model::stream::session::{Frame, SessionConfig, StreamModel, Word};
 use mambatalk_protocol::{AudioEncoding, ServerMessage};
 use mambatalk_server::resample::StreamResampler;
 use mambatalk_server::{ModelSource, config::default_model};
@@ -33,34 +33,13 @@ fn shipped() -> &'static StreamModel {
     MODEL.get_or_init(|| default_model().unwrap())
 }
 
-/// A fresh session over 16 kHz `audio`, words first, finished.
+/// A fresh session of the model over 16 kHz `audio` (its vocabulary; `words` first).
 fn generate(model: &StreamModel, audio: &[f32], words: &[Word]) -> Vec<Frame> {
-    let mut s = StreamSession::new(
-        model,
-        SessionConfig {
-            vocab: model.config().vocab_map(),
-            ..SessionConfig::default()
-        },
-    )
-    .unwrap();
-    let mut out = s.push_words(words).unwrap();
-    for c in audio.chunks(1600) {
-        out.extend(s.push_pcm(c).unwrap());
-    }
-    out.extend(s.finish().unwrap());
-    out
-}
-
-fn frame_figures(frames: &[Frame], audio: &[f32]) -> Figures {
-    let poses: Vec<f32> = frames
-        .iter()
-        .flat_map(|f| f.poses.iter().copied())
-        .collect();
-    let expr: Vec<f32> = frames
-        .iter()
-        .flat_map(|f| f.expressions.iter().copied())
-        .collect();
-    figures(&poses, &expr, audio)
+    let cfg = SessionConfig {
+        vocab: model.config().vocab_map(),
+        ..SessionConfig::default()
+    };
+    model.stream_clip(cfg, audio, words).unwrap()
 }
 
 /// The held-out audio and its words (times from the span's start).
@@ -72,16 +51,7 @@ fn held_out() -> (Vec<f32>, Vec<Word>) {
     );
     let (t0, t1) = (a as f64 / 16000.0, b as f64 / 16000.0);
     let grid = TextGrid::read(data("beat2/2_scott_0_1_1.TextGrid")).unwrap();
-    let words = grid.tiers[0]
-        .intervals
-        .iter()
-        .filter(|i| !i.text.trim().is_empty() && i.xmax > t0 && i.xmin < t1)
-        .map(|i| Word {
-            word: i.text.trim().to_lowercase(),
-            start: (i.xmin - t0).max(0.0),
-            end: (i.xmax - t0).min(t1 - t0),
-        })
-        .collect();
+    let words = Word::from_textgrid(&grid, t0, t1);
     (audio[a..b].to_vec(), words)
 }
 

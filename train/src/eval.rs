@@ -32,7 +32,7 @@ use mambatalk_model::rotation::{Mat3, rot6d_to_matrix};
 use mambatalk_model::skeleton::{
     JAW, NUM_EXPRESSIONS, NUM_JOINTS, POSE_AA_DIMS, Part, UPPER_JOINTS,
 };
-use mambatalk_model::stream::session::{Frame, SessionConfig, StreamModelConfig, StreamSession};
+use mambatalk_model::stream::session::{Frame, SessionConfig, StreamModelConfig};
 use serde::Serialize;
 
 use crate::{MODEL_FILE, build, list_ids};
@@ -419,10 +419,14 @@ fn figure_rows(
     sequences: &[mambatalk_model::data::beat2::Sequence],
     ds: &Beat2,
 ) -> Result<Vec<FigureRow>> {
-    use crate::figures::{frame_figures, generate as generate_with, textgrid_words};
     use mambatalk_model::data::textgrid::TextGrid;
     use mambatalk_model::quality::figures;
-    let vocab = nets.model.config().vocab_map();
+    use mambatalk_model::quality::frame_figures;
+    use mambatalk_model::stream::session::Word;
+    let session = SessionConfig {
+        vocab: nets.model.config().vocab_map(),
+        ..SessionConfig::default()
+    };
     let mut rows = Vec::new();
     let frames = (args.test_seconds * 30.0).round() as usize;
     for seq in sequences {
@@ -443,7 +447,7 @@ fn figure_rows(
         if tg.exists() {
             runs.push((
                 true,
-                textgrid_words(
+                Word::from_textgrid(
                     &TextGrid::read(&tg)?,
                     a0 as f64 / 16000.0,
                     a1 as f64 / 16000.0,
@@ -451,7 +455,7 @@ fn figure_rows(
             ));
         }
         for (words, w) in runs {
-            let out = generate_with(&nets.model, &vocab, audio, &w)?;
+            let out = nets.model.stream_clip(session.clone(), audio, &w)?;
             rows.push(FigureRow {
                 clip: seq.id.clone(),
                 words,
@@ -469,7 +473,7 @@ fn figure_rows(
         wavs.sort();
         for wav in wavs {
             let audio = mambatalk_model::data::wav::read_wav_16k_mono(&wav)?;
-            let out = generate_with(&nets.model, &vocab, &audio, &[])?;
+            let out = nets.model.stream_clip(session.clone(), &audio, &[])?;
             let clip = wav
                 .file_stem()
                 .and_then(|s| s.to_str())
@@ -488,13 +492,9 @@ fn figure_rows(
 
 /// A fresh session over `audio` (16 kHz), finished: every frame.
 fn generate(nets: &crate::Nets, audio: &[f32]) -> Result<Vec<Frame>> {
-    let mut session = StreamSession::new(&nets.model, SessionConfig::default())?;
-    let mut frames = Vec::new();
-    for chunk in audio.chunks(1600) {
-        frames.extend(session.push_pcm(chunk)?);
-    }
-    frames.extend(session.finish()?);
-    Ok(frames)
+    Ok(nets
+        .model
+        .stream_clip(SessionConfig::default(), audio, &[])?)
 }
 
 fn six(v: &[f32]) -> [f32; 6] {

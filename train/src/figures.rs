@@ -2,7 +2,6 @@
 //! model file on audio clips, with or without words, and of the ground truth when there is
 //! one. The figures the issue tracker, docs/TRAINING.md and the tests report.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
@@ -11,10 +10,8 @@ use clap::Parser;
 use mambatalk_model::data::textgrid::TextGrid;
 use mambatalk_model::data::wav::read_wav_16k_mono;
 use mambatalk_model::generator::{CodeChoice, FaceChoice};
-use mambatalk_model::quality::{Figures, figures};
-use mambatalk_model::stream::session::{
-    Frame, SessionConfig, StreamModel, StreamModelConfig, StreamSession, Word,
-};
+use mambatalk_model::quality::{Figures, frame_figures};
+use mambatalk_model::stream::session::{SessionConfig, StreamModel, StreamModelConfig, Word};
 use mambatalk_model::weights::Weights;
 use serde::Serialize;
 
@@ -114,63 +111,13 @@ pub fn load_model(path: &Path, args: &FiguresArgs) -> Result<StreamModel> {
     )?)
 }
 
-/// The words of a TextGrid's first tier inside `[start, end)`, shifted to start at 0.
-pub fn textgrid_words(grid: &TextGrid, start: f64, end: f64) -> Vec<Word> {
-    grid.tiers
-        .first()
-        .map(|t| {
-            t.intervals
-                .iter()
-                .filter(|i| !i.text.trim().is_empty() && i.xmax > start && i.xmin < end)
-                .map(|i| Word {
-                    word: i.text.trim().to_lowercase(),
-                    start: (i.xmin - start).max(0.0),
-                    end: (i.xmax - start).min(end - start),
-                })
-                .collect()
-        })
-        .unwrap_or_default()
-}
-
-/// A fresh session over 16 kHz `audio` with `words` sent first, finished: every frame.
-pub fn generate(
-    model: &StreamModel,
-    vocab: &HashMap<String, u32>,
-    audio: &[f32],
-    words: &[Word],
-) -> Result<Vec<Frame>> {
-    let mut session = StreamSession::new(
-        model,
-        SessionConfig {
-            vocab: vocab.clone(),
-            ..SessionConfig::default()
-        },
-    )?;
-    let mut frames = session.push_words(words)?;
-    for chunk in audio.chunks(1600) {
-        frames.extend(session.push_pcm(chunk)?);
-    }
-    frames.extend(session.finish()?);
-    Ok(frames)
-}
-
-/// The figures of `frames` against `audio`.
-pub fn frame_figures(frames: &[Frame], audio: &[f32]) -> Figures {
-    let poses: Vec<f32> = frames
-        .iter()
-        .flat_map(|f| f.poses.iter().copied())
-        .collect();
-    let expr: Vec<f32> = frames
-        .iter()
-        .flat_map(|f| f.expressions.iter().copied())
-        .collect();
-    figures(&poses, &expr, audio)
-}
-
 /// Runs `figures`: one line per clip (and per words setting).
 pub fn run_figures(args: &FiguresArgs) -> Result<Vec<ClipFigures>> {
     let model = load_model(&args.model, args)?;
-    let vocab_map = model.config().vocab_map();
+    let session = SessionConfig {
+        vocab: model.config().vocab_map(),
+        ..SessionConfig::default()
+    };
     let mut out = Vec::new();
     for wav in &args.wav {
         let audio = read_wav_16k_mono(wav).with_context(|| format!("reading {}", wav.display()))?;
@@ -191,12 +138,12 @@ pub fn run_figures(args: &FiguresArgs) -> Result<Vec<ClipFigures>> {
                 let grid = TextGrid::read(&p)?;
                 runs.push((
                     true,
-                    textgrid_words(&grid, start as f64 / 16000.0, end as f64 / 16000.0),
+                    Word::from_textgrid(&grid, start as f64 / 16000.0, end as f64 / 16000.0),
                 ));
             }
         }
         for (with_words, words) in runs {
-            let frames = generate(&model, &vocab_map, clip, &words)?;
+            let frames = model.stream_clip(session.clone(), clip, &words)?;
             let f = frame_figures(&frames, clip);
             if let Some(dir) = &args.dump {
                 std::fs::create_dir_all(dir)?;

@@ -170,6 +170,30 @@ pub struct Word {
     pub end: f64,
 }
 
+impl Word {
+    /// The spoken words of a TextGrid's first tier (BEAT2: `words`) that overlap
+    /// `[start, end)` seconds, lower-cased, with times relative to `start` and clipped to
+    /// the span (silence intervals left out).
+    pub fn from_textgrid(
+        grid: &crate::data::textgrid::TextGrid,
+        start: f64,
+        end: f64,
+    ) -> Vec<Word> {
+        let Some(tier) = grid.tiers.first() else {
+            return Vec::new();
+        };
+        tier.intervals
+            .iter()
+            .filter(|i| !i.text.trim().is_empty() && i.xmax > start && i.xmin < end)
+            .map(|i| Word {
+                word: i.text.trim().to_lowercase(),
+                start: (i.xmin - start).max(0.0),
+                end: (i.xmax - start).min(end - start),
+            })
+            .collect()
+    }
+}
+
 /// Per-session settings.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SessionConfig {
@@ -969,6 +993,24 @@ impl MotionState {
 }
 
 impl StreamModel {
+    /// A fresh session with `cfg` over a whole clip of 16 kHz `pcm`, `words` sent first, fed
+    /// in 0.1 s chunks and finished: every frame, as a live client streaming the clip gets
+    /// them (with its words, unlike [`Self::offline`]).
+    pub fn stream_clip(
+        &self,
+        cfg: SessionConfig,
+        pcm: &[f32],
+        words: &[Word],
+    ) -> Result<Vec<Frame>> {
+        let mut session = StreamSession::new(self, cfg)?;
+        let mut frames = session.push_words(words)?;
+        for chunk in pcm.chunks(SAMPLE_RATE as usize / 10) {
+            frames.extend(session.push_pcm(chunk)?);
+        }
+        frames.extend(session.finish()?);
+        Ok(frames)
+    }
+
     /// The same causal model run on a whole clip at once (no state carried, every network
     /// over the full sequence): the reference a session of any chunking must equal.
     /// `pcm` is 16 kHz mono; words are PAD (no timings).
