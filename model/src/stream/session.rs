@@ -433,35 +433,49 @@ impl<'m> StreamSession<'m> {
             0
         };
         let now = self.next_frame as f64 / FPS as f64;
-        let mut held = self.words.clone();
-        let mut until = self.words_until;
-        for w in words {
-            let id = if w.word == " " {
+        let id = |w: &Word| {
+            if w.word == " " {
                 0
             } else {
                 self.cfg.vocab.get(&w.word).copied().unwrap_or(unk)
-            };
-            until = Some(until.map_or(w.end, |u: f64| u.max(w.end)));
-            if w.end < now {
-                continue;
             }
-            let at = held.partition_point(|h| h.1 <= w.start);
-            let duplicate = held
-                .range(..at)
+        };
+        // The words that can still matter, by start (arrival order among equal starts),
+        // without those already held or repeated in the message.
+        let mut fresh: Vec<(u32, f64, f64)> = words
+            .iter()
+            .filter(|w| w.end >= now)
+            .map(|w| (id(w), w.start, w.end))
+            .collect();
+        fresh.sort_by(|a, b| a.1.total_cmp(&b.1));
+        let held = &self.words;
+        let is_held = |w: &(u32, f64, f64)| {
+            let at = held.partition_point(|h| h.1 < w.1);
+            held.range(at..).take_while(|h| h.1 == w.1).any(|h| h == w)
+        };
+        let mut kept: Vec<(u32, f64, f64)> = Vec::with_capacity(fresh.len());
+        for w in fresh {
+            let repeated = kept
+                .iter()
                 .rev()
-                .take_while(|h| h.1 == w.start)
-                .any(|h| h.0 == id && h.2 == w.end);
-            if !duplicate {
-                if held.len() == MAX_PENDING_WORDS {
-                    return Err(ModelError::TooManyWords {
-                        limit: MAX_PENDING_WORDS,
-                    });
-                }
-                held.insert(at, (id, w.start, w.end));
+                .take_while(|k| k.1 == w.1)
+                .any(|k| *k == w);
+            if !repeated && !is_held(&w) {
+                kept.push(w);
             }
         }
-        self.words = held;
-        self.words_until = until;
+        if self.words.len() + kept.len() > MAX_PENDING_WORDS {
+            return Err(ModelError::TooManyWords {
+                limit: MAX_PENDING_WORDS,
+            });
+        }
+        for w in kept {
+            let at = self.words.partition_point(|h| h.1 <= w.1);
+            self.words.insert(at, w);
+        }
+        if let Some(end) = words.iter().map(|w| w.end).reduce(f64::max) {
+            self.words_until = Some(self.words_until.map_or(end, |u| u.max(end)));
+        }
         self.advance()
     }
 
