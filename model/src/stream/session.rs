@@ -54,6 +54,9 @@ pub struct StreamModel {
     lower: VqVae,
     global: Vae,
     front_end: FrontEnd,
+    /// The upper, hands and lower codebooks as `[codes * width]` rows, read once for
+    /// [`CodeChoice::Soft`] (which weights every row at every step).
+    books: [Vec<f32>; 3],
     device: Device,
 }
 
@@ -78,12 +81,26 @@ impl StreamModel {
                 .map(|s| s.front_end.clone())
                 .unwrap_or_default(),
         )?;
+        let (upper, hands, lower) = (
+            VqVae::new(cfg.upper, vb.pp("upper"))?,
+            VqVae::new(cfg.hands, vb.pp("hands"))?,
+            VqVae::new(cfg.lower, vb.pp("lower"))?,
+        );
+        let book = |vq: &VqVae| -> Result<Vec<f32>> {
+            Ok(vq
+                .quantizer()
+                .codebook()
+                .to_dtype(DType::F32)?
+                .flatten_all()?
+                .to_vec1::<f32>()?)
+        };
         Ok(Self {
             generator: Generator::new(cfg.generator.clone(), vb.pp("generator"))?,
             face: VqVae::new(cfg.face, vb.pp("face"))?,
-            upper: VqVae::new(cfg.upper, vb.pp("upper"))?,
-            hands: VqVae::new(cfg.hands, vb.pp("hands"))?,
-            lower: VqVae::new(cfg.lower, vb.pp("lower"))?,
+            books: [book(&upper)?, book(&hands)?, book(&lower)?],
+            upper,
+            hands,
+            lower,
             global: Vae::new(cfg.global, vb.pp("global"))?,
             front_end,
             cfg,
@@ -789,7 +806,13 @@ impl StreamModel {
                 }
                 CodeChoice::Latent => nearest(vq, rec),
                 CodeChoice::Continuous => flat(rec),
-                CodeChoice::Soft => soft_latents(vq, &flat(cls)?, noise, part, opts.temperature),
+                CodeChoice::Soft => Ok(soft_latents(
+                    &self.books[part],
+                    &flat(cls)?,
+                    noise,
+                    part,
+                    opts.temperature,
+                )),
             }
         };
         Ok([
@@ -813,18 +836,17 @@ impl StreamModel {
     }
 }
 
-/// [`CodeChoice::Soft`]: per row, `softmax((logits + noise) / temperature)` times the
-/// codebook of body part `part` (0 upper, 1 hands, 2 lower). `logits` is `[rows, codes]`
-/// row-major; `noise[row]` is `[3 * codes]` (empty: none).
+/// [`CodeChoice::Soft`]: per row, `softmax((logits + noise) / temperature)` times `book`
+/// (`[codes * width]`, the codebook of body part `part`: 0 upper, 1 hands, 2 lower).
+/// `logits` is `[rows, codes]` row-major; `noise[row]` is `[3 * codes]` (empty: none).
 fn soft_latents(
-    vq: &VqVae,
+    book: &[f32],
     logits: &[f32],
     noise: &[Vec<f32>],
     part: usize,
     temperature: f32,
-) -> Result<Vec<f32>> {
-    let book = vq.quantizer().codebook().flatten_all()?.to_vec1::<f32>()?;
-    let k = vq.quantizer().codebook().dim(0)?;
+) -> Vec<f32> {
+    let k = logits.len() / noise.len().max(1);
     let w = book.len() / k.max(1);
     let temp = temperature.max(1e-3);
     let mut out = vec![0f32; noise.len() * w];
@@ -851,7 +873,7 @@ fn soft_latents(
             }
         }
     }
-    Ok(out)
+    out
 }
 
 /// The sampler noise of one session ([`CodeChoice::Soft`]): for every body part and code, a
