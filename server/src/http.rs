@@ -26,7 +26,8 @@ pub fn router(state: AppState) -> Router {
         .merge(crate::generate::routes(&state));
     if let Some(dir) = web_root {
         let guard =
-            axum::middleware::from_fn_with_state(std::sync::Arc::new(dir.clone()), static_guard);
+            // The root is resolved once; a file must resolve inside it.
+            axum::middleware::from_fn_with_state(std::sync::Arc::new(dir.canonicalize().unwrap_or_else(|_| dir.clone())), static_guard);
         router = router.fallback_service(
             Router::new()
                 .fallback_service(ServeDir::new(dir))
@@ -52,7 +53,8 @@ async fn static_guard(
     }
 }
 
-/// The regular file inside `root` that the URL path `path` names, if any ([`static_guard`]).
+/// The regular file inside the canonical `root` that the URL path `path` names, if any
+/// ([`static_guard`]).
 fn static_file(root: &std::path::Path, path: &str) -> Option<std::path::PathBuf> {
     let decoded = percent_encoding::percent_decode_str(path)
         .decode_utf8()
@@ -64,12 +66,11 @@ fn static_file(root: &std::path::Path, path: &str) -> Option<std::path::PathBuf>
         }
         file.push(segment);
     }
-    let root = root.canonicalize().ok()?;
     let mut real = file.canonicalize().ok()?;
     if real.is_dir() {
         real = real.join("index.html").canonicalize().ok()?;
     }
-    (real.starts_with(&root) && std::fs::metadata(&real).ok()?.is_file()).then_some(real)
+    (real.starts_with(root) && std::fs::metadata(&real).ok()?.is_file()).then_some(real)
 }
 
 /// 200 while the process runs.
