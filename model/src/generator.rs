@@ -720,10 +720,21 @@ impl Generator {
         &self.cfg
     }
 
-    /// Whether the face branch sees the words ([`StreamOptions::face_words`]; always for the
-    /// official model).
-    pub fn face_words(&self) -> bool {
-        self.cfg.stream.as_ref().is_none_or(|s| s.face_words)
+    /// The face and body text encodings of `words [batch, frames]`; the face branch sees PAD
+    /// only when [`StreamOptions::face_words`] is off (the official model always sees words).
+    fn encode_words(&self, words: &Tensor) -> Result<(Tensor, Tensor)> {
+        let face_words = if self.cfg.stream.as_ref().is_none_or(|s| s.face_words) {
+            words.clone()
+        } else {
+            words.zeros_like()?
+        };
+        let face = self
+            .text_encoder_face
+            .forward(&self.text_pre_encoder_face.forward(&face_words)?)?;
+        let body = self
+            .text_encoder_body
+            .forward(&self.text_pre_encoder_body.forward(words)?)?;
+        Ok((face, body))
     }
 
     /// One forward pass (eval mode). See [`GeneratorInput`] for shapes.
@@ -776,17 +787,7 @@ impl Generator {
         trace: &mut Trace,
     ) -> Result<Speech> {
         let t = words.dim(1)?;
-        let face_words = if self.face_words() {
-            words.clone()
-        } else {
-            words.zeros_like()?
-        };
-        let word_face = self
-            .text_encoder_face
-            .forward(&self.text_pre_encoder_face.forward(&face_words)?)?;
-        let word_body = self
-            .text_encoder_body
-            .forward(&self.text_pre_encoder_body.forward(words)?)?;
+        let (word_face, word_body) = self.encode_words(words)?;
         record(trace, "text_encoder_face.output", &word_face);
         record(trace, "text_encoder_body.output", &word_body);
 
@@ -1070,17 +1071,7 @@ impl Generator {
         };
         let audio_face = rows(true, af)?;
         let audio_body = rows(false, af)?;
-        let face_words = if self.face_words() {
-            words.clone()
-        } else {
-            words.zeros_like()?
-        };
-        let word_face = self
-            .text_encoder_face
-            .forward(&self.text_pre_encoder_face.forward(&face_words)?)?;
-        let word_body = self
-            .text_encoder_body
-            .forward(&self.text_pre_encoder_body.forward(&words)?)?;
+        let (word_face, word_body) = self.encode_words(&words)?;
         let mut no_trace: Trace = None;
         let fusion_face = fuse(
             &self.at_attn_face,
