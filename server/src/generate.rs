@@ -1028,7 +1028,7 @@ async fn handle(
         speaker: params.speaker,
         intensity: params.intensity,
         words: words.len(),
-        uses_words: state.model_info.uses_words,
+        uses_words: state.model_info.uses_words(),
         rotation: params.rotation,
         quaternion_order: QUATERNION_ORDER,
         layout: mambatalk_protocol::LayoutWire::describe(&params.layout()),

@@ -112,7 +112,7 @@ async fn models(State(state): State<AppState>) -> Json<serde_json::Value> {
             "latency_ms": info.latency_ms,
             "latency_frames": info.latency.0,
             "latency_extra_samples_16k": info.latency.1,
-            "uses_words": info.uses_words,
+            "uses_words": info.uses_words(),
             "vocabulary_size": info.vocab.len(),
             "fps": mambatalk_protocol::FPS,
             "sample_rate": crate::resample::MODEL_RATE,

@@ -124,10 +124,15 @@ pub struct ModelInfo {
     pub latency_ms: f64,
     /// The model configuration, as JSON.
     pub config: serde_json::Value,
-    /// Whether the model was trained with words (its vocabulary is not empty).
-    pub uses_words: bool,
     /// Word -> id of the model's vocabulary, for every session.
     pub vocab: Arc<std::collections::HashMap<String, u32>>,
+}
+
+impl ModelInfo {
+    /// Whether the model was trained with words (its vocabulary is not empty).
+    pub fn uses_words(&self) -> bool {
+        !self.vocab.is_empty()
+    }
 }
 
 struct Worker {
@@ -195,7 +200,6 @@ impl Pool {
             latency: self.model.latency(),
             latency_ms: self.model.latency_ms(),
             config: serde_json::to_value(self.model.config()).unwrap_or(serde_json::Value::Null),
-            uses_words: self.model.config().uses_words(),
             vocab: Arc::new(self.model.config().vocab_map()),
         }
     }

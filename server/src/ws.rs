@@ -761,7 +761,7 @@ impl Active {
             latency_ms.ceil() as u32,
             state.config.limits(),
         );
-        ready.uses_words = info.uses_words;
+        ready.uses_words = info.uses_words();
         ready
     }
 
