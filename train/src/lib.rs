@@ -159,10 +159,6 @@ pub struct Args {
     /// pass, which is what streaming inference runs).
     #[arg(long, default_value_t = 2.0)]
     pub masked_weight: f64,
-    /// Weight of the stage-2 decoded-face term (`Stage2Options::face_motion_weight`; 0 = the
-    /// reference's latent and code terms only).
-    #[arg(long, default_value_t = 0.0)]
-    pub face_motion_weight: f64,
     /// Stage 2 from a fresh generator on the stage-1 networks of this model file (e.g. an
     /// exported model) instead of the checkpoint in --out.
     #[arg(long)]
@@ -840,7 +836,6 @@ fn stage2_options(ctx: &Ctx, epoch: usize) -> Stage2Options {
     Stage2Options {
         mask_ratio: mask_ratio(epoch, ctx.args.mask_epochs),
         masked_passes: ctx.args.masked_weight,
-        face_motion_weight: ctx.args.face_motion_weight,
         ..Default::default()
     }
 }
@@ -867,7 +862,6 @@ fn step_loss(
         let targets = part_targets(&nets.vq, batch)?;
         Ok(stage2_loss(
             nets.model.generator(),
-            Some(nets.vq.part(Part::Face)),
             &targets,
             batch,
             &stage2_options(ctx, epoch),

@@ -92,7 +92,6 @@ fn every_used_parameter_gets_a_gradient() {
     let targets = part_targets(&nets, &batch).unwrap();
     let terms = stage2_loss(
         model.generator(),
-        None,
         &targets,
         &batch,
         &Stage2Options {

@@ -178,24 +178,6 @@ pub struct Stage2Options {
     /// Probability that one element of the motion input is replaced by the learnable query
     /// in the masked pass ([`batch::mask_ratio`]).
     pub mask_ratio: f64,
-    /// Weight of the decoded-face term of the seeded pass (not in the reference; 0 = off):
-    /// the regressed face latent through the frozen face decoder against the ground truth,
-    /// `MSE(expressions) + JAW_WEIGHT * MSE(jaw 6D)` ([`face_motion_loss`]).
-    pub face_motion_weight: f64,
-}
-
-/// Weight of the jaw's 6D rotation against the expressions in [`face_motion_loss`]: jaw
-/// angles are around 0.01 rad, expression coefficients around 0.5.
-pub const JAW_WEIGHT: f64 = 1000.0;
-
-/// `MSE(expressions) + JAW_WEIGHT * MSE(jaw 6D)` of the face decoded from `rec_face`
-/// `[B, T, width]` against the ground-truth face vectors `gt [B, T, 106]`.
-pub fn face_motion_loss(face: &crate::vq::VqVae, rec_face: &Tensor, gt: &Tensor) -> Result<Tensor> {
-    let dec = face.decode_latent(rec_face)?;
-    let w = gt.dim(2)?;
-    let jaw = losses::mse(&dec.narrow(2, 0, 6)?, &gt.narrow(2, 0, 6)?)?;
-    let expr = losses::mse(&dec.narrow(2, 6, w - 6)?, &gt.narrow(2, 6, w - 6)?)?;
-    expr + (jaw * JAW_WEIGHT)?
 }
 
 impl Default for Stage2Options {
@@ -206,7 +188,6 @@ impl Default for Stage2Options {
             masked_cls: [1.0; 4],
             masked_passes: 2.0,
             mask_ratio: 0.05,
-            face_motion_weight: 0.0,
         }
     }
 }
@@ -215,10 +196,8 @@ impl Default for Stage2Options {
 /// frames only) and the masked pass (each motion element hidden with probability
 /// `opts.mask_ratio`, drawn from `rng`). Both share one speech encoding. Words are the
 /// batch's (PAD without transcripts).
-/// `face` (the frozen face VQ-VAE) is needed when `opts.face_motion_weight > 0`.
 pub fn stage2_loss(
     generator: &Generator,
-    face: Option<&crate::vq::VqVae>,
     targets: &[PartTargets; 4],
     batch: &Batch,
     opts: &Stage2Options,
@@ -240,16 +219,6 @@ pub fn stage2_loss(
         1.0,
         losses::generator_pass(&seeded, targets, opts.latent_weight, opts.seeded_cls)?,
     );
-    if opts.face_motion_weight > 0.0 {
-        let Some(face) = face else {
-            candle_core::bail!("face_motion_weight needs the face VQ-VAE")
-        };
-        terms.push(
-            "seeded.face_motion",
-            opts.face_motion_weight,
-            face_motion_loss(face, &seeded.rec_face, batch.part(Part::Face))?,
-        );
-    }
     if opts.masked_passes > 0.0 {
         let mask = batch::random_mask(b, t, opts.mask_ratio, rng, dev)?;
         let masked = generator.forward_speech(&speech, &batch.speakers, &batch.motion, &mask)?;
