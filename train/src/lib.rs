@@ -306,40 +306,38 @@ pub(crate) fn build(cfg: &StreamModelConfig, varmap: &VarMap, dev: &Device) -> R
 /// Sets every variable of `varmap` from a safetensors file of any float dtype (strict: a
 /// missing or extra tensor, or a shape mismatch, is an error).
 pub(crate) fn load_into(varmap: &VarMap, path: &Path) -> Result<()> {
-    let tensors = candle_core::safetensors::load(path, &Device::Cpu)
-        .with_context(|| format!("loading {}", path.display()))?;
-    let data = varmap
-        .data()
-        .lock()
-        .map_err(|_| anyhow::anyhow!("poisoned var map"))?;
-    for (name, var) in data.iter() {
-        let t = tensors
-            .get(name)
-            .with_context(|| format!("{}: no tensor `{name}`", path.display()))?;
-        var.set(&t.to_dtype(var.dtype())?)
-            .with_context(|| format!("{}: tensor `{name}`", path.display()))?;
-    }
-    if let Some(extra) = tensors.keys().find(|k| !data.contains_key(*k)) {
-        bail!("{}: unexpected tensor `{extra}`", path.display());
-    }
-    Ok(())
+    set_vars(varmap, path, |_| true, true)
 }
 
 /// Sets every stage-1 variable (the part VQ-VAEs and the global-motion autoencoder) of
 /// `varmap` from the model file `path` (any float dtype; shapes must match).
 fn copy_stage1(varmap: &VarMap, path: &Path) -> Result<()> {
+    set_vars(varmap, path, |n| stage_vars(1, n), false)
+}
+
+/// Sets the variables of `varmap` that `select` names from the tensors of `path` (each must
+/// be there with its shape); `strict` also refuses tensors the var map does not have.
+fn set_vars(
+    varmap: &VarMap,
+    path: &Path,
+    select: impl Fn(&str) -> bool,
+    strict: bool,
+) -> Result<()> {
     let tensors = candle_core::safetensors::load(path, &Device::Cpu)
         .with_context(|| format!("loading {}", path.display()))?;
     let data = varmap
         .data()
         .lock()
         .map_err(|_| anyhow::anyhow!("poisoned var map"))?;
-    for (name, var) in data.iter().filter(|(n, _)| stage_vars(1, n)) {
+    for (name, var) in data.iter().filter(|(n, _)| select(n)) {
         let t = tensors
             .get(name)
             .with_context(|| format!("{}: no tensor `{name}`", path.display()))?;
         var.set(&t.to_dtype(var.dtype())?)
             .with_context(|| format!("{}: tensor `{name}`", path.display()))?;
+    }
+    if strict && let Some(extra) = tensors.keys().find(|k| !data.contains_key(*k)) {
+        bail!("{}: unexpected tensor `{extra}`", path.display());
     }
     Ok(())
 }
