@@ -151,6 +151,11 @@ pub struct Args {
     /// as a client that sends none).
     #[arg(long, default_value_t = 0.3)]
     pub word_none: f64,
+    /// Stage-2 audio augmentation: probability that a training window's features get a random
+    /// voice warp, microphone colour, noise floor and gain residual
+    /// (`mambatalk_model::train::augment`; 0 = off).
+    #[arg(long, default_value_t = 0.0)]
+    pub augment: f64,
     /// Seconds held out at the very end of each take from training and validation alike
     /// (a test span for figures nothing was selected on); the validation span precedes it.
     #[arg(long, default_value_t = 0.0)]
@@ -272,6 +277,7 @@ const RNG_MASK: u64 = 2;
 const RNG_VAL_MASK: u64 = 3;
 const RNG_REVIVE: u64 = 4;
 const RNG_WORDS: u64 = 5;
+const RNG_AUGMENT: u64 = 6;
 
 /// Variables no optimiser touches: the audio encoders' fixed feature statistics.
 fn is_fixed(name: &str) -> bool {
@@ -643,6 +649,32 @@ fn drop_words(words: &Tensor, unk: f64, none: f64, rng: &mut Rng) -> Result<Tens
         }
     }
     Ok(Tensor::from_vec(w, (b, t), words.device())?)
+}
+
+/// Stage-2 feature augmentation (`--augment`) of `audio [b, t, dims]`, one seeded stream per
+/// window of the step.
+fn augment_audio(
+    audio: &Tensor,
+    args: &Args,
+    cfg: &StreamModelConfig,
+    step: usize,
+) -> Result<Tensor> {
+    let front = cfg
+        .generator
+        .stream
+        .as_ref()
+        .map(|s| s.front_end.clone())
+        .unwrap_or_default();
+    let (b, t, d) = audio.dims3()?;
+    let mut v = audio.flatten_all()?.to_vec1::<f32>()?;
+    mambatalk_model::train::augment::Augment::with_prob(args.augment).batch(
+        &mut v,
+        b,
+        &front,
+        args.seed,
+        &[2, RNG_AUGMENT, step as u64],
+    );
+    Ok(Tensor::from_vec(v, (b, t, d), audio.device())?)
 }
 
 fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
@@ -1045,6 +1077,9 @@ fn run_stage(
         if stage == 2 && args.words {
             let mut wr = Rng::derive(args.seed, &[stage as u64, RNG_WORDS, step as u64]);
             batch.words = drop_words(&batch.words, args.word_unk, args.word_none, &mut wr)?;
+        }
+        if stage == 2 && args.augment > 0.0 {
+            batch.audio = augment_audio(&batch.audio, args, ctx.cfg, step)?;
         }
         let mut rng = Rng::derive(args.seed, &[stage as u64, RNG_MASK, step as u64]);
         let terms = step_loss(ctx, nets, stage, &batch, epoch, &mut rng, None)?;

@@ -103,6 +103,14 @@ impl FrontEndConfig {
         self.n_fft / 2
     }
 
+    /// Centre frequency (Hz) of every mel band, lowest first.
+    pub fn band_centres(&self) -> Vec<f32> {
+        let (lo, hi) = (hz_to_mel(self.f_min), hz_to_mel(self.f_max));
+        (1..=self.n_mels)
+            .map(|j| mel_to_hz(lo + (hi - lo) * j as f32 / (self.n_mels + 1) as f32))
+            .collect()
+    }
+
     fn validate(&self) -> Result<(), String> {
         if self.n_fft < 64 || !self.n_fft.is_multiple_of(2) {
             return Err(format!("n_fft {} must be even and at least 64", self.n_fft));
@@ -146,11 +154,11 @@ impl std::fmt::Debug for FrontEnd {
     }
 }
 
-fn hz_to_mel(f: f32) -> f32 {
+pub(crate) fn hz_to_mel(f: f32) -> f32 {
     2595.0 * (1.0 + f / 700.0).log10()
 }
 
-fn mel_to_hz(m: f32) -> f32 {
+pub(crate) fn mel_to_hz(m: f32) -> f32 {
     700.0 * (10f32.powf(m / 2595.0) - 1.0)
 }
 

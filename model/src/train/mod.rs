@@ -4,6 +4,7 @@
 //!
 //! * [`batch`]: seeded [`batch::Rng`], [`batch::Clip`] (a take with its front-end features),
 //!   windows, [`batch::Batch`] assembly, the stage-2 masks and mask-ratio schedule.
+//! * [`augment`]: stage-2 feature augmentation (voice warp, microphone colour, noise, gain).
 //! * [`losses`]: stage-1 losses of the part VQ-VAEs and the global-motion autoencoder,
 //!   stage-2 latent MSE + code NLL, the geodesic rotation distance, codebook usage.
 //! * [`optim`]: Adam with saveable moments and global gradient-norm clipping.
@@ -15,6 +16,7 @@
 //! `VarMap` with the prefixes of [`crate::stream::session::NETWORKS`], so `VarMap::save` writes
 //! exactly the checkpoint [`crate::stream::session::StreamModel::from_weights`] loads.
 
+pub mod augment;
 pub mod batch;
 pub mod init;
 pub mod losses;
