@@ -6,7 +6,6 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
 use candle_core::Device;
-use clap::Parser;
 use mambatalk_model::data::textgrid::TextGrid;
 use mambatalk_model::data::wav::read_wav_16k_mono;
 use mambatalk_model::generator::{CodeChoice, FaceChoice};
@@ -16,7 +15,7 @@ use mambatalk_model::weights::Weights;
 use serde::Serialize;
 
 /// `mambatalk-train figures`.
-#[derive(Clone, Debug, Parser)]
+#[derive(Clone, Debug, clap::Args)]
 pub struct FiguresArgs {
     /// Model file (its config beside it as FILE.json).
     #[arg(long)]

@@ -73,5 +73,11 @@ pub fn config_file(dir: &Path) -> PathBuf {
 
 /// Parses a command line (without the program name).
 pub fn args(line: &[&str]) -> Args {
-    Args::parse_from(std::iter::once("mambatalk-train").chain(line.iter().copied()))
+    let cli = mambatalk_train::Cli::parse_from(
+        std::iter::once("mambatalk-train").chain(line.iter().copied()),
+    );
+    match cli.command.training() {
+        Ok(args) => args,
+        Err(other) => panic!("not a training command: {other:?}"),
+    }
 }

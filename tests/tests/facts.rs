@@ -1,0 +1,102 @@
+//! One home per fact, and a pin on every copy the crate rule forces: the protocol and the
+//! model may not depend on each other, and the web client is JavaScript, so the SMPL-X joint
+//! table, the parents and the frame clock exist in each of them. These tests fail as soon as
+//! one copy drifts from the protocol crate's.
+
+use std::path::Path;
+
+use mambatalk_protocol as protocol;
+
+/// The web client's `protocol.js`, read from the source tree (the server embeds the same file).
+fn web_protocol_js() -> String {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../web_client/js/protocol.js");
+    std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// The text between `export const NAME = [` and the closing `];`, comments removed.
+fn js_array<'a>(js: &'a str, name: &str) -> Vec<&'a str> {
+    let open = format!("export const {name} = [");
+    let start = js
+        .find(&open)
+        .unwrap_or_else(|| panic!("protocol.js has no {name} array"))
+        + open.len();
+    let end = start
+        + js[start..]
+            .find("];")
+            .unwrap_or_else(|| panic!("{name} is not closed"));
+    js[start..end]
+        .lines()
+        .map(|l| l.split("//").next().unwrap_or(""))
+        .flat_map(|l| l.split(','))
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .collect()
+}
+
+/// `export const NAME = VALUE;`
+fn js_const<'a>(js: &'a str, name: &str) -> &'a str {
+    let open = format!("export const {name} = ");
+    let start = js
+        .find(&open)
+        .unwrap_or_else(|| panic!("protocol.js has no {name}"))
+        + open.len();
+    let end = start + js[start..].find(';').unwrap_or(0);
+    js[start..end].trim()
+}
+
+#[test]
+fn joint_names_agree_in_protocol_model_and_web_client() {
+    let js = web_protocol_js();
+    let web: Vec<String> = js_array(&js, "JOINT_NAMES")
+        .iter()
+        .map(|s| s.trim_matches('"').to_owned())
+        .collect();
+    assert_eq!(web, protocol::JOINT_NAMES.to_vec());
+    assert_eq!(
+        mambatalk_model::skeleton::JOINT_NAMES,
+        protocol::JOINT_NAMES
+    );
+    assert_eq!(mambatalk_model::skeleton::NUM_JOINTS, protocol::NUM_JOINTS);
+    assert_eq!(
+        js_const(&js, "NUM_JOINTS"),
+        protocol::NUM_JOINTS.to_string()
+    );
+}
+
+#[test]
+fn joint_parents_agree_in_protocol_model_and_web_client() {
+    let js = web_protocol_js();
+    let web: Vec<i64> = js_array(&js, "JOINT_PARENTS")
+        .iter()
+        .map(|s| s.parse().unwrap_or_else(|e| panic!("parent {s:?}: {e}")))
+        .collect();
+    let proto: Vec<i64> = protocol::JOINT_PARENTS.iter().map(|&p| p as i64).collect();
+    let model: Vec<i64> = mambatalk_model::skeleton::PARENTS
+        .iter()
+        .map(|&p| p as i64)
+        .collect();
+    assert_eq!(web, proto);
+    assert_eq!(model, proto);
+}
+
+#[test]
+fn the_frame_clock_and_rates_agree_everywhere() {
+    let js = web_protocol_js();
+    let fps = protocol::FPS as u64;
+    assert_eq!(js_const(&js, "FPS"), fps.to_string());
+    assert_eq!(mambatalk_model::stream::frontend::FPS, fps);
+    assert_eq!(mambatalk_model::pipeline::FPS as u64, fps);
+    assert_eq!(mambatalk_server::export::EXPORT_FPS as u64, fps);
+    assert_eq!(
+        mambatalk_model::pipeline::SAMPLE_RATE as u64,
+        mambatalk_model::stream::frontend::SAMPLE_RATE
+    );
+    assert_eq!(
+        js_const(&js, "MIN_SAMPLE_RATE"),
+        protocol::MIN_SAMPLE_RATE.to_string()
+    );
+    assert_eq!(
+        js_const(&js, "MAX_SAMPLE_RATE"),
+        protocol::MAX_SAMPLE_RATE.to_string()
+    );
+}
