@@ -1,5 +1,6 @@
 //! Resuming a session after its connection dropped (PROTOCOL §11): nothing lost, nothing
 //! duplicated, take-over of a stale connection, and every refusal.
+#![allow(clippy::unwrap_used)]
 
 use std::time::Duration;
 

@@ -41,15 +41,17 @@ pub enum Command {
 impl Command {
     /// The training arguments of `stage1`/`stage2`/`all`, with [`Args::stage`] set from the
     /// subcommand; `None` for the other subcommands.
-    pub fn training(self) -> Result<Args, Self> {
-        let (stage, mut args) = match self {
+    pub fn training(&self) -> Option<Args> {
+        let (stage, args) = match self {
             Command::Stage1(a) => (StageArg::Stage1, a),
             Command::Stage2(a) => (StageArg::Stage2, a),
             Command::All(a) => (StageArg::All, a),
-            other => return Err(other),
+            _ => return None,
         };
-        args.stage = stage;
-        Ok(args)
+        Some(Args {
+            stage,
+            ..args.clone()
+        })
     }
 }
 

@@ -79,6 +79,9 @@ fn split_ids(args: &Args, ds: &Beat2) -> Result<(Vec<String>, Vec<String>)> {
     Ok((train_ids, val_ids))
 }
 
+/// Frame ranges of clips: `(clip index, frames)`.
+type Ranges = Vec<(usize, Range<usize>)>;
+
 /// Windows of `length` frames every `stride` frames over each `(clip, range)`.
 fn windows_of(ranges: &[(usize, Range<usize>)], length: usize, stride: usize) -> Vec<WindowRef> {
     ranges
@@ -99,11 +102,7 @@ fn load_clips(
     front_end: &FrontEnd,
     window: usize,
     log: &dyn Fn(String),
-) -> Result<(
-    Vec<Clip>,
-    Vec<(usize, Range<usize>)>,
-    Vec<(usize, Range<usize>)>,
-)> {
+) -> Result<(Vec<Clip>, Ranges, Ranges)> {
     let (train_ids, val_ids) = split_ids(args, ds)?;
     let opts = LoadOptions {
         skip_bad: true,

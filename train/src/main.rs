@@ -8,13 +8,11 @@ use clap::Parser;
 use mambatalk_train::{Cli, Command};
 
 fn main() -> anyhow::Result<()> {
-    let command = match Cli::parse().command.training() {
-        Ok(args) => {
-            println!("{}", mambatalk_train::run(&args)?);
-            return Ok(());
-        }
-        Err(other) => other,
-    };
+    let command = Cli::parse().command;
+    if let Some(args) = command.training() {
+        println!("{}", mambatalk_train::run(&args)?);
+        return Ok(());
+    }
     match command {
         Command::Eval(args) => println!("{}", mambatalk_train::run_eval(&args)?.markdown()),
         Command::Export(args) => {

@@ -373,7 +373,7 @@ fn epoch_end(
 ) -> Result<()> {
     let args = ctx.args;
     let epoch = step / ctx.steps_per_epoch();
-    let full_epoch = (step + 1) % ctx.steps_per_epoch() == 0;
+    let full_epoch = (step + 1).is_multiple_of(ctx.steps_per_epoch());
     let (sum, n) = record.epoch_loss;
     let mut line = format!(
         "stage {stage} epoch {} step {}: train {:.4}",
@@ -492,11 +492,11 @@ pub(crate) fn run_stage(
         state.epoch = (step + 1) / spe;
         if args
             .save_every
-            .is_some_and(|k| k > 0 && (step + 1) % k == 0)
+            .is_some_and(|k| k > 0 && (step + 1).is_multiple_of(k))
         {
             save_step(ctx, varmap, step + 1)?;
         }
-        if (step + 1) % spe == 0 || step + 1 == total {
+        if (step + 1).is_multiple_of(spe) || step + 1 == total {
             let nets_adam = (varmap, nets, &adam);
             epoch_end(
                 ctx,

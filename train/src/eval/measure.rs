@@ -209,7 +209,7 @@ pub(super) fn silence(
         0.0
     };
     Ok(Silence {
-        seconds: seconds,
+        seconds,
         mean_speed,
         upper_speed,
         gt_silent_mean_speed: gt_silent,

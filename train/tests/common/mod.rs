@@ -77,7 +77,7 @@ pub fn args(line: &[&str]) -> Args {
         std::iter::once("mambatalk-train").chain(line.iter().copied()),
     );
     match cli.command.training() {
-        Ok(args) => args,
-        Err(other) => panic!("not a training command: {other:?}"),
+        Some(args) => args,
+        None => panic!("not a training command: {:?}", cli.command),
     }
 }
