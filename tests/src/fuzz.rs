@@ -1,0 +1,343 @@
+//! A fuzz harness on stable Rust over every decoder a client's bytes reach: JSON client
+//! messages (`start`, `words` in all its shapes, `control`, ...), binary audio in every
+//! encoding, the TextGrid parser, whole-file audio heads (WAV and the other containers the
+//! HTTP endpoint decodes), and, for client authors, the server-message and frame-batch
+//! decoders of the protocol crate.
+//!
+//! It is a seeded mutation fuzzer, not a coverage-guided one: each execution takes a seed
+//! input of the target (valid examples, most of them straight from `docs/PROTOCOL.md`),
+//! applies one to eight random mutations (bit flips, interesting bytes, inserted or deleted
+//! runs, duplicated runs, splices with other seeds, JSON tokens, extreme numbers,
+//! truncation) and runs the decoder under `catch_unwind`. A decoder may accept or refuse an
+//! input; it must never panic. Runs are reproducible from `(seed, executions)`.
+
+use std::panic::{AssertUnwindSafe, catch_unwind};
+use std::time::{Duration, Instant};
+
+use mambatalk_protocol::{
+    AudioEncoding, AudioFormat, ChannelSet, ClientMessage, FrameBatch, FrameLayout, RotationFormat,
+    ServerMessage,
+};
+use rand::rngs::SmallRng;
+use rand::{Rng, SeedableRng};
+
+/// One decoder under test.
+pub struct Target {
+    /// Short name (report rows).
+    pub name: &'static str,
+    /// Valid (or nearly valid) inputs the mutations start from.
+    pub seeds: Vec<Vec<u8>>,
+    /// Runs the decoder on an input; the result is discarded, only a panic counts.
+    pub run: fn(&[u8]),
+}
+
+/// What a run of one target did.
+#[derive(Clone, Debug, Default)]
+pub struct TargetReport {
+    pub name: &'static str,
+    pub executions: u64,
+    pub panics: u64,
+    /// The first input that panicked, if any.
+    pub first_panic: Option<Vec<u8>>,
+    pub seconds: f64,
+}
+
+/// The protocol document, whose examples seed the JSON targets.
+const PROTOCOL_MD: &str = include_str!("../../docs/PROTOCOL.md");
+
+/// Every line of PROTOCOL.md that is a JSON object with a `type`.
+fn protocol_examples() -> Vec<Vec<u8>> {
+    PROTOCOL_MD
+        .lines()
+        .map(|l| {
+            l.trim()
+                .trim_start_matches("C→S")
+                .trim_start_matches("S→C")
+                .trim()
+        })
+        .filter(|l| l.starts_with("{\"type\""))
+        .map(|l| l.as_bytes().to_vec())
+        .collect()
+}
+
+fn client_json(bytes: &[u8]) {
+    let _ = ClientMessage::from_json(&String::from_utf8_lossy(bytes));
+}
+
+fn server_json(bytes: &[u8]) {
+    let _ = ServerMessage::from_json(&String::from_utf8_lossy(bytes));
+    let _ = FrameBatch::from_json(&String::from_utf8_lossy(bytes));
+}
+
+/// The first byte picks the encoding and channel count (including invalid counts); the rest
+/// is one binary audio message.
+fn audio_binary(bytes: &[u8]) {
+    let Some((&head, body)) = bytes.split_first() else {
+        return;
+    };
+    let encoding = if head & 1 == 0 {
+        AudioEncoding::PcmS16le
+    } else {
+        AudioEncoding::PcmF32le
+    };
+    let format = AudioFormat {
+        sample_rate: 16_000,
+        channels: u16::from(head >> 1 & 3),
+        encoding,
+    };
+    let _ = format.decode_mono(body);
+}
+
+fn frame_batch_binary(bytes: &[u8]) {
+    let _ = FrameBatch::from_binary(bytes);
+}
+
+fn textgrid(bytes: &[u8]) {
+    let _ = mambatalk_model::data::textgrid::TextGrid::parse_bytes(bytes);
+}
+
+fn audio_file(bytes: &[u8]) {
+    let bytes = bytes::Bytes::copy_from_slice(bytes);
+    let _ = mambatalk_server::generate::decode_audio(bytes, &["wav"], 60);
+}
+
+/// A valid binary frame batch and its JSON form: 3 frames of every group, quaternions.
+fn frame_batch_seeds() -> Vec<Vec<u8>> {
+    let layout = FrameLayout::new(ChannelSet::from_bits(0b11_1111), RotationFormat::Quaternion);
+    let values = (0..3 * layout.floats_per_frame())
+        .map(|i| (i % 7) as f32 * 0.1)
+        .collect();
+    match FrameBatch::from_clock(0, layout, 16_000, values) {
+        Ok(b) => vec![b.to_binary(), b.to_json().into_bytes()],
+        Err(_) => vec![],
+    }
+}
+
+const TEXTGRID_LONG: &str = "File type = \"ooTextFile\"\nObject class = \"TextGrid\"\n\nxmin = 0\nxmax = 1.5\ntiers? <exists>\nsize = 2\nitem []:\n    item [1]:\n        class = \"IntervalTier\"\n        name = \"words\"\n        xmin = 0\n        xmax = 1.5\n        intervals: size = 3\n        intervals [1]:\n            xmin = 0\n            xmax = 0.4\n            text = \"\"\n        intervals [2]:\n            xmin = 0.4\n            xmax = 0.9\n            text = \"hello\"\n        intervals [3]:\n            xmin = 0.9\n            xmax = 1.5\n            text = \"world\"\n    item [2]:\n        class = \"TextTier\"\n        name = \"marks\"\n        xmin = 0\n        xmax = 1.5\n        points: size = 1\n        points [1]:\n            number = 0.5\n            mark = \"a \"\"quoted\"\" mark\"\n";
+
+const TEXTGRID_SHORT: &str = "File type = \"ooTextFile\"\nObject class = \"TextGrid\"\n\n0\n1.5\n<exists>\n1\n\"IntervalTier\"\n\"words\"\n0\n1.5\n2\n0\n0.7\n\"hi\"\n0.7\n1.5\n\"\"\n";
+
+/// A 16-bit mono WAV of `n` samples at `rate`.
+fn wav(rate: u32, n: usize) -> Vec<u8> {
+    let data_len = (2 * n) as u32;
+    let mut v = Vec::with_capacity(44 + 2 * n);
+    v.extend_from_slice(b"RIFF");
+    v.extend_from_slice(&(36 + data_len).to_le_bytes());
+    v.extend_from_slice(b"WAVEfmt ");
+    v.extend_from_slice(&16u32.to_le_bytes());
+    v.extend_from_slice(&1u16.to_le_bytes());
+    v.extend_from_slice(&1u16.to_le_bytes());
+    v.extend_from_slice(&rate.to_le_bytes());
+    v.extend_from_slice(&(2 * rate).to_le_bytes());
+    v.extend_from_slice(&2u16.to_le_bytes());
+    v.extend_from_slice(&16u16.to_le_bytes());
+    v.extend_from_slice(b"data");
+    v.extend_from_slice(&data_len.to_le_bytes());
+    for i in 0..n {
+        v.extend_from_slice(&(((i * 97) % 2000) as i16 - 1000).to_le_bytes());
+    }
+    v
+}
+
+/// Every target with its seeds.
+pub fn targets() -> Vec<Target> {
+    let examples = protocol_examples();
+    let words_extra: Vec<Vec<u8>> = [
+        r#"{"type":"words","words":[{"word":"a","start":1e308,"end":-1e308}]}"#,
+        r#"{"type":"words","words":[]}"#,
+        r#"{"type":"words","offset":-5,"words":[{"word":"x","start":0,"end":0}]}"#,
+        r#"{"type":"control","speaker":3,"intensity":1.5}"#,
+        r#"{"type":"ping","id":18446744073709551615}"#,
+    ]
+    .iter()
+    .map(|s| s.as_bytes().to_vec())
+    .collect();
+    let mut client = examples.clone();
+    client.extend(words_extra);
+    let mut server = examples;
+    server.extend(frame_batch_seeds().into_iter().skip(1));
+    let audio: Vec<Vec<u8>> = (0u8..8)
+        .map(|h| {
+            let mut v = vec![h];
+            v.extend((0..64u8).map(|i| i.wrapping_mul(37)));
+            v
+        })
+        .collect();
+    vec![
+        Target {
+            name: "client_json",
+            seeds: client,
+            run: client_json,
+        },
+        Target {
+            name: "audio_binary",
+            seeds: audio,
+            run: audio_binary,
+        },
+        Target {
+            name: "textgrid",
+            seeds: vec![TEXTGRID_LONG.into(), TEXTGRID_SHORT.into()],
+            run: textgrid,
+        },
+        Target {
+            name: "audio_file",
+            seeds: vec![wav(16_000, 64), wav(44_100, 32), wav(1, 8)],
+            run: audio_file,
+        },
+        Target {
+            name: "server_json",
+            seeds: server,
+            run: server_json,
+        },
+        Target {
+            name: "frame_batch_binary",
+            seeds: frame_batch_seeds().into_iter().take(1).collect(),
+            run: frame_batch_binary,
+        },
+    ]
+}
+
+const EXTREME_NUMBERS: [&str; 5] = [
+    "0",
+    "-1",
+    "4294967296",
+    "1e400",
+    "99999999999999999999999999999999999999999",
+];
+const INTERESTING_BYTES: [u8; 8] = [0, 1, 0x7f, 0x80, 0xff, b'"', b'\\', b'0'];
+const TOKENS: [&str; 16] = [
+    "{",
+    "}",
+    "[",
+    "]",
+    "\"",
+    ":",
+    ",",
+    "null",
+    "true",
+    "-",
+    "1e309",
+    "-0",
+    "NaN",
+    "18446744073709551616",
+    "\\u0000",
+    "\u{10ffff}",
+];
+
+/// One random mutation of `input` (in place); `others` are splice sources.
+fn mutate_once(input: &mut Vec<u8>, others: &[Vec<u8>], rng: &mut SmallRng) {
+    let len = input.len();
+    let at = |rng: &mut SmallRng| {
+        if len == 0 {
+            0
+        } else {
+            rng.random_range(0..len)
+        }
+    };
+    match rng.random_range(0..9) {
+        0 if len > 0 => {
+            let i = at(rng);
+            input[i] ^= 1 << rng.random_range(0..8);
+        }
+        1 if len > 0 => {
+            let i = at(rng);
+            input[i] = INTERESTING_BYTES[rng.random_range(0..INTERESTING_BYTES.len())];
+        }
+        2 => {
+            let i = at(rng);
+            let n = rng.random_range(1..16);
+            let bytes: Vec<u8> = (0..n).map(|_| rng.random()).collect();
+            input.splice(i..i, bytes);
+        }
+        3 if len > 0 => {
+            let i = at(rng);
+            let n = rng.random_range(1..=(len - i).min(32));
+            input.drain(i..i + n);
+        }
+        4 if len > 0 => {
+            let i = at(rng);
+            let n = rng.random_range(1..=(len - i).min(64));
+            let run = input[i..i + n].to_vec();
+            let j = at(rng);
+            input.splice(j..j, run);
+        }
+        5 if !others.is_empty() => {
+            let other = &others[rng.random_range(0..others.len())];
+            if !other.is_empty() {
+                let a = rng.random_range(0..other.len());
+                let b = rng.random_range(a..=other.len());
+                let i = at(rng);
+                let j = rng.random_range(i..=len);
+                input.splice(i..j, other[a..b].iter().copied());
+            }
+        }
+        6 => {
+            let i = at(rng);
+            let t = TOKENS[rng.random_range(0..TOKENS.len())];
+            input.splice(i..i, t.bytes());
+        }
+        7 if len > 0 => {
+            // Replace a run of ASCII digits by an extreme number.
+            let i = at(rng);
+            let mut j = i;
+            while j < len && (input[j].is_ascii_digit() || input[j] == b'.') {
+                j += 1;
+            }
+            let t = EXTREME_NUMBERS[rng.random_range(0..EXTREME_NUMBERS.len())];
+            input.splice(i..j, t.bytes());
+        }
+        _ if len > 0 => input.truncate(at(rng)),
+        _ => input.push(rng.random()),
+    }
+}
+
+/// A mutated copy of one of `seeds`.
+pub fn mutated(seeds: &[Vec<u8>], rng: &mut SmallRng) -> Vec<u8> {
+    let mut input = seeds
+        .get(rng.random_range(0..seeds.len().max(1)))
+        .cloned()
+        .unwrap_or_default();
+    for _ in 0..rng.random_range(1..=8) {
+        mutate_once(&mut input, seeds, rng);
+    }
+    input
+}
+
+/// Runs `target` for `executions` inputs or until `budget` has passed, whichever comes
+/// first. Panics are caught and counted (install a silent panic hook to keep the output
+/// quiet).
+pub fn run_target(target: &Target, seed: u64, executions: u64, budget: Duration) -> TargetReport {
+    let mut rng = SmallRng::seed_from_u64(seed ^ crate_hash(target.name));
+    let t0 = Instant::now();
+    let mut report = TargetReport {
+        name: target.name,
+        ..Default::default()
+    };
+    // Seeds themselves first.
+    let inputs = target.seeds.iter().cloned();
+    let run_one = |input: Vec<u8>, report: &mut TargetReport| {
+        report.executions += 1;
+        if catch_unwind(AssertUnwindSafe(|| (target.run)(&input))).is_err() {
+            report.panics += 1;
+            report.first_panic.get_or_insert(input);
+        }
+    };
+    for input in inputs {
+        run_one(input, &mut report);
+    }
+    while report.executions < executions {
+        if report.executions.is_multiple_of(1024) && t0.elapsed() >= budget {
+            break;
+        }
+        run_one(mutated(&target.seeds, &mut rng), &mut report);
+    }
+    report.seconds = t0.elapsed().as_secs_f64();
+    report
+}
+
+/// FNV-1a of a name: each target draws its own stream from the run's seed.
+fn crate_hash(s: &str) -> u64 {
+    s.bytes().fold(0xCBF2_9CE4_8422_2325, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01B3)
+    })
+}
