@@ -9,6 +9,11 @@
 //! ok), the frame emission latency (arrival time minus the instant the audio of the frame's
 //! time code was due to be sent), frames lost, and the server's CPU and peak RSS (from /proc,
 //! with `--server-pid` or `--spawn-server`).
+//!
+//! `--soak SECONDS` keeps the sessions going for that long instead: each of the `--sessions`
+//! slots runs session after session on a new connection, every `--drop-every`-th of them cut
+//! off halfway (the connection dropped without `end`). It adds the server's RSS after the
+//! `--warmup` and over the last 10 s, and their drift.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -46,10 +51,21 @@ struct Args {
     /// Start `mambatalk-server` from beside this binary on a free loopback port.
     #[arg(long)]
     spawn_server: bool,
+    /// Soak: keep every session slot busy for this many seconds.
+    #[arg(long)]
+    soak: Option<f64>,
+    /// Soak: every N-th session of a slot drops its connection halfway (0 = never).
+    #[arg(long, default_value_t = 0)]
+    drop_every: u64,
+    /// Soak: seconds before the reference RSS is taken.
+    #[arg(long, default_value_t = 60.0)]
+    warmup: f64,
 }
 
 #[derive(Default)]
 struct SessionResult {
+    /// Cut off on purpose (soak): neither sustained nor lost.
+    dropped: bool,
     ok: bool,
     frames: u64,
     expected: u64,
@@ -78,11 +94,13 @@ fn read_wav(path: &PathBuf, seconds: f64) -> anyhow::Result<Vec<f32>> {
     Ok(x)
 }
 
+/// One session; with `drop_after`, the connection is dropped after that many 20 ms chunks.
 async fn session(
     url: String,
     pcm: std::sync::Arc<Vec<f32>>,
     realtime: bool,
     delay: Duration,
+    drop_after: Option<usize>,
 ) -> SessionResult {
     tokio::time::sleep(delay).await;
     let mut res = SessionResult {
@@ -107,6 +125,9 @@ async fn session(
         let pcm = pcm.clone();
         tokio::spawn(async move {
             for (k, chunk) in pcm.chunks(320).enumerate() {
+                if drop_after.is_some_and(|d| k >= d) {
+                    return tx;
+                }
                 if realtime {
                     let due = t0 + Duration::from_millis(20 * k as u64);
                     tokio::time::sleep_until(due.into()).await;
@@ -118,7 +139,7 @@ async fn session(
                     .await
                     .is_err()
                 {
-                    return;
+                    return tx;
                 }
             }
             let _ = tx
@@ -126,8 +147,24 @@ async fn session(
                 .await;
             // Keep the sink alive until the reader is done.
             tokio::time::sleep(Duration::from_secs(600)).await;
+            tx
         })
     };
+    if drop_after.is_some() {
+        // Read until the sender stops, then drop both halves: an abrupt disconnect.
+        let mut sender = sender;
+        loop {
+            tokio::select! {
+                done = &mut sender => {
+                    drop(done);
+                    break;
+                }
+                msg = rx.next() => if msg.is_none() { break },
+            }
+        }
+        res.dropped = true;
+        return res;
+    }
     let mut next = 0u64;
     let mut in_order = true;
     while let Ok(Some(msg)) = tokio::time::timeout(Duration::from_secs(60), rx.next()).await {
@@ -217,7 +254,8 @@ async fn main() -> anyhow::Result<()> {
                 "--bind",
                 &format!("127.0.0.1:{port}"),
                 "--max-sessions",
-                &args.sessions.max(1).to_string(),
+                // A soak's dropped sessions stay parked for the resume grace: room for them.
+                &(args.sessions.max(1) * if args.drop_every > 0 { 4 } else { 1 }).to_string(),
             ])
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null())
@@ -247,31 +285,58 @@ async fn main() -> anyhow::Result<()> {
     let cpu0 = pid.and_then(proc_cpu_ticks);
     let wall0 = Instant::now();
     let peak_rss = std::sync::Arc::new(std::sync::atomic::AtomicU64::new(0));
+    // (seconds since the start, RSS KiB) every 250 ms.
+    let rss_samples = std::sync::Arc::new(std::sync::Mutex::new(Vec::<(f64, u64)>::new()));
     let sampler = pid.map(|p| {
         let peak = peak_rss.clone();
+        let samples = rss_samples.clone();
         tokio::spawn(async move {
             loop {
                 if let Some(r) = proc_rss_kib(p) {
                     peak.fetch_max(r, std::sync::atomic::Ordering::Relaxed);
+                    if let Ok(mut s) = samples.lock() {
+                        s.push((wall0.elapsed().as_secs_f64(), r));
+                    }
                 }
                 tokio::time::sleep(Duration::from_millis(250)).await;
             }
         })
     });
+    let soak = args.soak.map(Duration::from_secs_f64);
     let tasks: Vec<_> = (0..args.sessions)
         .map(|i| {
-            tokio::spawn(session(
-                url.clone(),
-                pcm.clone(),
-                args.realtime,
-                Duration::from_millis((i as u64 * 997) % 1000),
-            ))
+            let (url, pcm, realtime, drop_every) =
+                (url.clone(), pcm.clone(), args.realtime, args.drop_every);
+            tokio::spawn(async move {
+                let delay = Duration::from_millis((i as u64 * 997) % 1000);
+                let Some(soak) = soak else {
+                    return vec![session(url, pcm, realtime, delay, None).await];
+                };
+                // Soak: sessions back to back on new connections until the deadline.
+                let mut out = Vec::new();
+                let mut k = 0u64;
+                while wall0.elapsed() < soak {
+                    k += 1;
+                    let drop_after =
+                        (drop_every > 0 && k % drop_every == 0).then_some(pcm.len() / 320 / 2);
+                    let d = if k == 1 { delay } else { Duration::ZERO };
+                    let r = session(url.clone(), pcm.clone(), realtime, d, drop_after).await;
+                    if r.error.is_some() {
+                        // Refused (e.g. every slot taken by parked sessions): back off.
+                        tokio::time::sleep(Duration::from_secs(1)).await;
+                    }
+                    out.push(r);
+                }
+                out
+            })
         })
         .collect();
     let mut results = Vec::new();
     for t in tasks {
-        results.push(t.await?);
+        results.extend(t.await?);
     }
+    let dropped = results.iter().filter(|r| r.dropped).count();
+    results.retain(|r| !r.dropped);
     let wall = wall0.elapsed().as_secs_f64();
     let cpu = match (cpu0, pid.and_then(proc_cpu_ticks)) {
         (Some(a), Some(b)) => Some((b - a) as f64 / ticks_per_s / wall * 100.0),
@@ -292,7 +357,7 @@ async fn main() -> anyhow::Result<()> {
     lat.sort_by(f64::total_cmp);
     println!(
         "sessions {} sustained {} | emission latency p50 {:.0} ms p95 {:.0} ms p99 {:.0} ms | frames {} lost {} | server CPU {} RSS {}",
-        args.sessions,
+        results.len(),
         sustained,
         percentile(&lat, 0.5),
         percentile(&lat, 0.95),
@@ -305,6 +370,30 @@ async fn main() -> anyhow::Result<()> {
             kib => format!("{:.0} MiB", kib as f64 / 1024.0),
         }
     );
+    if args.soak.is_some() {
+        let samples = rss_samples.lock().map(|s| s.clone()).unwrap_or_default();
+        let mean_over = |a: f64, b: f64| {
+            let v: Vec<f64> = samples
+                .iter()
+                .filter(|(t, _)| (a..b).contains(t))
+                .map(|(_, r)| *r as f64 / 1024.0)
+                .collect();
+            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        };
+        let after_warmup = mean_over(args.warmup, args.warmup + 10.0);
+        let at_end = mean_over(wall - 10.0, wall + 1.0);
+        println!(
+            "soak {wall:.0} s: {} sessions completed, {dropped} dropped halfway | RSS after {:.0} s warm-up {} MiB, last 10 s {} MiB, drift {}",
+            results.len(),
+            args.warmup,
+            after_warmup.map_or("n/a".into(), |v| format!("{v:.0}")),
+            at_end.map_or("n/a".into(), |v| format!("{v:.0}")),
+            match (after_warmup, at_end) {
+                (Some(a), Some(b)) => format!("{:+.1} %", (b - a) / a * 100.0),
+                _ => "n/a".into(),
+            }
+        );
+    }
     for (i, r) in results.iter().enumerate().filter(|(_, r)| !r.ok).take(5) {
         println!(
             "  session {i}: {} of {} frames, error {:?}",
