@@ -27,8 +27,12 @@ pub struct Target {
     pub name: &'static str,
     /// Valid (or nearly valid) inputs the mutations start from.
     pub seeds: Vec<Vec<u8>>,
-    /// Runs the decoder on an input; the result is discarded, only a panic counts.
-    pub run: fn(&[u8]),
+    /// Runs the decoder on an input: whether it accepted it (only a panic is a failure; the
+    /// share of accepted inputs shows how deep the mutations reach).
+    pub run: fn(&[u8]) -> bool,
+    /// The seeds are JSON: half of the inputs are mutated as JSON values (a field replaced,
+    /// removed or duplicated), so that most of them reach the field validation.
+    pub json: bool,
 }
 
 /// What a run of one target did.
@@ -37,6 +41,8 @@ pub struct TargetReport {
     pub name: &'static str,
     pub executions: u64,
     pub panics: u64,
+    /// Inputs the decoder accepted.
+    pub accepted: u64,
     /// The first input that panicked, if any.
     pub first_panic: Option<Vec<u8>>,
     pub seconds: f64,
@@ -60,20 +66,21 @@ fn protocol_examples() -> Vec<Vec<u8>> {
         .collect()
 }
 
-fn client_json(bytes: &[u8]) {
-    let _ = ClientMessage::from_json(&String::from_utf8_lossy(bytes));
+fn client_json(bytes: &[u8]) -> bool {
+    ClientMessage::from_json(&String::from_utf8_lossy(bytes)).is_ok()
 }
 
-fn server_json(bytes: &[u8]) {
-    let _ = ServerMessage::from_json(&String::from_utf8_lossy(bytes));
-    let _ = FrameBatch::from_json(&String::from_utf8_lossy(bytes));
+fn server_json(bytes: &[u8]) -> bool {
+    let text = String::from_utf8_lossy(bytes);
+    let message = ServerMessage::from_json(&text).is_ok();
+    FrameBatch::from_json(&text).is_ok() || message
 }
 
 /// The first byte picks the encoding and channel count (including invalid counts); the rest
 /// is one binary audio message.
-fn audio_binary(bytes: &[u8]) {
+fn audio_binary(bytes: &[u8]) -> bool {
     let Some((&head, body)) = bytes.split_first() else {
-        return;
+        return false;
     };
     let encoding = if head & 1 == 0 {
         AudioEncoding::PcmS16le
@@ -85,20 +92,20 @@ fn audio_binary(bytes: &[u8]) {
         channels: u16::from(head >> 1 & 3),
         encoding,
     };
-    let _ = format.decode_mono(body);
+    format.decode_mono(body).is_ok()
 }
 
-fn frame_batch_binary(bytes: &[u8]) {
-    let _ = FrameBatch::from_binary(bytes);
+fn frame_batch_binary(bytes: &[u8]) -> bool {
+    FrameBatch::from_binary(bytes).is_ok()
 }
 
-fn textgrid(bytes: &[u8]) {
-    let _ = mambatalk_model::data::textgrid::TextGrid::parse_bytes(bytes);
+fn textgrid(bytes: &[u8]) -> bool {
+    mambatalk_model::data::textgrid::TextGrid::parse_bytes(bytes).is_ok()
 }
 
-fn audio_file(bytes: &[u8]) {
+fn audio_file(bytes: &[u8]) -> bool {
     let bytes = bytes::Bytes::copy_from_slice(bytes);
-    let _ = mambatalk_server::generate::decode_audio(bytes, &["wav"], 60);
+    mambatalk_server::generate::decode_audio(bytes, &["wav"], 60).is_ok()
 }
 
 /// A valid binary frame batch and its JSON form: 3 frames of every group, quaternions.
@@ -168,31 +175,37 @@ pub fn targets() -> Vec<Target> {
             name: "client_json",
             seeds: client,
             run: client_json,
+            json: true,
         },
         Target {
             name: "audio_binary",
             seeds: audio,
             run: audio_binary,
+            json: false,
         },
         Target {
             name: "textgrid",
             seeds: vec![TEXTGRID_LONG.into(), TEXTGRID_SHORT.into()],
             run: textgrid,
+            json: false,
         },
         Target {
             name: "audio_file",
             seeds: vec![wav(16_000, 64), wav(44_100, 32), wav(1, 8)],
             run: audio_file,
+            json: false,
         },
         Target {
             name: "server_json",
             seeds: server,
             run: server_json,
+            json: true,
         },
         Target {
             name: "frame_batch_binary",
             seeds: frame_batch_seeds().into_iter().take(1).collect(),
             run: frame_batch_binary,
+            json: false,
         },
     ]
 }
@@ -291,6 +304,128 @@ fn mutate_once(input: &mut Vec<u8>, others: &[Vec<u8>], rng: &mut SmallRng) {
     }
 }
 
+/// A random JSON value: extremes of every type.
+fn random_value(rng: &mut SmallRng, depth: u32) -> serde_json::Value {
+    use serde_json::{Value, json};
+    const FLOATS: [f64; 8] = [0.0, -0.0, 1e308, -1e308, 1e-320, 0.5, 16000.0, 48000.5];
+    const STRINGS: [&str; 8] = [
+        "start",
+        "words",
+        "pcm_f32le",
+        "quaternion",
+        "binary",
+        "wxyz",
+        "\u{0}",
+        "é",
+    ];
+    const KEYS: [&str; 8] = [
+        "word", "start", "end", "text", "type", "offset", "chars", "value",
+    ];
+    match rng.random_range(0..12) {
+        0 => Value::Null,
+        1 => Value::Bool(rng.random()),
+        2 => json!(rng.random::<i64>()),
+        3 => json!(rng.random::<u64>()),
+        4 => json!(FLOATS[rng.random_range(0..FLOATS.len())]),
+        5 => json!(rng.random_range(-3i64..70_000)),
+        6 => Value::String(String::new()),
+        7 => Value::String(STRINGS[rng.random_range(0..STRINGS.len())].to_owned()),
+        8 => Value::String("x".repeat(rng.random_range(0..300))),
+        9 if depth < 3 => Value::Array(
+            (0..rng.random_range(0..4))
+                .map(|_| random_value(rng, depth + 1))
+                .collect(),
+        ),
+        10 if depth < 3 => Value::Object(
+            (0..rng.random_range(0..4))
+                .map(|_| {
+                    let k = KEYS[rng.random_range(0..KEYS.len())].to_owned();
+                    (k, random_value(rng, depth + 1))
+                })
+                .collect(),
+        ),
+        _ => json!(rng.random::<f64>() * 10.0 - 5.0),
+    }
+}
+
+/// One step of a path into a JSON value.
+#[derive(Clone)]
+enum PathStep {
+    Index(usize),
+    Key(String),
+}
+
+/// The paths of every node of `v`, pre-order.
+fn paths(v: &serde_json::Value, prefix: &mut Vec<PathStep>, out: &mut Vec<Vec<PathStep>>) {
+    out.push(prefix.clone());
+    match v {
+        serde_json::Value::Array(a) => {
+            for (i, x) in a.iter().enumerate() {
+                prefix.push(PathStep::Index(i));
+                paths(x, prefix, out);
+                prefix.pop();
+            }
+        }
+        serde_json::Value::Object(m) => {
+            for (k, x) in m {
+                prefix.push(PathStep::Key(k.clone()));
+                paths(x, prefix, out);
+                prefix.pop();
+            }
+        }
+        _ => {}
+    }
+}
+
+fn node<'a>(v: &'a mut serde_json::Value, path: &[PathStep]) -> Option<&'a mut serde_json::Value> {
+    path.iter().try_fold(v, |v, step| match step {
+        PathStep::Index(i) => v.get_mut(*i),
+        PathStep::Key(k) => v.get_mut(k.as_str()),
+    })
+}
+
+/// A JSON-level mutation of `seed`: one to three times, a node replaced by a random value,
+/// or removed from its object, or (in an array) duplicated. `None` when the seed is not JSON.
+fn json_mutated(seed: &[u8], rng: &mut SmallRng) -> Option<Vec<u8>> {
+    let mut v: serde_json::Value = serde_json::from_slice(seed).ok()?;
+    for _ in 0..rng.random_range(1..=3) {
+        let mut all = Vec::new();
+        paths(&v, &mut Vec::new(), &mut all);
+        let path = all.get(rng.random_range(0..all.len()))?.clone();
+        match (rng.random_range(0..4), path.split_last()) {
+            (0, Some((last, parent))) => match (node(&mut v, parent), last) {
+                (Some(serde_json::Value::Object(m)), PathStep::Key(k)) => {
+                    m.remove(k);
+                }
+                (Some(serde_json::Value::Array(a)), PathStep::Index(i)) => {
+                    let x = a[*i].clone();
+                    a.insert(*i, x);
+                }
+                _ => {}
+            },
+            _ => {
+                let value = random_value(rng, 0);
+                if let Some(n) = node(&mut v, &path) {
+                    *n = value;
+                }
+            }
+        }
+    }
+    Some(v.to_string().into_bytes())
+}
+
+/// A mutated copy of one of `seeds`, mutated as JSON half of the time (byte-level
+/// otherwise, and whenever the chosen seed is not JSON).
+pub fn mutated_json(seeds: &[Vec<u8>], rng: &mut SmallRng) -> Vec<u8> {
+    if !seeds.is_empty() && rng.random() {
+        let seed = &seeds[rng.random_range(0..seeds.len())];
+        if let Some(m) = json_mutated(seed, rng) {
+            return m;
+        }
+    }
+    mutated(seeds, rng)
+}
+
 /// A mutated copy of one of `seeds`.
 pub fn mutated(seeds: &[Vec<u8>], rng: &mut SmallRng) -> Vec<u8> {
     let mut input = seeds
@@ -317,9 +452,12 @@ pub fn run_target(target: &Target, seed: u64, executions: u64, budget: Duration)
     let inputs = target.seeds.iter().cloned();
     let run_one = |input: Vec<u8>, report: &mut TargetReport| {
         report.executions += 1;
-        if catch_unwind(AssertUnwindSafe(|| (target.run)(&input))).is_err() {
-            report.panics += 1;
-            report.first_panic.get_or_insert(input);
+        match catch_unwind(AssertUnwindSafe(|| (target.run)(&input))) {
+            Ok(accepted) => report.accepted += u64::from(accepted),
+            Err(_) => {
+                report.panics += 1;
+                report.first_panic.get_or_insert(input);
+            }
         }
     };
     for input in inputs {
@@ -329,7 +467,12 @@ pub fn run_target(target: &Target, seed: u64, executions: u64, budget: Duration)
         if report.executions.is_multiple_of(1024) && t0.elapsed() >= budget {
             break;
         }
-        run_one(mutated(&target.seeds, &mut rng), &mut report);
+        let input = if target.json {
+            mutated_json(&target.seeds, &mut rng)
+        } else {
+            mutated(&target.seeds, &mut rng)
+        };
+        run_one(input, &mut report);
     }
     report.seconds = t0.elapsed().as_secs_f64();
     report

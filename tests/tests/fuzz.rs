@@ -29,13 +29,15 @@ fn no_decoder_panics_on_mutated_inputs() {
 
 #[test]
 fn the_harness_catches_a_panic_and_mutates_reproducibly() {
-    fn panics_on_x(bytes: &[u8]) {
+    fn panics_on_x(bytes: &[u8]) -> bool {
         assert!(!bytes.contains(&b'x'), "found an x");
+        true
     }
     let target = mambatalk_tests::fuzz::Target {
         name: "panics_on_x",
         seeds: vec![b"abc".to_vec(), b"xyz".to_vec()],
         run: panics_on_x,
+        json: false,
     };
     std::panic::set_hook(Box::new(|_| {}));
     let r = run_target(&target, 3, 200, Duration::from_secs(10));

@@ -29,9 +29,8 @@ fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     // Panics are the finding, counted per target: keep the output to the table.
     std::panic::set_hook(Box::new(|_| {}));
-    println!(
-        "| target | executions | panics | seconds | executions/s |\n| --- | --- | --- | --- | --- |"
-    );
+    println!("| target | executions | accepted | panics | seconds | executions/s |");
+    println!("| --- | --- | --- | --- | --- | --- |");
     let (mut total, mut panics) = (0u64, 0u64);
     for t in targets() {
         if args
@@ -48,9 +47,10 @@ fn main() -> anyhow::Result<()> {
             Duration::from_secs_f64(args.seconds),
         );
         println!(
-            "| {} | {} | {} | {:.1} | {:.0} |",
+            "| {} | {} | {:.1} % | {} | {:.1} | {:.0} |",
             r.name,
             r.executions,
+            100.0 * r.accepted as f64 / r.executions.max(1) as f64,
             r.panics,
             r.seconds,
             r.executions as f64 / r.seconds.max(1e-9)
