@@ -1,5 +1,9 @@
-//! Errors crossing module boundaries of the server.
+//! The server's errors: [`ServerError`] (start-up and infrastructure), [`ApiError`] (the
+//! refusal or failure of an HTTP request, with its JSON response).
 
+use axum::http::{HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use serde_json::json;
 use thiserror::Error;
 
 /// What can go wrong while starting or running the server (not per-session protocol errors:
@@ -29,4 +33,131 @@ pub enum ServerError {
     /// Anything else that should not happen.
     #[error("internal: {0}")]
     Internal(String),
+}
+
+/// A refusal or failure of a request: an HTTP status and a JSON body
+/// `{"error":{"code":..,"message":..}}`.
+#[derive(Debug, Error)]
+pub enum ApiError {
+    /// An unknown, repeated or invalid parameter (400 `bad_parameter`).
+    #[error("{0}")]
+    BadParameter(String),
+    /// A body that is not valid `multipart/form-data`, or an unknown or repeated part (400 `bad_multipart`).
+    #[error("{0}")]
+    BadMultipart(String),
+    /// A `words` part that does not parse or has invalid timings (400 `bad_words`).
+    #[error("{0}")]
+    BadWords(String),
+    /// A `textgrid` part that does not parse or has no words tier (400 `bad_textgrid`).
+    #[error("{0}")]
+    BadTextGrid(String),
+    /// `model` names a model this server does not serve (400 `unknown_model`).
+    #[error("{0}")]
+    UnknownModel(String),
+    /// No audio, or a file without samples (400 `empty_audio`).
+    #[error("{0}")]
+    EmptyAudio(String),
+    /// NaN or infinite samples in a float file (400 `non_finite_audio`).
+    #[error("{0}")]
+    NonFiniteAudio(String),
+    /// Missing or wrong bearer token (401 `unauthorized`).
+    #[error("{0}")]
+    Unauthorized(String),
+    /// `Origin` not in the allow-list (403 `forbidden_origin`).
+    #[error("{0}")]
+    ForbiddenOrigin(String),
+    /// Body larger than `max_body_bytes` (413 `body_too_large`).
+    #[error("{0}")]
+    BodyTooLarge(String),
+    /// Audio longer than `max_audio_seconds` (413 `audio_too_long`).
+    #[error("{0}")]
+    AudioTooLong(String),
+    /// Not a decodable WAV, FLAC, MP3 or OGG/Vorbis file, or an unsupported rate (415 `unsupported_media`).
+    #[error("{0}")]
+    UnsupportedMedia(String),
+    /// Every job slot is taken (429 `busy`).
+    #[error("{0}")]
+    Busy(String),
+    /// The server is shutting down (503 `shutting_down`).
+    #[error("{0}")]
+    ShuttingDown(String),
+    /// A server-side failure (500 `internal`).
+    #[error("{0}")]
+    Internal(String),
+    /// A method other than POST (405 `method_not_allowed`, `Allow: POST`).
+    #[error("{0}")]
+    MethodNotAllowed(String),
+}
+
+impl ApiError {
+    /// The error code of the JSON body (and of the metrics).
+    pub fn code(&self) -> &'static str {
+        match self {
+            ApiError::BadParameter(_) => "bad_parameter",
+            ApiError::BadMultipart(_) => "bad_multipart",
+            ApiError::BadWords(_) => "bad_words",
+            ApiError::BadTextGrid(_) => "bad_textgrid",
+            ApiError::UnknownModel(_) => "unknown_model",
+            ApiError::EmptyAudio(_) => "empty_audio",
+            ApiError::NonFiniteAudio(_) => "non_finite_audio",
+            ApiError::Unauthorized(_) => "unauthorized",
+            ApiError::ForbiddenOrigin(_) => "forbidden_origin",
+            ApiError::BodyTooLarge(_) => "body_too_large",
+            ApiError::AudioTooLong(_) => "audio_too_long",
+            ApiError::UnsupportedMedia(_) => "unsupported_media",
+            ApiError::Busy(_) => "busy",
+            ApiError::ShuttingDown(_) => "shutting_down",
+            ApiError::Internal(_) => "internal",
+            ApiError::MethodNotAllowed(_) => "method_not_allowed",
+        }
+    }
+
+    /// The HTTP status.
+    pub fn status(&self) -> StatusCode {
+        match self {
+            ApiError::BadParameter(_)
+            | ApiError::BadMultipart(_)
+            | ApiError::BadWords(_)
+            | ApiError::BadTextGrid(_)
+            | ApiError::UnknownModel(_)
+            | ApiError::EmptyAudio(_)
+            | ApiError::NonFiniteAudio(_) => StatusCode::BAD_REQUEST,
+            ApiError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
+            ApiError::ForbiddenOrigin(_) => StatusCode::FORBIDDEN,
+            ApiError::BodyTooLarge(_) | ApiError::AudioTooLong(_) => StatusCode::PAYLOAD_TOO_LARGE,
+            ApiError::UnsupportedMedia(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            ApiError::Busy(_) => StatusCode::TOO_MANY_REQUESTS,
+            ApiError::ShuttingDown(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+            ApiError::MethodNotAllowed(_) => StatusCode::METHOD_NOT_ALLOWED,
+        }
+    }
+
+    /// The JSON error object `{"error":{"code":..,"message":..}}`.
+    pub fn to_json(&self) -> serde_json::Value {
+        json!({"error": {"code": self.code(), "message": self.to_string()}})
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let mut response = (self.status(), axum::Json(self.to_json())).into_response();
+        let headers = response.headers_mut();
+        match self {
+            ApiError::Unauthorized(_) => {
+                headers.insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+            }
+            ApiError::Busy(_) | ApiError::ShuttingDown(_) => {
+                headers.insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
+            }
+            ApiError::BodyTooLarge(_) => {
+                headers.insert(header::CONNECTION, HeaderValue::from_static("close"));
+            }
+            ApiError::MethodNotAllowed(_) => {
+                headers.insert(header::ALLOW, HeaderValue::from_static("POST"));
+            }
+            _ => {}
+        }
+        response
+    }
 }

@@ -20,7 +20,6 @@
 pub mod config;
 pub mod error;
 pub mod export;
-pub mod generate;
 pub mod http;
 pub mod metrics;
 pub mod pool;

@@ -1,0 +1,33 @@
+//! Liveness, readiness and metrics: `/health`, `/ready`, `/metrics`.
+
+use axum::extract::State;
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+
+use crate::AppState;
+
+/// 200 while the process runs.
+pub(super) async fn health() -> &'static str {
+    "ok"
+}
+
+/// 200 once the model is loaded and the workers run (always, once the router exists), 503
+/// while shutting down.
+pub(super) async fn ready(State(state): State<AppState>) -> Response {
+    if state.shutdown.is_cancelled() {
+        (StatusCode::SERVICE_UNAVAILABLE, "shutting down").into_response()
+    } else if state.pool.workers() == 0 {
+        (StatusCode::SERVICE_UNAVAILABLE, "no inference workers").into_response()
+    } else {
+        "ready".into_response()
+    }
+}
+
+/// Prometheus text exposition.
+pub(super) async fn metrics(State(state): State<AppState>) -> Response {
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        state.metrics.render(),
+    )
+        .into_response()
+}
