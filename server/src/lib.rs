@@ -21,8 +21,8 @@ pub mod config;
 pub mod error;
 pub mod export;
 pub mod http;
+pub mod infer;
 pub mod metrics;
-pub mod pool;
 pub mod resample;
 pub mod resume;
 pub mod ws;
@@ -44,7 +44,7 @@ pub struct AppState {
     /// The configuration.
     pub config: Arc<Config>,
     /// The inference workers.
-    pub pool: Arc<pool::Pool>,
+    pub pool: Arc<infer::Pool>,
     /// Cancelled when the server starts shutting down.
     pub shutdown: CancellationToken,
     /// Tracks every websocket session task.
@@ -56,7 +56,7 @@ pub struct AppState {
     /// Renders `/metrics`.
     pub metrics: metrics::MetricsHandle,
     /// Description of the served model (`/v1/models`, `ready.model`).
-    pub model_info: Arc<pool::ModelInfo>,
+    pub model_info: Arc<infer::ModelInfo>,
     /// Sessions that can be resumed (attached to a connection, or parked after it dropped).
     pub resumable: Arc<resume::Registry<ws::Active>>,
 }
@@ -83,7 +83,7 @@ pub async fn serve(
         .await
         .map_err(|e| ServerError::Internal(format!("model loader panicked: {e}")))??
     };
-    let pool = Arc::new(pool::Pool::start(
+    let pool = Arc::new(infer::Pool::start(
         model,
         config.workers.max(1),
         config.output_queue_frames,

@@ -2,7 +2,7 @@
 //!
 //! One task per connection runs the protocol state machine: it waits for `start`, answers
 //! `ready`, decodes and resamples audio (cheap, on the async runtime) and hands 16 kHz PCM to
-//! its inference worker ([`crate::pool`]), and writes the frames the worker sends back as
+//! its inference worker ([`crate::infer`]), and writes the frames the worker sends back as
 //! JSON or binary batches. Every failure becomes `error` + `status` + the documented close
 //! code. On server shutdown a streaming session is ended as if the client had sent `end`:
 //! its remaining frames and `done` are sent, then `error` and `status` `shutting_down` and
@@ -39,8 +39,8 @@ use tracing::{Instrument, debug, info, info_span, warn};
 
 use crate::AppState;
 use crate::http::{bearer_token, check_token, origin_allowed};
+use crate::infer::{Event, SessionHandle};
 use crate::metrics as m;
-use crate::pool::{Event, SessionHandle};
 use crate::resample::{MODEL_RATE, StreamResampler};
 use crate::resume::Take;
 
@@ -206,7 +206,7 @@ async fn run(mut socket: WebSocket, state: AppState, header_token: Option<String
     let mut active: Option<Active> = None;
     let mut events: Option<tokio::sync::mpsc::Receiver<Event>> = None;
     let mut overflow: Option<CancellationToken> = None;
-    let mut shared: Option<Arc<crate::pool::SessionShared>> = None;
+    let mut shared: Option<Arc<crate::infer::SessionShared>> = None;
     let mut draining = false;
     // The server ended the stream (shutdown) before the client sent `end`.
     let mut forced_end = false;
@@ -343,7 +343,7 @@ async fn cancelled(token: &Option<CancellationToken>) {
 }
 
 /// Resolves when the worker consumed backlog audio.
-async fn progress(shared: &Option<Arc<crate::pool::SessionShared>>) {
+async fn progress(shared: &Option<Arc<crate::infer::SessionShared>>) {
     match shared {
         Some(s) => s.progress.notified().await,
         None => std::future::pending().await,
