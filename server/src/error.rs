@@ -1,8 +1,10 @@
-//! The server's errors: [`ServerError`] (start-up and infrastructure), [`ApiError`] (the
-//! refusal or failure of an HTTP request, with its JSON response).
+//! The server's errors: [`ServerError`] (start-up and infrastructure), [`SessionError`] (what
+//! ends a websocket session: an `error` message, `status` and a close code) and [`ApiError`]
+//! (the refusal or failure of an HTTP request, with its JSON response).
 
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
+use mambatalk_protocol::ErrorCode;
 use serde_json::json;
 use thiserror::Error;
 
@@ -33,6 +35,42 @@ pub enum ServerError {
     /// Anything else that should not happen.
     #[error("internal: {0}")]
     Internal(String),
+}
+
+/// A fatal session error: sent as `error` + `status` and closed with the code's close code
+/// (PROTOCOL §9), unless the socket itself failed.
+#[derive(Debug, Error)]
+#[error("{code:?}: {message}")]
+pub struct SessionError {
+    /// The protocol error code.
+    pub code: ErrorCode,
+    /// The human-readable message of the `error` message.
+    pub message: String,
+    /// The socket itself failed: nothing more can be sent (the session may be resumed).
+    pub gone: bool,
+}
+
+impl SessionError {
+    /// An error with `code` and `message` on a socket that still works.
+    pub fn new(code: ErrorCode, message: impl Into<String>) -> Self {
+        SessionError {
+            code,
+            message: message.into(),
+            gone: false,
+        }
+    }
+}
+
+impl From<mambatalk_protocol::ProtocolError> for SessionError {
+    fn from(e: mambatalk_protocol::ProtocolError) -> Self {
+        SessionError::new(e.code(), e.to_string())
+    }
+}
+
+impl From<ServerError> for SessionError {
+    fn from(e: ServerError) -> Self {
+        SessionError::new(ErrorCode::Internal, e.to_string())
+    }
 }
 
 /// A refusal or failure of a request: an HTTP status and a JSON body

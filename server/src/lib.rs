@@ -61,6 +61,35 @@ pub struct AppState {
     pub resumable: Arc<resume::Registry<ws::Active>>,
 }
 
+impl AppState {
+    /// The state of a server serving `model` (already loaded) with `config`: starts the
+    /// inference workers and installs the metrics recorder (once per process).
+    pub fn new(
+        config: Config,
+        model: Arc<mambatalk_model::stream::session::StreamModel>,
+    ) -> Result<Self, ServerError> {
+        let metrics = metrics::install();
+        let pool = Arc::new(infer::Pool::start(
+            model,
+            config.workers.max(1),
+            config.output_queue_frames,
+            config.batch_window,
+        )?);
+        let model_info = Arc::new(pool.model_info(&config.model));
+        Ok(AppState {
+            slots: Arc::new(tokio::sync::Semaphore::new(config.max_sessions)),
+            connections: Arc::new(std::sync::atomic::AtomicUsize::new(0)),
+            config: Arc::new(config),
+            pool,
+            shutdown: CancellationToken::new(),
+            tasks: TaskTracker::new(),
+            metrics,
+            model_info,
+            resumable: Arc::new(resume::Registry::default()),
+        })
+    }
+}
+
 /// Runs the server on `listener` until `shutdown` resolves, then stops accepting, tells every
 /// session to finish (flush its frames, send `done` and `status`, close) and waits for them.
 ///
@@ -71,8 +100,6 @@ pub async fn serve(
     config: Config,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServerError> {
-    let metrics = metrics::install();
-    let config = Arc::new(config);
     let model = {
         let source = config.model.clone();
         tokio::task::spawn_blocking(move || {
@@ -83,29 +110,14 @@ pub async fn serve(
         .await
         .map_err(|e| ServerError::Internal(format!("model loader panicked: {e}")))??
     };
-    let pool = Arc::new(infer::Pool::start(
-        model,
-        config.workers.max(1),
-        config.output_queue_frames,
-        config.batch_window,
-    )?);
-    let model_info = Arc::new(pool.model_info(&config.model));
-    let token = CancellationToken::new();
-    let state = AppState {
-        slots: Arc::new(tokio::sync::Semaphore::new(config.max_sessions)),
-        connections: Arc::new(std::sync::atomic::AtomicUsize::new(0)),
-        config: config.clone(),
-        pool: pool.clone(),
-        shutdown: token.clone(),
-        tasks: TaskTracker::new(),
-        metrics,
-        model_info,
-        resumable: Arc::new(resume::Registry::default()),
-    };
+    let state = AppState::new(config, model)?;
+    let token = state.shutdown.clone();
+    let pool = state.pool.clone();
     let tasks = state.tasks.clone();
     let resumable = state.resumable.clone();
+    let model_id = state.config.model.id();
     let app = http::router(state);
-    info!(addr = ?listener.local_addr().ok(), workers = pool.workers(), model = %config.model.id(), "serving");
+    info!(addr = ?listener.local_addr().ok(), workers = pool.workers(), model = %model_id, "serving");
     let stop = token.clone();
     let signal = async move {
         shutdown.await;

@@ -6,7 +6,7 @@ use axum::http::{HeaderValue, header};
 use axum::response::Response;
 use mambatalk_model::kinematics::Skeleton;
 use mambatalk_model::stream::session::Frame;
-use mambatalk_protocol::{FrameBatch, FrameLayout, MotionFrame, QUATERNION_ORDER, RotationFormat};
+use mambatalk_protocol::{FrameBatch, FrameLayout, QUATERNION_ORDER, RotationFormat};
 use serde::Serialize;
 
 use super::decode::DecodedAudio;
@@ -16,7 +16,7 @@ use crate::error::ApiError;
 use crate::export;
 
 /// Most frames per NDJSON `frames` line (as the websocket's batches).
-pub(super) const MAX_BATCH: usize = 300;
+pub(super) use crate::ws::frames::MAX_BATCH;
 
 /// Facts about the result, in the JSON body and the first NDJSON line.
 #[derive(Debug, Serialize)]
@@ -116,12 +116,8 @@ pub(super) fn encode_batch(
     rate: u32,
     skeleton: Option<&Skeleton>,
 ) -> Result<FrameBatch, ApiError> {
-    let motion: Vec<MotionFrame> = frames
-        .iter()
-        .map(|f| crate::ws::motion_frame(f, skeleton))
-        .collect();
-    FrameBatch::from_motion(first, layout, rate, &motion)
-        .map_err(|e| ApiError::Internal(format!("frame encoding: {e}")))
+    crate::ws::frames::frame_batch(first, frames, layout, rate, skeleton)
+        .map_err(|e| ApiError::Internal(e.to_string()))
 }
 
 /// The JSON body: the metadata with the frames as one websocket `frames` batch under `batch`.

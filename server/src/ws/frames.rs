@@ -1,0 +1,114 @@
+//! Model frames as protocol frames: [`motion_frame`] converts one, [`frame_batch`] encodes a
+//! run of consecutive frames as one `frames` batch. The websocket and `POST /v1/generate`
+//! share both.
+
+use mambatalk_model::kinematics::Skeleton;
+use mambatalk_model::stream::session::Frame;
+use mambatalk_protocol::{FrameBatch, FrameLayout, MotionFrame, NUM_EXPRESSIONS, NUM_JOINTS};
+use thiserror::Error;
+
+/// Most frames per batch message.
+pub const MAX_BATCH: usize = 300;
+
+/// Why model frames could not be converted to protocol frames.
+#[derive(Debug, Error)]
+pub enum FrameError {
+    /// A frame's pose is not `3 * NUM_JOINTS` axis-angle values.
+    #[error("frame {index}: pose has {len} values, expected {expected}")]
+    PoseLength {
+        /// The frame's index.
+        index: u64,
+        /// The values it has.
+        len: usize,
+        /// `3 * NUM_JOINTS`.
+        expected: usize,
+    },
+    /// The protocol refused the batch.
+    #[error("frame encoding: {0}")]
+    Encoding(String),
+}
+
+/// A model frame as the protocol's [`MotionFrame`]: pose (`NUM_JOINTS` axis-angle triples,
+/// radians), expressions (at most `NUM_EXPRESSIONS`, the rest zero), translation (metres) and
+/// contacts; joint positions (metres, forward kinematics of `skeleton`) only when a skeleton
+/// is given.
+pub fn motion_frame(f: &Frame, skeleton: Option<&Skeleton>) -> Result<MotionFrame, FrameError> {
+    if f.poses.len() != 3 * NUM_JOINTS {
+        return Err(FrameError::PoseLength {
+            index: f.index,
+            len: f.poses.len(),
+            expected: 3 * NUM_JOINTS,
+        });
+    }
+    let mut out = MotionFrame::default();
+    for (j, aa) in f.poses.chunks_exact(3).enumerate() {
+        out.pose[j] = [aa[0], aa[1], aa[2]];
+    }
+    if let Some(s) = skeleton {
+        for (dst, p) in out
+            .joint_positions
+            .iter_mut()
+            .zip(s.forward(&f.poses, f.trans))
+        {
+            *dst = p;
+        }
+    }
+    let n = f.expressions.len().min(NUM_EXPRESSIONS);
+    out.expression[..n].copy_from_slice(&f.expressions[..n]);
+    out.trans = f.trans;
+    out.contacts = f.contacts;
+    Ok(out)
+}
+
+/// Frames `first..first + frames.len()` as one batch in `layout`, time codes at the client's
+/// `sample_rate` (Hz).
+pub fn frame_batch(
+    first: u64,
+    frames: &[Frame],
+    layout: FrameLayout,
+    sample_rate: u32,
+    skeleton: Option<&Skeleton>,
+) -> Result<FrameBatch, FrameError> {
+    let motion = frames
+        .iter()
+        .map(|f| motion_frame(f, skeleton))
+        .collect::<Result<Vec<MotionFrame>, FrameError>>()?;
+    FrameBatch::from_motion(first, layout, sample_rate, &motion)
+        .map_err(|e| FrameError::Encoding(e.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(poses: usize) -> Frame {
+        Frame {
+            index: 7,
+            time_code: 3733,
+            poses: vec![0.1; poses],
+            expressions: vec![0.2; 3],
+            trans: [0.0, 1.0, 2.0],
+            contacts: [0.0; 4],
+        }
+    }
+
+    #[test]
+    fn a_wrong_length_pose_is_an_error() {
+        assert!(motion_frame(&frame(3 * NUM_JOINTS), None).is_ok());
+        for len in [0, 3, 3 * NUM_JOINTS - 1, 3 * NUM_JOINTS + 3] {
+            let e = motion_frame(&frame(len), None);
+            assert!(
+                matches!(e, Err(FrameError::PoseLength { index: 7, len: l, .. }) if l == len),
+                "{len}: {e:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn expressions_are_zero_padded() {
+        let m = motion_frame(&frame(3 * NUM_JOINTS), None).expect("frame");
+        assert_eq!(&m.expression[..3], &[0.2; 3]);
+        assert!(m.expression[3..].iter().all(|&e| e == 0.0));
+        assert_eq!(m.trans, [0.0, 1.0, 2.0]);
+    }
+}
