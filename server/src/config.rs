@@ -12,8 +12,43 @@ use mambatalk_model::stream::session::{StreamModel, StreamModelConfig};
 
 use crate::error::ServerError;
 
-/// Seed of the random weights of `--random-weights`.
-pub const DEFAULT_SEED: u64 = 42;
+/// The default of every setting, written once: [`Cli`]'s defaults and [`Config::default`]
+/// both read them.
+pub mod defaults {
+    /// Address to listen on.
+    pub const BIND: &str = "127.0.0.1:8080";
+    /// Most concurrent sessions.
+    pub const MAX_SESSIONS: usize = 64;
+    /// Largest client message, bytes (1 MiB).
+    pub const MAX_MESSAGE_BYTES: usize = 1 << 20;
+    /// Longest session, seconds of received audio (1 hour).
+    pub const MAX_SESSION_SECONDS: u32 = 3600;
+    /// Idle timeout, seconds.
+    pub const IDLE_TIMEOUT_SECONDS: u64 = 30;
+    /// Most frames queued per client before `slow_consumer`.
+    pub const OUTPUT_QUEUE_FRAMES: usize = 300;
+    /// Longest socket write before `slow_consumer`, seconds.
+    pub const WRITE_TIMEOUT_SECONDS: u64 = 10;
+    /// Seconds a session survives a dropped connection, waiting for a resume.
+    pub const RESUME_GRACE_SECONDS: u64 = 30;
+    /// Milliseconds a worker gathers input from its sessions before a batched step.
+    pub const BATCH_WINDOW_MS: u64 = 5;
+    /// Seed of the random weights of `--random-weights`.
+    pub const SEED: u64 = 42;
+    /// Largest `POST /v1/generate` body: 100 MiB (about 9 minutes of 48 kHz stereo PCM16
+    /// WAV).
+    pub const MAX_BODY_BYTES: usize = 100 << 20;
+    /// Longest audio file `POST /v1/generate` accepts: 10 minutes.
+    pub const MAX_AUDIO_SECONDS: u32 = 600;
+    /// Most concurrent `POST /v1/generate` jobs.
+    pub const MAX_JOBS: usize = 2;
+}
+
+pub use defaults::{
+    BATCH_WINDOW_MS as DEFAULT_BATCH_WINDOW_MS, MAX_AUDIO_SECONDS as DEFAULT_MAX_AUDIO_SECONDS,
+    MAX_BODY_BYTES as DEFAULT_MAX_BODY_BYTES, MAX_JOBS as DEFAULT_MAX_JOBS,
+    RESUME_GRACE_SECONDS as DEFAULT_RESUME_GRACE_SECONDS, SEED as DEFAULT_SEED,
+};
 
 /// The default model, compiled into the binary: the `stream` configuration trained by
 /// `mambatalk-train` on the BEAT2 sample (audio only; docs/TRAINING.md), f16 storage.
@@ -157,37 +192,24 @@ impl Default for Config {
     fn default() -> Self {
         Config {
             model: ModelSource::Embedded,
-            max_sessions: 64,
-            max_message_bytes: 1 << 20,
-            max_session_seconds: 3600,
-            idle_timeout: Duration::from_secs(30),
-            output_queue_frames: 300,
-            write_timeout: Duration::from_secs(10),
-            resume_grace: Duration::from_secs(DEFAULT_RESUME_GRACE_SECONDS),
+            max_sessions: defaults::MAX_SESSIONS,
+            max_message_bytes: defaults::MAX_MESSAGE_BYTES,
+            max_session_seconds: defaults::MAX_SESSION_SECONDS,
+            idle_timeout: Duration::from_secs(defaults::IDLE_TIMEOUT_SECONDS),
+            output_queue_frames: defaults::OUTPUT_QUEUE_FRAMES,
+            write_timeout: Duration::from_secs(defaults::WRITE_TIMEOUT_SECONDS),
+            resume_grace: Duration::from_secs(defaults::RESUME_GRACE_SECONDS),
             token: None,
             allowed_origins: Vec::new(),
             workers: default_workers(),
-            batch_window: Duration::from_millis(DEFAULT_BATCH_WINDOW_MS),
+            batch_window: Duration::from_millis(defaults::BATCH_WINDOW_MS),
             web_root: Some(default_web_root()),
-            max_body_bytes: DEFAULT_MAX_BODY_BYTES,
-            max_audio_seconds: DEFAULT_MAX_AUDIO_SECONDS,
-            max_jobs: DEFAULT_MAX_JOBS,
+            max_body_bytes: defaults::MAX_BODY_BYTES,
+            max_audio_seconds: defaults::MAX_AUDIO_SECONDS,
+            max_jobs: defaults::MAX_JOBS,
         }
     }
 }
-
-/// Default of [`Config::max_body_bytes`]: 100 MiB (about 9 minutes of 48 kHz stereo PCM16 WAV).
-pub const DEFAULT_MAX_BODY_BYTES: usize = 100 << 20;
-/// Default of [`Config::max_audio_seconds`]: 10 minutes.
-pub const DEFAULT_MAX_AUDIO_SECONDS: u32 = 600;
-/// Default of [`Config::max_jobs`].
-pub const DEFAULT_MAX_JOBS: usize = 2;
-
-/// Default of [`Config::batch_window`], milliseconds.
-pub const DEFAULT_BATCH_WINDOW_MS: u64 = 5;
-
-/// Default of [`Config::resume_grace`], seconds.
-pub const DEFAULT_RESUME_GRACE_SECONDS: u64 = 30;
 
 impl Config {
     /// The limits announced in `ready.limits`.
@@ -222,7 +244,7 @@ pub fn default_web_root() -> PathBuf {
 )]
 pub struct Cli {
     /// Address to listen on.
-    #[arg(long, env = "MAMBATALK_BIND", default_value = "127.0.0.1:8080")]
+    #[arg(long, env = "MAMBATALK_BIND", default_value = defaults::BIND)]
     pub bind: SocketAddr,
     /// Checkpoint to serve (config in PATH.json); default: the trained model compiled into
     /// the binary.
@@ -232,25 +254,25 @@ pub struct Cli {
     #[arg(long, env = "MAMBATALK_RANDOM_WEIGHTS", conflicts_with = "model")]
     pub random_weights: bool,
     /// Most concurrent sessions.
-    #[arg(long, env = "MAMBATALK_MAX_SESSIONS", default_value_t = 64)]
+    #[arg(long, env = "MAMBATALK_MAX_SESSIONS", default_value_t = defaults::MAX_SESSIONS)]
     pub max_sessions: usize,
     /// Largest client message, bytes.
-    #[arg(long, env = "MAMBATALK_MAX_MESSAGE_BYTES", default_value_t = 1 << 20)]
+    #[arg(long, env = "MAMBATALK_MAX_MESSAGE_BYTES", default_value_t = defaults::MAX_MESSAGE_BYTES)]
     pub max_message_bytes: usize,
     /// Longest session, seconds of audio.
-    #[arg(long, env = "MAMBATALK_MAX_SESSION_SECONDS", default_value_t = 3600)]
+    #[arg(long, env = "MAMBATALK_MAX_SESSION_SECONDS", default_value_t = defaults::MAX_SESSION_SECONDS)]
     pub max_session_seconds: u32,
     /// Idle timeout, seconds.
-    #[arg(long, env = "MAMBATALK_IDLE_TIMEOUT_SECONDS", default_value_t = 30)]
+    #[arg(long, env = "MAMBATALK_IDLE_TIMEOUT_SECONDS", default_value_t = defaults::IDLE_TIMEOUT_SECONDS)]
     pub idle_timeout_seconds: u64,
     /// Most frames queued per client before `slow_consumer`.
-    #[arg(long, env = "MAMBATALK_OUTPUT_QUEUE_FRAMES", default_value_t = 300)]
+    #[arg(long, env = "MAMBATALK_OUTPUT_QUEUE_FRAMES", default_value_t = defaults::OUTPUT_QUEUE_FRAMES)]
     pub output_queue_frames: usize,
     /// Longest socket write before `slow_consumer`, seconds.
-    #[arg(long, env = "MAMBATALK_WRITE_TIMEOUT_SECONDS", default_value_t = 10)]
+    #[arg(long, env = "MAMBATALK_WRITE_TIMEOUT_SECONDS", default_value_t = defaults::WRITE_TIMEOUT_SECONDS)]
     pub write_timeout_seconds: u64,
     /// Seconds a session survives a dropped connection, waiting for a resume (0 = off).
-    #[arg(long, env = "MAMBATALK_RESUME_GRACE_SECONDS", default_value_t = DEFAULT_RESUME_GRACE_SECONDS)]
+    #[arg(long, env = "MAMBATALK_RESUME_GRACE_SECONDS", default_value_t = defaults::RESUME_GRACE_SECONDS)]
     pub resume_grace_seconds: u64,
     /// Bearer token clients must present (header or `start.token`).
     #[arg(long, env = "MAMBATALK_TOKEN")]
@@ -262,22 +284,22 @@ pub struct Cli {
     #[arg(long, env = "MAMBATALK_WORKERS")]
     pub workers: Option<usize>,
     /// Milliseconds a worker gathers input from its sessions before a batched step (0 = none).
-    #[arg(long, env = "MAMBATALK_BATCH_WINDOW_MS", default_value_t = DEFAULT_BATCH_WINDOW_MS)]
+    #[arg(long, env = "MAMBATALK_BATCH_WINDOW_MS", default_value_t = defaults::BATCH_WINDOW_MS)]
     pub batch_window_ms: u64,
     /// Directory served at `/` (default: the repository's web_client).
     #[arg(long, env = "MAMBATALK_WEB_ROOT")]
     pub web_root: Option<PathBuf>,
     /// Seed of --random-weights.
-    #[arg(long, env = "MAMBATALK_SEED", default_value_t = DEFAULT_SEED)]
+    #[arg(long, env = "MAMBATALK_SEED", default_value_t = defaults::SEED)]
     pub seed: u64,
     /// Largest `POST /v1/generate` body, bytes.
-    #[arg(long, env = "MAMBATALK_MAX_BODY_BYTES", default_value_t = DEFAULT_MAX_BODY_BYTES)]
+    #[arg(long, env = "MAMBATALK_MAX_BODY_BYTES", default_value_t = defaults::MAX_BODY_BYTES)]
     pub max_body_bytes: usize,
     /// Longest audio file `POST /v1/generate` accepts, seconds.
-    #[arg(long, env = "MAMBATALK_MAX_AUDIO_SECONDS", default_value_t = DEFAULT_MAX_AUDIO_SECONDS)]
+    #[arg(long, env = "MAMBATALK_MAX_AUDIO_SECONDS", default_value_t = defaults::MAX_AUDIO_SECONDS)]
     pub max_audio_seconds: u32,
     /// Most concurrent `POST /v1/generate` jobs.
-    #[arg(long, env = "MAMBATALK_MAX_JOBS", default_value_t = DEFAULT_MAX_JOBS)]
+    #[arg(long, env = "MAMBATALK_MAX_JOBS", default_value_t = defaults::MAX_JOBS)]
     pub max_jobs: usize,
 }
 

@@ -3,16 +3,35 @@
 //! A client streams speech PCM over `GET /v1/stream` (protocol v1, `docs/PROTOCOL.md`) and
 //! receives 30 fps SMPL-X frames. The pieces:
 //!
-//! | module       | content                                                              |
-//! |--------------|----------------------------------------------------------------------|
-//! | [`config`]   | [`Config`]: limits, auth, origins, workers, model source              |
-//! | [`pool`]     | inference workers: dedicated std threads batching their sessions      |
-//! | [`ws`]       | the per-connection session task (protocol state machine)              |
-//! | [`http`]     | router: `/health`, `/ready`, `/metrics`, `/v1/models`, static files   |
-//! | [`resample`] | per-session streaming resampler (any rate 8–48 kHz → 16 kHz)          |
-//! | [`resume`]   | sessions kept across a dropped connection, waiting for a resume       |
-//! | [`metrics`]  | Prometheus recorder and the metric names                              |
-//! | [`error`]    | [`ServerError`]                                                       |
+//! | module                       | content |
+//! |------------------------------|---------|
+//! | [`config`]                   | [`Config`], the table of defaults (each written once), [`config::Cli`], the model source |
+//! | [`error`]                    | [`ServerError`] (start-up), [`error::SessionError`] (websocket), [`error::ApiError`] (HTTP) |
+//! | [`http`]                     | the router of every endpoint |
+//! | [`http::auth`]               | bearer token and `Origin` allow-list checks, shared by every endpoint |
+//! | `http::health`               | `/health`, `/ready`, `/metrics` |
+//! | `http::models`               | `/v1/models` |
+//! | `http::static_files`         | the web client at `/`, regular files inside the web root only |
+//! | [`http::generate`]           | `POST /v1/generate`: the route, its job slots and the request handler |
+//! | [`http::generate::params`]   | query / text-part parameters |
+//! | [`http::generate::body`]     | checks before the body, raw and multipart body reading |
+//! | [`http::generate::words`]    | `words` and `textgrid` parts |
+//! | [`http::generate::decode`]   | whole-file audio decoding (symphonia) to 16 kHz mono |
+//! | [`http::generate::job`]      | the inference job of a request and its slots |
+//! | [`http::generate::response`] | result metadata, JSON / npz / BVH bodies and headers |
+//! | [`http::generate::ndjson`]   | the streamed NDJSON response |
+//! | [`ws`]                       | `GET /v1/stream`: the upgrade handler and the [`ws::Socket`] trait |
+//! | [`ws::session`]              | the session loop as a state machine ([`ws::session::Phase`]) |
+//! | `ws::active`                 | a started session: open, resume, frames, client messages and audio |
+//! | `ws::close`                  | how a session ends: closing messages, close codes, timed writes |
+//! | [`ws::frames`]               | model frames as protocol frames and batches (shared with generate) |
+//! | [`infer`]                    | inference workers: dedicated std threads batching their sessions |
+//! | [`infer::flow`]              | flow control: the output budget and backlog shared with a worker |
+//! | `infer::worker`              | the body of a worker thread |
+//! | [`resample`]                 | per-session streaming resampler (any rate 8–48 kHz → 16 kHz) |
+//! | [`resume`]                   | sessions kept across a dropped connection, waiting for a resume |
+//! | [`export`]                   | BEAT2 `.npz` and BVH encodings of a frame sequence |
+//! | [`metrics`]                  | Prometheus recorder and the metric names |
 //!
 //! [`serve`] runs the whole server on a bound listener until its shutdown future resolves,
 //! then drains every session (flush, `done`, `status`, close) before returning.

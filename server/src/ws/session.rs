@@ -8,7 +8,7 @@
 //!
 //! Every phase also ends on a dropped connection, a close from the client, or (once started)
 //! a resume of the session on another connection. How it ends is an [`Outcome`], turned into
-//! the closing messages and close code by [`super::close::finish`].
+//! the closing messages and close code by `close::finish`.
 //!
 //! The loop is generic over [`Socket`], so that its transitions are tested over channels.
 
