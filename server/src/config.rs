@@ -52,9 +52,9 @@ pub use defaults::{
 
 /// The default model, compiled into the binary: the `stream` configuration trained by
 /// `mambatalk-train` on the BEAT2 sample (audio only; docs/TRAINING.md), f16 storage.
-pub static DEFAULT_MODEL: &[u8] = include_bytes!("../model/default.safetensors");
+pub static DEFAULT_MODEL: &[u8] = include_bytes!("../weights/default.safetensors");
 /// Its configuration (`StreamModelConfig` JSON).
-pub static DEFAULT_MODEL_CONFIG: &str = include_str!("../model/default.safetensors.json");
+pub static DEFAULT_MODEL_CONFIG: &str = include_str!("../weights/default.safetensors.json");
 /// Its identifier.
 pub const DEFAULT_MODEL_ID: &str = "mambatalk-stream-beat2-sample";
 
