@@ -121,8 +121,9 @@ impl Speaker {
     }
 }
 
-/// Checks an intensity value (finite, `0.0..=2.0`).
-fn validate_intensity(value: f32, field: &str) -> Result<(), ProtocolError> {
+/// Checks an intensity value (finite, `0.0..=`[`MAX_INTENSITY`]); `field` names the field in
+/// errors ([`ProtocolError::BadField`]).
+pub fn validate_intensity(value: f32, field: &str) -> Result<(), ProtocolError> {
     if value.is_finite() && (0.0..=MAX_INTENSITY).contains(&value) {
         Ok(())
     } else {

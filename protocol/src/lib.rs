@@ -50,7 +50,9 @@ pub mod skeleton;
 pub mod words;
 
 pub use audio::{AudioEncoding, AudioFormat, decode_pcm, downmix, encode_pcm};
-pub use client::{ClientMessage, Control, OutputFormat, OutputOptions, Resume, Speaker, Start};
+pub use client::{
+    ClientMessage, Control, OutputFormat, OutputOptions, Resume, Speaker, Start, validate_intensity,
+};
 pub use clock::{FPS, frame_count, time_code};
 pub use error::{CloseCode, ErrorCode, ProtocolError};
 pub use frames::{ChannelGroup, ChannelSet, FRAME_MAGIC, FrameBatch, FrameLayout};
@@ -60,7 +62,7 @@ pub use skeleton::{
     CONTACT_NAMES, JOINT_NAMES, JOINT_PARENTS, MotionFrame, NUM_EXPRESSIONS, NUM_JOINTS,
     expression_names,
 };
-pub use words::Word;
+pub use words::{Word, parse_words};
 
 /// Version of the protocol spoken by this crate (`start.version`, `ready.version`).
 pub const PROTOCOL_VERSION: u32 = 1;

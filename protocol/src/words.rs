@@ -19,7 +19,7 @@
 //! An optional `offset` (seconds, ≥ 0) is added to every time.
 
 use serde::{Deserialize, Serialize};
-use serde_json::Value;
+use serde_json::{Map, Value};
 
 use crate::error::ProtocolError;
 use crate::json::Fields;
@@ -119,6 +119,16 @@ fn words_error(e: ProtocolError) -> ProtocolError {
         ProtocolError::BadField { field, reason } => ProtocolError::BadWords { field, reason },
         other => other,
     }
+}
+
+/// Decodes the JSON object of a `words` message (any shape of the module's table, with the
+/// optional `offset` and `end_time`) into normalised, validated words. The object's `type`
+/// key, if any, is not read: a `words` message and its body without `type` decode alike.
+///
+/// Errors are [`ProtocolError::BadWords`] (code `bad_words`) or word-timing errors naming the
+/// word.
+pub fn parse_words(object: &Map<String, Value>) -> Result<Vec<Word>, ProtocolError> {
+    parse_words_message(&Fields::new(object))
 }
 
 /// Decodes the body of a `words` message (any shape) into normalised words.

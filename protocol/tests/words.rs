@@ -167,3 +167,32 @@ fn normalised_words_reencode_in_plain_shape() {
     );
     assert_eq!(ClientMessage::from_json(&json).unwrap(), msg);
 }
+
+/// `parse_words` decodes a `words` message's object with or without its `type`, as
+/// `ClientMessage::from_json` does, errors included.
+#[test]
+fn parse_words_reads_the_message_body() {
+    let body = |json: &str| -> serde_json::Map<String, serde_json::Value> {
+        serde_json::from_str(json).unwrap()
+    };
+    for json in [
+        r#"{"type":"words","words":[{"word":"hi","start":0.1,"end":0.4}],"offset":1.5}"#,
+        r#"{"type":"words","alignment":{"chars":["h","i"," ","y","o"],"charStartTimesMs":[0,100,200,300,400],"charDurationsMs":[100,100,100,100,100]}}"#,
+        r#"{"type":"words","word_boundaries":[{"text":"hi","audio_offset":1000000,"duration":2000000}]}"#,
+    ] {
+        let mut object = body(json);
+        assert_eq!(
+            mambatalk_protocol::parse_words(&object).unwrap(),
+            words(json)
+        );
+        object.remove("type");
+        assert_eq!(
+            mambatalk_protocol::parse_words(&object).unwrap(),
+            words(json)
+        );
+    }
+    let bad = body(r#"{"words":[{"word":"x","start":0.5,"end":0.1}]}"#);
+    let e = mambatalk_protocol::parse_words(&bad).unwrap_err();
+    assert_eq!(e.code(), mambatalk_protocol::ErrorCode::BadWords);
+    assert!(mambatalk_protocol::parse_words(&body("{}")).is_err());
+}

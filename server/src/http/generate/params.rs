@@ -4,8 +4,8 @@
 
 use axum::http::{HeaderMap, header};
 use mambatalk_protocol::{
-    ChannelGroup, ChannelSet, FrameLayout, MAX_INTENSITY, MAX_SPEAKER_ID, QUATERNION_ORDER,
-    RotationFormat,
+    ChannelGroup, ChannelSet, FrameLayout, MAX_INTENSITY, MAX_SPEAKER_ID, ProtocolError,
+    QUATERNION_ORDER, RotationFormat, Speaker, validate_intensity,
 };
 
 use super::NDJSON;
@@ -97,6 +97,16 @@ impl Default for Params {
     }
 }
 
+/// A protocol validation error as the `bad_parameter` refusal (400) of parameter `name`: the
+/// one place where this endpoint maps a protocol error to an HTTP one.
+fn protocol_error(name: &str, e: ProtocolError) -> ApiError {
+    let reason = match e {
+        ProtocolError::BadField { reason, .. } => reason,
+        other => other.to_string(),
+    };
+    ApiError::BadParameter(format!("invalid parameter `{name}`: {reason}"))
+}
+
 fn parse_bool(key: &str, value: &str) -> Result<bool, ApiError> {
     match value {
         "true" | "1" => Ok(true),
@@ -141,22 +151,22 @@ impl Params {
             "format" => p.format = ExportFormat::parse(value)?,
             "stream" => p.stream = Some(parse_bool(name, value)?),
             "speaker" => {
-                p.speaker = value
-                        .parse::<u32>()
-                        .ok()
-                        .filter(|s| *s <= MAX_SPEAKER_ID)
-                        .ok_or_else(|| bad(format!("{value:?} is not a speaker id 0..={MAX_SPEAKER_ID} (this server knows no speaker names)")))?;
+                let id = value.parse::<u32>().map_err(|_| {
+                    bad(format!("{value:?} is not a speaker id 0..={MAX_SPEAKER_ID} (this server knows no speaker names)"))
+                })?;
+                Speaker::Id(id)
+                    .validate(name)
+                    .map_err(|e| protocol_error(name, e))?;
+                p.speaker = id;
             }
             "intensity" => {
-                p.intensity = value
-                    .parse::<f32>()
-                    .ok()
-                    .filter(|v| v.is_finite() && (0.0..=MAX_INTENSITY).contains(v))
-                    .ok_or_else(|| {
-                        bad(format!(
-                            "{value:?} is not a number in 0.0..={MAX_INTENSITY}"
-                        ))
-                    })?;
+                let v = value.parse::<f32>().map_err(|_| {
+                    bad(format!(
+                        "{value:?} is not a number in 0.0..={MAX_INTENSITY}"
+                    ))
+                })?;
+                validate_intensity(v, name).map_err(|e| protocol_error(name, e))?;
+                p.intensity = v;
             }
             "model" => {
                 if value.is_empty() {

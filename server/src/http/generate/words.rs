@@ -2,8 +2,8 @@
 //! message) or a Praat `textgrid` part.
 
 use mambatalk_model::data::textgrid::{TextGrid, TierKind};
-use mambatalk_protocol::{ClientMessage, Word};
-use serde_json::json;
+use mambatalk_protocol::{Word, parse_words};
+use serde_json::{Map, Value};
 
 use crate::error::ApiError;
 
@@ -12,12 +12,9 @@ use crate::error::ApiError;
 /// `offset` / `end_time`), or raw JSON-lines speech marks.
 pub fn parse_words_part(text: &str) -> Result<Vec<Word>, ApiError> {
     let bad = |e: &dyn std::fmt::Display| ApiError::BadWords(format!("invalid `words`: {e}"));
-    let message = match serde_json::from_str::<serde_json::Value>(text) {
-        Ok(serde_json::Value::Array(words)) => json!({"type": "words", "words": words}),
-        Ok(serde_json::Value::Object(mut object)) => {
-            object.insert("type".into(), json!("words"));
-            serde_json::Value::Object(object)
-        }
+    let object = match serde_json::from_str::<Value>(text) {
+        Ok(Value::Array(words)) => Map::from_iter([("words".to_owned(), Value::Array(words))]),
+        Ok(Value::Object(object)) => object,
         Ok(_) => {
             return Err(bad(
                 &"expected a JSON array of words, a JSON object or JSON-lines speech marks",
@@ -28,22 +25,15 @@ pub fn parse_words_part(text: &str) -> Result<Vec<Word>, ApiError> {
             let lines_ok = text
                 .lines()
                 .filter(|l| !l.trim().is_empty())
-                .all(|l| serde_json::from_str::<serde_json::Value>(l).is_ok());
+                .all(|l| serde_json::from_str::<Value>(l).is_ok());
             if !lines_ok {
                 return Err(bad(&e));
             }
-            json!({"type": "words", "speech_marks": text})
+            Map::from_iter([("speech_marks".to_owned(), Value::String(text.to_owned()))])
         }
         Err(e) => return Err(bad(&e)),
     };
-    match ClientMessage::from_json(&message.to_string()) {
-        Ok(ClientMessage::Words(words)) => Ok(words),
-        Ok(other) => Err(ApiError::Internal(format!(
-            "words normalised to a `{}` message",
-            other.type_name()
-        ))),
-        Err(e) => Err(bad(&e)),
-    }
+    parse_words(&object).map_err(|e| bad(&e))
 }
 
 /// Words of a Praat TextGrid: the interval tier named `words` (or `word`, any case), else the
