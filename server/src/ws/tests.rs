@@ -58,6 +58,8 @@ struct Client {
     tx: mpsc::UnboundedSender<Message>,
     rx: mpsc::UnboundedReceiver<Message>,
     task: tokio::task::JoinHandle<()>,
+    /// The server's shutdown token.
+    shutdown: tokio_util::sync::CancellationToken,
 }
 
 /// One seeded (untrained) model for every test.
@@ -84,8 +86,14 @@ fn connect() -> Client {
     let (tx, incoming) = mpsc::unbounded_channel();
     let (outgoing, rx) = mpsc::unbounded_channel();
     let socket = ChannelSocket { incoming, outgoing };
+    let shutdown = state.shutdown.clone();
     let task = tokio::spawn(run(socket, state, None));
-    Client { tx, rx, task }
+    Client {
+        tx,
+        rx,
+        task,
+        shutdown,
+    }
 }
 
 fn start() -> Start {
@@ -191,39 +199,66 @@ async fn a_bad_first_message_is_an_error_and_a_close_code() {
     c.expect_failure(ErrorCode::BadJson).await;
 }
 
+impl Client {
+    /// Sends `start`, expects `ready`, then sends `samples` samples of a tone in 0.1 s
+    /// messages.
+    async fn stream(&mut self, samples: usize) {
+        self.send(&ClientMessage::Start(start()));
+        assert!(matches!(self.recv_text().await, ServerMessage::Ready(_)));
+        let pcm: Vec<f32> = (0..samples)
+            .map(|i| (i as f32 * 0.05).sin() * 0.3)
+            .collect();
+        let bytes = start().audio.encode(&pcm);
+        for chunk in bytes.chunks(3200) {
+            self.send_raw(Message::Binary(chunk.to_vec().into()));
+        }
+    }
+
+    /// Reads `frames` batches until `done`: consecutive frames from 0, `total` in all.
+    async fn frames_until_done(&mut self, samples: usize) {
+        let total = frame_count(samples as u64, 16_000);
+        let mut next = 0u64;
+        let done = loop {
+            match self.recv_text().await {
+                ServerMessage::Frames(batch) => {
+                    assert_eq!(batch.first(), next);
+                    next += batch.count() as u64;
+                    assert!(next <= total);
+                }
+                ServerMessage::Done(done) => break done,
+                other => panic!("expected frames or done, got {other:?}"),
+            }
+        };
+        assert_eq!(next, total);
+        assert_eq!(
+            (done.total_frames, done.total_samples),
+            (total, samples as u64)
+        );
+    }
+}
+
+/// Shutdown while streaming (§9): the session drains (every frame of the audio received,
+/// `done`), then `error` and `status` `shutting_down`, close 1001.
+#[tokio::test]
+async fn shutdown_drains_the_session() {
+    let mut c = connect();
+    let samples = 8_000;
+    c.stream(samples).await;
+    // Let the session read every audio message first.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    c.shutdown.cancel();
+    c.frames_until_done(samples).await;
+    c.expect_failure(ErrorCode::ShuttingDown).await;
+    assert_eq!(ErrorCode::ShuttingDown.close_code().as_u16(), 1001);
+}
+
 #[tokio::test]
 async fn audio_gives_frames_and_end_gives_done() {
     let mut c = connect();
-    c.send(&ClientMessage::Start(start()));
-    assert!(matches!(c.recv_text().await, ServerMessage::Ready(_)));
     let samples = 16_000 + 123;
-    let pcm: Vec<f32> = (0..samples)
-        .map(|i| (i as f32 * 0.05).sin() * 0.3)
-        .collect();
-    let bytes = start().audio.encode(&pcm);
-    for chunk in bytes.chunks(3200) {
-        c.send_raw(Message::Binary(chunk.to_vec().into()));
-    }
+    c.stream(samples).await;
     c.send(&ClientMessage::End);
-    let total = frame_count(samples as u64, 16_000);
-    let mut next = 0u64;
-    let done = loop {
-        match c.recv_text().await {
-            ServerMessage::Frames(batch) => {
-                // Consecutive frames from 0, never more than the audio's frame count.
-                assert_eq!(batch.first(), next);
-                next += batch.count() as u64;
-                assert!(next <= total);
-            }
-            ServerMessage::Done(done) => break done,
-            other => panic!("expected frames or done, got {other:?}"),
-        }
-    };
-    assert_eq!(next, total);
-    assert_eq!(
-        (done.total_frames, done.total_samples),
-        (total, samples as u64)
-    );
+    c.frames_until_done(samples).await;
     assert_eq!(
         match c.recv_text().await {
             ServerMessage::Status(s) => s,
