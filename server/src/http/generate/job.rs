@@ -1,27 +1,24 @@
-//! The inference job of a request: one [`StreamSession`] fed the whole file (words first, then
-//! the audio in 1 s chunks), then `finish()`, truncated to the protocol's
-//! `frame_count(samples, sample_rate)`. It runs on tokio's blocking pool inside a job slot
-//! (`max_jobs`; more requests get `busy`, 429).
+//! The inference job of a request: one session on an inference worker ([`crate::infer`]),
+//! the same workers, batching, output budget and scheduling as the live websocket sessions.
+//! The session gets the words first, then the whole file's 16 kHz audio and the end of the
+//! stream; its frames are read run by run ([`Running::next`]) and truncated to the protocol's
+//! `frame_count(samples, sample_rate)`. Requests hold a job slot while they decode and run
+//! (`max_jobs`; more requests get `busy`, 429). A request that goes away drops its
+//! [`Running`] job, which closes the worker's session.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 
-use mambatalk_model::stream::session::{
-    Frame, SessionConfig, StreamModel, StreamSession, Word as ModelWord,
-};
+use mambatalk_model::stream::session::{Frame, SessionConfig, Word as ModelWord};
 use mambatalk_protocol::{Word, frame_count};
 use thiserror::Error;
-use tokio::sync::{OwnedSemaphorePermit, Semaphore};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore, mpsc};
 
 use super::Params;
 use super::decode::DecodedAudio;
 use crate::AppState;
 use crate::error::ApiError;
+use crate::infer::{Event, Pool, SessionHandle};
 use crate::metrics as m;
-use crate::resample::MODEL_RATE;
-
-/// 16 kHz samples fed to the session between two NDJSON progress lines (1 s of audio).
-const CHUNK_SAMPLES: usize = MODEL_RATE as usize;
 
 /// The job slots (`max_jobs`), shared by the requests of one server.
 #[derive(Clone)]
@@ -46,25 +43,23 @@ impl Jobs {
 
 /// Everything the inference job needs.
 pub(super) struct Job {
-    model: Arc<StreamModel>,
+    pool: Arc<Pool>,
     audio: DecodedAudio,
     words: Vec<ModelWord>,
     session: SessionConfig,
     /// Frames of the result: `frame_count(samples, sample_rate)` of the file.
     pub(super) total_frames: u64,
-    /// Set when the client went away.
-    pub(super) cancel: Arc<AtomicBool>,
 }
 
-/// Why a job stopped early.
+/// Why a job failed: the model or its worker.
 #[derive(Debug, Error)]
-pub(super) enum JobError {
-    /// The client went away.
-    #[error("cancelled: the client disconnected")]
-    Cancelled,
-    /// The model failed.
-    #[error("{0}")]
-    Failed(String),
+#[error("{0}")]
+pub(super) struct JobError(String);
+
+impl From<JobError> for ApiError {
+    fn from(e: JobError) -> Self {
+        ApiError::Internal(e.to_string())
+    }
 }
 
 impl Job {
@@ -78,7 +73,7 @@ impl Job {
     ) -> Self {
         let total_frames = frame_count(audio.samples, audio.sample_rate);
         Job {
-            model: state.pool.model().clone(),
+            pool: state.pool.clone(),
             audio,
             words: words
                 .into_iter()
@@ -95,74 +90,106 @@ impl Job {
                 ..SessionConfig::default()
             },
             total_frames,
-            cancel: Arc::new(AtomicBool::new(false)),
         }
     }
 
-    /// Runs the whole job and collects its frames (blocking).
-    pub(super) fn collect(&self) -> Result<Vec<Frame>, JobError> {
+    /// Opens the job's session on the least loaded worker and sends it the words, the whole
+    /// audio and the end of the stream.
+    pub(super) async fn start(self) -> Result<Running, JobError> {
+        let failed = |e: crate::ServerError| JobError(e.to_string());
+        let mut handle = self.pool.open(self.session).await.map_err(failed)?;
+        let events = handle
+            .events
+            .take()
+            .ok_or_else(|| JobError("the session has no event channel".into()))?;
+        if !self.words.is_empty() {
+            handle.words(self.words).await.map_err(failed)?;
+        }
+        handle.pcm(self.audio.pcm_16k).await.map_err(failed)?;
+        handle.end().await.map_err(failed)?;
+        Ok(Running {
+            handle,
+            events,
+            total: self.total_frames,
+            next: 0,
+            finished: false,
+        })
+    }
+
+    /// Runs the whole job and collects its frames.
+    pub(super) async fn collect(self) -> Result<Vec<Frame>, JobError> {
         let mut frames: Vec<Frame> =
             Vec::with_capacity(usize::try_from(self.total_frames).unwrap_or(0));
-        self.run(|new, _| {
+        let mut running = self.start().await?;
+        while let Some(new) = running.next().await? {
             frames.extend(new);
-            true
-        })?;
+        }
         Ok(frames)
-    }
-
-    /// Runs the session over the whole file; `emit(frames, done)` receives every new run of
-    /// frames (indices contiguous from 0, never beyond `total_frames`) and returns false to
-    /// stop.
-    pub(super) fn run(
-        &self,
-        mut emit: impl FnMut(Vec<Frame>, u64) -> bool,
-    ) -> Result<(), JobError> {
-        let fail = |e: mambatalk_model::ModelError| JobError::Failed(format!("model failure: {e}"));
-        let mut session = StreamSession::new(&self.model, self.session.clone()).map_err(fail)?;
-        let total = self.total_frames;
-        let mut next: u64 = 0;
-        let mut deliver = |frames: Vec<Frame>| -> Result<(), JobError> {
-            let frames: Vec<Frame> = frames.into_iter().take_while(|f| f.index < total).collect();
-            if let Some(f) = frames.first()
-                && f.index != next
-            {
-                return Err(JobError::Failed(format!(
-                    "frame {} out of order (expected {next})",
-                    f.index
-                )));
-            }
-            next += frames.len() as u64;
-            if frames.is_empty() || emit(frames, next) {
-                Ok(())
-            } else {
-                Err(JobError::Cancelled)
-            }
-        };
-        if !self.words.is_empty() {
-            deliver(session.push_words(&self.words).map_err(fail)?)?;
-        }
-        for chunk in self.audio.pcm_16k.chunks(CHUNK_SAMPLES) {
-            if self.cancel.load(Ordering::Relaxed) {
-                return Err(JobError::Cancelled);
-            }
-            deliver(session.push_pcm(chunk).map_err(fail)?)?;
-        }
-        deliver(session.finish().map_err(fail)?)?;
-        if next != total {
-            return Err(JobError::Failed(format!(
-                "the model produced {next} of {total} frames"
-            )));
-        }
-        Ok(())
     }
 }
 
-/// Sets the flag when the request's future is dropped (the client went away).
-pub(super) struct CancelOnDrop(pub(super) Arc<AtomicBool>);
+/// A job whose session runs on a worker. Dropping it closes the session.
+pub(super) struct Running {
+    handle: SessionHandle,
+    events: mpsc::Receiver<Event>,
+    /// Frames of the result.
+    total: u64,
+    /// Index of the next frame to deliver.
+    next: u64,
+    /// The worker has sent every frame.
+    finished: bool,
+}
 
-impl Drop for CancelOnDrop {
-    fn drop(&mut self) {
-        self.0.store(true, Ordering::Relaxed);
+impl Running {
+    /// The next run of frames (indices contiguous from 0, never beyond the total), or `None`
+    /// once every frame has been delivered.
+    pub(super) async fn next(&mut self) -> Result<Option<Vec<Frame>>, JobError> {
+        while !self.finished {
+            match self.events.recv().await {
+                Some(Event::Frames(frames)) => {
+                    // The frames have left the worker's output budget.
+                    self.handle.sent(frames.len());
+                    let frames: Vec<Frame> = frames
+                        .into_iter()
+                        .take_while(|f| f.index < self.total)
+                        .collect();
+                    if let Some(f) = frames.first()
+                        && f.index != self.next
+                    {
+                        return Err(JobError(format!(
+                            "frame {} out of order (expected {})",
+                            f.index, self.next
+                        )));
+                    }
+                    self.next += frames.len() as u64;
+                    if !frames.is_empty() {
+                        return Ok(Some(frames));
+                    }
+                }
+                Some(Event::Finished) => self.finished = true,
+                Some(Event::Failed(message) | Event::WordsRefused(message)) => {
+                    return Err(JobError(format!("model failure: {message}")));
+                }
+                None => return Err(JobError("the inference worker stopped".into())),
+            }
+        }
+        if self.next != self.total {
+            return Err(JobError(format!(
+                "the model produced {} of {} frames",
+                self.next, self.total
+            )));
+        }
+        Ok(None)
+    }
+
+    /// Frames delivered so far.
+    pub(super) fn done(&self) -> u64 {
+        self.next
+    }
+
+    /// Frames of the result.
+    pub(super) fn total(&self) -> u64 {
+        self.total
     }
 }
 

@@ -7,8 +7,9 @@
 //!    parameters and [`words`] for the word timings).
 //! 3. **Decode** ([`decode`], on tokio's blocking pool, inside a job slot: `max_jobs`, else
 //!    429).
-//! 4. **Inference** ([`job`], blocking pool); the frames are then encoded in the requested
-//!    format ([`response`]), or streamed as they come ([`ndjson`]).
+//! 4. **Inference** ([`job`]: a session on the inference workers of [`crate::infer`], like a
+//!    websocket session); the frames are then encoded in the requested format ([`response`],
+//!    blocking pool), or streamed as they come ([`ndjson`]).
 
 pub mod body;
 pub mod decode;
@@ -35,7 +36,7 @@ use crate::error::ApiError;
 use crate::metrics as m;
 use body::Input;
 use decode::{DecodedAudio, decode_audio};
-use job::{CancelOnDrop, Job, JobError, JobGauge, Jobs};
+use job::{Job, JobGauge, Jobs};
 pub use params::{ExportFormat, Params};
 use response::{Metadata, encode_body, file_response};
 
@@ -141,26 +142,20 @@ async fn handle(
             job, metadata, params, permit, gauge, started,
         ));
     }
-    let cancel = CancelOnDrop(job.cancel.clone());
+    let cancelled = CountCancelled::armed();
+    let frames = job.collect().await;
+    cancelled.disarm();
+    let frames = frames?;
     let span = Span::current();
     let format = params.format;
     let result = tokio::task::spawn_blocking(move || {
         let _enter = span.enter();
         let _permit = permit;
         let _gauge = gauge;
-        let frames = job.collect().map_err(|e| match e {
-            JobError::Cancelled => {
-                info!("cancelled: the client disconnected");
-                record("cancelled");
-                ApiError::Internal(e.to_string())
-            }
-            JobError::Failed(m) => ApiError::Internal(m),
-        })?;
         encode_body(format, &frames, &metadata, &params).map(|body| (body, metadata))
     })
     .await
-    .map_err(|e| ApiError::Internal(format!("inference task failed: {e}")))?;
-    drop(cancel);
+    .map_err(|e| ApiError::Internal(format!("encoder task failed: {e}")))?;
     let ((content_type, body), metadata) = result?;
     let elapsed = started.elapsed().as_secs_f64();
     metrics::histogram!(m::GENERATE_SECONDS).record(elapsed);
@@ -218,4 +213,27 @@ async fn decode_blocking(
         "decoded"
     );
     Ok(decoded)
+}
+
+/// Counts a request as `cancelled` when it is dropped while its job runs (the client went
+/// away, so axum dropped the request's future), unless disarmed first.
+struct CountCancelled(bool);
+
+impl CountCancelled {
+    fn armed() -> Self {
+        CountCancelled(true)
+    }
+
+    fn disarm(mut self) {
+        self.0 = false;
+    }
+}
+
+impl Drop for CountCancelled {
+    fn drop(&mut self) {
+        if self.0 {
+            info!("cancelled: the client disconnected");
+            record("cancelled");
+        }
+    }
 }

@@ -9,10 +9,12 @@ use axum::body::{Body, Bytes};
 use axum::http::{HeaderValue, header};
 use axum::response::Response;
 use mambatalk_model::kinematics::Skeleton;
+use mambatalk_model::stream::session::Frame;
+use mambatalk_protocol::FPS;
 use serde::Serialize;
 use serde_json::json;
 use tokio::sync::{OwnedSemaphorePermit, mpsc};
-use tracing::{Span, info, warn};
+use tracing::{Instrument, Span, info, warn};
 
 use super::job::{Job, JobError, JobGauge};
 use super::params::Params;
@@ -57,8 +59,9 @@ fn line(kind: &str, body: impl Serialize) -> Bytes {
 }
 
 /// The NDJSON response: a `metadata` line, then `frames` batches and `progress` lines as the
-/// session produces them, then `done` (or `error`). The job runs on tokio's blocking pool
-/// and holds its slot (`permit`) and the jobs gauge until it ends.
+/// session produces them (about one of each per second of audio), then `done` (or `error`).
+/// The job runs in its own task and holds its slot (`permit`) and the jobs gauge until it
+/// ends; a client that goes away ends it.
 pub(super) fn stream_ndjson(
     job: Job,
     metadata: Metadata,
@@ -68,16 +71,15 @@ pub(super) fn stream_ndjson(
     started: Instant,
 ) -> Response {
     let (tx, rx) = mpsc::channel::<Bytes>(16);
-    let span = Span::current();
-    tokio::task::spawn_blocking(move || {
-        let _enter = span.enter();
+    let task = async move {
         let _permit = permit;
         let _gauge = gauge;
-        if tx.blocking_send(line("metadata", &metadata)).is_err() {
+        if tx.send(line("metadata", &metadata)).await.is_err() {
             record("cancelled");
             return;
         }
-        let error = match run(&job, &metadata, &params, &tx) {
+        let total = job.total_frames;
+        let error = match run(job, &metadata, &params, &tx).await {
             Ok(()) => None,
             Err(Stop::Cancelled) => {
                 info!("cancelled: the client disconnected");
@@ -86,8 +88,9 @@ pub(super) fn stream_ndjson(
             }
             Err(Stop::Failed(e)) => Some(e),
         };
-        finish(error, &job, &metadata, started, &tx);
-    });
+        finish(error, total, &metadata, started, &tx).await;
+    };
+    tokio::spawn(task.instrument(Span::current()));
     let stream = futures_util::stream::unfold(rx, |mut rx| async move {
         rx.recv().await.map(|b| (Ok::<Bytes, Infallible>(b), rx))
     });
@@ -106,10 +109,17 @@ enum Stop {
     Failed(ApiError),
 }
 
-/// Runs the job, sending each new run of frames as `frames` lines (at most [`MAX_BATCH`]
-/// frames each) followed by a `progress` line.
-fn run(
-    job: &Job,
+impl From<JobError> for Stop {
+    fn from(e: JobError) -> Self {
+        Stop::Failed(e.into())
+    }
+}
+
+/// Runs the job. Its frames are gathered until a second of frames ([`FPS`]) is complete (or
+/// the stream ends), then sent as `frames` lines of at most [`MAX_BATCH`] frames followed by
+/// a `progress` line.
+async fn run(
+    job: Job,
     metadata: &Metadata,
     params: &Params,
     tx: &mpsc::Sender<Bytes>,
@@ -120,56 +130,55 @@ fn run(
         .then(Skeleton::default_smplx);
     let layout = params.layout();
     let rate = metadata.sample_rate;
-    let total = job.total_frames;
-    let mut failure: Option<ApiError> = None;
-    let result = job.run(|frames, done| {
-        let first = done - frames.len() as u64;
-        for (k, chunk) in frames.chunks(MAX_BATCH).enumerate() {
-            let batch = match encode_batch(
-                first + (k * MAX_BATCH) as u64,
-                chunk,
-                layout,
-                rate,
-                skeleton.as_ref(),
-            ) {
-                Ok(b) => b,
-                Err(e) => {
-                    failure = Some(e);
-                    return false;
-                }
-            };
+    let mut running = job.start().await?;
+    let total = running.total();
+    let mut pending: Vec<Frame> = Vec::new();
+    loop {
+        let new = running.next().await?;
+        let end = new.is_none();
+        pending.extend(new.into_iter().flatten());
+        let done = running.done();
+        let second_done = done / u64::from(FPS) > (done - pending.len() as u64) / u64::from(FPS);
+        if pending.is_empty() || !(end || second_done) {
+            if end {
+                return Ok(());
+            }
+            continue;
+        }
+        let first = done - pending.len() as u64;
+        for (k, chunk) in pending.chunks(MAX_BATCH).enumerate() {
+            let start = first + (k * MAX_BATCH) as u64;
+            let batch = encode_batch(start, chunk, layout, rate, skeleton.as_ref())
+                .map_err(Stop::Failed)?;
             let mut text = batch.to_json();
             text.push('\n');
-            if tx.blocking_send(Bytes::from(text)).is_err() {
-                return false;
-            }
+            tx.send(Bytes::from(text))
+                .await
+                .map_err(|_| Stop::Cancelled)?;
         }
-        tx.blocking_send(line(
+        pending.clear();
+        let progress = line(
             "progress",
             Progress {
                 frames: done,
                 total,
             },
-        ))
-        .is_ok()
-    });
-    match (result, failure) {
-        (_, Some(e)) => Err(Stop::Failed(e)),
-        (Ok(()), None) => Ok(()),
-        (Err(JobError::Cancelled), None) => Err(Stop::Cancelled),
-        (Err(JobError::Failed(m)), None) => Err(Stop::Failed(ApiError::Internal(m))),
+        );
+        tx.send(progress).await.map_err(|_| Stop::Cancelled)?;
+        if end {
+            return Ok(());
+        }
     }
 }
 
 /// The last line: `done` with the totals, or the `error` that ended the stream.
-fn finish(
+async fn finish(
     error: Option<ApiError>,
-    job: &Job,
+    total: u64,
     metadata: &Metadata,
     started: Instant,
     tx: &mpsc::Sender<Bytes>,
 ) {
-    let total = job.total_frames;
     match error {
         None => {
             let elapsed = started.elapsed();
@@ -185,12 +194,12 @@ fn finish(
                 total_samples: metadata.total_samples,
                 elapsed_ms: elapsed.as_millis() as u64,
             };
-            let _ = tx.blocking_send(line("done", done));
+            let _ = tx.send(line("done", done)).await;
         }
         Some(e) => {
             warn!(code = e.code(), "failed while streaming: {e}");
             record(e.code());
-            let _ = tx.blocking_send(line("error", e.to_json()));
+            let _ = tx.send(line("error", e.to_json())).await;
         }
     }
 }
