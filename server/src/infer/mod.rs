@@ -8,6 +8,9 @@
 //! **once** over all its sessions that received audio, so concurrent sessions are stepped as
 //! one batch, and sends each session's new frames over that session's bounded [`Event`]
 //! channel.
+//!
+//! A session is a websocket session ([`crate::ws`]) or a `POST /v1/generate` job
+//! ([`crate::http::generate::job`]): both are placed, batched and flow-controlled alike.
 
 pub mod flow;
 mod worker;

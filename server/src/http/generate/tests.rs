@@ -276,3 +276,36 @@ fn error_bodies_are_json() {
     assert_eq!(safe_stem("take.2.flac").as_deref(), Some("take.2"));
     assert_eq!(safe_stem("").as_deref(), None);
 }
+
+/// A job runs on the inference workers: `frame_count` frames, contiguous from 0, and the
+/// same frames every time for the same audio.
+#[tokio::test]
+async fn a_job_on_the_workers_gives_every_frame_deterministically() {
+    use mambatalk_model::stream::session::Frame;
+    use std::sync::Arc;
+
+    let model = Arc::new(crate::config::seeded_model(7).unwrap());
+    let config = crate::Config {
+        model: crate::ModelSource::Loaded {
+            model: model.clone(),
+            trained: false,
+            id: "test".into(),
+        },
+        workers: 1,
+        web_root: None,
+        ..crate::Config::default()
+    };
+    let state = crate::AppState::new(config, model).unwrap();
+    let samples = 16_000 * 2 + 77;
+    let decoded = decode_audio(wav(&tone(samples, 16_000), 16_000, 1, true), &[], 60).unwrap();
+    let total = mambatalk_protocol::frame_count(samples as u64, 16_000);
+    let run = || async {
+        let job = super::job::Job::new(&state, decoded.clone(), Vec::new(), &Params::default());
+        job.collect().await.unwrap()
+    };
+    let first: Vec<Frame> = run().await;
+    assert_eq!(first.len() as u64, total);
+    assert!(first.iter().enumerate().all(|(i, f)| f.index == i as u64));
+    let second = run().await;
+    assert!(first.iter().zip(&second).all(|(a, b)| a.poses == b.poses));
+}
