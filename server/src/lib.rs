@@ -3,16 +3,35 @@
 //! A client streams speech PCM over `GET /v1/stream` (protocol v1, `docs/PROTOCOL.md`) and
 //! receives 30 fps SMPL-X frames. The pieces:
 //!
-//! | module       | content                                                              |
-//! |--------------|----------------------------------------------------------------------|
-//! | [`config`]   | [`Config`]: limits, auth, origins, workers, model source              |
-//! | [`pool`]     | inference workers: dedicated std threads batching their sessions      |
-//! | [`ws`]       | the per-connection session task (protocol state machine)              |
-//! | [`http`]     | router: `/health`, `/ready`, `/metrics`, `/v1/models`, static files   |
-//! | [`resample`] | per-session streaming resampler (any rate 8–48 kHz → 16 kHz)          |
-//! | [`resume`]   | sessions kept across a dropped connection, waiting for a resume       |
-//! | [`metrics`]  | Prometheus recorder and the metric names                              |
-//! | [`error`]    | [`ServerError`]                                                       |
+//! | module                       | content |
+//! |------------------------------|---------|
+//! | [`config`]                   | [`Config`], the table of defaults (each written once), [`config::Cli`], the model source |
+//! | [`error`]                    | [`ServerError`] (start-up), [`error::SessionError`] (websocket), [`error::ApiError`] (HTTP) |
+//! | [`http`]                     | the router of every endpoint |
+//! | [`http::auth`]               | bearer token and `Origin` allow-list checks, shared by every endpoint |
+//! | `http::health`               | `/health`, `/ready`, `/metrics` |
+//! | `http::models`               | `/v1/models` |
+//! | `http::static_files`         | the web client at `/`, regular files inside the web root only |
+//! | [`http::generate`]           | `POST /v1/generate`: the route, its job slots and the request handler |
+//! | [`http::generate::params`]   | query / text-part parameters |
+//! | [`http::generate::body`]     | checks before the body, raw and multipart body reading |
+//! | [`http::generate::words`]    | `words` and `textgrid` parts |
+//! | [`http::generate::decode`]   | whole-file audio decoding (symphonia) to 16 kHz mono |
+//! | [`http::generate::job`]      | the inference job of a request and its slots |
+//! | [`http::generate::response`] | result metadata, JSON / npz / BVH bodies and headers |
+//! | [`http::generate::ndjson`]   | the streamed NDJSON response |
+//! | [`ws`]                       | `GET /v1/stream`: the upgrade handler and the [`ws::Socket`] trait |
+//! | [`ws::session`]              | the session loop as a state machine ([`ws::session::Phase`]) |
+//! | `ws::active`                 | a started session: open, resume, frames, client messages and audio |
+//! | `ws::close`                  | how a session ends: closing messages, close codes, timed writes |
+//! | [`ws::frames`]               | model frames as protocol frames and batches (shared with generate) |
+//! | [`infer`]                    | inference workers: dedicated std threads batching their sessions |
+//! | [`infer::flow`]              | flow control: the output budget and backlog shared with a worker |
+//! | `infer::worker`              | the body of a worker thread |
+//! | [`resample`]                 | per-session streaming resampler (any rate 8–48 kHz → 16 kHz) |
+//! | [`resume`]                   | sessions kept across a dropped connection, waiting for a resume |
+//! | [`export`]                   | BEAT2 `.npz` and BVH encodings of a frame sequence |
+//! | [`metrics`]                  | Prometheus recorder and the metric names |
 //!
 //! [`serve`] runs the whole server on a bound listener until its shutdown future resolves,
 //! then drains every session (flush, `done`, `status`, close) before returning.
@@ -20,10 +39,9 @@
 pub mod config;
 pub mod error;
 pub mod export;
-pub mod generate;
 pub mod http;
+pub mod infer;
 pub mod metrics;
-pub mod pool;
 pub mod resample;
 pub mod resume;
 pub mod ws;
@@ -45,7 +63,7 @@ pub struct AppState {
     /// The configuration.
     pub config: Arc<Config>,
     /// The inference workers.
-    pub pool: Arc<pool::Pool>,
+    pub pool: Arc<infer::Pool>,
     /// Cancelled when the server starts shutting down.
     pub shutdown: CancellationToken,
     /// Tracks every websocket session task.
@@ -57,9 +75,38 @@ pub struct AppState {
     /// Renders `/metrics`.
     pub metrics: metrics::MetricsHandle,
     /// Description of the served model (`/v1/models`, `ready.model`).
-    pub model_info: Arc<pool::ModelInfo>,
+    pub model_info: Arc<infer::ModelInfo>,
     /// Sessions that can be resumed (attached to a connection, or parked after it dropped).
     pub resumable: Arc<resume::Registry<ws::Active>>,
+}
+
+impl AppState {
+    /// The state of a server serving `model` (already loaded) with `config`: starts the
+    /// inference workers and installs the metrics recorder (once per process).
+    pub fn new(
+        config: Config,
+        model: Arc<mambatalk_model::stream::session::StreamModel>,
+    ) -> Result<Self, ServerError> {
+        let metrics = metrics::install();
+        let pool = Arc::new(infer::Pool::start(
+            model,
+            config.workers.max(1),
+            config.output_queue_frames,
+            config.batch_window,
+        )?);
+        let model_info = Arc::new(pool.model_info(&config.model));
+        Ok(AppState {
+            slots: Arc::new(tokio::sync::Semaphore::new(config.max_sessions)),
+            connections: Arc::new(std::sync::atomic::AtomicUsize::new(0)),
+            config: Arc::new(config),
+            pool,
+            shutdown: CancellationToken::new(),
+            tasks: TaskTracker::new(),
+            metrics,
+            model_info,
+            resumable: Arc::new(resume::Registry::default()),
+        })
+    }
 }
 
 /// Runs the server on `listener` until `shutdown` resolves, then stops accepting, tells every
@@ -72,8 +119,6 @@ pub async fn serve(
     config: Config,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServerError> {
-    let metrics = metrics::install();
-    let config = Arc::new(config);
     let model = {
         let source = config.model.clone();
         tokio::task::spawn_blocking(move || {
@@ -84,29 +129,14 @@ pub async fn serve(
         .await
         .map_err(|e| ServerError::Internal(format!("model loader panicked: {e}")))??
     };
-    let pool = Arc::new(pool::Pool::start(
-        model,
-        config.workers.max(1),
-        config.output_queue_frames,
-        config.batch_window,
-    )?);
-    let model_info = Arc::new(pool.model_info(&config.model));
-    let token = CancellationToken::new();
-    let state = AppState {
-        slots: Arc::new(tokio::sync::Semaphore::new(config.max_sessions)),
-        connections: Arc::new(std::sync::atomic::AtomicUsize::new(0)),
-        config: config.clone(),
-        pool: pool.clone(),
-        shutdown: token.clone(),
-        tasks: TaskTracker::new(),
-        metrics,
-        model_info,
-        resumable: Arc::new(resume::Registry::default()),
-    };
+    let state = AppState::new(config, model)?;
+    let token = state.shutdown.clone();
+    let pool = state.pool.clone();
     let tasks = state.tasks.clone();
     let resumable = state.resumable.clone();
+    let model_id = state.config.model.id();
     let app = http::router(state);
-    info!(addr = ?listener.local_addr().ok(), workers = pool.workers(), model = %config.model.id(), "serving");
+    info!(addr = ?listener.local_addr().ok(), workers = pool.workers(), model = %model_id, "serving");
     let stop = token.clone();
     let signal = async move {
         shutdown.await;

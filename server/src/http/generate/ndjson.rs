@@ -1,0 +1,205 @@
+//! The NDJSON response (`stream=true`, or `Accept: application/x-ndjson` with `format=json`):
+//! a `metadata` line, then `frames` batches and `progress` lines while the session runs, then
+//! `done` (or `error`). One line per JSON object, each ending in `\n`.
+
+use std::convert::Infallible;
+use std::time::Instant;
+
+use axum::body::{Body, Bytes};
+use axum::http::{HeaderValue, header};
+use axum::response::Response;
+use mambatalk_model::kinematics::Skeleton;
+use mambatalk_model::stream::session::Frame;
+use mambatalk_protocol::FPS;
+use serde::Serialize;
+use serde_json::json;
+use tokio::sync::{OwnedSemaphorePermit, mpsc};
+use tracing::{Instrument, Span, info, warn};
+
+use super::job::{Job, JobError, JobGauge};
+use super::params::Params;
+use super::response::{MAX_BATCH, Metadata, encode_batch};
+use super::{NDJSON, record};
+use crate::error::ApiError;
+use crate::metrics as m;
+
+/// An NDJSON line: `{"type": kind, ..fields of body}`.
+#[derive(Serialize)]
+struct Line<'a, T: Serialize> {
+    #[serde(rename = "type")]
+    kind: &'a str,
+    #[serde(flatten)]
+    body: T,
+}
+
+#[derive(Serialize)]
+struct Progress {
+    frames: u64,
+    total: u64,
+}
+
+#[derive(Serialize)]
+struct DoneLine {
+    total_frames: u64,
+    total_samples: u64,
+    elapsed_ms: u64,
+}
+
+/// One NDJSON line `{"type": kind, ..body}`.
+fn line(kind: &str, body: impl Serialize) -> Bytes {
+    let value = Line { kind, body };
+    let mut text = serde_json::to_string(&value).unwrap_or_else(|e| {
+        format!(
+            r#"{{"type":"error","error":{{"code":"internal","message":{}}}}}"#,
+            json!(e.to_string())
+        )
+    });
+    text.push('\n');
+    Bytes::from(text)
+}
+
+/// The NDJSON response: a `metadata` line, then `frames` batches and `progress` lines as the
+/// session produces them (about one of each per second of audio), then `done` (or `error`).
+/// The job runs in its own task and holds its slot (`permit`) and the jobs gauge until it
+/// ends; a client that goes away ends it.
+pub(super) fn stream_ndjson(
+    job: Job,
+    metadata: Metadata,
+    params: Params,
+    permit: OwnedSemaphorePermit,
+    gauge: JobGauge,
+    started: Instant,
+) -> Response {
+    let (tx, rx) = mpsc::channel::<Bytes>(16);
+    let task = async move {
+        let _permit = permit;
+        let _gauge = gauge;
+        if tx.send(line("metadata", &metadata)).await.is_err() {
+            record("cancelled");
+            return;
+        }
+        let total = job.total_frames;
+        let error = match run(job, &metadata, &params, &tx).await {
+            Ok(()) => None,
+            Err(Stop::Cancelled) => {
+                info!("cancelled: the client disconnected");
+                record("cancelled");
+                return;
+            }
+            Err(Stop::Failed(e)) => Some(e),
+        };
+        finish(error, total, &metadata, started, &tx).await;
+    };
+    tokio::spawn(task.instrument(Span::current()));
+    let stream = futures_util::stream::unfold(rx, |mut rx| async move {
+        rx.recv().await.map(|b| (Ok::<Bytes, Infallible>(b), rx))
+    });
+    let mut response = Response::new(Body::from_stream(stream));
+    response
+        .headers_mut()
+        .insert(header::CONTENT_TYPE, HeaderValue::from_static(NDJSON));
+    response
+}
+
+/// Why a streamed job stopped early.
+enum Stop {
+    /// The client went away: nothing more is sent.
+    Cancelled,
+    /// A failure, reported in an `error` line.
+    Failed(ApiError),
+}
+
+impl From<JobError> for Stop {
+    fn from(e: JobError) -> Self {
+        Stop::Failed(e.into())
+    }
+}
+
+/// Runs the job. Its frames are gathered until a second of frames ([`FPS`]) is complete (or
+/// the stream ends), then sent as `frames` lines of at most [`MAX_BATCH`] frames followed by
+/// a `progress` line.
+async fn run(
+    job: Job,
+    metadata: &Metadata,
+    params: &Params,
+    tx: &mpsc::Sender<Bytes>,
+) -> Result<(), Stop> {
+    let skeleton = params
+        .channels
+        .joint_positions
+        .then(Skeleton::default_smplx);
+    let layout = params.layout();
+    let rate = metadata.sample_rate;
+    let mut running = job.start().await?;
+    let total = running.total();
+    let mut pending: Vec<Frame> = Vec::new();
+    loop {
+        let new = running.next().await?;
+        let end = new.is_none();
+        pending.extend(new.into_iter().flatten());
+        let done = running.done();
+        let second_done = done / u64::from(FPS) > (done - pending.len() as u64) / u64::from(FPS);
+        if pending.is_empty() || !(end || second_done) {
+            if end {
+                return Ok(());
+            }
+            continue;
+        }
+        let first = done - pending.len() as u64;
+        for (k, chunk) in pending.chunks(MAX_BATCH).enumerate() {
+            let start = first + (k * MAX_BATCH) as u64;
+            let batch = encode_batch(start, chunk, layout, rate, skeleton.as_ref())
+                .map_err(Stop::Failed)?;
+            let mut text = batch.to_json();
+            text.push('\n');
+            tx.send(Bytes::from(text))
+                .await
+                .map_err(|_| Stop::Cancelled)?;
+        }
+        pending.clear();
+        let progress = line(
+            "progress",
+            Progress {
+                frames: done,
+                total,
+            },
+        );
+        tx.send(progress).await.map_err(|_| Stop::Cancelled)?;
+        if end {
+            return Ok(());
+        }
+    }
+}
+
+/// The last line: `done` with the totals, or the `error` that ended the stream.
+async fn finish(
+    error: Option<ApiError>,
+    total: u64,
+    metadata: &Metadata,
+    started: Instant,
+    tx: &mpsc::Sender<Bytes>,
+) {
+    match error {
+        None => {
+            let elapsed = started.elapsed();
+            metrics::histogram!(m::GENERATE_SECONDS).record(elapsed.as_secs_f64());
+            record("ok");
+            info!(
+                frames = total,
+                seconds = elapsed.as_secs_f64(),
+                "generated (ndjson)"
+            );
+            let done = DoneLine {
+                total_frames: total,
+                total_samples: metadata.total_samples,
+                elapsed_ms: elapsed.as_millis() as u64,
+            };
+            let _ = tx.send(line("done", done)).await;
+        }
+        Some(e) => {
+            warn!(code = e.code(), "failed while streaming: {e}");
+            record(e.code());
+            let _ = tx.send(line("error", e.to_json())).await;
+        }
+    }
+}
