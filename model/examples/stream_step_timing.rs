@@ -4,7 +4,7 @@
 //! time over 300 steps. Random (seeded) weights of the default stream architecture, or a
 //! checkpoint (config in `PATH.json`) as the second argument.
 //!
-//! `cargo run --release -p mambatalk-model --example stream_step_timing -- 32 [server/model/default.safetensors]`
+//! `cargo run --release -p mambatalk-model --example stream_step_timing -- 32 [server/weights/default.safetensors]`
 
 use candle_core::{DType, Device};
 use mambatalk_model::stream::session::{

@@ -714,7 +714,7 @@ mod session {
     fn the_shipped_f16_model_keeps_both_equalities() {
         let path = concat!(
             env!("CARGO_MANIFEST_DIR"),
-            "/../server/model/default.safetensors"
+            "/../server/weights/default.safetensors"
         );
         let model = StreamModel::from_checkpoint(path.as_ref(), &Device::Cpu).expect("model");
         let pcm = speech()[16000 * 5..16000 * 17].to_vec();

@@ -105,7 +105,7 @@ fn textgrid(bytes: &[u8]) -> bool {
 
 fn audio_file(bytes: &[u8]) -> bool {
     let bytes = bytes::Bytes::copy_from_slice(bytes);
-    mambatalk_server::generate::decode_audio(bytes, &["wav"], 60).is_ok()
+    mambatalk_server::http::generate::decode::decode_audio(bytes, &["wav"], 60).is_ok()
 }
 
 /// A valid binary frame batch and its JSON form: 3 frames of every group, quaternions.
