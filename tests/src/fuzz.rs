@@ -1,7 +1,8 @@
 //! A fuzz harness on stable Rust over every decoder a client's bytes reach: JSON client
 //! messages (`start`, `words` in all its shapes, `control`, ...), binary audio in every
 //! encoding, the TextGrid parser, whole-file audio heads (WAV and the other containers the
-//! HTTP endpoint decodes), and, for client authors, the server-message and frame-batch
+//! HTTP endpoint decodes), `POST /v1/generate` request bodies (query string, multipart parts,
+//! the `words` and `textgrid` parts, parameters), and, for client authors, the server-message and frame-batch
 //! decoders of the protocol crate.
 //!
 //! It is a seeded mutation fuzzer, not a coverage-guided one: each execution takes a seed
@@ -95,6 +96,69 @@ fn audio_binary(bytes: &[u8]) -> bool {
     format.decode_mono(body).is_ok()
 }
 
+fn words_part(bytes: &[u8]) -> bool {
+    mambatalk_server::http::generate::words::parse_words_part(&String::from_utf8_lossy(bytes))
+        .is_ok()
+}
+
+/// `query \n content-type \n body`: one `POST /v1/generate` request head and body, parsed as
+/// the endpoint does (query, multipart parts, words and TextGrid parts, parameters).
+fn http_request(bytes: &[u8]) -> bool {
+    thread_local! {
+        static RUNTIME: Option<tokio::runtime::Runtime> =
+            tokio::runtime::Builder::new_current_thread().build().ok();
+    }
+    let mut it = bytes.splitn(3, |&b| b == b'\n');
+    let query = String::from_utf8_lossy(it.next().unwrap_or_default()).into_owned();
+    let content_type = String::from_utf8_lossy(it.next().unwrap_or_default()).into_owned();
+    let body = bytes::Bytes::copy_from_slice(it.next().unwrap_or_default());
+    RUNTIME.with(|rt| {
+        rt.as_ref().is_some_and(|rt| {
+            rt.block_on(mambatalk_server::http::generate::body::parse_request(
+                &query,
+                &content_type,
+                body,
+            ))
+            .is_ok()
+        })
+    })
+}
+
+/// Seeds of [`http_request`]: raw bodies with query parameters and multipart bodies with
+/// audio, words, TextGrid and parameter parts.
+fn http_seeds() -> Vec<Vec<u8>> {
+    let boundary = "XyZ";
+    let part = |name: &str, file: Option<&str>, ctype: &str, data: &[u8]| {
+        let mut v =
+            format!("--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"").into_bytes();
+        if let Some(f) = file {
+            v.extend_from_slice(format!("; filename=\"{f}\"").as_bytes());
+        }
+        v.extend_from_slice(format!("\r\nContent-Type: {ctype}\r\n\r\n").as_bytes());
+        v.extend_from_slice(data);
+        v.extend_from_slice(b"\r\n");
+        v
+    };
+    let words = br#"{"words":[{"word":"hello","start":0.1,"end":0.4}]}"#;
+    let mut multipart =
+        b"format=json&rotation=quaternion\nmultipart/form-data; boundary=XyZ\n".to_vec();
+    multipart.extend(part("audio", Some("a.wav"), "audio/wav", &wav(16_000, 32)));
+    multipart.extend(part("words", None, "application/json", words));
+    multipart.extend(part("speaker", None, "text/plain", b"2"));
+    multipart.extend(format!("--{boundary}--\r\n").into_bytes());
+    let mut textgrid = b"\nmultipart/form-data; boundary=XyZ\n".to_vec();
+    textgrid.extend(part("audio", Some("a.wav"), "audio/wav", &wav(16_000, 16)));
+    textgrid.extend(part(
+        "textgrid",
+        Some("a.TextGrid"),
+        "text/plain",
+        TEXTGRID_SHORT.as_bytes(),
+    ));
+    textgrid.extend(format!("--{boundary}--\r\n").into_bytes());
+    let raw = b"format=npz&rotation=rot6d&body=true&hands=false&intensity=1.5&speaker=3&smoothing=0.2\naudio/wav\nRIFF".to_vec();
+    vec![multipart, textgrid, raw]
+}
+
 fn frame_batch_binary(bytes: &[u8]) -> bool {
     FrameBatch::from_binary(bytes).is_ok()
 }
@@ -159,6 +223,16 @@ pub fn targets() -> Vec<Target> {
     .iter()
     .map(|s| s.as_bytes().to_vec())
     .collect();
+    // The body of a `words` message without its `type`, as the HTTP `words` part takes it.
+    let words_seeds: Vec<Vec<u8>> = examples
+        .iter()
+        .filter_map(|e| {
+            let mut v: serde_json::Value = serde_json::from_slice(e).ok()?;
+            (v.get("type")? == "words").then_some(())?;
+            v.as_object_mut()?.remove("type");
+            Some(v.to_string().into_bytes())
+        })
+        .collect();
     let mut client = examples.clone();
     client.extend(words_extra);
     let mut server = examples;
@@ -193,6 +267,18 @@ pub fn targets() -> Vec<Target> {
             name: "audio_file",
             seeds: vec![wav(16_000, 64), wav(44_100, 32), wav(1, 8)],
             run: audio_file,
+            json: false,
+        },
+        Target {
+            name: "words_part",
+            seeds: words_seeds,
+            run: words_part,
+            json: true,
+        },
+        Target {
+            name: "http_request",
+            seeds: http_seeds(),
+            run: http_request,
             json: false,
         },
         Target {

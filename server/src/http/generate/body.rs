@@ -287,6 +287,24 @@ impl Parts {
     }
 }
 
+/// The request decoding of `POST /v1/generate` without a server: the query string, then a
+/// `multipart/form-data` body (when `content_type` says so; its parts, the words and TextGrid
+/// parts included) or a raw body's parameters. `Ok` when the request would go on to audio
+/// decoding. This is the decoder fuzz harness's entry point (`tests/src/fuzz.rs`); the
+/// server itself reads requests with the same functions.
+pub async fn parse_request(query: &str, content_type: &str, body: Bytes) -> Result<(), ApiError> {
+    let pairs = parse_query(query)?;
+    let request = Request::builder()
+        .header(header::CONTENT_TYPE, content_type)
+        .body(Body::from(body))
+        .map_err(|e| ApiError::BadMultipart(format!("invalid request head: {e}")))?;
+    if is_multipart(request.headers()) {
+        read_multipart(request, pairs).await.map(|_| ())
+    } else {
+        Params::parse(&pairs).map(|_| ())
+    }
+}
+
 /// Reads the parts of a `multipart/form-data` body (`audio`, `words`, `textgrid`, parameters);
 /// `pairs` are the query's parameters.
 async fn read_multipart(request: Request, pairs: Vec<(String, String)>) -> Result<Input, ApiError> {
