@@ -107,7 +107,10 @@ fn exec_form(line: &str) -> Vec<String> {
 }
 
 /// The runtime stage's ENV pairs, ENTRYPOINT, CMD and HEALTHCHECK command.
-fn runtime_stage() -> (Vec<(String, String)>, Vec<String>, Vec<String>, Vec<String>) {
+type RuntimeStage = (Vec<(String, String)>, Vec<String>, Vec<String>, Vec<String>);
+
+/// Reads [`RuntimeStage`] from the Dockerfile.
+fn runtime_stage() -> RuntimeStage {
     let stage = DOCKERFILE
         .split("AS runtime")
         .nth(1)

@@ -317,8 +317,8 @@ async fn main() -> anyhow::Result<()> {
                 let mut k = 0u64;
                 while wall0.elapsed() < soak {
                     k += 1;
-                    let drop_after =
-                        (drop_every > 0 && k % drop_every == 0).then_some(pcm.len() / 320 / 2);
+                    let drop_after = (drop_every > 0 && k.is_multiple_of(drop_every))
+                        .then_some(pcm.len() / 320 / 2);
                     let d = if k == 1 { delay } else { Duration::ZERO };
                     let r = session(url.clone(), pcm.clone(), realtime, d, drop_after).await;
                     if r.error.is_some() {
