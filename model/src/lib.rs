@@ -29,9 +29,11 @@ pub mod mamba;
 pub mod nn;
 pub mod pipeline;
 pub mod quality;
+pub mod rng;
 pub mod rotation;
 pub mod skeleton;
 pub mod stream;
+#[cfg(feature = "train")]
 pub mod train;
 pub mod transformer;
 pub mod vq;

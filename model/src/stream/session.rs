@@ -902,7 +902,7 @@ impl SamplerNoise {
         let draw = |j: u64, out: &mut [f32]| {
             for (i, v) in out.iter_mut().enumerate() {
                 let (part, code) = ((i / codes) as u64, (i % codes) as u64);
-                *v = crate::train::batch::Rng::derive(seed, &[part + 1, code, j]).normal() as f32;
+                *v = crate::rng::Rng::derive(seed, &[part + 1, code, j]).normal() as f32;
             }
         };
         let n = 3 * codes;
