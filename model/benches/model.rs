@@ -9,9 +9,10 @@ use std::hint::black_box;
 use candle_core::{DType, Device, Tensor};
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use mambatalk_model::audio::official_features;
+use mambatalk_model::config::ModelConfig;
 use mambatalk_model::generator::{Generator, GeneratorConfig, GeneratorInput};
 use mambatalk_model::mamba::{MambaConfig, MambaMixer, MambaState};
-use mambatalk_model::pipeline::{OfficialConfig, OfficialInput, OfficialModel, Seed};
+use mambatalk_model::pipeline::{OfficialInput, OfficialModel, Seed};
 use mambatalk_model::vq::VqVae;
 use mambatalk_model::weights::seeded_var_builder;
 
@@ -103,7 +104,7 @@ fn mamba_step(c: &mut Criterion) {
 
 fn vq_decode(c: &mut Criterion) {
     let dev = Device::Cpu;
-    let cfg = OfficialConfig::official();
+    let cfg = ModelConfig::official();
     let frames = 1800;
     let mut group = c.benchmark_group("vq_decode_1800_frames");
     group.sample_size(10);
@@ -133,7 +134,7 @@ fn official_pipeline(c: &mut Criterion) {
     let dev = Device::Cpu;
     let vbs = std::array::from_fn(|i| seeded_var_builder(10 + i as u64, DType::F32, &dev));
     let model =
-        OfficialModel::from_var_builders(OfficialConfig::official(), vbs).expect("official model");
+        OfficialModel::from_var_builders(ModelConfig::official(), vbs).expect("official model");
     let seconds = 60;
     let x: Vec<f32> = (0..16000 * seconds)
         .map(|i| ((i as f32) * 0.07).sin() * (1.0 + ((i as f32) * 1e-4).sin()) * 0.2)
@@ -177,10 +178,11 @@ fn matmul_reference(c: &mut Criterion) {
 /// Streaming: N sessions of the default `stream` model advanced together, 3 frames each per
 /// iteration (1600 samples of speech-like audio each). Elements = session-frames.
 fn stream_sessions(c: &mut Criterion) {
-    use mambatalk_model::stream::session::{StreamModel, StreamModelConfig, StreamSession};
+    use mambatalk_model::config::ModelConfig;
+    use mambatalk_model::stream::session::{StreamModel, StreamSession};
     let dev = Device::Cpu;
     let model = StreamModel::from_var_builder(
-        StreamModelConfig::default_stream(),
+        ModelConfig::default_stream(),
         seeded_var_builder(7, DType::F32, &dev),
     )
     .expect("stream model");

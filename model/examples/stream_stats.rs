@@ -2,10 +2,11 @@
 //! `cargo run --release -p mambatalk-model --example stream_stats`
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
-use mambatalk_model::stream::session::{StreamModel, StreamModelConfig};
+use mambatalk_model::config::ModelConfig;
+use mambatalk_model::stream::session::StreamModel;
 
 fn main() -> anyhow::Result<()> {
-    let cfg = StreamModelConfig::default_stream();
+    let cfg = ModelConfig::default_stream();
     let varmap = VarMap::new();
     let model = StreamModel::from_var_builder(
         cfg.clone(),

@@ -7,8 +7,9 @@
 //! `cargo run --release -p mambatalk-model --example stream_step_timing -- 32 [server/model/default.safetensors]`
 
 use candle_core::{DType, Device};
+use mambatalk_model::config::ModelConfig;
 use mambatalk_model::stream::session::{
-    SessionConfig, StreamModel, StreamModelConfig, StreamSession, advance_sessions,
+    SessionConfig, StreamModel, StreamSession, advance_sessions,
 };
 use mambatalk_model::weights::seeded_var_builder;
 
@@ -17,7 +18,7 @@ fn main() -> anyhow::Result<()> {
     let model = match std::env::args().nth(2) {
         Some(path) => StreamModel::from_checkpoint(path.as_ref(), &dev)?,
         None => StreamModel::from_var_builder(
-            StreamModelConfig::default_stream(),
+            ModelConfig::default_stream(),
             seeded_var_builder(7, DType::F32, &dev),
         )?,
     };

@@ -26,6 +26,8 @@ pub mod fixture;
 pub mod generator;
 pub mod kinematics;
 pub mod mamba;
+pub mod motion;
+pub mod networks;
 pub mod nn;
 pub mod pipeline;
 pub mod quality;

@@ -23,23 +23,17 @@ use candle_core::{D, DType, Device, Tensor};
 use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
 use crate::generator::{Generator, NUM_SPEAKERS};
-use crate::rotation as rot;
-use crate::skeleton::{
-    HAND_JOINTS, JAW, LOWER_JOINTS, MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, POSE_6D_DIMS,
-    POSE_AA_DIMS, UPPER_JOINTS, scatter_joints,
+pub use crate::motion::{FPS, Motion, SAMPLE_RATE, Seed};
+use crate::motion::{
+    Frame, Integrator, assemble_pose, global_input_row, pose_to_6d, seed_motion, six,
 };
-use crate::vq::{Vae, VqVae};
+use crate::networks::Networks;
+use crate::rotation as rot;
+use crate::skeleton::{JAW, MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, POSE_AA_DIMS};
 use crate::weights::Weights;
 
-/// Motion frames per second.
-pub const FPS: usize = 30;
-/// Audio sample rate of the features.
-pub const SAMPLE_RATE: usize = 16000;
 /// Audio samples per frame in the official windowing (integer `16000 / 30`).
 pub const OFFICIAL_SAMPLES_PER_FRAME: usize = SAMPLE_RATE / FPS;
-
-/// The configuration of the official pipeline (the shared [`ModelConfig`]).
-pub type OfficialConfig = ModelConfig;
 
 /// The checkpoint files of the official pipeline.
 #[derive(Clone, Debug)]
@@ -50,32 +44,6 @@ pub struct OfficialFiles<'a> {
     pub hands: &'a Path,
     pub lower: &'a Path,
     pub global: &'a Path,
-}
-
-/// Seed motion for the first window: `pre_frames` frames.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Seed {
-    /// `[frames, 165]` axis-angle poses.
-    pub poses: Vec<f32>,
-    /// `[frames, 3]` absolute translation (metres); frame 0 is also the integration origin.
-    pub trans: Vec<f32>,
-    /// `[frames, 4]` foot contacts.
-    pub contacts: Vec<f32>,
-}
-
-impl Seed {
-    /// `frames` frames of the rest pose at the origin, feet on the ground.
-    pub fn rest(frames: usize) -> Self {
-        Self {
-            poses: vec![0.0; frames * POSE_AA_DIMS],
-            trans: vec![0.0; frames * 3],
-            contacts: vec![1.0; frames * NUM_CONTACTS],
-        }
-    }
-
-    fn frames(&self) -> usize {
-        self.poses.len() / POSE_AA_DIMS
-    }
 }
 
 /// Inputs of [`OfficialModel::infer`].
@@ -93,20 +61,6 @@ pub struct OfficialInput<'a> {
     pub seed: &'a Seed,
 }
 
-/// Generated motion, `frames` rows each.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Motion {
-    pub frames: usize,
-    /// `[frames, 165]` SMPL-X axis-angle (eyes zero).
-    pub poses: Vec<f32>,
-    /// `[frames, 100]` FLAME expression coefficients.
-    pub expressions: Vec<f32>,
-    /// `[frames, 3]` global translation (metres).
-    pub trans: Vec<f32>,
-    /// `[frames, 4]` foot contacts as decoded by the lower VQ-VAE (l_ankle, r_ankle, l_foot, r_foot).
-    pub contacts: Vec<f32>,
-}
-
 /// Frames the official inference outputs for `n` input frames: `60 floor((n8 - 4) / 60) + 4`
 /// with `n8 = n - n % 8` (0 when that is below one window).
 pub fn official_output_frames(n: usize, pose_length: usize, pre_frames: usize) -> usize {
@@ -119,22 +73,15 @@ pub fn official_output_frames(n: usize, pose_length: usize, pre_frames: usize) -
     }
 }
 
-/// The generator, the four part VQ-VAEs and the global-motion VAE.
+/// The official model: the [`Networks`] of an official (non-causal) configuration.
 #[derive(Debug)]
 pub struct OfficialModel {
-    cfg: OfficialConfig,
-    generator: Generator,
-    face: VqVae,
-    upper: VqVae,
-    hands: VqVae,
-    lower: VqVae,
-    global: Vae,
-    device: Device,
+    nets: Networks,
 }
 
 impl OfficialModel {
     /// Loads the six checkpoints (safetensors or official `.bin`), strictly.
-    pub fn load(cfg: OfficialConfig, files: &OfficialFiles, device: &Device) -> Result<Self> {
+    pub fn load(cfg: ModelConfig, files: &OfficialFiles, device: &Device) -> Result<Self> {
         let read = |p: &Path| Weights::from_file(p, device);
         Self::from_weights(
             cfg,
@@ -151,45 +98,22 @@ impl OfficialModel {
     }
 
     /// Builds from weights in the order generator, face, upper, hands, lower, global.
-    pub fn from_weights(cfg: OfficialConfig, w: [&Weights; 6], device: &Device) -> Result<Self> {
+    pub fn from_weights(cfg: ModelConfig, w: [&Weights; 6], device: &Device) -> Result<Self> {
         Self::check(&cfg)?;
-        let f32 = DType::F32;
-        let generator = w[0].build(f32, device, |vb| Generator::new(cfg.generator.clone(), vb))?;
-        let face = w[1].build(f32, device, |vb| VqVae::new(cfg.face, vb))?;
-        let upper = w[2].build(f32, device, |vb| VqVae::new(cfg.upper, vb))?;
-        let hands = w[3].build(f32, device, |vb| VqVae::new(cfg.hands, vb))?;
-        let lower = w[4].build(f32, device, |vb| VqVae::new(cfg.lower, vb))?;
-        let global = w[5].build(f32, device, |vb| Vae::new(cfg.global, vb))?;
         Ok(Self {
-            cfg,
-            generator,
-            face,
-            upper,
-            hands,
-            lower,
-            global,
-            device: device.clone(),
+            nets: Networks::from_weights(cfg, w, device)?,
         })
     }
 
     /// Builds from one [`candle_nn::VarBuilder`] per network (e.g. seeded random weights).
-    pub fn from_var_builders(cfg: OfficialConfig, vbs: [candle_nn::VarBuilder; 6]) -> Result<Self> {
+    pub fn from_var_builders(cfg: ModelConfig, vbs: [candle_nn::VarBuilder; 6]) -> Result<Self> {
         Self::check(&cfg)?;
-        let [g, f, u, h, l, gl] = vbs;
-        let device = g.device().clone();
         Ok(Self {
-            generator: Generator::new(cfg.generator.clone(), g)?,
-            face: VqVae::new(cfg.face, f)?,
-            upper: VqVae::new(cfg.upper, u)?,
-            hands: VqVae::new(cfg.hands, h)?,
-            lower: VqVae::new(cfg.lower, l)?,
-            global: Vae::new(cfg.global, gl)?,
-            cfg,
-            device,
+            nets: Networks::new(cfg, vbs)?,
         })
     }
 
-    fn check(cfg: &OfficialConfig) -> Result<()> {
+    fn check(cfg: &ModelConfig) -> Result<()> {
         cfg.validate()?;
         if cfg.is_stream() {
             return Err(ModelError::Config("the official pipeline runs the official (non-causal) generator; use StreamModel for `stream` configs".into()));
@@ -198,21 +122,21 @@ impl OfficialModel {
     }
 
     /// The configuration.
-    pub fn config(&self) -> &OfficialConfig {
-        &self.cfg
+    pub fn config(&self) -> &ModelConfig {
+        &self.nets.cfg
     }
 
     /// The generator.
     pub fn generator(&self) -> &Generator {
-        &self.generator
+        &self.nets.generator
     }
 
     /// Runs the official windowed inference.
     pub fn infer(&self, input: &OfficialInput) -> Result<Motion> {
-        let g = &self.cfg.generator;
+        let g = &self.nets.cfg.generator;
         let (len, pre) = (g.pose_length, g.pre_frames);
         let hop = len - pre;
-        let dev = &self.device;
+        let dev = &self.nets.device;
         let samples = input.audio.len() / 3;
         if !input.audio.len().is_multiple_of(3) {
             return Err(ModelError::Input(format!(
@@ -231,14 +155,7 @@ impl OfficialModel {
                 input.speaker
             )));
         }
-        if input.seed.frames() < pre
-            || input.seed.trans.len() < 3 * pre
-            || input.seed.contacts.len() < NUM_CONTACTS * pre
-        {
-            return Err(ModelError::Input(format!(
-                "the seed needs {pre} frames of poses, translation and contacts"
-            )));
-        }
+        input.seed.check(pre)?;
         let n = input.frames - input.frames % 8;
         let total = official_output_frames(input.frames, len, pre);
         if total == 0 {
@@ -267,11 +184,7 @@ impl OfficialModel {
         };
         let rounds = (total - pre) / hop;
         let audio = Tensor::from_slice(input.audio, (1, samples, 3), dev)?;
-        let init_trans = [
-            input.seed.trans[0],
-            input.seed.trans[1],
-            input.seed.trans[2],
-        ];
+        let init_trans = input.seed.origin();
 
         let mut mask = vec![1f32; len * MOTION_DIMS];
         mask[..pre * MOTION_DIMS].fill(0.0);
@@ -293,6 +206,7 @@ impl OfficialModel {
             }
             let w = Tensor::from_slice(&words[f0..f0 + len], (1, len), dev)?;
             Ok(self
+                .nets
                 .generator
                 .encode_speech(&audio.narrow(1, a0, a1 - a0)?, &w)?)
         };
@@ -306,7 +220,8 @@ impl OfficialModel {
             let motion = Tensor::from_vec(motion, (1, len, MOTION_DIMS), dev)?;
             let (out, upcoming) = rayon::join(
                 || {
-                    self.generator
+                    self.nets
+                        .generator
                         .forward_speech(&speech, &speakers, &motion, &mask)
                 },
                 || {
@@ -322,7 +237,7 @@ impl OfficialModel {
             let up = out.cls_upper.argmax(D::Minus1)?;
             let hd = out.cls_hands.argmax(D::Minus1)?;
             let lo = out.cls_lower.argmax(D::Minus1)?;
-            let fz = self.face.quantizer().forward(&out.rec_face)?.z_q;
+            let fz = self.nets.face.quantizer().forward(&out.rec_face)?.z_q;
             let keep = if i == 0 { 0 } else { pre };
             face_z.push(fz.narrow(1, keep, len - keep)?);
             up_idx.push(up.narrow(1, keep, len - keep)?);
@@ -356,27 +271,31 @@ impl OfficialModel {
         to: usize,
         integrator: &mut Integrator,
     ) -> Result<Motion> {
-        let dev = &self.device;
-        let k = self.cfg.generator.vae_codebook_size;
+        let dev = &self.nets.device;
+        let k = self.nets.cfg.generator.vae_codebook_size;
         let span = e - s;
         let (i0, i1) = (s - codes.start, e - codes.start);
         let idx = |v: &[u32]| Tensor::from_slice(&v[i0..i1], (1, span), dev);
         let up = self
+            .nets
             .upper
             .decode(&idx(&codes.up)?)?
             .squeeze(0)?
             .to_vec2::<f32>()?;
         let hd = self
+            .nets
             .hands
             .decode(&idx(&codes.hd)?)?
             .squeeze(0)?
             .to_vec2::<f32>()?;
         let lo = self
+            .nets
             .lower
             .decode(&idx(&codes.lo)?)?
             .squeeze(0)?
             .to_vec2::<f32>()?;
         let face = self
+            .nets
             .face
             .decode_latent(&Tensor::from_slice(
                 &codes.face[i0 * k..i1 * k],
@@ -390,6 +309,7 @@ impl OfficialModel {
             global_input_row(row, &mut to_global);
         }
         let g_out = self
+            .nets
             .global
             .forward(&Tensor::from_vec(to_global, (1, span, 61), dev)?)?
             .squeeze(0)?
@@ -433,9 +353,9 @@ impl OfficialModel {
         init_trans: [f32; 3],
         pre: usize,
     ) -> Result<Vec<f32>> {
-        let up = self.upper.decode(up)?.squeeze(0)?.to_vec2::<f32>()?;
-        let hd = self.hands.decode(hd)?.squeeze(0)?.to_vec2::<f32>()?;
-        let lo = self.lower.decode(lo)?.squeeze(0)?.to_vec2::<f32>()?;
+        let up = self.nets.upper.decode(up)?.squeeze(0)?.to_vec2::<f32>()?;
+        let hd = self.nets.hands.decode(hd)?.squeeze(0)?.to_vec2::<f32>()?;
+        let lo = self.nets.lower.decode(lo)?.squeeze(0)?.to_vec2::<f32>()?;
         let len = lo.len();
         // The lower VQ's (unsupervised) channels 54..57, integrated like the final translation.
         let mut integrator = Integrator::new(init_trans);
@@ -449,18 +369,6 @@ impl OfficialModel {
         }
         Ok(rows)
     }
-}
-
-/// The global-motion VAE's input for one decoded lower row (`[61]`): re-orthonormalised leg
-/// 6D, zero translation, the decoded contacts; appended to `out`.
-pub(crate) fn global_input_row(lower: &[f32], out: &mut Vec<f32>) {
-    for j in 0..LOWER_JOINTS.len() {
-        out.extend_from_slice(&rot::matrix_to_rot6d(&rot::rot6d_to_matrix(six(
-            &lower[6 * j..6 * j + 6]
-        ))));
-    }
-    out.extend_from_slice(&[0.0; 3]);
-    out.extend_from_slice(&lower[57..61]);
 }
 
 /// Frames of context each side that make a decode of a sub-sequence equal the whole-sequence
@@ -478,78 +386,6 @@ struct Codes {
     face: Vec<f32>,
 }
 
-/// `velocity2position` one frame at a time: `p[0] = init`, `p[t] = p[t-1] + v[t-1] / 30` for
-/// x and z (channels 54 and 56 of the global VAE's output), y = channel 55.
-#[derive(Clone, Debug)]
-pub(crate) struct Integrator {
-    x: f32,
-    z: f32,
-    velocity: Option<[f32; 2]>,
-}
-
-impl Integrator {
-    pub(crate) fn new(init: [f32; 3]) -> Self {
-        Self {
-            x: init[0],
-            z: init[2],
-            velocity: None,
-        }
-    }
-
-    pub(crate) fn next(&mut self, row: &[f32]) -> [f32; 3] {
-        if let Some([vx, vz]) = self.velocity {
-            self.x += vx * (1.0 / FPS as f32);
-            self.z += vz * (1.0 / FPS as f32);
-        }
-        self.velocity = Some([row[54], row[56]]);
-        [self.x, row[55], self.z]
-    }
-}
-
-fn six(v: &[f32]) -> [f32; 6] {
-    [v[0], v[1], v[2], v[3], v[4], v[5]]
-}
-
-/// 165 axis-angle from decoded upper (78), hands (180) and lower (61, legs in `[0:54]`) 6D;
-/// jaw and eyes zero.
-fn assemble_pose(up: &[f32], hd: &[f32], lo: &[f32]) -> Vec<f32> {
-    let mut frame = vec![0f32; POSE_AA_DIMS];
-    for (joints, six6) in [
-        (&UPPER_JOINTS[..], up),
-        (&HAND_JOINTS[..], hd),
-        (&LOWER_JOINTS[..], &lo[..54]),
-    ] {
-        let aa: Vec<f32> = six6
-            .chunks_exact(6)
-            .flat_map(|d| rot::rot6d_to_axis_angle(six(d)))
-            .collect();
-        scatter_joints(&mut frame, joints, 3, &aa);
-    }
-    frame
-}
-
-/// 165 axis-angle -> 330 6D.
-fn pose_to_6d(frame: &[f32]) -> Vec<f32> {
-    frame
-        .chunks_exact(3)
-        .flat_map(|a| rot::axis_angle_to_rot6d([a[0], a[1], a[2]]))
-        .collect()
-}
-
-/// Seed frames as generator motion rows `[frames, 337]`.
-pub(crate) fn seed_motion(seed: &Seed, frames: usize) -> Vec<f32> {
-    let mut rows = Vec::with_capacity(frames * MOTION_DIMS);
-    for t in 0..frames {
-        rows.extend_from_slice(&pose_to_6d(
-            &seed.poses[t * POSE_AA_DIMS..(t + 1) * POSE_AA_DIMS],
-        ));
-        rows.extend_from_slice(&seed.trans[3 * t..3 * t + 3]);
-        rows.extend_from_slice(&seed.contacts[NUM_CONTACTS * t..NUM_CONTACTS * (t + 1)]);
-    }
-    debug_assert_eq!(rows.len(), frames * (POSE_6D_DIMS + 3 + NUM_CONTACTS));
-    rows
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -563,21 +399,6 @@ mod tests {
         assert_eq!(official_output_frames(63, 64, 4), 0);
         assert_eq!(official_output_frames(64, 64, 4), 64);
         assert_eq!(official_output_frames(130, 64, 4), 124);
-    }
-
-    #[test]
-    fn integration_uses_the_previous_frame_velocity() {
-        let v = [30.0f32, 60.0, 90.0];
-        let mut integrator = Integrator::new([1.0, 0.0, 0.0]);
-        let x: Vec<f32> = v
-            .iter()
-            .map(|&vx| {
-                let mut row = vec![0f32; 61];
-                row[54] = vx;
-                integrator.next(&row)[0]
-            })
-            .collect();
-        assert_eq!(x, vec![1.0, 2.0, 4.0]);
     }
 }
 
@@ -608,21 +429,14 @@ pub struct OfficialSession<'m> {
 impl<'m> OfficialSession<'m> {
     /// Starts a stream for `speaker` from `seed`.
     pub fn new(model: &'m OfficialModel, speaker: u32, seed: &Seed) -> Result<Self> {
-        let pre = model.cfg.generator.pre_frames;
+        let pre = model.nets.cfg.generator.pre_frames;
         if speaker as usize >= NUM_SPEAKERS {
             return Err(ModelError::Input(format!(
                 "speaker id {speaker} is out of range (0..{NUM_SPEAKERS})"
             )));
         }
-        if seed.frames() < pre
-            || seed.trans.len() < 3 * pre
-            || seed.contacts.len() < NUM_CONTACTS * pre
-        {
-            return Err(ModelError::Input(format!(
-                "the seed needs {pre} frames of poses, translation and contacts"
-            )));
-        }
-        let init_trans = [seed.trans[0], seed.trans[1], seed.trans[2]];
+        seed.check(pre)?;
+        let init_trans = seed.origin();
         Ok(Self {
             model,
             speaker,
@@ -642,7 +456,7 @@ impl<'m> OfficialSession<'m> {
     /// Samples of audio past a frame's instant needed before it is emitted (worst case over
     /// the frames of a window): the next window's audio plus the decoding context.
     pub fn latency_samples(&self) -> usize {
-        let g = &self.model.cfg.generator;
+        let g = &self.model.nets.cfg.generator;
         let (len, pre) = (g.pose_length, g.pre_frames);
         let hop = len - pre;
         // Frame f needs the codes of f + DECODE_CONTEXT, kept by window w; the earliest frame
@@ -661,7 +475,7 @@ impl<'m> OfficialSession<'m> {
 
     /// Adds official feature rows (`[n, 3]`: envelope, CTC id, normalised wave, 16 kHz) and
     /// returns the frames that became ready.
-    pub fn push_features(&mut self, rows: &[f32]) -> Result<Vec<crate::stream::session::Frame>> {
+    pub fn push_features(&mut self, rows: &[f32]) -> Result<Vec<Frame>> {
         if self.finished {
             return Err(ModelError::Input("features after finish".into()));
         }
@@ -681,14 +495,14 @@ impl<'m> OfficialSession<'m> {
 
     /// Ends the stream: runs the remaining windows (clamped audio, as the reference) and
     /// returns every remaining frame of the official output length.
-    pub fn finish(&mut self) -> Result<Vec<crate::stream::session::Frame>> {
+    pub fn finish(&mut self) -> Result<Vec<Frame>> {
         self.finished = true;
         self.run()
     }
 
     /// Output frames for the samples received so far.
     fn total_frames(&self) -> usize {
-        let g = &self.model.cfg.generator;
+        let g = &self.model.nets.cfg.generator;
         official_output_frames(
             self.samples * FPS / SAMPLE_RATE,
             g.pose_length,
@@ -696,12 +510,12 @@ impl<'m> OfficialSession<'m> {
         )
     }
 
-    fn run(&mut self) -> Result<Vec<crate::stream::session::Frame>> {
+    fn run(&mut self) -> Result<Vec<Frame>> {
         let model = self.model;
-        let g = &model.cfg.generator;
+        let g = &model.nets.cfg.generator;
         let (len, pre) = (g.pose_length, g.pre_frames);
         let hop = len - pre;
-        let dev = &model.device;
+        let dev = &model.nets.device;
         let total = self.total_frames();
         let rounds = if total == 0 { 0 } else { (total - pre) / hop };
         let mut mask = vec![1f32; len * MOTION_DIMS];
@@ -721,17 +535,18 @@ impl<'m> OfficialSession<'m> {
                 (1, a1 - a0, 3),
                 dev,
             )?;
-            let speech = model.generator.encode_speech(&audio, &words)?;
+            let speech = model.nets.generator.encode_speech(&audio, &words)?;
             let mut motion = vec![0f32; len * MOTION_DIMS];
             motion[..pre * MOTION_DIMS].copy_from_slice(&self.seed_rows);
             let motion = Tensor::from_vec(motion, (1, len, MOTION_DIMS), dev)?;
             let out = model
+                .nets
                 .generator
                 .forward_speech(&speech, &speakers, &motion, &mask)?;
             let up = out.cls_upper.argmax(D::Minus1)?;
             let hd = out.cls_hands.argmax(D::Minus1)?;
             let lo = out.cls_lower.argmax(D::Minus1)?;
-            let fz = model.face.quantizer().forward(&out.rec_face)?.z_q;
+            let fz = model.nets.face.quantizer().forward(&out.rec_face)?.z_q;
             let keep = if i == 0 { 0 } else { pre };
             let take = |t: &Tensor| -> Result<Vec<u32>> {
                 Ok(t.narrow(1, keep, len - keep)?
@@ -782,7 +597,7 @@ impl<'m> OfficialSession<'m> {
             .emitted
             .saturating_sub(DECODE_CONTEXT)
             .max(self.codes.start);
-        let k = model.cfg.generator.vae_codebook_size;
+        let k = model.nets.cfg.generator.vae_codebook_size;
         let cut = keep_from - self.codes.start;
         self.codes.up.drain(..cut);
         self.codes.hd.drain(..cut);
@@ -790,23 +605,7 @@ impl<'m> OfficialSession<'m> {
         self.codes.face.drain(..cut * k);
         self.codes.start = keep_from;
         Ok((0..m.frames)
-            .map(|t| {
-                let index = (first + t) as u64;
-                crate::stream::session::Frame {
-                    index,
-                    time_code: crate::stream::frontend::frame_centre(index),
-                    poses: m.poses[t * POSE_AA_DIMS..(t + 1) * POSE_AA_DIMS].to_vec(),
-                    expressions: m.expressions[t * NUM_EXPRESSIONS..(t + 1) * NUM_EXPRESSIONS]
-                        .to_vec(),
-                    trans: [m.trans[3 * t], m.trans[3 * t + 1], m.trans[3 * t + 2]],
-                    contacts: [
-                        m.contacts[4 * t],
-                        m.contacts[4 * t + 1],
-                        m.contacts[4 * t + 2],
-                        m.contacts[4 * t + 3],
-                    ],
-                }
-            })
+            .map(|t| m.frame(t, (first + t) as u64))
             .collect())
     }
 }

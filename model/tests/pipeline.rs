@@ -2,14 +2,13 @@
 
 use candle_core::{DType, Device};
 use mambatalk_model::audio::official_features;
+use mambatalk_model::config::ModelConfig;
 use mambatalk_model::generator::GeneratorConfig;
-use mambatalk_model::pipeline::{
-    OfficialConfig, OfficialInput, OfficialModel, Seed, official_output_frames,
-};
+use mambatalk_model::pipeline::{OfficialInput, OfficialModel, Seed, official_output_frames};
 use mambatalk_model::vq::VqConfig;
 use mambatalk_model::weights::seeded_var_builder;
 
-fn small_config() -> OfficialConfig {
+fn small_config() -> ModelConfig {
     let k = 32;
     let vq = |layers, dims, codebook| VqConfig {
         layers,
@@ -19,7 +18,7 @@ fn small_config() -> OfficialConfig {
         beta: 1.0,
         causal: false,
     };
-    OfficialConfig {
+    ModelConfig {
         generator: GeneratorConfig {
             hidden_size: 64,
             audio_f: 64,

@@ -341,15 +341,15 @@ mod generator {
 
 mod session {
     use super::*;
+    use mambatalk_model::config::ModelConfig;
     use mambatalk_model::stream::frontend::frame_centre;
     use mambatalk_model::stream::session::{
-        Frame, INTERRUPT_FRAMES, SessionConfig, StreamModel, StreamModelConfig, StreamSession,
-        advance_sessions,
+        Frame, INTERRUPT_FRAMES, SessionConfig, StreamModel, StreamSession, advance_sessions,
     };
 
     fn model() -> StreamModel {
         StreamModel::from_var_builder(
-            StreamModelConfig::default_stream(),
+            ModelConfig::default_stream(),
             seeded_var_builder(31, DType::F32, &Device::Cpu),
         )
         .expect("stream model")
@@ -489,7 +489,7 @@ mod session {
         use mambatalk_model::generator::CodeChoice;
         let pcm = speech();
         let pcm = &pcm[..16000 * 8];
-        let mut cfg = StreamModelConfig::default_stream();
+        let mut cfg = ModelConfig::default_stream();
         let opts = cfg.generator.stream.as_mut().expect("stream options");
         opts.smoothing = 0.5;
         opts.body_codes = CodeChoice::Latent;
@@ -511,7 +511,7 @@ mod session {
             assert!(d < 1e-4, "chunks of {chunk}: max diff {d}");
         }
         // The same weights unsmoothed (latent codes) move more from frame to frame.
-        let mut cfg = StreamModelConfig::default_stream();
+        let mut cfg = ModelConfig::default_stream();
         cfg.generator
             .stream
             .as_mut()
@@ -557,7 +557,7 @@ mod session {
         use mambatalk_model::stream::session::advance_sessions;
         let pcm = speech();
         let pcm = &pcm[..16000 * 6];
-        let mut cfg = StreamModelConfig::default_stream();
+        let mut cfg = ModelConfig::default_stream();
         let opts = cfg.generator.stream.as_mut().expect("stream options");
         opts.body_codes = CodeChoice::Soft;
         opts.noise = 1.5;
@@ -776,7 +776,7 @@ mod session {
 
     #[test]
     fn state_size_does_not_grow_and_outputs_stay_finite() {
-        let cfg = StreamModelConfig {
+        let cfg = ModelConfig {
             generator: mambatalk_model::generator::GeneratorConfig {
                 hidden_size: 32,
                 audio_f: 32,
@@ -784,10 +784,10 @@ mod session {
                 vae_codebook_size: 16,
                 ..mambatalk_model::generator::GeneratorConfig::stream_default()
             },
-            ..StreamModelConfig::default_stream()
+            ..ModelConfig::default_stream()
         };
         let k = 16;
-        let cfg = StreamModelConfig {
+        let cfg = ModelConfig {
             face: mambatalk_model::vq::VqConfig {
                 width: k,
                 codebook: k,
@@ -987,7 +987,7 @@ mod session {
     fn words_are_deduplicated_bounded_and_released() {
         use mambatalk_model::ModelError;
         use mambatalk_model::stream::session::{MAX_PENDING_WORDS, Word};
-        let mut cfg = StreamModelConfig::default_stream();
+        let mut cfg = ModelConfig::default_stream();
         cfg.generator.word_index_num = 8;
         cfg.words = vec![
             "hello".into(),

@@ -216,9 +216,9 @@ fn check_gradients(
 
 #[test]
 fn stage1_losses_have_correct_gradients() {
+    use mambatalk_model::config::ModelConfig;
     use mambatalk_model::rotation::axis_angle_to_rot6d;
     use mambatalk_model::skeleton::Part;
-    use mambatalk_model::stream::session::StreamModelConfig;
     use mambatalk_model::train::init::init_var_map;
     use mambatalk_model::train::losses::{global_vae_loss, part_vq_loss};
     use mambatalk_model::vq::{Vae, VqVae};
@@ -250,7 +250,7 @@ fn stage1_losses_have_correct_gradients() {
     // The causal part VQ-VAE's decoder (convs, residuals, LeakyReLU) under a smooth loss. The
     // encoder and the codebook only move through the straight-through estimator, which has no
     // finite-difference counterpart.
-    let mut cfg = StreamModelConfig::default_stream().upper;
+    let mut cfg = ModelConfig::default_stream().upper;
     cfg.width = 16;
     cfg.codebook = 8;
     let varmap = VarMap::new();
@@ -298,7 +298,7 @@ fn stage1_losses_have_correct_gradients() {
 
     // The global-motion autoencoder (a deeper causal conv stack) under a smooth loss, and
     // its loss (velocities, integrated positions, contacts) against its input.
-    let mut gcfg = StreamModelConfig::default_stream().global;
+    let mut gcfg = ModelConfig::default_stream().global;
     gcfg.width = 16;
     let varmap = VarMap::new();
     let vae = Vae::new(gcfg, VarBuilder::from_varmap(&varmap, DType::F32, &dev)).expect("vae");

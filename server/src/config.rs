@@ -8,7 +8,8 @@ use std::time::Duration;
 
 use candle_core::{DType, Device};
 use clap::Parser;
-use mambatalk_model::stream::session::{StreamModel, StreamModelConfig};
+use mambatalk_model::config::ModelConfig;
+use mambatalk_model::stream::session::StreamModel;
 
 use crate::error::ServerError;
 
@@ -18,7 +19,7 @@ pub const DEFAULT_SEED: u64 = 42;
 /// The default model, compiled into the binary: the `stream` configuration trained by
 /// `mambatalk-train` on the BEAT2 sample (audio only; docs/TRAINING.md), f16 storage.
 pub static DEFAULT_MODEL: &[u8] = include_bytes!("../model/default.safetensors");
-/// Its configuration (`StreamModelConfig` JSON).
+/// Its configuration (`ModelConfig` JSON).
 pub static DEFAULT_MODEL_CONFIG: &str = include_str!("../model/default.safetensors.json");
 /// Its identifier.
 pub const DEFAULT_MODEL_ID: &str = "mambatalk-stream-beat2-sample";
@@ -93,7 +94,7 @@ impl ModelSource {
 /// The trained default model ([`DEFAULT_MODEL`]).
 pub fn default_model() -> Result<StreamModel, ServerError> {
     let dev = Device::Cpu;
-    let cfg: StreamModelConfig =
+    let cfg: ModelConfig =
         serde_json::from_str(DEFAULT_MODEL_CONFIG).map_err(|e| ServerError::ModelConfig {
             path: "embedded default model".into(),
             reason: e.to_string(),
@@ -110,7 +111,7 @@ pub fn default_model() -> Result<StreamModel, ServerError> {
 pub fn seeded_model(seed: u64) -> Result<StreamModel, ServerError> {
     let vb = mambatalk_model::weights::seeded_var_builder(seed, DType::F32, &Device::Cpu);
     Ok(StreamModel::from_var_builder(
-        StreamModelConfig::default_stream(),
+        ModelConfig::default_stream(),
         vb,
     )?)
 }

@@ -375,9 +375,7 @@ mod tests {
         Frame {
             index,
             time_code: index * 1600 / 3,
-            poses: (0..POSE_AA_DIMS)
-                .map(|i| ((i as f32 + seed) * 0.37).sin() * 1.2)
-                .collect(),
+            poses: std::array::from_fn(|i| ((i as f32 + seed) * 0.37).sin() * 1.2),
             expressions: (0..NUM_EXPRESSIONS)
                 .map(|i| (i as f32 * 0.1 + seed).cos())
                 .collect(),
@@ -566,10 +564,13 @@ mod tests {
     #[test]
     fn bad_frames_are_errors_not_panics() {
         let mut f = frame(0, 0.0);
-        f.poses.pop();
+        f.expressions.pop();
         assert!(matches!(
             npz_beat2(&[f.clone()]),
-            Err(ExportError::Shape { what: "poses", .. })
+            Err(ExportError::Shape {
+                what: "expressions",
+                ..
+            })
         ));
         assert!(bvh_smplx(&[f], &Skeleton::default_smplx()).is_err());
         let mut f = frame(0, 0.0);

@@ -341,7 +341,7 @@ pub fn expected_frames(mono: &[f32], rate: u32, config: SessionConfig) -> Vec<Fr
 
 /// Floats of a model frame in the default axis-angle layout (body, hands, face, trans).
 pub fn default_layout_values(f: &Frame) -> Vec<f32> {
-    let mut v = f.poses.clone();
+    let mut v = f.poses.to_vec();
     v.extend_from_slice(&f.expressions);
     v.extend_from_slice(&f.trans);
     v

@@ -26,13 +26,14 @@ use anyhow::{Context, Result, bail};
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use clap::Parser;
+use mambatalk_model::config::ModelConfig;
 use mambatalk_model::data::beat2::{Beat2, LoadOptions};
 use mambatalk_model::kinematics::Skeleton;
 use mambatalk_model::rotation::{Mat3, rot6d_to_matrix};
 use mambatalk_model::skeleton::{
     JAW, NUM_EXPRESSIONS, NUM_JOINTS, POSE_AA_DIMS, Part, UPPER_JOINTS,
 };
-use mambatalk_model::stream::session::{Frame, SessionConfig, StreamModelConfig};
+use mambatalk_model::stream::session::{Frame, SessionConfig};
 use serde::Serialize;
 
 use crate::{MODEL_FILE, build, list_ids};
@@ -215,7 +216,7 @@ pub fn run_eval(args: &EvalArgs) -> Result<Report> {
         .model
         .clone()
         .unwrap_or_else(|| args.out.join(MODEL_FILE));
-    let cfg = StreamModelConfig::read_sidecar(&model_path)?;
+    let cfg = ModelConfig::read_sidecar(&model_path)?;
     let varmap = VarMap::new();
     build(&cfg, &varmap, &dev)?;
     crate::load_into(&varmap, &model_path)?;

@@ -7,11 +7,12 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use clap::Parser;
+use mambatalk_model::config::ModelConfig;
 use mambatalk_model::data::textgrid::TextGrid;
 use mambatalk_model::data::wav::read_wav_16k_mono;
 use mambatalk_model::generator::{CodeChoice, FaceChoice};
 use mambatalk_model::quality::{Figures, frame_figures};
-use mambatalk_model::stream::session::{SessionConfig, StreamModel, StreamModelConfig, Word};
+use mambatalk_model::stream::session::{SessionConfig, StreamModel, Word};
 use mambatalk_model::weights::Weights;
 use serde::Serialize;
 
@@ -74,7 +75,7 @@ pub struct ClipFigures {
 }
 
 /// Applies the overrides of `args` to `cfg`.
-fn configure(cfg: &mut StreamModelConfig, args: &FiguresArgs) -> Result<()> {
+fn configure(cfg: &mut ModelConfig, args: &FiguresArgs) -> Result<()> {
     let Some(s) = cfg.generator.stream.as_mut() else {
         bail!("not a stream model")
     };
@@ -102,7 +103,7 @@ fn configure(cfg: &mut StreamModelConfig, args: &FiguresArgs) -> Result<()> {
 /// The model of `path` with the overrides of `args`.
 pub fn load_model(path: &Path, args: &FiguresArgs) -> Result<StreamModel> {
     let dev = Device::Cpu;
-    let mut cfg = StreamModelConfig::read_sidecar(path)?;
+    let mut cfg = ModelConfig::read_sidecar(path)?;
     configure(&mut cfg, args)?;
     Ok(StreamModel::from_weights(
         cfg,

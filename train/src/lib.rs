@@ -10,7 +10,7 @@
 //! | file | what |
 //! | --- | --- |
 //! | `model.safetensors` | every network under the stream prefixes (`generator.`, `face.`, ...): loads with `StreamModel::from_weights` |
-//! | `model.safetensors.json` | the `StreamModelConfig` |
+//! | `model.safetensors.json` | the `ModelConfig` |
 //! | `optimizer.safetensors` | Adam moments (`adam.m.<name>`, `adam.v.<name>`) and `adam.step` of the current stage |
 //! | `state.json` | stage, step, epoch, seed and the batch geometry ([`State`]) |
 //! | `history.jsonl` | one line per step: stage, step, epoch, loss, gradient norm, terms |
@@ -32,10 +32,11 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use clap::{Parser, ValueEnum};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use mambatalk_model::config::ModelConfig;
 use mambatalk_model::data::beat2::{Beat2, LoadOptions, Split};
 use mambatalk_model::skeleton::Part;
 use mambatalk_model::stream::frontend::FrontEnd;
-use mambatalk_model::stream::session::{StreamModel, StreamModelConfig};
+use mambatalk_model::stream::session::StreamModel;
 use mambatalk_model::train::batch::{
     Batch, Clip, Rng, WindowRef, feature_stats, mask_ratio, window_starts,
 };
@@ -76,7 +77,7 @@ pub struct Args {
     /// BEAT2-layout dataset root (smplxflame_30/, wave16k/, optional train_test_split.csv).
     #[arg(long)]
     pub data: PathBuf,
-    /// StreamModelConfig JSON (default: StreamModelConfig::default_stream()).
+    /// ModelConfig JSON (default: ModelConfig::default_stream()).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Output directory (checkpoints, state, history).
@@ -302,7 +303,7 @@ pub(crate) struct Nets {
     pub(crate) vq: VqNets,
 }
 
-pub(crate) fn build(cfg: &StreamModelConfig, varmap: &VarMap, dev: &Device) -> Result<Nets> {
+pub(crate) fn build(cfg: &ModelConfig, varmap: &VarMap, dev: &Device) -> Result<Nets> {
     let vb = VarBuilder::from_varmap(varmap, DType::F32, dev);
     let model = StreamModel::from_var_builder(cfg.clone(), vb.clone())?;
     let vq = VqNets::new(cfg, vb)?;
@@ -369,7 +370,7 @@ pub struct ExportArgs {
 /// and its config beside them, after checking that the model builds from the result.
 pub fn export(args: &ExportArgs) -> Result<u64> {
     let src = args.out.join(MODEL_FILE);
-    let mut cfg = StreamModelConfig::read_sidecar(&src)?;
+    let mut cfg = ModelConfig::read_sidecar(&src)?;
     if let Some(a) = args.smoothing {
         if !(0.0..1.0).contains(&a) {
             bail!("--smoothing {a} must be within 0..1");
@@ -391,7 +392,7 @@ pub fn export(args: &ExportArgs) -> Result<u64> {
     }
     candle_core::safetensors::save(&converted, &args.to)?;
     std::fs::write(
-        StreamModelConfig::sidecar_path(&args.to),
+        ModelConfig::sidecar_path(&args.to),
         serde_json::to_string_pretty(&cfg)?,
     )?;
     // The server's loader must accept it.
@@ -653,12 +654,7 @@ fn drop_words(words: &Tensor, unk: f64, none: f64, rng: &mut Rng) -> Result<Tens
 
 /// Stage-2 feature augmentation (`--augment`) of `audio [b, t, dims]`, one seeded stream per
 /// window of the step.
-fn augment_audio(
-    audio: &Tensor,
-    args: &Args,
-    cfg: &StreamModelConfig,
-    step: usize,
-) -> Result<Tensor> {
+fn augment_audio(audio: &Tensor, args: &Args, cfg: &ModelConfig, step: usize) -> Result<Tensor> {
     let front = cfg
         .generator
         .stream
@@ -687,15 +683,14 @@ fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<
 fn save_checkpoint(
     out: &Path,
     varmap: &VarMap,
-    cfg: &StreamModelConfig,
+    cfg: &ModelConfig,
     adam: &Adam,
     state: &State,
 ) -> Result<()> {
     write_atomic(&out.join(MODEL_FILE), |p| Ok(varmap.save(p)?))?;
-    write_atomic(
-        &StreamModelConfig::sidecar_path(&out.join(MODEL_FILE)),
-        |p| Ok(std::fs::write(p, serde_json::to_string_pretty(cfg)?)?),
-    )?;
+    write_atomic(&ModelConfig::sidecar_path(&out.join(MODEL_FILE)), |p| {
+        Ok(std::fs::write(p, serde_json::to_string_pretty(cfg)?)?)
+    })?;
     write_atomic(&out.join(OPTIMIZER_FILE), |p| Ok(adam.save(p)?))?;
     write_atomic(&out.join(STATE_FILE), |p| {
         Ok(std::fs::write(p, serde_json::to_string_pretty(state)?)?)
@@ -747,7 +742,7 @@ fn set_feature_stats(varmap: &mut VarMap, data: &Data, dev: &Device) -> Result<(
 /// the mean height and contact rate (velocities 0).
 fn set_decoder_biases(
     varmap: &mut VarMap,
-    cfg: &StreamModelConfig,
+    cfg: &ModelConfig,
     data: &Data,
     dev: &Device,
 ) -> Result<()> {
@@ -804,7 +799,7 @@ fn set_decoder_biases(
 /// Everything one stage needs.
 struct Ctx<'a> {
     args: &'a Args,
-    cfg: &'a StreamModelConfig,
+    cfg: &'a ModelConfig,
     dev: &'a Device,
     data: &'a Data,
     window: usize,
@@ -1121,7 +1116,7 @@ fn run_stage(
             let path = dir.join(format!("step_{}.safetensors", step + 1));
             varmap.save(&path)?;
             std::fs::write(
-                StreamModelConfig::sidecar_path(&path),
+                ModelConfig::sidecar_path(&path),
                 serde_json::to_string_pretty(ctx.cfg)?,
             )?;
         }
@@ -1202,13 +1197,13 @@ pub fn run(args: &Args) -> Result<Summary> {
         bail!("--resume: no {STATE_FILE} in {}", args.out.display());
     }
     let ckpt = args.out.join(MODEL_FILE);
-    let ckpt_cfg = StreamModelConfig::sidecar_path(&ckpt);
+    let ckpt_cfg = ModelConfig::sidecar_path(&ckpt);
     let stage2_only = args.stage == StageArg::Stage2;
     let from_ckpt = args.resume || (stage2_only && args.init_from.is_none());
-    let mut cfg: StreamModelConfig = if from_ckpt && ckpt_cfg.exists() {
-        let c = StreamModelConfig::read_sidecar(&ckpt)?;
+    let mut cfg: ModelConfig = if from_ckpt && ckpt_cfg.exists() {
+        let c = ModelConfig::read_sidecar(&ckpt)?;
         if let Some(path) = &args.config {
-            let given: StreamModelConfig = serde_json::from_str(&std::fs::read_to_string(path)?)?;
+            let given: ModelConfig = serde_json::from_str(&std::fs::read_to_string(path)?)?;
             if given != c {
                 bail!(
                     "--config differs from the checkpoint's {}",
@@ -1224,7 +1219,7 @@ pub fn run(args: &Args) -> Result<Summary> {
         )
         .with_context(|| format!("parsing {}", path.display()))?
     } else {
-        StreamModelConfig::default_stream()
+        ModelConfig::default_stream()
     };
     let window = args.window;
     let stride = args.stride.unwrap_or(window.div_ceil(4)).max(1);

@@ -10,9 +10,8 @@ use std::time::Instant;
 
 use candle_core::Device;
 use common::*;
-use mambatalk_model::stream::session::{
-    SessionConfig, StreamModel, StreamModelConfig, StreamSession,
-};
+use mambatalk_model::config::ModelConfig;
+use mambatalk_model::stream::session::{SessionConfig, StreamModel, StreamSession};
 use mambatalk_model::weights::Weights;
 
 /// Flags every run shares: 14 s of the take (the last 4 s for validation), 64-frame
@@ -119,7 +118,7 @@ fn both_stages_learn_and_the_checkpoint_streams() {
 
     // The checkpoint is what the server loads.
     let dev = Device::Cpu;
-    let cfg: StreamModelConfig =
+    let cfg: ModelConfig =
         serde_json::from_str(&std::fs::read_to_string(out.join("model.safetensors.json")).unwrap())
             .unwrap();
     assert_eq!(cfg, small_config());
@@ -183,7 +182,7 @@ fn both_stages_learn_and_the_checkpoint_streams() {
         (bytes as f64) < 0.6 * f32_bytes as f64,
         "f16 export {bytes} B vs f32 checkpoint {f32_bytes} B"
     );
-    let exported_cfg: StreamModelConfig = serde_json::from_str(
+    let exported_cfg: ModelConfig = serde_json::from_str(
         &std::fs::read_to_string(dir.join("server").join("default.safetensors.json")).unwrap(),
     )
     .unwrap();
@@ -268,7 +267,7 @@ fn word_conditioned_stage2_from_a_model_file() {
     ]);
     let summary = mambatalk_train::run(&args(&l)).unwrap();
     assert_eq!(summary.stages[0].losses.len(), 3);
-    let trained: StreamModelConfig =
+    let trained: ModelConfig =
         serde_json::from_str(&std::fs::read_to_string(two.join("model.safetensors.json")).unwrap())
             .unwrap();
     assert!(

@@ -12,7 +12,7 @@ use std::path::Path;
 
 use super::textgrid::{Interval, TextGrid};
 use super::{DataError, Result};
-use crate::pipeline::FPS;
+use crate::motion::FPS;
 
 /// Padding / no word (also used for the `" "` mark).
 pub const PAD: u32 = 0;

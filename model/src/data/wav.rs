@@ -8,7 +8,7 @@
 use std::path::Path;
 
 use super::{DataError, Result};
-use crate::pipeline::SAMPLE_RATE;
+use crate::motion::SAMPLE_RATE;
 
 /// Reads a 16 kHz mono WAV file into `[samples]` floats in `[-1, 1]`.
 ///

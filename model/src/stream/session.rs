@@ -22,14 +22,17 @@ use crate::error::{ModelError, Result};
 use crate::generator::{
     CodeChoice, FaceChoice, Generator, GeneratorConfig, GeneratorState, NUM_SPEAKERS, StepInput,
 };
-use crate::pipeline::{Integrator, Seed, global_input_row};
+pub use crate::motion::Frame;
+use crate::motion::{Integrator, Seed, global_input_row, seed_motion, six};
+pub use crate::networks::NETWORKS;
+use crate::networks::Networks;
 use crate::rotation as rot;
 use crate::skeleton::{
-    HAND_JOINTS, JAW, LOWER_JOINTS, MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, POSE_AA_DIMS,
-    UPPER_JOINTS, scatter_joints,
+    HAND_JOINTS, JAW, LOWER_JOINTS, MOTION_DIMS, NUM_EXPRESSIONS, POSE_AA_DIMS, UPPER_JOINTS,
+    scatter_joints,
 };
 use crate::stream::frontend::{FPS, FrontEnd, FrontEndState, SAMPLE_RATE, frame_centre};
-use crate::vq::{ConvStackState, Vae, VqVae};
+use crate::vq::{ConvStackState, VqVae};
 use crate::weights::Weights;
 
 /// Most words a session holds that can still affect a frame (ending at or after the next
@@ -40,40 +43,27 @@ pub const MAX_PENDING_WORDS: usize = 10_000;
 /// blend back into live motion): 10 frames = 333 ms.
 pub const INTERRUPT_FRAMES: usize = 10;
 
-/// The configuration of a stream model (the shared [`ModelConfig`], with `stream` options).
-pub type StreamModelConfig = ModelConfig;
-
-/// The shared, immutable part of streaming: weights and the front-end plan.
+/// The shared, immutable part of streaming: the [`Networks`] of a `stream` configuration
+/// and the front-end plan.
 #[derive(Debug)]
 pub struct StreamModel {
-    cfg: StreamModelConfig,
-    generator: Generator,
-    face: VqVae,
-    upper: VqVae,
-    hands: VqVae,
-    lower: VqVae,
-    global: Vae,
+    nets: Networks,
     front_end: FrontEnd,
     /// The upper, hands and lower codebooks as `[codes * width]` rows, read once for
     /// [`CodeChoice::Soft`] (which weights every row at every step).
     books: [Vec<f32>; 3],
-    device: Device,
 }
-
-/// Names of the five networks in a stream checkpoint (`<name>.<state_dict key>`).
-pub const NETWORKS: [&str; 6] = ["generator", "face", "upper", "hands", "lower", "global"];
 
 impl StreamModel {
     /// Builds from one [`candle_nn::VarBuilder`] whose tensors are prefixed by the network
     /// names of [`NETWORKS`] (a `VarMap` for training, seeded weights for tests).
-    pub fn from_var_builder(cfg: StreamModelConfig, vb: candle_nn::VarBuilder) -> Result<Self> {
+    pub fn from_var_builder(cfg: ModelConfig, vb: candle_nn::VarBuilder) -> Result<Self> {
         cfg.validate()?;
         if !cfg.is_stream() {
             return Err(ModelError::Config(
                 "a stream model needs a generator with `stream` options".into(),
             ));
         }
-        let device = vb.device().clone();
         let front_end = FrontEnd::new(
             cfg.generator
                 .stream
@@ -81,11 +71,7 @@ impl StreamModel {
                 .map(|s| s.front_end.clone())
                 .unwrap_or_default(),
         )?;
-        let (upper, hands, lower) = (
-            VqVae::new(cfg.upper, vb.pp("upper"))?,
-            VqVae::new(cfg.hands, vb.pp("hands"))?,
-            VqVae::new(cfg.lower, vb.pp("lower"))?,
-        );
+        let nets = Networks::from_prefixed(cfg, &vb)?;
         let book = |vq: &VqVae| -> Result<Vec<f32>> {
             Ok(vq
                 .quantizer()
@@ -95,25 +81,14 @@ impl StreamModel {
                 .to_vec1::<f32>()?)
         };
         Ok(Self {
-            generator: Generator::new(cfg.generator.clone(), vb.pp("generator"))?,
-            face: VqVae::new(cfg.face, vb.pp("face"))?,
-            books: [book(&upper)?, book(&hands)?, book(&lower)?],
-            upper,
-            hands,
-            lower,
-            global: Vae::new(cfg.global, vb.pp("global"))?,
+            books: [book(&nets.upper)?, book(&nets.hands)?, book(&nets.lower)?],
+            nets,
             front_end,
-            cfg,
-            device,
         })
     }
 
     /// Loads a checkpoint strictly (every tensor used, every tensor present).
-    pub fn from_weights(
-        cfg: StreamModelConfig,
-        weights: &Weights,
-        device: &Device,
-    ) -> Result<Self> {
+    pub fn from_weights(cfg: ModelConfig, weights: &Weights, device: &Device) -> Result<Self> {
         weights.build(DType::F32, device, |vb| {
             Self::from_var_builder(cfg, vb).map_err(|e| candle_core::Error::Msg(e.to_string()))
         })
@@ -131,13 +106,13 @@ impl StreamModel {
     }
 
     /// The configuration.
-    pub fn config(&self) -> &StreamModelConfig {
-        &self.cfg
+    pub fn config(&self) -> &ModelConfig {
+        &self.nets.cfg
     }
 
     /// The generator.
     pub fn generator(&self) -> &Generator {
-        &self.generator
+        &self.nets.generator
     }
 
     /// The front-end.
@@ -149,14 +124,15 @@ impl StreamModel {
     /// can be emitted once samples up to `frame_centre(i + frames) + samples` have arrived.
     pub fn latency(&self) -> (usize, usize) {
         (
-            self.generator.audio_lookahead(),
+            self.nets.generator.audio_lookahead(),
             self.front_end.config().lookahead_samples(),
         )
     }
 
     /// Output smoothing ([`crate::generator::StreamOptions::smoothing`]).
     pub fn smoothing(&self) -> f32 {
-        self.cfg
+        self.nets
+            .cfg
             .generator
             .stream
             .as_ref()
@@ -165,7 +141,8 @@ impl StreamModel {
 
     /// How body-part codes are chosen ([`CodeChoice`]).
     pub fn body_codes(&self) -> CodeChoice {
-        self.cfg
+        self.nets
+            .cfg
             .generator
             .stream
             .as_ref()
@@ -244,23 +221,6 @@ impl Default for SessionConfig {
     }
 }
 
-/// One output frame.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Frame {
-    /// Frame index from the stream start.
-    pub index: u64,
-    /// Its instant in 16 kHz samples: `floor(index * 1600 / 3)`.
-    pub time_code: u64,
-    /// `[165]` SMPL-X axis-angle (eyes zero).
-    pub poses: Vec<f32>,
-    /// `[100]` FLAME expression coefficients.
-    pub expressions: Vec<f32>,
-    /// Global translation (metres).
-    pub trans: [f32; 3],
-    /// Foot contacts (l_ankle, r_ankle, l_foot, r_foot).
-    pub contacts: [f32; 4],
-}
-
 #[derive(Clone, Debug, PartialEq)]
 struct Interrupt {
     /// Frames since the interrupt (or since the blend back started).
@@ -315,47 +275,37 @@ impl<'m> StreamSession<'m> {
                 cfg.intensity
             )));
         }
-        let vocab_size = model.cfg.generator.word_index_num;
+        let vocab_size = model.nets.cfg.generator.word_index_num;
         if let Some((w, id)) = cfg.vocab.iter().find(|(_, id)| **id as usize >= vocab_size) {
             return Err(ModelError::Input(format!(
                 "vocabulary maps `{w}` to {id}, outside the model's {vocab_size} words"
             )));
         }
-        let pre = model.cfg.generator.pre_frames;
+        let pre = model.nets.cfg.generator.pre_frames;
         let seed = cfg.seed.clone().unwrap_or_else(|| Seed::rest(pre));
-        if seed.poses.len() < pre * POSE_AA_DIMS
-            || seed.trans.len() < 3 * pre
-            || seed.contacts.len() < NUM_CONTACTS * pre
-        {
-            return Err(ModelError::Input(format!(
-                "the seed needs {pre} frames of poses, translation and contacts"
-            )));
-        }
-        let seed_rows = crate::pipeline::seed_motion(&seed, pre);
+        seed.check(pre)?;
+        let seed_rows = seed_motion(&seed, pre);
         Ok(Self {
             model,
             front: FrontEndState::default(),
             features: VecDeque::new(),
             flush: 0,
             encoded: VecDeque::new(),
-            generator: model.generator.stream_state()?,
+            generator: model.nets.generator.stream_state()?,
             decoders: [
-                model.face.decoder().stream_state()?,
-                model.upper.decoder().stream_state()?,
-                model.hands.decoder().stream_state()?,
-                model.lower.decoder().stream_state()?,
+                model.nets.face.decoder().stream_state()?,
+                model.nets.upper.decoder().stream_state()?,
+                model.nets.hands.decoder().stream_state()?,
+                model.nets.lower.decoder().stream_state()?,
             ],
-            global_encoder: model.global.encoder().stream_state()?,
-            global_decoder: model.global.decoder().stream_state()?,
+            global_encoder: model.nets.global.encoder().stream_state()?,
+            global_decoder: model.nets.global.decoder().stream_state()?,
             seed_rows,
             words: VecDeque::new(),
             words_until: None,
             words_released: false,
             next_frame: 0,
-            motion: MotionState::new(
-                [seed.trans[0], seed.trans[1], seed.trans[2]],
-                model.smoothing(),
-            ),
+            motion: MotionState::new(seed.origin(), model.smoothing()),
             noise: SamplerNoise::default(),
             finished: false,
             cfg,
@@ -444,7 +394,7 @@ impl<'m> StreamSession<'m> {
             }
         }
         // UNK (3) only exists in vocabularies of more than the special tokens.
-        let unk = if self.model.cfg.generator.word_index_num > 3 {
+        let unk = if self.model.nets.cfg.generator.word_index_num > 3 {
             3
         } else {
             0
@@ -548,7 +498,7 @@ impl<'m> StreamSession<'m> {
             }
             self.finished = true;
             self.words_released = true;
-            self.flush = self.model.generator.audio_lookahead();
+            self.flush = self.model.nets.generator.audio_lookahead();
         }
         self.advance()
     }
@@ -635,6 +585,7 @@ pub fn advance_sessions(
             }
             let mut states = select(sessions, &idx, |s| &mut s.generator);
             let (face, body, ready) = model
+                .nets
                 .generator
                 .step_audio(if flush { None } else { Some(&rows) }, &mut states)?;
             let face = face.to_vec2::<f32>()?;
@@ -668,7 +619,7 @@ fn core_step(
     sessions: &mut [&mut StreamSession],
     idx: &[usize],
 ) -> Result<Vec<Frame>> {
-    let pre = model.cfg.generator.pre_frames as u64;
+    let pre = model.nets.cfg.generator.pre_frames as u64;
     let encoded: Vec<(Vec<f32>, Vec<f32>)> = idx
         .iter()
         .map(|&i| sessions[i].encoded.pop_front().unwrap_or_default())
@@ -701,7 +652,7 @@ fn core_step(
         })
         .collect();
     let mut states = select(sessions, idx, |s| &mut s.generator);
-    let out = model.generator.step(&inputs, &mut states)?;
+    let out = model.nets.generator.step(&inputs, &mut states)?;
     let n = idx.len();
 
     // Codes -> latents (StreamOptions: face and body code choice, the sampler's noise).
@@ -721,10 +672,10 @@ fn core_step(
         let mut st = select(sessions, idx, |s| &mut s.decoders[part]);
         Ok(vq.decoder().step_multi(z, &mut st)?)
     };
-    let face = decode(&model.face, &face_z, 0, sessions)?;
-    let up = decode(&model.upper, &up_z, 1, sessions)?;
-    let hd = decode(&model.hands, &hd_z, 2, sessions)?;
-    let lo = decode(&model.lower, &lo_z, 3, sessions)?;
+    let face = decode(&model.nets.face, &face_z, 0, sessions)?;
+    let up = decode(&model.nets.upper, &up_z, 1, sessions)?;
+    let hd = decode(&model.nets.hands, &hd_z, 2, sessions)?;
+    let lo = decode(&model.nets.lower, &lo_z, 3, sessions)?;
 
     // Global motion: re-orthonormalised leg 6D, zero translation, decoded contacts.
     let mut g_in = Vec::with_capacity(n * 61);
@@ -732,9 +683,9 @@ fn core_step(
         global_input_row(&lo[k * 61..(k + 1) * 61], &mut g_in);
     }
     let mut ge = select(sessions, idx, |s| &mut s.global_encoder);
-    let g_lat = model.global.encoder().step_multi(&g_in, &mut ge)?;
+    let g_lat = model.nets.global.encoder().step_multi(&g_in, &mut ge)?;
     let mut gd = select(sessions, idx, |s| &mut s.global_decoder);
-    let g_out = model.global.decoder().step_multi(&g_lat, &mut gd)?;
+    let g_out = model.nets.global.decoder().step_multi(&g_lat, &mut gd)?;
 
     let mut frames = Vec::with_capacity(n);
     for (k, &i) in idx.iter().enumerate() {
@@ -796,7 +747,7 @@ impl StreamModel {
             )
         };
         let face = match opts.face_codes {
-            FaceChoice::Nearest => nearest(&self.face, &out.rec_face)?,
+            FaceChoice::Nearest => nearest(&self.nets.face, &out.rec_face)?,
             FaceChoice::Continuous => flat(&out.rec_face)?,
         };
         let body = |part: usize, vq: &VqVae, cls: &Tensor, rec: &Tensor| -> Result<Vec<f32>> {
@@ -817,15 +768,15 @@ impl StreamModel {
         };
         Ok([
             face,
-            body(0, &self.upper, &out.cls_upper, &out.rec_upper)?,
-            body(1, &self.hands, &out.cls_hands, &out.rec_hands)?,
-            body(2, &self.lower, &out.cls_lower, &out.rec_lower)?,
+            body(0, &self.nets.upper, &out.cls_upper, &out.rec_upper)?,
+            body(1, &self.nets.hands, &out.cls_hands, &out.rec_hands)?,
+            body(2, &self.nets.lower, &out.cls_lower, &out.rec_lower)?,
         ])
     }
 
     /// The stream options (the default configuration's for a model without them).
     fn stream_options(&self) -> std::borrow::Cow<'_, crate::generator::StreamOptions> {
-        match &self.cfg.generator.stream {
+        match &self.nets.cfg.generator.stream {
             Some(o) => std::borrow::Cow::Borrowed(o),
             None => std::borrow::Cow::Owned(
                 GeneratorConfig::stream_default()
@@ -896,7 +847,7 @@ impl SamplerNoise {
         if opts.body_codes != CodeChoice::Soft || opts.noise <= 0.0 {
             return Vec::new();
         }
-        let codes = model.cfg.generator.vae_codebook_size;
+        let codes = model.nets.cfg.generator.vae_codebook_size;
         let period = u64::from(opts.noise_frames.max(1));
         let (knot, off) = (frame / period, frame % period);
         let draw = |j: u64, out: &mut [f32]| {
@@ -962,7 +913,7 @@ impl MotionState {
         let (upper, rest) = self.smoothed.split_at(78);
         let (hands, rest) = rest.split_at(180);
         let (legs, face) = rest.split_at(54);
-        let mut poses = vec![0f32; POSE_AA_DIMS];
+        let mut poses = [0f32; POSE_AA_DIMS];
         for (joints, six6) in [
             (&UPPER_JOINTS[..], upper),
             (&HAND_JOINTS[..], hands),
@@ -1051,7 +1002,7 @@ impl StreamModel {
     /// over the full sequence): the reference a session of any chunking must equal.
     /// `pcm` is 16 kHz mono; words are PAD (no timings).
     pub fn offline(&self, pcm: &[f32], cfg: &SessionConfig) -> Result<Vec<Frame>> {
-        let dev = &self.device;
+        let dev = &self.nets.device;
         let session = StreamSession::new(self, cfg.clone())?;
         let feats = self.front_end.clip_features(pcm);
         let dims = self.front_end.config().dims();
@@ -1059,7 +1010,7 @@ impl StreamModel {
         if t == 0 {
             return Ok(vec![]);
         }
-        let pre = self.cfg.generator.pre_frames.min(t);
+        let pre = self.nets.cfg.generator.pre_frames.min(t);
         let mut motion = vec![0f32; t * MOTION_DIMS];
         motion[..pre * MOTION_DIMS].copy_from_slice(&session.seed_rows[..pre * MOTION_DIMS]);
         let mut mask = vec![1f32; t * MOTION_DIMS];
@@ -1069,13 +1020,16 @@ impl StreamModel {
         let speakers = Tensor::full(cfg.speaker, (1, t), dev)?;
         let motion = Tensor::from_vec(motion, (1, t, MOTION_DIMS), dev)?;
         let mask = Tensor::from_vec(mask, (1, t, MOTION_DIMS), dev)?;
-        let out = self.generator.forward(&crate::generator::GeneratorInput {
-            audio: &audio,
-            words: &words,
-            speakers: &speakers,
-            motion: &motion,
-            mask: &mask,
-        })?;
+        let out = self
+            .nets
+            .generator
+            .forward(&crate::generator::GeneratorInput {
+                audio: &audio,
+                words: &words,
+                speakers: &speakers,
+                motion: &motion,
+                mask: &mask,
+            })?;
         let mut cache = SamplerNoise::default();
         let noise: Vec<Vec<f32>> = (0..t as u64)
             .map(|k| cache.at(self, cfg.noise_seed, k))
@@ -1088,15 +1042,16 @@ impl StreamModel {
                 .flatten_all()?
                 .to_vec1::<f32>()?)
         };
-        let face = dec(&self.face, face_z)?;
-        let up = dec(&self.upper, up_z)?;
-        let hd = dec(&self.hands, hd_z)?;
-        let lo = dec(&self.lower, lo_z)?;
+        let face = dec(&self.nets.face, face_z)?;
+        let up = dec(&self.nets.upper, up_z)?;
+        let hd = dec(&self.nets.hands, hd_z)?;
+        let lo = dec(&self.nets.lower, lo_z)?;
         let mut g_in = Vec::with_capacity(t * 61);
         for k in 0..t {
             global_input_row(&lo[k * 61..(k + 1) * 61], &mut g_in);
         }
         let g = self
+            .nets
             .global
             .forward(&Tensor::from_vec(g_in, (1, t, 61), dev)?)?
             .flatten_all()?
@@ -1115,10 +1070,6 @@ impl StreamModel {
             })
             .collect())
     }
-}
-
-fn six(v: &[f32]) -> [f32; 6] {
-    [v[0], v[1], v[2], v[3], v[4], v[5]]
 }
 
 /// Mutable references to one part of the state of the sessions `idx` (ascending), in order.

@@ -25,9 +25,9 @@ pub mod optim;
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::config::ModelConfig;
 use crate::generator::{Generator, GeneratorInput};
 use crate::skeleton::Part;
-use crate::stream::session::StreamModelConfig;
 use crate::vq::{Vae, VqVae};
 use batch::{Batch, Rng};
 use losses::{LossTerms, PartTargets};
@@ -45,7 +45,7 @@ pub struct VqNets {
 impl VqNets {
     /// Builds `face.`, `upper.`, `hands.`, `lower.` and `global.` under `vb` (the same
     /// variables [`crate::stream::session::StreamModel::from_var_builder`] uses).
-    pub fn new(cfg: &StreamModelConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
             face: VqVae::new(cfg.face, vb.pp("face"))?,
             upper: VqVae::new(cfg.upper, vb.pp("upper"))?,
@@ -286,8 +286,8 @@ pub fn revive_codes(
 /// A reduced `stream` model of the default block structure: generator width `hidden`
 /// (audio features too, motion features half of it), codebooks of `codebook` codes of
 /// `codebook` dims. For tests and quick experiments.
-pub fn small_stream_config(hidden: usize, codebook: usize) -> StreamModelConfig {
-    let mut cfg = StreamModelConfig::default_stream();
+pub fn small_stream_config(hidden: usize, codebook: usize) -> ModelConfig {
+    let mut cfg = ModelConfig::default_stream();
     let g = &mut cfg.generator;
     g.hidden_size = hidden;
     g.audio_f = hidden;

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use clap::Parser;
-use mambatalk_model::stream::session::StreamModelConfig;
+use mambatalk_model::config::ModelConfig;
 use mambatalk_model::train::small_stream_config;
 use mambatalk_train::Args;
 
@@ -56,7 +56,7 @@ pub fn dataset(dir: &Path) -> PathBuf {
 }
 
 /// The test model: generator width 32, codebooks of 32 codes.
-pub fn small_config() -> StreamModelConfig {
+pub fn small_config() -> ModelConfig {
     small_stream_config(32, 32)
 }
 
