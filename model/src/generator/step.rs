@@ -1,0 +1,190 @@
+//! Streaming of a `stream` generator: the per-session [`GeneratorState`] and
+//! [`Generator::step`], which runs the text and audio fusion and then the
+//! [`GlobalScan::step`](super::GlobalScan) and [`LocalScan::step`](super::LocalScan) of the
+//! same blocks the whole-sequence pass uses.
+
+use candle_core::{Result, Tensor};
+
+use super::global::GlobalScanState;
+use super::local::LocalScanState;
+use super::{Generator, GeneratorOutput, Trace, fuse};
+use crate::audio::{FrameEncoder, FrameEncoderState};
+use crate::transformer::AttentionSpan;
+
+/// Streaming state of one session of a `stream` generator: every conv buffer, KV window and
+/// Mamba state of the network, and the frame counter. Its size is fixed by the config.
+#[derive(Clone, Debug)]
+pub struct GeneratorState {
+    frame: usize,
+    audio_face: FrameEncoderState,
+    audio_body: FrameEncoderState,
+    global: GlobalScanState,
+    local: LocalScanState,
+}
+
+impl GeneratorState {
+    /// Frames stepped so far.
+    pub fn frame(&self) -> usize {
+        self.frame
+    }
+
+    /// Bytes held (independent of the stream length).
+    pub fn size_bytes(&self) -> usize {
+        self.audio_face.size_bytes()
+            + self.audio_body.size_bytes()
+            + self.global.size_bytes()
+            + self.local.size_bytes()
+    }
+}
+
+/// One frame of one session for [`Generator::step`].
+#[derive(Clone, Copy, Debug)]
+pub struct StepInput<'a> {
+    /// This frame's face audio encoding `[audio_f]` (from [`Generator::step_audio`]).
+    pub audio_face: &'a [f32],
+    /// This frame's body audio encoding `[audio_f]`.
+    pub audio_body: &'a [f32],
+    /// Word id (PAD = 0).
+    pub word: u32,
+    /// Speaker id.
+    pub speaker: u32,
+    /// Seed motion `[337]`, or None for the learnable query (every frame after the seeds).
+    pub motion: Option<&'a [f32]>,
+}
+
+impl Generator {
+    fn frame_encoders(&self) -> Result<(&FrameEncoder, &FrameEncoder)> {
+        match (&self.audio_pre_encoder_face, &self.audio_pre_encoder_body) {
+            (super::AudioEncoder::Frames(f), super::AudioEncoder::Frames(b)) => Ok((f, b)),
+            _ => candle_core::bail!("only a `stream` generator can step"),
+        }
+    }
+
+    /// Frames the audio encoders look ahead (0 for the official model, which cannot step).
+    pub fn audio_lookahead(&self) -> usize {
+        self.cfg.stream.as_ref().map_or(0, |o| o.audio_lookahead)
+    }
+
+    /// A fresh streaming state for one session (`stream` generators only).
+    pub fn stream_state(&self) -> Result<GeneratorState> {
+        let (fe, be) = self.frame_encoders()?;
+        let AttentionSpan::Causal { window } = self.cfg.span() else {
+            candle_core::bail!("only a `stream` generator can step")
+        };
+        let h = self.cfg.hidden_size;
+        Ok(GeneratorState {
+            frame: 0,
+            audio_face: fe.stream_state()?,
+            audio_body: be.stream_state()?,
+            global: self.global_scan.stream_state(window, h)?,
+            local: self.local_scan.stream_state(window, h),
+        })
+    }
+
+    /// One front-end frame for each of `n` sessions (`features [n, dims]`, or None for the
+    /// zero frames that flush the look-ahead at the end): returns the face and body audio
+    /// encodings `[m, audio_f]` of the sessions whose encoded frame became ready (the frame
+    /// `audio_lookahead()` back), and those sessions' indices.
+    pub fn step_audio(
+        &self,
+        features: Option<&[f32]>,
+        states: &mut [&mut GeneratorState],
+    ) -> Result<(Tensor, Tensor, Vec<usize>)> {
+        let (fe, be) = self.frame_encoders()?;
+        let dev = self.global_scan.device().clone();
+        let mut fs: Vec<&mut FrameEncoderState> =
+            states.iter_mut().map(|s| &mut s.audio_face).collect();
+        let (face, idx) = fe.step_multi(features, &mut fs, &dev)?;
+        let mut bs: Vec<&mut FrameEncoderState> =
+            states.iter_mut().map(|s| &mut s.audio_body).collect();
+        let (body, idx_b) = be.step_multi(features, &mut bs, &dev)?;
+        if idx != idx_b {
+            candle_core::bail!("face and body audio encoders disagree on readiness");
+        }
+        Ok((face, body, idx))
+    }
+
+    /// Advances `n` sessions by one frame each (batched: every projection is one GEMM over
+    /// the sessions). Returns the per-part outputs as `[n, 1, codebook]` tensors.
+    pub fn step(
+        &self,
+        inputs: &[StepInput],
+        states: &mut [&mut GeneratorState],
+    ) -> Result<GeneratorOutput> {
+        let n = inputs.len();
+        let af = self.cfg.audio_f;
+        if states.len() != n || n == 0 {
+            candle_core::bail!(
+                "step needs one state per input ({} inputs, {} states)",
+                n,
+                states.len()
+            );
+        }
+        let dev = self.global_scan.device().clone();
+        let ids = |f: &dyn Fn(&StepInput) -> u32| {
+            Tensor::from_vec(inputs.iter().map(f).collect::<Vec<u32>>(), (n, 1), &dev)
+        };
+        let words = ids(&|i| i.word)?;
+        let speakers = ids(&|i| i.speaker)?;
+        let rows = |audio_face: bool, w: usize| -> Result<Tensor> {
+            let mut v = Vec::with_capacity(n * w);
+            for i in inputs {
+                let r = if audio_face {
+                    i.audio_face
+                } else {
+                    i.audio_body
+                };
+                if r.len() != w {
+                    candle_core::bail!("step input row of {} values, expected {w}", r.len());
+                }
+                v.extend_from_slice(r);
+            }
+            Tensor::from_vec(v, (n, 1, w), &dev)
+        };
+        let audio_face = rows(true, af)?;
+        let audio_body = rows(false, af)?;
+        let (word_face, word_body) = self.encode_words(&words)?;
+        let mut no_trace: Trace = None;
+        let fusion_face = fuse(
+            &self.at_attn_face,
+            &word_face,
+            &audio_face,
+            &mut no_trace,
+            "",
+        )?;
+        let fusion_body = fuse(
+            &self.at_attn_body,
+            &word_body,
+            &audio_body,
+            &mut no_trace,
+            "",
+        )?;
+        let speaker_face = self.speaker_encoder_face.forward(&speakers)?; // [n, 1, h]
+        let speaker_body = self.speaker_encoder_body.forward(&speakers)?;
+        let positions: Vec<usize> = states.iter().map(|s| s.frame).collect();
+        let motion: Vec<Option<&[f32]>> = inputs.iter().map(|i| i.motion).collect();
+        let mut global: Vec<&mut GlobalScanState> =
+            states.iter_mut().map(|s| &mut s.global).collect();
+        let (global_motion, global_features) = self.global_scan.step(
+            &motion,
+            &speaker_body,
+            &fusion_face,
+            &positions,
+            &mut global,
+        )?;
+        let mut local: Vec<&mut LocalScanState> = states.iter_mut().map(|s| &mut s.local).collect();
+        let out = self.local_scan.step(
+            &global_motion,
+            &global_features,
+            &speaker_face,
+            &speaker_body,
+            &fusion_body,
+            &positions,
+            &mut local,
+        )?;
+        for s in states.iter_mut() {
+            s.frame += 1;
+        }
+        Ok(out)
+    }
+}
