@@ -18,12 +18,15 @@
 //! * [`config`]: the whole-model configuration (official and stream presets).
 //! * [`weights`]: safetensors / PyTorch checkpoint loading with strict name and shape checks.
 
+#![deny(clippy::undocumented_unsafe_blocks)]
+
 pub mod audio;
 pub mod config;
 pub mod data;
 pub mod error;
 pub mod fixture;
 pub mod generator;
+mod kernels;
 pub mod kinematics;
 pub mod mamba;
 pub mod motion;

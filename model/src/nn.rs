@@ -6,7 +6,7 @@
 
 use candle_core::{CpuStorage, D, DType, Device, Module, Result, Storage, Tensor};
 
-mod small;
+use crate::kernels::{HalfWeight, MatMul, matmul, matmul_weight};
 use candle_nn::{Init, VarBuilder};
 
 /// A PyTorch `nn.Linear`: `y = x W^T + b`, `weight [out, in]`, optional `bias [out]`.
@@ -20,7 +20,7 @@ pub struct Linear {
     bias: Option<Tensor>,
     transposed: bool,
     /// The `[in, out]` weight as f16 when that is exact (built on first use).
-    half: std::sync::Arc<std::sync::OnceLock<Option<small::HalfWeight>>>,
+    half: std::sync::Arc<std::sync::OnceLock<Option<HalfWeight>>>,
 }
 
 impl Linear {
@@ -103,190 +103,27 @@ impl Linear {
         let accumulate = self.bias.is_some();
         with_f32(x, |xs| {
             with_f32(&self.weight, |w| {
-                // SAFETY: out is m x n, xs is m x k, w is k x n, all row-major.
-                unsafe {
-                    let g = Gemm {
-                        m,
-                        n,
-                        k,
-                        dst: out.as_mut_ptr(),
-                        dst_rs: n,
-                        lhs: xs.as_ptr(),
-                        lhs_rs: k,
-                        rhs: w.as_ptr(),
-                        rhs_rs: n as isize,
-                        rhs_cs: 1,
-                        accumulate,
-                    };
-                    sgemm_weight(&g, &self.half)
-                }
+                let product = MatMul {
+                    m,
+                    n,
+                    k,
+                    dst: &mut out,
+                    dst_rs: n,
+                    lhs: xs,
+                    lhs_rs: k,
+                    rhs: w,
+                    rhs_rs: n,
+                    rhs_cs: 1,
+                    accumulate,
+                };
+                matmul_weight(product, &self.half)
             })
         })???;
         Tensor::from_vec(out, (m, n), x.device())
     }
 }
 
-/// Rows up to which products run through the few-row kernel of this CPU (0 when it has none,
-/// or `MAMBATALK_FEW_ROW_KERNEL=off`): up to that many sessions per step, a session's frames
-/// do not depend, bit for bit, on which other sessions it is stepped with.
-pub fn few_row_kernel_rows() -> usize {
-    small::max_rows()
-}
-
-/// Runs `g`, whose rhs is a layer's own row-major weight `[k, n]`, through the weight's f16
-/// copy in `half` when the product is small enough for the few-row kernel and the weight is
-/// exactly representable in f16 (the copy is built on the first such call), else as [`sgemm`].
-///
-/// # Safety
-/// As [`sgemm`]; `half` must belong to this weight.
-unsafe fn sgemm_weight(
-    g: &Gemm,
-    half: &std::sync::OnceLock<Option<small::HalfWeight>>,
-) -> Result<()> {
-    if g.m <= small::max_rows() && g.rhs_cs == 1 && g.rhs_rs == g.n as isize {
-        // SAFETY: a row-major k x n rhs with row stride n holds k n values.
-        let w = unsafe { std::slice::from_raw_parts(g.rhs, g.k * g.n) };
-        if let Some(hw) = half.get_or_init(|| small::HalfWeight::exact(w, g.k, g.n)) {
-            // SAFETY: forwarded from the caller.
-            if unsafe { small::run_half(g.m, g.lhs, g.lhs_rs, hw, g.dst, g.dst_rs, g.accumulate) } {
-                return Ok(());
-            }
-        }
-    }
-    // SAFETY: forwarded from the caller.
-    unsafe { sgemm(g) }
-}
-
-/// One f32 matrix product `dst[m, n] (+)= lhs[m, k] * rhs[k, n]`; `lhs` has unit column
-/// stride, `rhs` any strides (a transposed weight is `rhs_rs = 1, rhs_cs = k`).
-#[derive(Clone, Copy)]
-pub(crate) struct Gemm {
-    pub m: usize,
-    pub n: usize,
-    pub k: usize,
-    pub dst: *mut f32,
-    pub dst_rs: usize,
-    pub lhs: *const f32,
-    pub lhs_rs: usize,
-    pub rhs: *const f32,
-    pub rhs_rs: isize,
-    pub rhs_cs: isize,
-    /// Add to `dst` instead of overwriting it.
-    pub accumulate: bool,
-}
-
-/// Below this many multiply-adds a product runs on one thread.
-const PARALLEL_MACS: usize = 1 << 20;
-
-// SAFETY: a `Gemm` is a description of memory the caller guarantees valid for the call;
-// the blocks handed to threads write disjoint parts of `dst` and only read the inputs.
-unsafe impl Send for Gemm {}
-unsafe impl Sync for Gemm {}
-
-/// Runs `g`, split into one block per rayon thread along its longer output dimension, each
-/// block a single-threaded GEMM (gemm's own threading is slow for the thin shapes of this
-/// model: 64-row products ran slower on two threads than on one).
-///
-/// # Safety
-/// The pointers must describe valid, non-overlapping (dst vs inputs) matrices of the given
-/// shapes and strides.
-pub(crate) unsafe fn sgemm(g: &Gemm) -> Result<()> {
-    // SAFETY: forwarded from the caller.
-    unsafe { sgemm_scaled(g, 1.0) }
-}
-
-/// [`sgemm`] computing `dst (+)= scale * lhs * rhs`.
-///
-/// # Safety
-/// As [`sgemm`].
-pub(crate) unsafe fn sgemm_scaled(g: &Gemm, scale: f32) -> Result<()> {
-    // SAFETY: forwarded from the caller.
-    if unsafe { small::try_run(g, scale) } {
-        return Ok(());
-    }
-    if g.m == 1 && g.n > 1 {
-        // gemm takes a matrix-vector path for one row, with another summation order than its
-        // matrix kernels: compute two identical rows instead, so that a row's result never
-        // depends on how many rows are in the batch (a streaming session stepped alone equals
-        // the same session stepped with others).
-        let mut lhs2 = Vec::with_capacity(2 * g.k);
-        // SAFETY: lhs row 0 holds k values with unit column stride.
-        let row = unsafe { std::slice::from_raw_parts(g.lhs, g.k) };
-        lhs2.extend_from_slice(row);
-        lhs2.extend_from_slice(row);
-        let mut dst2 = vec![0f32; 2 * g.n];
-        if g.accumulate {
-            // SAFETY: dst row 0 holds n values with unit column stride.
-            let d = unsafe { std::slice::from_raw_parts(g.dst, g.n) };
-            dst2[..g.n].copy_from_slice(d);
-            dst2[g.n..].copy_from_slice(d);
-        }
-        let g2 = Gemm {
-            m: 2,
-            dst: dst2.as_mut_ptr(),
-            dst_rs: g.n,
-            lhs: lhs2.as_ptr(),
-            lhs_rs: g.k,
-            ..*g
-        };
-        // SAFETY: g2 describes the two local buffers and the caller's rhs.
-        unsafe { sgemm_scaled(&g2, scale)? };
-        // SAFETY: as above.
-        unsafe { std::slice::from_raw_parts_mut(g.dst, g.n) }.copy_from_slice(&dst2[..g.n]);
-        return Ok(());
-    }
-    let threads = rayon::current_num_threads().max(1);
-    let macs = g.m * g.n * g.k;
-    let one = |m0: usize, m1: usize, n0: usize, n1: usize| {
-        // SAFETY: the block [m0, m1) x [n0, n1) of a valid product is a valid product.
-        unsafe {
-            gemm::gemm(
-                m1 - m0,
-                n1 - n0,
-                g.k,
-                g.dst.add(m0 * g.dst_rs + n0),
-                1,
-                g.dst_rs as isize,
-                g.accumulate,
-                g.lhs.add(m0 * g.lhs_rs),
-                1,
-                g.lhs_rs as isize,
-                g.rhs.offset(n0 as isize * g.rhs_cs),
-                g.rhs_cs,
-                g.rhs_rs,
-                1.0,
-                scale,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
-            )
-        }
-    };
-    if threads == 1 || macs < PARALLEL_MACS || g.m == 0 || g.n == 0 {
-        one(0, g.m, 0, g.n);
-        return Ok(());
-    }
-    let split_rows = g.m >= g.n;
-    let len = if split_rows { g.m } else { g.n };
-    // Column blocks stay multiples of 16 (one AVX-512 register) where possible.
-    let align = if split_rows { 1 } else { 16 };
-    let block = len.div_ceil(threads).div_ceil(align) * align;
-    rayon::scope(|s| {
-        for start in (0..len).step_by(block.max(1)) {
-            let end = (start + block).min(len);
-            let one = &one;
-            s.spawn(move |_| {
-                if split_rows {
-                    one(start, end, 0, g.n)
-                } else {
-                    one(0, g.m, start, end)
-                }
-            });
-        }
-    });
-    Ok(())
-}
+pub use crate::kernels::few_row_kernel_rows;
 
 impl Module for Linear {
     /// `x [..., in]` -> `[..., out]`.
@@ -424,7 +261,7 @@ pub struct Conv1d {
     /// `[k * in, out]`: row `j * in + i`, column `o` holds `weight[o, i, j]` (built on first use).
     packed: std::sync::Arc<std::sync::OnceLock<(Vec<f32>, Vec<f32>)>>,
     /// The packed weight as f16 when that is exact (built on the first streaming step).
-    half: std::sync::Arc<std::sync::OnceLock<Option<small::HalfWeight>>>,
+    half: std::sync::Arc<std::sync::OnceLock<Option<HalfWeight>>>,
 }
 
 impl Conv1d {
@@ -644,25 +481,24 @@ impl Conv1d {
             init(r, row, bias);
         }
         if t_out > 0 {
-            debug_assert!((t_out - 1) * s * in_c + k * in_c <= src.len());
-            // SAFETY: dst is t_out x out_c (row stride out_c); the lhs view reads rows
-            // r*s*in_c .. r*s*in_c + k*in_c of `src`, all in bounds (checked above);
-            // w is (k*in_c) x out_c row-major; no aliasing between dst and the inputs.
-            unsafe {
-                sgemm(&Gemm {
+            // The lhs view reads rows r*s*in_c .. r*s*in_c + k*in_c of `src` (overlapping
+            // windows of the padded input, an im2col without the copy).
+            matmul(
+                MatMul {
                     m: t_out,
                     n: out_c,
                     k: k * in_c,
-                    dst: dst.as_mut_ptr(),
+                    dst: &mut dst,
                     dst_rs: out_c,
-                    lhs: src.as_ptr(),
+                    lhs: src,
                     lhs_rs: s * in_c,
-                    rhs: w.as_ptr(),
-                    rhs_rs: out_c as isize,
+                    rhs: w,
+                    rhs_rs: out_c,
                     rhs_cs: 1,
                     accumulate: true,
-                })?;
-            }
+                },
+                1.0,
+            )?;
         }
         Ok((dst, t_out))
     }
@@ -716,23 +552,20 @@ impl Conv1d {
         for _ in 0..n {
             out.extend_from_slice(bias);
         }
-        // SAFETY: out is n x out_c, cols is n x (k*in_c), w is (k*in_c) x out_c, row-major.
-        unsafe {
-            let g = Gemm {
-                m: n,
-                n: out_c,
-                k: kin,
-                dst: out.as_mut_ptr(),
-                dst_rs: out_c,
-                lhs: cols.as_ptr(),
-                lhs_rs: kin,
-                rhs: w.as_ptr(),
-                rhs_rs: out_c as isize,
-                rhs_cs: 1,
-                accumulate: true,
-            };
-            sgemm_weight(&g, &self.half)?;
-        }
+        let product = MatMul {
+            m: n,
+            n: out_c,
+            k: kin,
+            dst: &mut out,
+            dst_rs: out_c,
+            lhs: &cols,
+            lhs_rs: kin,
+            rhs: w,
+            rhs_rs: out_c,
+            rhs_cs: 1,
+            accumulate: true,
+        };
+        matmul_weight(product, &self.half)?;
         let ready = states
             .iter_mut()
             .map(|s| {
@@ -861,215 +694,4 @@ pub fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
 /// A new CPU tensor from owned f32 data.
 pub fn tensor_from_vec(data: Vec<f32>, shape: &[usize], device: &Device) -> Result<Tensor> {
     Tensor::from_vec(data, shape, device)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::small::{self, Isa};
-    use super::{Gemm, sgemm_scaled};
-
-    /// `dst (+)= scale * lhs * rhs` in f64, as the reference.
-    #[allow(clippy::too_many_arguments)]
-    fn naive(
-        m: usize,
-        n: usize,
-        k: usize,
-        lhs: &[f32],
-        lhs_rs: usize,
-        rhs: &[f32],
-        rhs_rs: usize,
-        dst: &mut [f32],
-        dst_rs: usize,
-        accumulate: bool,
-        scale: f32,
-    ) {
-        for i in 0..m {
-            for j in 0..n {
-                let s: f64 = (0..k)
-                    .map(|kk| lhs[i * lhs_rs + kk] as f64 * rhs[kk * rhs_rs + j] as f64)
-                    .sum();
-                let d = &mut dst[i * dst_rs + j];
-                *d = if accumulate {
-                    *d + (scale as f64 * s) as f32
-                } else {
-                    (scale as f64 * s) as f32
-                };
-            }
-        }
-    }
-
-    /// A weight exactly representable in f16 runs through the f16 copy and gives the same
-    /// bits as the f32 kernel, with every kernel this CPU runs; one that is not representable
-    /// gets no f16 copy.
-    #[test]
-    fn f16_weights_give_the_f32_results_bit_for_bit() {
-        for &(m, n, k) in &[
-            (1, 7, 5),
-            (5, 61, 96),
-            (8, 128, 128),
-            (13, 384, 128),
-            (48, 40, 256),
-            (3, 106, 17),
-        ] {
-            let w: Vec<f32> = values(k * n, 9)
-                .iter()
-                .map(|&v| half::f16::from_f32(v).to_f32())
-                .collect();
-            let Some(hw) = small::HalfWeight::exact(&w, k, n) else {
-                assert!(
-                    !small_kernel_available(),
-                    "an f16-exact weight got no f16 copy"
-                );
-                return;
-            };
-            let lhs = values(m * k, 4);
-            for isa in Isa::available().into_iter().filter(|i| m <= i.max_rows()) {
-                for accumulate in [false, true] {
-                    let init = values(m * n, 5);
-                    let (mut a, mut b) = (init.clone(), init.clone());
-                    let g = Gemm {
-                        m,
-                        n,
-                        k,
-                        dst: b.as_mut_ptr(),
-                        dst_rs: n,
-                        lhs: lhs.as_ptr(),
-                        lhs_rs: k,
-                        rhs: w.as_ptr(),
-                        rhs_rs: n as isize,
-                        rhs_cs: 1,
-                        accumulate,
-                    };
-                    // SAFETY: lhs is m x k, the outputs m x n, w k x n, all row-major; `isa` is available.
-                    unsafe {
-                        assert!(small::run_half_with(
-                            isa,
-                            m,
-                            lhs.as_ptr(),
-                            k,
-                            &hw,
-                            a.as_mut_ptr(),
-                            n,
-                            accumulate
-                        ));
-                        assert!(small::try_run_with(isa, &g, 1.0));
-                    }
-                    assert_eq!(a, b, "{isa:?} {m}x{n}x{k} accumulate={accumulate}");
-                }
-            }
-        }
-        let mut w = vec![0.5f32; 16];
-        w[3] = 0.1; // not an f16 value
-        assert!(small::HalfWeight::exact(&w, 4, 4).is_none());
-    }
-
-    fn small_kernel_available() -> bool {
-        Isa::best().is_some()
-    }
-
-    fn values(len: usize, seed: u32) -> Vec<f32> {
-        (0..len)
-            .map(|i| {
-                (((i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed) >> 8) % 1000) as f32
-                    / 500.0
-                    - 1.0
-            })
-            .collect()
-    }
-
-    /// Few-row products (the streaming path, any tile remainder, padded strides) and taller
-    /// ones (gemm) both match the reference, through the default dispatch and through every
-    /// few-row kernel this CPU runs; a row's result does not depend on the row count.
-    #[test]
-    fn products_of_every_shape_match_the_reference() {
-        let kernels: Vec<Option<Isa>> = std::iter::once(None)
-            .chain(Isa::available().into_iter().map(Some))
-            .collect();
-        for &(m, n, k) in &[
-            (1, 1, 1),
-            (1, 61, 7),
-            (3, 16, 128),
-            (5, 106, 9),
-            (8, 48, 64),
-            (9, 100, 33),
-            (17, 384, 128),
-            (48, 40, 256),
-            (49, 130, 20),
-            (64, 512, 128),
-        ] {
-            for accumulate in [false, true] {
-                for &isa in &kernels {
-                    if isa.is_some_and(|i| m > i.max_rows()) {
-                        continue;
-                    }
-                    let (lhs_rs, rhs_rs, dst_rs) = (k + 3, n + 5, n + 2);
-                    let lhs = values(m * lhs_rs, 1);
-                    let rhs = values(k * rhs_rs, 2);
-                    let init = values(m * dst_rs, 3);
-                    let (mut got, mut want) = (init.clone(), init.clone());
-                    let scale = 0.75;
-                    let g = Gemm {
-                        m,
-                        n,
-                        k,
-                        dst: got.as_mut_ptr(),
-                        dst_rs,
-                        lhs: lhs.as_ptr(),
-                        lhs_rs,
-                        rhs: rhs.as_ptr(),
-                        rhs_rs: rhs_rs as isize,
-                        rhs_cs: 1,
-                        accumulate,
-                    };
-                    let product = |g: &Gemm| {
-                        // SAFETY: every buffer holds the rows and strides described; `isa` is available.
-                        unsafe {
-                            match isa {
-                                None => sgemm_scaled(g, scale).expect("product"),
-                                Some(isa) => assert!(
-                                    small::try_run_with(isa, g, scale),
-                                    "{isa:?} refused {m}x{n}x{k}"
-                                ),
-                            }
-                        }
-                    };
-                    product(&g);
-                    naive(
-                        m, n, k, &lhs, lhs_rs, &rhs, rhs_rs, &mut want, dst_rs, accumulate, scale,
-                    );
-                    for i in 0..m {
-                        for j in 0..dst_rs {
-                            let (a, b) = (got[i * dst_rs + j], want[i * dst_rs + j]);
-                            if j >= n {
-                                assert_eq!(
-                                    a,
-                                    init[i * dst_rs + j],
-                                    "{isa:?}: padding column {j} of row {i} was written ({m}x{n}x{k})"
-                                );
-                            } else {
-                                assert!(
-                                    (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
-                                    "{isa:?} {m}x{n}x{k} acc={accumulate}: [{i},{j}] {a} vs {b}"
-                                );
-                            }
-                        }
-                    }
-                    // Row 0 alone equals row 0 of the batch, bit for bit (the few-row kernels).
-                    if isa.map_or(m <= small::max_rows(), |i| m <= i.max_rows()) {
-                        let mut one = init[..dst_rs].to_vec();
-                        product(&Gemm {
-                            m: 1,
-                            dst: one.as_mut_ptr(),
-                            ..g
-                        });
-                        assert_eq!(
-                            &one[..n],
-                            &got[..n],
-                            "{isa:?} {m}x{n}x{k}: a row alone differs from the same row in a batch"
-                        );
-                    }
-                }
-            }
-        }
-    }
 }

@@ -7,6 +7,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
+use crate::kernels::{MatMul, matmul};
 use crate::nn::{LayerNorm, Linear, leaky_relu, softmax_last, with_f32};
 
 /// LayerNorm epsilon of PyTorch's transformer layers.
@@ -489,26 +490,23 @@ pub(crate) fn attention_raw(a: &Heads, bias: Option<&[f32]>) -> Result<Vec<f32>>
             Some(bias) => bias.to_vec(),
             None => vec![0f32; tq * tk],
         };
-        // SAFETY: q rows (stride q_rs) and k rows (stride kv_rs) hold dh values each within
-        // the slices; scores is tq x tk; out is tq x dh.
-        unsafe {
-            crate::nn::sgemm_scaled(
-                &crate::nn::Gemm {
-                    m: tq,
-                    n: tk,
-                    k: dh,
-                    dst: scores.as_mut_ptr(),
-                    dst_rs: tk,
-                    lhs: q.as_ptr(),
-                    lhs_rs: a.q_rs,
-                    rhs: k.as_ptr(),
-                    rhs_rs: 1,
-                    rhs_cs: a.kv_rs as isize,
-                    accumulate: bias.is_some(),
-                },
-                scale,
-            )?;
-        }
+        // scores = scale q k^T (+ bias): k read transposed in place.
+        matmul(
+            MatMul {
+                m: tq,
+                n: tk,
+                k: dh,
+                dst: &mut scores,
+                dst_rs: tk,
+                lhs: q,
+                lhs_rs: a.q_rs,
+                rhs: k,
+                rhs_rs: 1,
+                rhs_cs: a.kv_rs,
+                accumulate: bias.is_some(),
+            },
+            scale,
+        )?;
         for row in scores.chunks_exact_mut(tk) {
             let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
             let mut sum = 0f32;
@@ -522,21 +520,22 @@ pub(crate) fn attention_raw(a: &Heads, bias: Option<&[f32]>) -> Result<Vec<f32>>
             }
         }
         let mut out = vec![0f32; tq * dh];
-        unsafe {
-            crate::nn::sgemm(&crate::nn::Gemm {
+        matmul(
+            MatMul {
                 m: tq,
                 n: dh,
                 k: tk,
-                dst: out.as_mut_ptr(),
+                dst: &mut out,
                 dst_rs: dh,
-                lhs: scores.as_ptr(),
+                lhs: &scores,
                 lhs_rs: tk,
-                rhs: v.as_ptr(),
-                rhs_rs: a.kv_rs as isize,
+                rhs: v,
+                rhs_rs: a.kv_rs,
                 rhs_cs: 1,
                 accumulate: false,
-            })?;
-        }
+            },
+            1.0,
+        )?;
         Ok(out)
     };
     let work = a.b * a.h * a.tq * a.tk * a.dh;

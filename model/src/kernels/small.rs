@@ -81,7 +81,7 @@ pub fn max_rows() -> usize {
 /// false otherwise, and then has done nothing.
 ///
 /// # Safety
-/// As [`super::sgemm`].
+/// As [`super::sgemm_scaled`].
 pub unsafe fn try_run(g: &Gemm, scale: f32) -> bool {
     match Isa::best() {
         // SAFETY: forwarded; the ISA is the CPU's.
@@ -93,7 +93,7 @@ pub unsafe fn try_run(g: &Gemm, scale: f32) -> bool {
 /// [`try_run`] with a given kernel (which the CPU must support).
 ///
 /// # Safety
-/// As [`super::sgemm`], and `isa` must be one of [`Isa::available`].
+/// As [`super::sgemm_scaled`], and `isa` must be one of [`Isa::available`].
 pub unsafe fn try_run_with(isa: Isa, g: &Gemm, scale: f32) -> bool {
     if g.m == 0
         || g.m > isa.max_rows()
@@ -422,7 +422,7 @@ mod x86 {
         });
         let elem = w.elem();
         let mut acc = [[_mm512_setzero_ps(); V]; R];
-        // SAFETY (whole body): lhs rows i0..i0+R hold k values; the weight rows hold the
+        // SAFETY: (whole body) lhs rows i0..i0+R hold k values; the weight rows hold the
         // columns read (masked for f32, padded for f16); dst rows hold n values and the
         // stores are masked to the tile's columns.
         unsafe {
@@ -532,7 +532,7 @@ mod x86 {
     ) {
         let elem = w.elem();
         let mut acc = [[_mm256_setzero_ps(); V]; R];
-        // SAFETY (whole body): lhs rows i0..i0+R hold k values; the 8 V columns from j0
+        // SAFETY: (whole body) lhs rows i0..i0+R hold k values; the 8 V columns from j0
         // lie inside every weight row and every dst row.
         unsafe {
             let lhs: [*const f32; R] = std::array::from_fn(|i| p.lhs.add((i0 + i) * p.lhs_rs));

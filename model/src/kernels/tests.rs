@@ -1,0 +1,208 @@
+//! The kernels against an f64 reference, and the few-row kernels against each other.
+
+use super::small::{self, Isa};
+use super::{Gemm, sgemm_scaled};
+
+/// `dst (+)= scale * lhs * rhs` in f64, as the reference.
+#[allow(clippy::too_many_arguments)]
+fn naive(
+    m: usize,
+    n: usize,
+    k: usize,
+    lhs: &[f32],
+    lhs_rs: usize,
+    rhs: &[f32],
+    rhs_rs: usize,
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    scale: f32,
+) {
+    for i in 0..m {
+        for j in 0..n {
+            let s: f64 = (0..k)
+                .map(|kk| lhs[i * lhs_rs + kk] as f64 * rhs[kk * rhs_rs + j] as f64)
+                .sum();
+            let d = &mut dst[i * dst_rs + j];
+            *d = if accumulate {
+                *d + (scale as f64 * s) as f32
+            } else {
+                (scale as f64 * s) as f32
+            };
+        }
+    }
+}
+
+/// A weight exactly representable in f16 runs through the f16 copy and gives the same
+/// bits as the f32 kernel, with every kernel this CPU runs; one that is not representable
+/// gets no f16 copy.
+#[test]
+fn f16_weights_give_the_f32_results_bit_for_bit() {
+    for &(m, n, k) in &[
+        (1, 7, 5),
+        (5, 61, 96),
+        (8, 128, 128),
+        (13, 384, 128),
+        (48, 40, 256),
+        (3, 106, 17),
+    ] {
+        let w: Vec<f32> = values(k * n, 9)
+            .iter()
+            .map(|&v| half::f16::from_f32(v).to_f32())
+            .collect();
+        let Some(hw) = small::HalfWeight::exact(&w, k, n) else {
+            assert!(
+                !small_kernel_available(),
+                "an f16-exact weight got no f16 copy"
+            );
+            return;
+        };
+        let lhs = values(m * k, 4);
+        for isa in Isa::available().into_iter().filter(|i| m <= i.max_rows()) {
+            for accumulate in [false, true] {
+                let init = values(m * n, 5);
+                let (mut a, mut b) = (init.clone(), init.clone());
+                let g = Gemm {
+                    m,
+                    n,
+                    k,
+                    dst: b.as_mut_ptr(),
+                    dst_rs: n,
+                    lhs: lhs.as_ptr(),
+                    lhs_rs: k,
+                    rhs: w.as_ptr(),
+                    rhs_rs: n as isize,
+                    rhs_cs: 1,
+                    accumulate,
+                };
+                // SAFETY: lhs is m x k, the outputs m x n, w k x n, all row-major; `isa` is available.
+                unsafe {
+                    assert!(small::run_half_with(
+                        isa,
+                        m,
+                        lhs.as_ptr(),
+                        k,
+                        &hw,
+                        a.as_mut_ptr(),
+                        n,
+                        accumulate
+                    ));
+                    assert!(small::try_run_with(isa, &g, 1.0));
+                }
+                assert_eq!(a, b, "{isa:?} {m}x{n}x{k} accumulate={accumulate}");
+            }
+        }
+    }
+    let mut w = vec![0.5f32; 16];
+    w[3] = 0.1; // not an f16 value
+    assert!(small::HalfWeight::exact(&w, 4, 4).is_none());
+}
+
+fn small_kernel_available() -> bool {
+    Isa::best().is_some()
+}
+
+fn values(len: usize, seed: u32) -> Vec<f32> {
+    (0..len)
+        .map(|i| {
+            (((i as u32).wrapping_mul(2_654_435_761).wrapping_add(seed) >> 8) % 1000) as f32 / 500.0
+                - 1.0
+        })
+        .collect()
+}
+
+/// Few-row products (the streaming path, any tile remainder, padded strides) and taller
+/// ones (gemm) both match the reference, through the default dispatch and through every
+/// few-row kernel this CPU runs; a row's result does not depend on the row count.
+#[test]
+fn products_of_every_shape_match_the_reference() {
+    let kernels: Vec<Option<Isa>> = std::iter::once(None)
+        .chain(Isa::available().into_iter().map(Some))
+        .collect();
+    for &(m, n, k) in &[
+        (1, 1, 1),
+        (1, 61, 7),
+        (3, 16, 128),
+        (5, 106, 9),
+        (8, 48, 64),
+        (9, 100, 33),
+        (17, 384, 128),
+        (48, 40, 256),
+        (49, 130, 20),
+        (64, 512, 128),
+    ] {
+        for accumulate in [false, true] {
+            for &isa in &kernels {
+                if isa.is_some_and(|i| m > i.max_rows()) {
+                    continue;
+                }
+                let (lhs_rs, rhs_rs, dst_rs) = (k + 3, n + 5, n + 2);
+                let lhs = values(m * lhs_rs, 1);
+                let rhs = values(k * rhs_rs, 2);
+                let init = values(m * dst_rs, 3);
+                let (mut got, mut want) = (init.clone(), init.clone());
+                let scale = 0.75;
+                let g = Gemm {
+                    m,
+                    n,
+                    k,
+                    dst: got.as_mut_ptr(),
+                    dst_rs,
+                    lhs: lhs.as_ptr(),
+                    lhs_rs,
+                    rhs: rhs.as_ptr(),
+                    rhs_rs: rhs_rs as isize,
+                    rhs_cs: 1,
+                    accumulate,
+                };
+                let product = |g: &Gemm| {
+                    // SAFETY: every buffer holds the rows and strides described; `isa` is available.
+                    unsafe {
+                        match isa {
+                            None => sgemm_scaled(g, scale).expect("product"),
+                            Some(isa) => assert!(
+                                small::try_run_with(isa, g, scale),
+                                "{isa:?} refused {m}x{n}x{k}"
+                            ),
+                        }
+                    }
+                };
+                product(&g);
+                naive(
+                    m, n, k, &lhs, lhs_rs, &rhs, rhs_rs, &mut want, dst_rs, accumulate, scale,
+                );
+                for i in 0..m {
+                    for j in 0..dst_rs {
+                        let (a, b) = (got[i * dst_rs + j], want[i * dst_rs + j]);
+                        if j >= n {
+                            assert_eq!(
+                                a,
+                                init[i * dst_rs + j],
+                                "{isa:?}: padding column {j} of row {i} was written ({m}x{n}x{k})"
+                            );
+                        } else {
+                            assert!(
+                                (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                                "{isa:?} {m}x{n}x{k} acc={accumulate}: [{i},{j}] {a} vs {b}"
+                            );
+                        }
+                    }
+                }
+                // Row 0 alone equals row 0 of the batch, bit for bit (the few-row kernels).
+                if isa.map_or(m <= small::max_rows(), |i| m <= i.max_rows()) {
+                    let mut one = init[..dst_rs].to_vec();
+                    product(&Gemm {
+                        m: 1,
+                        dst: one.as_mut_ptr(),
+                        ..g
+                    });
+                    assert_eq!(
+                        &one[..n],
+                        &got[..n],
+                        "{isa:?} {m}x{n}x{k}: a row alone differs from the same row in a batch"
+                    );
+                }
+            }
+        }
+    }
+}
