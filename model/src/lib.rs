@@ -24,6 +24,7 @@ pub mod audio;
 pub mod config;
 pub mod data;
 pub mod error;
+#[cfg(feature = "fixtures")]
 pub mod fixture;
 pub mod generator;
 mod kernels;

@@ -4,7 +4,7 @@
 //! Shapes follow PyTorch: `Linear(in, out)` holds `weight [out, in]`, `Conv1d` holds
 //! `weight [out, in, k]` and acts on `[batch, channels, time]`.
 
-use candle_core::{CpuStorage, D, DType, Device, Module, Result, Storage, Tensor};
+use candle_core::{CpuStorage, D, DType, Module, Result, Storage, Tensor};
 
 use crate::kernels::{HalfWeight, MatMul, matmul, matmul_weight};
 use candle_nn::{Init, VarBuilder};
@@ -689,9 +689,4 @@ pub fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
             t.device().location()
         ),
     }
-}
-
-/// A new CPU tensor from owned f32 data.
-pub fn tensor_from_vec(data: Vec<f32>, shape: &[usize], device: &Device) -> Result<Tensor> {
-    Tensor::from_vec(data, shape, device)
 }

@@ -151,28 +151,7 @@ pub const HAND_JOINTS: [usize; 30] = {
 /// Eye joints, never generated (zero axis-angle).
 pub const EYE_JOINTS: [usize; 2] = [23, 24];
 
-/// A 165-long 0/1 mask with ones on the axis-angle dims of `joints`.
-pub fn axis_angle_mask(joints: &[usize]) -> [bool; POSE_AA_DIMS] {
-    let mut m = [false; POSE_AA_DIMS];
-    for &j in joints {
-        for k in 0..3 {
-            m[3 * j + k] = true;
-        }
-    }
-    m
-}
-
-/// Gathers the `width`-wide slices of `joints` from one per-joint frame vector
-/// (`width` 3 for axis-angle, 6 for 6D).
-pub fn gather_joints(frame: &[f32], joints: &[usize], width: usize) -> Vec<f32> {
-    let mut out = Vec::with_capacity(joints.len() * width);
-    for &j in joints {
-        out.extend_from_slice(&frame[width * j..width * (j + 1)]);
-    }
-    out
-}
-
-/// Writes per-joint slices back: inverse of [`gather_joints`].
+/// Writes per-joint slices (`width` values per joint of `joints`) into `frame`.
 pub fn scatter_joints(frame: &mut [f32], joints: &[usize], width: usize, values: &[f32]) {
     for (i, &j) in joints.iter().enumerate() {
         frame[width * j..width * (j + 1)].copy_from_slice(&values[width * i..width * (i + 1)]);

@@ -55,11 +55,6 @@ impl MultiheadAttention {
         })
     }
 
-    /// Self-attention: `x [b, t, d]` -> `[b, t, d]`.
-    pub fn self_attention(&self, x: &Tensor) -> Result<Tensor> {
-        self.self_attention_span(x, AttentionSpan::Full)
-    }
-
     /// Self-attention over the keys `span` allows: `x [b, t, d]` -> `[b, t, d]`.
     pub fn self_attention_span(&self, x: &Tensor, span: AttentionSpan) -> Result<Tensor> {
         let qkv = self.qkv.forward(x)?;
@@ -92,11 +87,6 @@ impl MultiheadAttention {
         let v = qkv.narrow(2, 2 * d, d)?;
         let t = x.dim(1)?;
         self.attend(&q, &k, &v, span.bias(t, t, x.device())?.as_ref())
-    }
-
-    /// Cross-attention: queries from `x [b, tq, d]`, keys and values from `memory [b, tk, d]`.
-    pub fn cross_attention(&self, x: &Tensor, memory: &Tensor) -> Result<Tensor> {
-        self.cross_attention_span(x, memory, AttentionSpan::Full)
     }
 
     /// Cross-attention over the memory frames `span` allows (memory frame `j` is aligned with

@@ -133,34 +133,6 @@ impl Npz {
     }
 }
 
-/// Reads a single `.npy` file as `f32` (e.g. `mean_vel_smplxflame_30.npy`).
-///
-/// # Errors
-/// [`DataError::Read`] if the file cannot be opened; [`DataError::Array`] for a bad header or
-/// a non-numeric dtype.
-pub fn read_npy(path: impl AsRef<Path>) -> Result<Array, DataError> {
-    let path = path.as_ref();
-    let file = File::open(path).map_err(|e| DataError::Read {
-        path: path.to_path_buf(),
-        reason: e.to_string(),
-    })?;
-    let key = path
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let array_err = |issue| DataError::Array {
-        path: path.to_path_buf(),
-        issue,
-    };
-    let npy = NpyFile::new(BufReader::new(file)).map_err(|e| {
-        array_err(ArrayIssue::Read {
-            key: key.clone(),
-            reason: e.to_string(),
-        })
-    })?;
-    read_numeric(npy, &key).map_err(array_err)
-}
-
 fn read_numeric<R: Read>(file: NpyFile<R>, key: &str) -> Result<Array, ArrayIssue> {
     let shape: Vec<usize> = file.shape().iter().map(|&d| d as usize).collect();
     let order = file.order();

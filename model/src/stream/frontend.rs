@@ -275,11 +275,6 @@ impl FrontEndState {
         self.next_frame
     }
 
-    /// True after [`Self::finish`].
-    pub fn is_finished(&self) -> bool {
-        self.finished
-    }
-
     /// Bytes held: the fixed-capacity sample buffer and the counters.
     pub fn size_bytes(&self) -> usize {
         self.buffer.capacity() * std::mem::size_of::<f32>() + std::mem::size_of::<Self>()

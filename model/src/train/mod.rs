@@ -26,7 +26,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::config::ModelConfig;
-use crate::generator::{Generator, GeneratorInput};
+use crate::generator::Generator;
 use crate::skeleton::Part;
 use crate::vq::{Vae, VqVae};
 use batch::{Batch, Rng};
@@ -231,18 +231,6 @@ pub fn stage2_loss(
         );
     }
     Ok(terms)
-}
-
-/// The whole-sequence generator input of a batch with the given mask (for evaluation code
-/// that calls [`Generator::forward`] directly).
-pub fn generator_input<'a>(batch: &'a Batch, mask: &'a Tensor) -> GeneratorInput<'a> {
-    GeneratorInput {
-        audio: &batch.audio,
-        words: &batch.words,
-        speakers: &batch.speakers,
-        motion: &batch.motion,
-        mask,
-    }
 }
 
 /// Dead-code revival (not in the reference, which has none): the codes of `codebook`
