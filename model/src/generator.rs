@@ -67,7 +67,7 @@ fn record(trace: &mut Trace, name: &str, t: &Tensor) {
 }
 
 /// Gated audio/text fusion: `g = softmax over pairs (2k, 2k+1) of at_attn([w | a])`,
-/// `fusion = w * g[.., 1] + a * g[.., 0]`. `w, a [b, t, c]` -> `[b, t, c]`.
+/// `fusion = w * g[.., 1] + a * g[.., 0]`. `w, a [batch, frames, c]` -> `[batch, frames, c]`.
 fn fuse(at_attn: &Linear, w: &Tensor, a: &Tensor, trace: &mut Trace, name: &str) -> Result<Tensor> {
     let (b, t, c) = w.dims3()?;
     let logits = at_attn.forward(&Tensor::cat(&[w, a], 2)?)?;

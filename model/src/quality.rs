@@ -18,7 +18,7 @@
 //! * `speech_ratio`: mean speed over frames whose RMS exceeds 10 % of the clip's 95th
 //!   percentile RMS, over the mean of the others (NaN without quiet frames).
 //!
-//! Shapes: `poses [T, 165]` axis-angle, `expressions [T, 100]`, both row-major.
+//! Shapes: `poses [frames, 165]` axis-angle, `expressions [T, 100]`, both row-major.
 
 use serde::{Deserialize, Serialize};
 
@@ -63,7 +63,7 @@ pub fn frame_rms(audio: &[f32], frames: usize) -> Vec<f64> {
         .collect()
 }
 
-/// Jaw opening angle per frame of `poses [T, 165]`.
+/// Jaw opening angle per frame of `poses [frames, 165]`.
 pub fn jaw_opening(poses: &[f32]) -> Vec<f64> {
     poses
         .chunks_exact(POSE_AA_DIMS)
@@ -91,7 +91,7 @@ fn quat_angle(a: [f64; 4], b: [f64; 4]) -> f64 {
     2.0 * (x * x + y * y + z * z).sqrt().atan2(w.abs())
 }
 
-/// Upper-body angular speed (rad/s) of frames `1..T` of `poses [T, 165]` (`T - 1` values).
+/// Upper-body angular speed (rad/s) of frames `1..T` of `poses [frames, 165]` (`T - 1` values).
 pub fn upper_speeds(poses: &[f32]) -> Vec<f64> {
     let frames: Vec<&[f32]> = poses.chunks_exact(POSE_AA_DIMS).collect();
     frames
@@ -181,7 +181,7 @@ pub fn frame_figures(frames: &[crate::stream::session::Frame], audio: &[f32]) ->
     figures(&poses, &expressions, audio)
 }
 
-/// The figures of `poses [T, 165]`, `expressions [T, 100]` against 16 kHz mono `audio`.
+/// The figures of `poses [frames, 165]`, `expressions [T, 100]` against 16 kHz mono `audio`.
 pub fn figures(poses: &[f32], expressions: &[f32], audio: &[f32]) -> Figures {
     let t = (poses.len() / POSE_AA_DIMS).min(expressions.len() / NUM_EXPRESSIONS);
     let poses = &poses[..t * POSE_AA_DIMS];

@@ -10,6 +10,12 @@
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
+mod mirror;
+#[cfg(test)]
+mod tests;
+
+pub use mirror::{mirror_joints, mirror_poses};
+
 use super::npz::Npz;
 use super::textgrid::TextGrid;
 use super::vocab::{PAD, Vocab, align_words};
@@ -19,8 +25,7 @@ use crate::kinematics::{Skeleton, foot_contacts};
 use crate::pipeline::{FPS, SAMPLE_RATE};
 use crate::rotation::axis_angle_to_rot6d;
 use crate::skeleton::{
-    JOINT_NAMES, MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, NUM_JOINTS, POSE_6D_DIMS,
-    POSE_AA_DIMS, Part,
+    MOTION_DIMS, NUM_CONTACTS, NUM_EXPRESSIONS, NUM_JOINTS, POSE_6D_DIMS, POSE_AA_DIMS, Part,
 };
 
 /// Training window length in frames (`pose_length`).
@@ -392,38 +397,6 @@ impl Sequence {
     }
 }
 
-/// For each joint, its mirror joint (`left_*` <-> `right_*` by name; centre joints map to
-/// themselves).
-pub fn mirror_joints() -> [usize; NUM_JOINTS] {
-    std::array::from_fn(|j| {
-        let name = JOINT_NAMES[j];
-        let other = match (name.strip_prefix("left_"), name.strip_prefix("right_")) {
-            (Some(rest), _) => format!("right_{rest}"),
-            (_, Some(rest)) => format!("left_{rest}"),
-            _ => return j,
-        };
-        JOINT_NAMES.iter().position(|n| *n == other).unwrap_or(j)
-    })
-}
-
-/// Mirrors axis-angle poses across the sagittal plane `x -> -x`: joint `j` takes the pose of
-/// its mirror joint with `(ax, ay, az) -> (ax, -ay, -az)` (a reflection `M` turns a rotation
-/// `R(a, θ)` into `M R M = R(-M a, θ)`). With a mirror-symmetric rest skeleton this mirrors
-/// every joint position; SMPL-X's left and right hand means are mirror images, so the
-/// non-flat hand mean keeps it exact.
-///
-/// Shapes: `[frames, 165]` -> `[frames, 165]`.
-pub fn mirror_poses(poses: &[f32]) -> Vec<f32> {
-    let map = mirror_joints();
-    let mut out = Vec::with_capacity(poses.len());
-    for frame in poses.chunks_exact(POSE_AA_DIMS) {
-        for &src in &map {
-            out.extend_from_slice(&[frame[3 * src], -frame[3 * src + 1], -frame[3 * src + 2]]);
-        }
-    }
-    out
-}
-
 /// Options of [`Beat2::load`].
 #[derive(Clone, Debug, Default)]
 pub struct LoadOptions {
@@ -599,40 +572,5 @@ impl Beat2 {
             }
         }
         Ok(loaded)
-    }
-}
-
-#[cfg(test)]
-#[allow(clippy::unwrap_used)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn speaker_mapping() {
-        assert_eq!(speaker_id(2), Some(1));
-        assert_eq!(speaker_id(30), Some(7));
-        assert_eq!(speaker_id(28), Some(13));
-        assert_eq!(speaker_id(27), Some(18));
-        assert_eq!(speaker_id(25), Some(24));
-        assert_eq!(speaker_id(0), None);
-        assert_eq!(speaker_id(26), None);
-        assert_eq!(speaker_number("2_scott_0_1_1").unwrap(), 2);
-        assert!(matches!(
-            speaker_number("scott_2"),
-            Err(DataError::BadId { .. })
-        ));
-    }
-
-    #[test]
-    fn mirror_map_is_an_involution_that_swaps_sides() {
-        let map = mirror_joints();
-        for j in 0..NUM_JOINTS {
-            assert_eq!(map[map[j]], j);
-        }
-        assert_eq!(map[1], 2);
-        assert_eq!(map[23], 24);
-        assert_eq!(map[25], 40);
-        assert_eq!(map[0], 0);
-        assert_eq!(map[22], 22);
     }
 }

@@ -83,8 +83,8 @@ impl GlobalScan {
         })
     }
 
-    /// Returns `(global_motion, global_features)`, both `[b, t, hidden]`, from `motion, mask
-    /// [b, t, 337]`, `speaker_body [b, t, hidden]` and `fusion_face [b, t, audio_f]`.
+    /// Returns `(global_motion, global_features)`, both `[batch, frames, hidden]`, from `motion, mask
+    /// [batch, frames, 337]`, `speaker_body [batch, frames, hidden]` and `fusion_face [batch, frames, audio_f]`.
     pub(super) fn forward(
         &self,
         motion: &Tensor,

@@ -215,20 +215,10 @@ impl LocalScan {
             .rows(positions, self.period)?
             .reshape((n, 1, h))?;
         let memory = self.body_proj.forward(fusion_body)?.reshape((n, h))?;
-        let mut q = global_motion
+        let q = global_motion
             .reshape((n, h))?
             .broadcast_add(&pe_l.reshape((n, h))?)?;
-        for (li, layer) in self.motion_cross_attn.iter().enumerate() {
-            let mut sc: Vec<&mut KvCache> = Vec::with_capacity(n);
-            let mut cc: Vec<&mut KvCache> = Vec::with_capacity(n);
-            for s in states.iter_mut() {
-                let s: &mut LocalScanState = s;
-                let (a, b) = (&mut s.cross_self[li], &mut s.cross_memory[li]);
-                sc.push(a);
-                cc.push(b);
-            }
-            q = layer.step(&q, &memory, &mut sc, &mut cc)?;
-        }
+        let q = self.step_cross_attention(q, &memory, states)?;
         let gm = (global_motion + q.reshape((n, 1, h))?)?;
         let upper = self.motion2latent_upper.forward(&gm)?;
         let hands = self.motion2latent_hands.forward(&gm)?;
@@ -286,6 +276,29 @@ impl LocalScan {
             &hands,
         )?;
         self.heads(&face, [(mu, upper), (mh, hands), (ml, lower)])
+    }
+
+    /// The cross-attention decoder's step: `q, memory [n, hidden]`, every layer's self and
+    /// memory windows in `states`.
+    fn step_cross_attention(
+        &self,
+        mut q: Tensor,
+        memory: &Tensor,
+        states: &mut [&mut LocalScanState],
+    ) -> Result<Tensor> {
+        let n = states.len();
+        for (li, layer) in self.motion_cross_attn.iter().enumerate() {
+            let mut sc: Vec<&mut KvCache> = Vec::with_capacity(n);
+            let mut cc: Vec<&mut KvCache> = Vec::with_capacity(n);
+            for s in states.iter_mut() {
+                let s: &mut LocalScanState = s;
+                let (a, b) = (&mut s.cross_self[li], &mut s.cross_memory[li]);
+                sc.push(a);
+                cc.push(b);
+            }
+            q = layer.step(&q, memory, &mut sc, &mut cc)?;
+        }
+        Ok(q)
     }
 
     /// The four part heads on the face scan's output and each body part's `(scan, latent)`

@@ -112,7 +112,6 @@ impl Generator {
         states: &mut [&mut GeneratorState],
     ) -> Result<GeneratorOutput> {
         let n = inputs.len();
-        let af = self.cfg.audio_f;
         if states.len() != n || n == 0 {
             candle_core::bail!(
                 "step needs one state per input ({} inputs, {} states)",
@@ -124,8 +123,47 @@ impl Generator {
         let ids = |f: &dyn Fn(&StepInput) -> u32| {
             Tensor::from_vec(inputs.iter().map(f).collect::<Vec<u32>>(), (n, 1), &dev)
         };
-        let words = ids(&|i| i.word)?;
         let speakers = ids(&|i| i.speaker)?;
+        let (fusion_face, fusion_body) = self.step_fusion(inputs)?;
+        let speaker_face = self.speaker_encoder_face.forward(&speakers)?; // [n, 1, h]
+        let speaker_body = self.speaker_encoder_body.forward(&speakers)?;
+        let positions: Vec<usize> = states.iter().map(|s| s.frame).collect();
+        let motion: Vec<Option<&[f32]>> = inputs.iter().map(|i| i.motion).collect();
+        let mut global: Vec<&mut GlobalScanState> =
+            states.iter_mut().map(|s| &mut s.global).collect();
+        let (global_motion, global_features) = self.global_scan.step(
+            &motion,
+            &speaker_body,
+            &fusion_face,
+            &positions,
+            &mut global,
+        )?;
+        let mut local: Vec<&mut LocalScanState> = states.iter_mut().map(|s| &mut s.local).collect();
+        let out = self.local_scan.step(
+            &global_motion,
+            &global_features,
+            &speaker_face,
+            &speaker_body,
+            &fusion_body,
+            &positions,
+            &mut local,
+        )?;
+        for s in states.iter_mut() {
+            s.frame += 1;
+        }
+        Ok(out)
+    }
+
+    /// The gated audio/text fusion of one frame per session: `(fusion_face, fusion_body)`,
+    /// both `[n, 1, audio_f]`.
+    fn step_fusion(&self, inputs: &[StepInput]) -> Result<(Tensor, Tensor)> {
+        let n = inputs.len();
+        let af = self.cfg.audio_f;
+        let dev = self.global_scan.device().clone();
+        let ids = |f: &dyn Fn(&StepInput) -> u32| {
+            Tensor::from_vec(inputs.iter().map(f).collect::<Vec<u32>>(), (n, 1), &dev)
+        };
+        let words = ids(&|i| i.word)?;
         let rows = |audio_face: bool, w: usize| -> Result<Tensor> {
             let mut v = Vec::with_capacity(n * w);
             for i in inputs {
@@ -159,32 +197,6 @@ impl Generator {
             &mut no_trace,
             "",
         )?;
-        let speaker_face = self.speaker_encoder_face.forward(&speakers)?; // [n, 1, h]
-        let speaker_body = self.speaker_encoder_body.forward(&speakers)?;
-        let positions: Vec<usize> = states.iter().map(|s| s.frame).collect();
-        let motion: Vec<Option<&[f32]>> = inputs.iter().map(|i| i.motion).collect();
-        let mut global: Vec<&mut GlobalScanState> =
-            states.iter_mut().map(|s| &mut s.global).collect();
-        let (global_motion, global_features) = self.global_scan.step(
-            &motion,
-            &speaker_body,
-            &fusion_face,
-            &positions,
-            &mut global,
-        )?;
-        let mut local: Vec<&mut LocalScanState> = states.iter_mut().map(|s| &mut s.local).collect();
-        let out = self.local_scan.step(
-            &global_motion,
-            &global_features,
-            &speaker_face,
-            &speaker_body,
-            &fusion_body,
-            &positions,
-            &mut local,
-        )?;
-        for s in states.iter_mut() {
-            s.frame += 1;
-        }
-        Ok(out)
+        Ok((fusion_face, fusion_body))
     }
 }

@@ -167,35 +167,8 @@ unsafe fn sgemm_scaled(g: &Gemm, scale: f32) -> Result<()> {
         return Ok(());
     }
     if g.m == 1 && g.n > 1 {
-        // gemm takes a matrix-vector path for one row, with another summation order than its
-        // matrix kernels: compute two identical rows instead, so that a row's result never
-        // depends on how many rows are in the batch (a streaming session stepped alone equals
-        // the same session stepped with others).
-        let mut lhs2 = Vec::with_capacity(2 * g.k);
-        // SAFETY: lhs row 0 holds k values with unit column stride.
-        let row = unsafe { std::slice::from_raw_parts(g.lhs, g.k) };
-        lhs2.extend_from_slice(row);
-        lhs2.extend_from_slice(row);
-        let mut dst2 = vec![0f32; 2 * g.n];
-        if g.accumulate {
-            // SAFETY: dst row 0 holds n values with unit column stride.
-            let d = unsafe { std::slice::from_raw_parts(g.dst, g.n) };
-            dst2[..g.n].copy_from_slice(d);
-            dst2[g.n..].copy_from_slice(d);
-        }
-        let g2 = Gemm {
-            m: 2,
-            dst: dst2.as_mut_ptr(),
-            dst_rs: g.n,
-            lhs: lhs2.as_ptr(),
-            lhs_rs: g.k,
-            ..*g
-        };
-        // SAFETY: g2 describes the two local buffers and the caller's rhs.
-        unsafe { sgemm_scaled(&g2, scale)? };
-        // SAFETY: as above.
-        unsafe { std::slice::from_raw_parts_mut(g.dst, g.n) }.copy_from_slice(&dst2[..g.n]);
-        return Ok(());
+        // SAFETY: forwarded from the caller.
+        return unsafe { sgemm_one_row(g, scale) };
     }
     let threads = rayon::current_num_threads().max(1);
     let macs = g.m * g.n * g.k;
@@ -247,5 +220,41 @@ unsafe fn sgemm_scaled(g: &Gemm, scale: f32) -> Result<()> {
             });
         }
     });
+    Ok(())
+}
+
+/// [`sgemm_scaled`] of a one-row product.
+///
+/// # Safety
+/// As [`sgemm_scaled`], with `g.m == 1`.
+unsafe fn sgemm_one_row(g: &Gemm, scale: f32) -> Result<()> {
+    // gemm takes a matrix-vector path for one row, with another summation order than its
+    // matrix kernels: compute two identical rows instead, so that a row's result never
+    // depends on how many rows are in the batch (a streaming session stepped alone equals
+    // the same session stepped with others).
+    let mut lhs2 = Vec::with_capacity(2 * g.k);
+    // SAFETY: lhs row 0 holds k values with unit column stride.
+    let row = unsafe { std::slice::from_raw_parts(g.lhs, g.k) };
+    lhs2.extend_from_slice(row);
+    lhs2.extend_from_slice(row);
+    let mut dst2 = vec![0f32; 2 * g.n];
+    if g.accumulate {
+        // SAFETY: dst row 0 holds n values with unit column stride.
+        let d = unsafe { std::slice::from_raw_parts(g.dst, g.n) };
+        dst2[..g.n].copy_from_slice(d);
+        dst2[g.n..].copy_from_slice(d);
+    }
+    let g2 = Gemm {
+        m: 2,
+        dst: dst2.as_mut_ptr(),
+        dst_rs: g.n,
+        lhs: lhs2.as_ptr(),
+        lhs_rs: g.k,
+        ..*g
+    };
+    // SAFETY: g2 describes the two local buffers and the caller's rhs.
+    unsafe { sgemm_scaled(&g2, scale)? };
+    // SAFETY: as above.
+    unsafe { std::slice::from_raw_parts_mut(g.dst, g.n) }.copy_from_slice(&dst2[..g.n]);
     Ok(())
 }

@@ -35,6 +35,16 @@ use crate::stream::frontend::{FPS, FrontEnd, FrontEndState, SAMPLE_RATE, frame_c
 use crate::vq::{ConvStackState, VqVae};
 use crate::weights::Weights;
 
+mod config;
+mod model;
+mod motion_state;
+
+pub use config::{SessionConfig, Word};
+
+use model::SamplerNoise;
+pub use model::StreamModel;
+use motion_state::{Decoded, MotionState, select};
+
 /// Most words a session holds that can still affect a frame (ending at or after the next
 /// frame's instant); a `push_words` beyond it is [`ModelError::TooManyWords`].
 pub const MAX_PENDING_WORDS: usize = 10_000;
@@ -42,184 +52,6 @@ pub const MAX_PENDING_WORDS: usize = 10_000;
 /// Frames an [`StreamSession::interrupt`] takes to reach the rest pose (and, afterwards, to
 /// blend back into live motion): 10 frames = 333 ms.
 pub const INTERRUPT_FRAMES: usize = 10;
-
-/// The shared, immutable part of streaming: the [`Networks`] of a `stream` configuration
-/// and the front-end plan.
-#[derive(Debug)]
-pub struct StreamModel {
-    nets: Networks,
-    front_end: FrontEnd,
-    /// The upper, hands and lower codebooks as `[codes * width]` rows, read once for
-    /// [`CodeChoice::Soft`] (which weights every row at every step).
-    books: [Vec<f32>; 3],
-}
-
-impl StreamModel {
-    /// Builds from one [`candle_nn::VarBuilder`] whose tensors are prefixed by the network
-    /// names of [`NETWORKS`] (a `VarMap` for training, seeded weights for tests).
-    pub fn from_var_builder(cfg: ModelConfig, vb: candle_nn::VarBuilder) -> Result<Self> {
-        cfg.validate()?;
-        if !cfg.is_stream() {
-            return Err(ModelError::Config(
-                "a stream model needs a generator with `stream` options".into(),
-            ));
-        }
-        let front_end = FrontEnd::new(
-            cfg.generator
-                .stream
-                .as_ref()
-                .map(|s| s.front_end.clone())
-                .unwrap_or_default(),
-        )?;
-        let nets = Networks::from_prefixed(cfg, &vb)?;
-        let book = |vq: &VqVae| -> Result<Vec<f32>> {
-            Ok(vq
-                .quantizer()
-                .codebook()
-                .to_dtype(DType::F32)?
-                .flatten_all()?
-                .to_vec1::<f32>()?)
-        };
-        Ok(Self {
-            books: [book(&nets.upper)?, book(&nets.hands)?, book(&nets.lower)?],
-            nets,
-            front_end,
-        })
-    }
-
-    /// Loads a checkpoint strictly (every tensor used, every tensor present).
-    pub fn from_weights(cfg: ModelConfig, weights: &Weights, device: &Device) -> Result<Self> {
-        weights.build(DType::F32, device, |vb| {
-            Self::from_var_builder(cfg, vb).map_err(|e| candle_core::Error::Msg(e.to_string()))
-        })
-    }
-
-    /// Loads a checkpoint file (safetensors or PyTorch) strictly, with its configuration
-    /// from the JSON sidecar beside it ([`ModelConfig::sidecar_path`]).
-    pub fn from_checkpoint(path: &std::path::Path, device: &Device) -> Result<Self> {
-        // A missing weights file is reported as such, not as its missing sidecar.
-        if let Err(e) = std::fs::metadata(path) {
-            return Err(ModelError::file(path, e));
-        }
-        let cfg = ModelConfig::read_sidecar(path)?;
-        Self::from_weights(cfg, &Weights::from_file(path, device)?, device)
-    }
-
-    /// The configuration.
-    pub fn config(&self) -> &ModelConfig {
-        &self.nets.cfg
-    }
-
-    /// The generator.
-    pub fn generator(&self) -> &Generator {
-        &self.nets.generator
-    }
-
-    /// The front-end.
-    pub fn front_end(&self) -> &FrontEnd {
-        &self.front_end
-    }
-
-    /// Declared algorithmic latency: `(frames of audio look-ahead, extra samples)`. Frame `i`
-    /// can be emitted once samples up to `frame_centre(i + frames) + samples` have arrived.
-    pub fn latency(&self) -> (usize, usize) {
-        (
-            self.nets.generator.audio_lookahead(),
-            self.front_end.config().lookahead_samples(),
-        )
-    }
-
-    /// Output smoothing ([`crate::generator::StreamOptions::smoothing`]).
-    pub fn smoothing(&self) -> f32 {
-        self.nets
-            .cfg
-            .generator
-            .stream
-            .as_ref()
-            .map_or(0.0, |s| s.smoothing.clamp(0.0, 0.99))
-    }
-
-    /// How body-part codes are chosen ([`CodeChoice`]).
-    pub fn body_codes(&self) -> CodeChoice {
-        self.nets
-            .cfg
-            .generator
-            .stream
-            .as_ref()
-            .map_or_else(CodeChoice::default, |s| s.body_codes)
-    }
-
-    /// The declared latency in milliseconds.
-    pub fn latency_ms(&self) -> f64 {
-        let (f, s) = self.latency();
-        f as f64 * 1000.0 / FPS as f64 + s as f64 * 1000.0 / SAMPLE_RATE as f64
-    }
-}
-
-/// A word with its timing on the audio clock (seconds from the stream start).
-#[derive(Clone, Debug, PartialEq)]
-pub struct Word {
-    pub word: String,
-    pub start: f64,
-    pub end: f64,
-}
-
-impl Word {
-    /// The spoken words of a TextGrid's first tier (BEAT2: `words`) that overlap
-    /// `[start, end)` seconds, lower-cased, with times relative to `start` and clipped to
-    /// the span (silence intervals left out).
-    pub fn from_textgrid(
-        grid: &crate::data::textgrid::TextGrid,
-        start: f64,
-        end: f64,
-    ) -> Vec<Word> {
-        let Some(tier) = grid.tiers.first() else {
-            return Vec::new();
-        };
-        tier.intervals
-            .iter()
-            .filter(|i| !i.text.trim().is_empty() && i.xmax > start && i.xmin < end)
-            .map(|i| Word {
-                word: i.text.trim().to_lowercase(),
-                start: (i.xmin - start).max(0.0),
-                end: (i.xmax - start).min(end - start),
-            })
-            .collect()
-    }
-}
-
-/// Per-session settings.
-#[derive(Clone, Debug, PartialEq)]
-pub struct SessionConfig {
-    /// Speaker id (`< 25`).
-    pub speaker: u32,
-    /// Motion intensity: scales every joint rotation except the pelvis, and the expressions.
-    pub intensity: f32,
-    /// How long a frame waits for word timings, in milliseconds of audio received past the
-    /// frame's own look-ahead; 0 = never wait. A frame proceeds as soon as words up to its
-    /// instant are known, or after this wait, or at `end_utterance` / `finish`.
-    pub word_wait_ms: u32,
-    /// Word -> id of the model's vocabulary (PAD = 0, UNK = 3); empty for audio-only models.
-    pub vocab: std::collections::HashMap<String, u32>,
-    /// Motion of the first frames (rest pose by default).
-    pub seed: Option<Seed>,
-    /// Seed of the code sampler's noise ([`CodeChoice::Soft`] with noise); the same seed and
-    /// input give the same motion.
-    pub noise_seed: u64,
-}
-
-impl Default for SessionConfig {
-    fn default() -> Self {
-        Self {
-            speaker: 0,
-            intensity: 1.0,
-            word_wait_ms: 0,
-            vocab: Default::default(),
-            seed: None,
-            noise_seed: 0,
-        }
-    }
-}
 
 #[derive(Clone, Debug, PartialEq)]
 struct Interrupt {
@@ -663,29 +495,8 @@ fn core_step(
             s.noise.at(model, s.cfg.noise_seed, s.next_frame)
         })
         .collect();
-    let [face_z, up_z, hd_z, lo_z] = model.part_latents(&out, &noise)?;
-    let decode = |vq: &VqVae,
-                  z: &[f32],
-                  part: usize,
-                  sessions: &mut [&mut StreamSession]|
-     -> Result<Vec<f32>> {
-        let mut st = select(sessions, idx, |s| &mut s.decoders[part]);
-        Ok(vq.decoder().step_multi(z, &mut st)?)
-    };
-    let face = decode(&model.nets.face, &face_z, 0, sessions)?;
-    let up = decode(&model.nets.upper, &up_z, 1, sessions)?;
-    let hd = decode(&model.nets.hands, &hd_z, 2, sessions)?;
-    let lo = decode(&model.nets.lower, &lo_z, 3, sessions)?;
-
-    // Global motion: re-orthonormalised leg 6D, zero translation, decoded contacts.
-    let mut g_in = Vec::with_capacity(n * 61);
-    for k in 0..n {
-        global_input_row(&lo[k * 61..(k + 1) * 61], &mut g_in);
-    }
-    let mut ge = select(sessions, idx, |s| &mut s.global_encoder);
-    let g_lat = model.nets.global.encoder().step_multi(&g_in, &mut ge)?;
-    let mut gd = select(sessions, idx, |s| &mut s.global_decoder);
-    let g_out = model.nets.global.decoder().step_multi(&g_lat, &mut gd)?;
+    let latents = model.part_latents(&out, &noise)?;
+    let [face, up, hd, lo, g_out] = decode_step(model, sessions, idx, &latents)?;
 
     let mut frames = Vec::with_capacity(n);
     for (k, &i) in idx.iter().enumerate() {
@@ -705,383 +516,39 @@ fn core_step(
     Ok(frames)
 }
 
-/// One frame's decoded part vectors.
-struct Decoded<'a> {
-    upper: &'a [f32],
-    hands: &'a [f32],
-    lower: &'a [f32],
-    face: &'a [f32],
-    global: &'a [f32],
-}
-
-/// Turns decoded parts into output frames: axis-angle assembly, translation integration,
-/// intensity and interrupt blending. Shared by the session and the offline reference.
-#[derive(Clone, Debug)]
-struct MotionState {
-    integrator: Integrator,
-    interrupt: Option<Interrupt>,
-    /// [`crate::generator::StreamOptions::smoothing`] and its state: the low-passed upper,
-    /// hands, leg 6D and face vectors (empty before the first frame).
-    smoothing: f32,
-    smoothed: Vec<f32>,
-}
-
-impl StreamModel {
-    /// Latents `[rows * width]` of the face, upper body, hands and lower body from the
-    /// generator's outputs (`[.., codes]` / `[.., width]` tensors with `rows` rows in all),
-    /// chosen as the [`crate::generator::StreamOptions`] say. `noise` gives each row's
-    /// sampler noise ([`SamplerNoise::at`]: `[3 * codes]`, or empty without noise); it is a
-    /// function of the row's noise seed and frame index alone, so a row's latent does not
-    /// depend on the batch or the chunking.
-    fn part_latents(
-        &self,
-        out: &crate::generator::GeneratorOutput,
-        noise: &[Vec<f32>],
-    ) -> Result<[Vec<f32>; 4]> {
-        let opts = self.stream_options();
-        let flat = |t: &Tensor| -> Result<Vec<f32>> { Ok(t.flatten_all()?.to_vec1::<f32>()?) };
-        let nearest = |vq: &VqVae, rec: &Tensor| -> Result<Vec<f32>> {
-            flat(
-                &vq.quantizer()
-                    .get_codebook_entry(&vq.quantizer().map2index(rec)?)?,
-            )
-        };
-        let face = match opts.face_codes {
-            FaceChoice::Nearest => nearest(&self.nets.face, &out.rec_face)?,
-            FaceChoice::Continuous => flat(&out.rec_face)?,
-        };
-        let body = |part: usize, vq: &VqVae, cls: &Tensor, rec: &Tensor| -> Result<Vec<f32>> {
-            match opts.body_codes {
-                CodeChoice::Classifier => {
-                    flat(&vq.quantizer().get_codebook_entry(&cls.argmax(D::Minus1)?)?)
-                }
-                CodeChoice::Latent => nearest(vq, rec),
-                CodeChoice::Continuous => flat(rec),
-                CodeChoice::Soft => Ok(soft_latents(
-                    &self.books[part],
-                    &flat(cls)?,
-                    noise,
-                    part,
-                    opts.temperature,
-                )),
-            }
-        };
-        Ok([
-            face,
-            body(0, &self.nets.upper, &out.cls_upper, &out.rec_upper)?,
-            body(1, &self.nets.hands, &out.cls_hands, &out.rec_hands)?,
-            body(2, &self.nets.lower, &out.cls_lower, &out.rec_lower)?,
-        ])
-    }
-
-    /// The stream options (the default configuration's for a model without them).
-    fn stream_options(&self) -> std::borrow::Cow<'_, crate::generator::StreamOptions> {
-        match &self.nets.cfg.generator.stream {
-            Some(o) => std::borrow::Cow::Borrowed(o),
-            None => std::borrow::Cow::Owned(
-                GeneratorConfig::stream_default()
-                    .stream
-                    .unwrap_or_else(|| unreachable!("the default is a stream config")),
-            ),
-        }
-    }
-}
-
-/// [`CodeChoice::Soft`]: per row, `softmax((logits + noise) / temperature)` times `book`
-/// (`[codes * width]`, the codebook of body part `part`: 0 upper, 1 hands, 2 lower).
-/// `logits` is `[rows, codes]` row-major; `noise[row]` is `[3 * codes]` (empty: none).
-fn soft_latents(
-    book: &[f32],
-    logits: &[f32],
-    noise: &[Vec<f32>],
-    part: usize,
-    temperature: f32,
-) -> Vec<f32> {
-    let k = logits.len() / noise.len().max(1);
-    let w = book.len() / k.max(1);
-    let temp = temperature.max(1e-3);
-    let mut out = vec![0f32; noise.len() * w];
-    let mut p = vec![0f32; k];
-    for (r, n) in noise.iter().enumerate() {
-        let l = &logits[r * k..(r + 1) * k];
-        let n = n.get(part * k..(part + 1) * k);
-        for (c, pc) in p.iter_mut().enumerate() {
-            *pc = (l[c] + n.map_or(0.0, |n| n[c])) / temp;
-        }
-        let m = p.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0f32;
-        for pc in p.iter_mut() {
-            *pc = (*pc - m).exp();
-            sum += *pc;
-        }
-        let z = &mut out[r * w..(r + 1) * w];
-        for (pc, row) in p.iter().zip(book.chunks_exact(w)) {
-            let a = pc / sum;
-            if a > 1e-6 {
-                for (zi, e) in z.iter_mut().zip(row) {
-                    *zi += a * e;
-                }
-            }
-        }
-    }
-    out
-}
-
-/// The sampler noise of one session ([`CodeChoice::Soft`]): for every body part and code, a
-/// smooth random function of the frame index with unit variance at its knots — independent
-/// normal values every `noise_frames` frames (each a function of `(seed, part, code, knot)`
-/// only), joined by smoothstep interpolation — times `noise`. The knot values in use are kept
-/// so that each is drawn once; the result depends on nothing but the seed and the frame.
-#[derive(Clone, Debug, Default)]
-struct SamplerNoise {
-    /// The knot `j` whose values (and `j + 1`'s) `values` holds.
-    knot: Option<u64>,
-    /// `[2][3 * codes]`: knot `j`, then knot `j + 1`.
-    values: Vec<f32>,
-}
-
-impl SamplerNoise {
-    /// The noise of frame `frame` (`[3 * codes]`, empty when the model has no sampler noise).
-    fn at(&mut self, model: &StreamModel, seed: u64, frame: u64) -> Vec<f32> {
-        let opts = model.stream_options();
-        if opts.body_codes != CodeChoice::Soft || opts.noise <= 0.0 {
-            return Vec::new();
-        }
-        let codes = model.nets.cfg.generator.vae_codebook_size;
-        let period = u64::from(opts.noise_frames.max(1));
-        let (knot, off) = (frame / period, frame % period);
-        let draw = |j: u64, out: &mut [f32]| {
-            for (i, v) in out.iter_mut().enumerate() {
-                let (part, code) = ((i / codes) as u64, (i % codes) as u64);
-                *v = crate::rng::Rng::derive(seed, &[part + 1, code, j]).normal() as f32;
-            }
-        };
-        let n = 3 * codes;
-        if self.knot != Some(knot) {
-            let mut values = vec![0f32; 2 * n];
-            if self.knot == Some(knot.wrapping_sub(1)) && self.values.len() == 2 * n {
-                values[..n].copy_from_slice(&self.values[n..]);
-            } else {
-                draw(knot, &mut values[..n]);
-            }
-            draw(knot + 1, &mut values[n..]);
-            self.values = values;
-            self.knot = Some(knot);
-        }
-        let s = off as f32 / period as f32;
-        let s = s * s * (3.0 - 2.0 * s);
-        let (a, b) = self.values.split_at(n);
-        a.iter()
-            .zip(b)
-            .map(|(a, b)| opts.noise * (a + (b - a) * s))
-            .collect()
-    }
-}
-
-impl MotionState {
-    fn new(init: [f32; 3], smoothing: f32) -> Self {
-        Self {
-            integrator: Integrator::new(init),
-            interrupt: None,
-            smoothing,
-            smoothed: Vec::new(),
-        }
-    }
-
-    /// Low-passes `p`'s rotation and face vectors into `self.smoothed` (upper, hands, leg 6D,
-    /// face; a plain copy when smoothing is off or on the first frame).
-    fn smooth(&mut self, p: &Decoded) {
-        let x = p
-            .upper
-            .iter()
-            .chain(p.hands)
-            .chain(&p.lower[..54])
-            .chain(p.face);
-        let a = self.smoothing;
-        if a > 0.0 && !self.smoothed.is_empty() {
-            for (s, v) in self.smoothed.iter_mut().zip(x) {
-                *s = a * *s + (1.0 - a) * v;
-            }
-        } else {
-            self.smoothed.clear();
-            self.smoothed.extend(x);
-        }
-    }
-
-    fn frame(&mut self, index: u64, raw: &Decoded, intensity: f32) -> Frame {
-        self.smooth(raw);
-        let (upper, rest) = self.smoothed.split_at(78);
-        let (hands, rest) = rest.split_at(180);
-        let (legs, face) = rest.split_at(54);
-        let mut poses = [0f32; POSE_AA_DIMS];
-        for (joints, six6) in [
-            (&UPPER_JOINTS[..], upper),
-            (&HAND_JOINTS[..], hands),
-            (&LOWER_JOINTS[..], legs),
-        ] {
-            let aa: Vec<f32> = six6
-                .chunks_exact(6)
-                .flat_map(|d| rot::rot6d_to_axis_angle_stable(six(d)))
-                .collect();
-            scatter_joints(&mut poses, joints, 3, &aa);
-        }
-        poses[3 * JAW..3 * JAW + 3]
-            .copy_from_slice(&rot::rot6d_to_axis_angle_stable(six(&face[0..6])));
-        let mut expressions = face[6..6 + NUM_EXPRESSIONS].to_vec();
-        // Contacts are probabilities: the regressed values are clamped to 0..=1.
-        let contacts = [raw.lower[57], raw.lower[58], raw.lower[59], raw.lower[60]]
-            .map(|c| if c.is_nan() { c } else { c.clamp(0.0, 1.0) });
-        // Translation: forward Euler with the previous frame's velocity (x, z), height as is.
-        let trans = self.integrator.next(raw.global);
-        // Intensity and interrupt blending scale rotations (towards identity along the
-        // geodesic: axis-angle scaled) and expressions.
-        let scale = intensity * (1.0 - self.interrupt_weight(index));
-        if scale != 1.0 {
-            for v in poses[3..].iter_mut() {
-                *v *= scale;
-            }
-            for v in expressions.iter_mut() {
-                *v *= scale;
-            }
-        }
-        Frame {
-            index,
-            time_code: frame_centre(index),
-            poses,
-            expressions,
-            trans,
-            contacts,
-        }
-    }
-
-    /// Rest weight of frame `index` (0 = live motion, 1 = rest), advancing the interrupt.
-    fn interrupt_weight(&mut self, index: u64) -> f32 {
-        let Some(int) = &mut self.interrupt else {
-            return 0.0;
-        };
-        let ramp = INTERRUPT_FRAMES as f32;
-        if !int.returning {
-            int.step += 1;
-            let w = (int.step as f32 / ramp).min(1.0);
-            if int.step >= INTERRUPT_FRAMES && index + 1 >= int.resume_at {
-                int.returning = true;
-                int.step = 0;
-            }
-            w
-        } else {
-            int.step += 1;
-            let w = 1.0 - (int.step as f32 / ramp).min(1.0);
-            if int.step >= INTERRUPT_FRAMES {
-                self.interrupt = None;
-            }
-            w
-        }
-    }
-}
-
-impl StreamModel {
-    /// A fresh session with `cfg` over a whole clip of 16 kHz `pcm`, `words` sent first, fed
-    /// in 0.1 s chunks and finished: every frame, as a live client streaming the clip gets
-    /// them (with its words, unlike [`Self::offline`]).
-    pub fn stream_clip(
-        &self,
-        cfg: SessionConfig,
-        pcm: &[f32],
-        words: &[Word],
-    ) -> Result<Vec<Frame>> {
-        let mut session = StreamSession::new(self, cfg)?;
-        let mut frames = session.push_words(words)?;
-        for chunk in pcm.chunks(SAMPLE_RATE as usize / 10) {
-            frames.extend(session.push_pcm(chunk)?);
-        }
-        frames.extend(session.finish()?);
-        Ok(frames)
-    }
-
-    /// The same causal model run on a whole clip at once (no state carried, every network
-    /// over the full sequence): the reference a session of any chunking must equal.
-    /// `pcm` is 16 kHz mono; words are PAD (no timings).
-    pub fn offline(&self, pcm: &[f32], cfg: &SessionConfig) -> Result<Vec<Frame>> {
-        let dev = &self.nets.device;
-        let session = StreamSession::new(self, cfg.clone())?;
-        let feats = self.front_end.clip_features(pcm);
-        let dims = self.front_end.config().dims();
-        let t = feats.len() / dims;
-        if t == 0 {
-            return Ok(vec![]);
-        }
-        let pre = self.nets.cfg.generator.pre_frames.min(t);
-        let mut motion = vec![0f32; t * MOTION_DIMS];
-        motion[..pre * MOTION_DIMS].copy_from_slice(&session.seed_rows[..pre * MOTION_DIMS]);
-        let mut mask = vec![1f32; t * MOTION_DIMS];
-        mask[..pre * MOTION_DIMS].fill(0.0);
-        let audio = Tensor::from_vec(feats, (1, t, dims), dev)?;
-        let words = Tensor::zeros((1, t), DType::U32, dev)?;
-        let speakers = Tensor::full(cfg.speaker, (1, t), dev)?;
-        let motion = Tensor::from_vec(motion, (1, t, MOTION_DIMS), dev)?;
-        let mask = Tensor::from_vec(mask, (1, t, MOTION_DIMS), dev)?;
-        let out = self
-            .nets
-            .generator
-            .forward(&crate::generator::GeneratorInput {
-                audio: &audio,
-                words: &words,
-                speakers: &speakers,
-                motion: &motion,
-                mask: &mask,
-            })?;
-        let mut cache = SamplerNoise::default();
-        let noise: Vec<Vec<f32>> = (0..t as u64)
-            .map(|k| cache.at(self, cfg.noise_seed, k))
-            .collect();
-        let [face_z, up_z, hd_z, lo_z] = self.part_latents(&out, &noise)?;
-        let dec = |vq: &VqVae, z: Vec<f32>| -> Result<Vec<f32>> {
-            let w = vq.quantizer().codebook().dim(1)?;
-            Ok(vq
-                .decode_latent(&Tensor::from_vec(z, (1, t, w), dev)?)?
-                .flatten_all()?
-                .to_vec1::<f32>()?)
-        };
-        let face = dec(&self.nets.face, face_z)?;
-        let up = dec(&self.nets.upper, up_z)?;
-        let hd = dec(&self.nets.hands, hd_z)?;
-        let lo = dec(&self.nets.lower, lo_z)?;
-        let mut g_in = Vec::with_capacity(t * 61);
-        for k in 0..t {
-            global_input_row(&lo[k * 61..(k + 1) * 61], &mut g_in);
-        }
-        let g = self
-            .nets
-            .global
-            .forward(&Tensor::from_vec(g_in, (1, t, 61), dev)?)?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
-        let mut state = session.motion.clone();
-        Ok((0..t)
-            .map(|k| {
-                let parts = Decoded {
-                    upper: &up[k * 78..(k + 1) * 78],
-                    hands: &hd[k * 180..(k + 1) * 180],
-                    lower: &lo[k * 61..(k + 1) * 61],
-                    face: &face[k * 106..(k + 1) * 106],
-                    global: &g[k * 61..(k + 1) * 61],
-                };
-                state.frame(k as u64, &parts, cfg.intensity)
-            })
-            .collect())
-    }
-}
-
-/// Mutable references to one part of the state of the sessions `idx` (ascending), in order.
-fn select<'a, 'm: 'a, T: 'a>(
-    sessions: &'a mut [&mut StreamSession<'m>],
+/// The causal VQ decoders and the global-motion autoencoder of one step for the sessions
+/// `idx`, from their part latents (face, upper, hands, lower): the decoded face, upper, hands
+/// and lower vectors and the global-motion output, `[n * width]` each.
+fn decode_step(
+    model: &StreamModel,
+    sessions: &mut [&mut StreamSession],
     idx: &[usize],
-    part: impl Fn(&'a mut StreamSession<'m>) -> &'a mut T,
-) -> Vec<&'a mut T> {
-    sessions
-        .iter_mut()
-        .enumerate()
-        .filter(|(i, _)| idx.contains(i))
-        .map(|(_, s)| part(s))
-        .collect()
+    latents: &[Vec<f32>; 4],
+) -> Result<[Vec<f32>; 5]> {
+    let n = idx.len();
+    let [face_z, up_z, hd_z, lo_z] = latents;
+    let decode = |vq: &VqVae,
+                  z: &[f32],
+                  part: usize,
+                  sessions: &mut [&mut StreamSession]|
+     -> Result<Vec<f32>> {
+        let mut st = select(sessions, idx, |s| &mut s.decoders[part]);
+        Ok(vq.decoder().step_multi(z, &mut st)?)
+    };
+    let face = decode(&model.nets.face, face_z, 0, sessions)?;
+    let up = decode(&model.nets.upper, up_z, 1, sessions)?;
+    let hd = decode(&model.nets.hands, hd_z, 2, sessions)?;
+    let lo = decode(&model.nets.lower, lo_z, 3, sessions)?;
+
+    // Global motion: re-orthonormalised leg 6D, zero translation, decoded contacts.
+    let mut g_in = Vec::with_capacity(n * 61);
+    for k in 0..n {
+        global_input_row(&lo[k * 61..(k + 1) * 61], &mut g_in);
+    }
+    let mut ge = select(sessions, idx, |s| &mut s.global_encoder);
+    let g_lat = model.nets.global.encoder().step_multi(&g_in, &mut ge)?;
+    let mut gd = select(sessions, idx, |s| &mut s.global_decoder);
+    let g_out = model.nets.global.decoder().step_multi(&g_lat, &mut gd)?;
+
+    Ok([face, up, hd, lo, g_out])
 }

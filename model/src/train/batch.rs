@@ -230,7 +230,7 @@ impl Batch {
     }
 }
 
-/// The seeded pass's mask `[b, t, 337]`: 1 (learnable query) everywhere except the first
+/// The seeded pass's mask `[batch, frames, 337]`: 1 (learnable query) everywhere except the first
 /// `pre` frames (0: ground-truth seed motion).
 pub fn seed_mask(b: usize, t: usize, pre: usize, dev: &Device) -> Result<Tensor> {
     let mut m = vec![1f32; b * t * MOTION_DIMS];
@@ -241,7 +241,7 @@ pub fn seed_mask(b: usize, t: usize, pre: usize, dev: &Device) -> Result<Tensor>
     Tensor::from_vec(m, (b, t, MOTION_DIMS), dev)
 }
 
-/// The masked pass's mask `[b, t, 337]`: each element 1 with probability `ratio` (per
+/// The masked pass's mask `[batch, frames, 337]`: each element 1 with probability `ratio` (per
 /// element, not per frame, as the reference).
 pub fn random_mask(b: usize, t: usize, ratio: f64, rng: &mut Rng, dev: &Device) -> Result<Tensor> {
     let m: Vec<f32> = (0..b * t * MOTION_DIMS)
