@@ -204,26 +204,7 @@ impl Skeleton {
 
         // Shaped template v = v_template + shapedirs[:, :, :k] · betas[:k].
         let mut verts = template.data;
-        if let Some(betas) = betas.filter(|b| !b.is_empty()) {
-            if let Some(i) = betas.iter().position(|b| !b.is_finite()) {
-                return Err(ModelError::Input(format!("betas[{i}] is not finite")));
-            }
-            let dirs = npz
-                .require("shapedirs", &[Some(n_verts), Some(3), None])
-                .map_err(err)?;
-            let s = dirs.shape[2];
-            let shape_space = if s >= 300 { 300 } else { s.min(10) };
-            let k = betas.len().min(shape_space);
-            if k > 0 {
-                for (v, row) in verts.iter_mut().zip(dirs.data.chunks_exact(s)) {
-                    *v += row[..k]
-                        .iter()
-                        .zip(&betas[..k])
-                        .map(|(d, b)| d * b)
-                        .sum::<f32>();
-                }
-            }
-        }
+        shape_template(&mut npz, &mut verts, n_verts, betas, path)?;
 
         let mut rest = vec![[0f32; 3]; NUM_JOINTS];
         for (j, joint) in rest.iter_mut().enumerate() {
@@ -337,6 +318,38 @@ impl Skeleton {
         }
         Ok(out)
     }
+}
+
+/// Adds the shape blend `shapedirs[:, :, :k] · betas[:k]` to the template `verts` (no-op
+/// without betas).
+fn shape_template(
+    npz: &mut Npz,
+    verts: &mut [f32],
+    n_verts: usize,
+    betas: Option<&[f32]>,
+    path: &Path,
+) -> Result<()> {
+    if let Some(betas) = betas.filter(|b| !b.is_empty()) {
+        if let Some(i) = betas.iter().position(|b| !b.is_finite()) {
+            return Err(ModelError::Input(format!("betas[{i}] is not finite")));
+        }
+        let dirs = npz
+            .require("shapedirs", &[Some(n_verts), Some(3), None])
+            .map_err(|issue| ModelError::file(path, issue))?;
+        let s = dirs.shape[2];
+        let shape_space = if s >= 300 { 300 } else { s.min(10) };
+        let k = betas.len().min(shape_space);
+        if k > 0 {
+            for (v, row) in verts.iter_mut().zip(dirs.data.chunks_exact(s)) {
+                *v += row[..k]
+                    .iter()
+                    .zip(&betas[..k])
+                    .map(|(d, b)| d * b)
+                    .sum::<f32>();
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Foot-contact labels (REFERENCE §1.7) of joints (7, 8, 10, 11) = left ankle, right ankle,

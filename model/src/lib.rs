@@ -7,23 +7,30 @@
 //! * [`error`]: [`ModelError`], the crate's error type.
 //! * `kernels` (private): the matrix-product kernels behind a safe, extent-checked API.
 //! * [`nn`]: Linear, LayerNorm, Embedding, Conv1d (+ folded BatchNorm), activations.
-//! * [`mamba`]: the Mamba1 mixer with carried [`mamba::MambaState`], blocks, `MambaScan`, `MambaModel`.
+//! * [`mamba`]: the Mamba1 mixer with carried [`mamba::MambaState`], blocks, `MambaScan`,
+//!   `MambaModel`.
 //! * [`transformer`]: PyTorch-equivalent attention layers, KV caches, positional encoding, `Mlp`.
-//! * [`audio`]: `BasicBlock` / `WavEncoder`, the stream `FrameEncoder` and the audio feature channels.
+//! * [`audio`]: `BasicBlock` / `WavEncoder`, the stream `FrameEncoder` and the audio feature
+//!   channels.
 //! * [`vq`]: the per-part VQ-VAEs and the global-motion VAE.
-//! * [`generator`]: the MambaTalk generator (fusion, speakers, GlobalScan, LocalScan, streaming step).
-//! * [`config`]: [`config::ModelConfig`], the whole-model configuration (official and stream presets).
+//! * [`generator`]: the MambaTalk generator (fusion, speakers, GlobalScan, LocalScan, streaming
+//!   step).
+//! * [`config`]: [`config::ModelConfig`], the whole-model configuration (official and stream
+//!   presets).
 //! * [`networks`]: the six networks of a configuration, built once for both inference paths.
 //! * [`rotation`], [`skeleton`]: rotation conversions, SMPL-X joints, part masks, vector layouts.
 //! * [`motion`]: output frames, clips, seeds, translation integration, pose assembly.
-//! * [`kinematics`]: SMPL-X forward kinematics (built-in rest skeleton or a model file) and foot contacts.
-//! * [`quality`]: motion-quality figures against the audio (body speed, jaw-voice correlation, face motion).
+//! * [`kinematics`]: SMPL-X forward kinematics (built-in rest skeleton or a model file) and foot
+//!   contacts.
+//! * [`quality`]: motion-quality figures against the audio (body speed, jaw-voice correlation, face
+//!   motion).
 //! * [`rng`]: the seeded SplitMix64 generator of training and of the streaming sampler.
 //! * [`data`]: the BEAT2 dataset reader (npz, WAV, TextGrid, vocabulary, windows, part vectors).
 //! * [`pipeline`]: official windowed inference from audio features to SMPL-X motion.
 //! * [`stream`]: the causal front-end, the stream model and its incremental, batched sessions.
 //! * [`weights`]: safetensors / PyTorch checkpoint loading with strict name and shape checks.
-//! * `train` (feature `train`): training maths: losses, batches, seeded init, Adam with saveable state.
+//! * `train` (feature `train`): training maths: losses, batches, seeded init, Adam with saveable
+//!   state.
 //! * `fixture` (feature `fixtures`): official-reference fixtures and the checks that run on them.
 //!
 //! ## Shape vocabulary of the doc comments

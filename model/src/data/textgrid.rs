@@ -137,49 +137,7 @@ impl TextGrid {
         };
         let mut tiers = Vec::with_capacity(n_tiers.min(64));
         for _ in 0..n_tiers {
-            let class = p.string("a tier class")?;
-            let kind = match class.as_str() {
-                "IntervalTier" => TierKind::Interval,
-                "TextTier" => TierKind::Point,
-                other => return Err(p.error_prev(format!("unknown tier class \"{other}\""))),
-            };
-            let name = p.string("a tier name")?;
-            let (t_min, t_max) = (p.number("tier xmin")?, p.number("tier xmax")?);
-            let n = p.count("the number of intervals")?;
-            let mut intervals = Vec::with_capacity(n.min(1 << 16));
-            for _ in 0..n {
-                let interval = match kind {
-                    TierKind::Interval => {
-                        let (a, b) = (p.number("interval xmin")?, p.number("interval xmax")?);
-                        if b < a {
-                            return Err(p.error_prev(format!(
-                                "interval ends ({b}) before it starts ({a})"
-                            )));
-                        }
-                        Interval {
-                            xmin: a,
-                            xmax: b,
-                            text: p.string("interval text")?,
-                        }
-                    }
-                    TierKind::Point => {
-                        let t = p.number("point time")?;
-                        Interval {
-                            xmin: t,
-                            xmax: t,
-                            text: p.string("point mark")?,
-                        }
-                    }
-                };
-                intervals.push(interval);
-            }
-            tiers.push(Tier {
-                name,
-                kind,
-                xmin: t_min,
-                xmax: t_max,
-                intervals,
-            });
+            tiers.push(parse_tier(&mut p)?);
         }
         if let Some(t) = p.next() {
             return Err(ParseError {
@@ -189,6 +147,51 @@ impl TextGrid {
         }
         Ok(TextGrid { xmin, xmax, tiers })
     }
+}
+
+/// One tier: its class, name, time range and intervals (or points).
+fn parse_tier(p: &mut Parser) -> std::result::Result<Tier, ParseError> {
+    let class = p.string("a tier class")?;
+    let kind = match class.as_str() {
+        "IntervalTier" => TierKind::Interval,
+        "TextTier" => TierKind::Point,
+        other => return Err(p.error_prev(format!("unknown tier class \"{other}\""))),
+    };
+    let name = p.string("a tier name")?;
+    let (t_min, t_max) = (p.number("tier xmin")?, p.number("tier xmax")?);
+    let n = p.count("the number of intervals")?;
+    let mut intervals = Vec::with_capacity(n.min(1 << 16));
+    for _ in 0..n {
+        let interval = match kind {
+            TierKind::Interval => {
+                let (a, b) = (p.number("interval xmin")?, p.number("interval xmax")?);
+                if b < a {
+                    return Err(p.error_prev(format!("interval ends ({b}) before it starts ({a})")));
+                }
+                Interval {
+                    xmin: a,
+                    xmax: b,
+                    text: p.string("interval text")?,
+                }
+            }
+            TierKind::Point => {
+                let t = p.number("point time")?;
+                Interval {
+                    xmin: t,
+                    xmax: t,
+                    text: p.string("point mark")?,
+                }
+            }
+        };
+        intervals.push(interval);
+    }
+    Ok(Tier {
+        name,
+        kind,
+        xmin: t_min,
+        xmax: t_max,
+        intervals,
+    })
 }
 
 /// Decodes UTF-8 / UTF-16 (BOM or zero-byte detection) into a string without BOM.
@@ -244,6 +247,40 @@ struct Token {
     line: usize,
 }
 
+/// The rest of a quoted string (its opening `"` consumed; `""` is a quote), counting lines.
+fn quoted(
+    chars: &mut std::iter::Peekable<std::str::Chars>,
+    line: &mut usize,
+) -> std::result::Result<Token, ParseError> {
+    let start = *line;
+    let mut s = String::new();
+    loop {
+        match chars.next() {
+            Some('"') if chars.peek() == Some(&'"') => {
+                chars.next();
+                s.push('"');
+            }
+            Some('"') => break,
+            Some(ch) => {
+                if ch == '\n' {
+                    *line += 1;
+                }
+                s.push(ch);
+            }
+            None => {
+                return Err(ParseError {
+                    line: start,
+                    reason: "unterminated string".into(),
+                });
+            }
+        }
+    }
+    Ok(Token {
+        value: Value::Str(s),
+        line: start,
+    })
+}
+
 /// Splits the text into values, skipping labels, `[...]` groups and `!` comments.
 fn tokenize(text: &str) -> std::result::Result<Vec<Token>, ParseError> {
     let mut tokens = Vec::new();
@@ -259,34 +296,8 @@ fn tokenize(text: &str) -> std::result::Result<Vec<Token>, ParseError> {
                 chars.next();
             }
             '"' => {
-                let start = line;
                 chars.next();
-                let mut s = String::new();
-                loop {
-                    match chars.next() {
-                        Some('"') if chars.peek() == Some(&'"') => {
-                            chars.next();
-                            s.push('"');
-                        }
-                        Some('"') => break,
-                        Some(ch) => {
-                            if ch == '\n' {
-                                line += 1;
-                            }
-                            s.push(ch);
-                        }
-                        None => {
-                            return Err(ParseError {
-                                line: start,
-                                reason: "unterminated string".into(),
-                            });
-                        }
-                    }
-                }
-                tokens.push(Token {
-                    value: Value::Str(s),
-                    line: start,
-                });
+                tokens.push(quoted(&mut chars, &mut line)?);
             }
             '[' => {
                 // Array indices such as `item [1]:` or `intervals [12]:`.

@@ -60,16 +60,7 @@ impl Augment {
         let frames = rows.len() / dims;
         // 1. Warp: for each band, the fractional band its content comes from.
         let alpha = rng.range(1.0 - self.warp, 1.0 + self.warp);
-        let centres = cfg.band_centres();
-        let (lo, hi) = (hz_to_mel(cfg.f_min), hz_to_mel(cfg.f_max));
-        let source: Vec<f64> = centres
-            .iter()
-            .map(|&f| {
-                let mel = hz_to_mel((f as f64 / alpha) as f32);
-                let x = (mel - lo) / (hi - lo) * (m + 1) as f32 - 1.0;
-                (x as f64).clamp(0.0, (m - 1) as f64)
-            })
-            .collect();
+        let source = warp_sources(cfg, alpha);
         // 2. Colour: tilt plus two ripples, in natural-log power units per band.
         let tilt = rng.range(-self.tilt_db, self.tilt_db) * ln_db;
         let mut colour: Vec<f64> = (0..m)
@@ -108,20 +99,7 @@ impl Augment {
         }
         // 3. Noise floor relative to the window's mean level of each band and of the energy.
         if noisy {
-            for j in 0..=m {
-                let mean = (0..frames).map(|t| rows[t * dims + j] as f64).sum::<f64>()
-                    / frames.max(1) as f64;
-                let colour = if j < m {
-                    noise_tilt * (j as f64 / (m.max(2) - 1) as f64 - 0.5)
-                } else {
-                    0.0
-                };
-                let floor = mean - snr + colour;
-                for t in 0..frames {
-                    let v = &mut rows[t * dims + j];
-                    *v = log_add(*v as f64, floor) as f32;
-                }
-            }
+            add_noise_floor(rows, dims, m, snr, noise_tilt);
         }
         // 4. Gain residual.
         let peak = (gain / 2.0).exp();
@@ -152,6 +130,41 @@ impl Augment {
             let mut p = path.to_vec();
             p.push(i as u64);
             self.window(w, cfg, &mut Rng::derive(seed, &p));
+        }
+    }
+}
+
+/// For each mel band, the fractional band its content comes from under a frequency warp by
+/// `alpha`.
+fn warp_sources(cfg: &FrontEndConfig, alpha: f64) -> Vec<f64> {
+    let m = cfg.n_mels;
+    let (lo, hi) = (hz_to_mel(cfg.f_min), hz_to_mel(cfg.f_max));
+    cfg.band_centres()
+        .iter()
+        .map(|&f| {
+            let mel = hz_to_mel((f as f64 / alpha) as f32);
+            let x = (mel - lo) / (hi - lo) * (m + 1) as f32 - 1.0;
+            (x as f64).clamp(0.0, (m - 1) as f64)
+        })
+        .collect()
+}
+
+/// Adds a noise floor `snr` (natural-log power) below the window's mean level of each of the
+/// `m` bands (tilted by `noise_tilt`) and of the energy channel `m`; `rows` is `[T, dims]`.
+fn add_noise_floor(rows: &mut [f32], dims: usize, m: usize, snr: f64, noise_tilt: f64) {
+    let frames = rows.len() / dims;
+    for j in 0..=m {
+        let mean =
+            (0..frames).map(|t| rows[t * dims + j] as f64).sum::<f64>() / frames.max(1) as f64;
+        let colour = if j < m {
+            noise_tilt * (j as f64 / (m.max(2) - 1) as f64 - 0.5)
+        } else {
+            0.0
+        };
+        let floor = mean - snr + colour;
+        for t in 0..frames {
+            let v = &mut rows[t * dims + j];
+            *v = log_add(*v as f64, floor) as f32;
         }
     }
 }

@@ -87,16 +87,7 @@ fn rule(name: &str, shape: &[usize], shapes: &BTreeMap<String, Vec<usize>>) -> O
         };
     }
     if VQ_NETWORKS.contains(&net) {
-        return match (leaf, shape.len()) {
-            ("weight", 2) if parent.ends_with("quantizer.embedding") => {
-                Some(Rule::Uniform(1.0 / shape[0] as f64))
-            }
-            ("weight", 3) => Some(Rule::Normal(
-                (2.0 / ((shape[0] + shape[1]) * shape[2]) as f64).sqrt(),
-            )),
-            ("bias", 1) => Some(Rule::Const(0.0)),
-            _ => None,
-        };
+        return vq_rule(parent, leaf, shape);
     }
     if leaf == "weight" && shape.len() == 2 && EMBEDDINGS.contains(&segments[segments.len() - 2]) {
         return Some(Rule::Normal(1.0));
@@ -118,13 +109,7 @@ fn rule(name: &str, shape: &[usize], shapes: &BTreeMap<String, Vec<usize>>) -> O
         ("weight", 2, _)
             if scan.is_some() && (parent.ends_with("out_proj") || parent.ends_with("fc2")) =>
         {
-            let scan_prefix = segments[..=scan.unwrap_or(0)].join(".");
-            let layers: BTreeSet<&str> = shapes
-                .keys()
-                .filter_map(|k| k.strip_prefix(&format!("{scan_prefix}.layers.")))
-                .filter_map(|rest| rest.split('.').next())
-                .collect();
-            let n_layer = layers.len().max(1) as f64;
+            let n_layer = scan_layers(shapes, &segments[..=scan.unwrap_or(0)].join("."));
             Some(Rule::Uniform(
                 1.0 / fan_in(shape).sqrt() / (2.0 * n_layer).sqrt(),
             ))
@@ -133,6 +118,30 @@ fn rule(name: &str, shape: &[usize], shapes: &BTreeMap<String, Vec<usize>>) -> O
         ("bias", 1, Some(2 | 3)) => sibling_weight.map(|w| Rule::Uniform(1.0 / fan_in(w).sqrt())),
         _ => None,
     }
+}
+
+/// The VQ-VAE rules: codebook `U(-1/K, 1/K)`, conv weights xavier-normal, biases 0.
+fn vq_rule(parent: &str, leaf: &str, shape: &[usize]) -> Option<Rule> {
+    match (leaf, shape.len()) {
+        ("weight", 2) if parent.ends_with("quantizer.embedding") => {
+            Some(Rule::Uniform(1.0 / shape[0] as f64))
+        }
+        ("weight", 3) => Some(Rule::Normal(
+            (2.0 / ((shape[0] + shape[1]) * shape[2]) as f64).sqrt(),
+        )),
+        ("bias", 1) => Some(Rule::Const(0.0)),
+        _ => None,
+    }
+}
+
+/// Number of blocks (at least 1) of the Mamba scan whose variables start with `scan_prefix`.
+fn scan_layers(shapes: &BTreeMap<String, Vec<usize>>, scan_prefix: &str) -> f64 {
+    let layers: BTreeSet<&str> = shapes
+        .keys()
+        .filter_map(|k| k.strip_prefix(&format!("{scan_prefix}.layers.")))
+        .filter_map(|rest| rest.split('.').next())
+        .collect();
+    layers.len().max(1) as f64
 }
 
 fn draw(rule: Rule, shape: &[usize], rng: &mut Rng) -> Vec<f32> {
