@@ -18,7 +18,6 @@
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::nn::{LayerNorm, Linear, with_f32};
@@ -26,12 +25,11 @@ use crate::transformer::{AttentionSpan, KvCache, TransformerEncoderLayer};
 
 mod blocks;
 mod diff;
-mod scan;
 #[cfg(test)]
 mod tests;
 
+use crate::kernels::scan::*;
 pub use blocks::{GatedMlp, MambaBlock, MambaModel, MambaScan};
-use scan::*;
 
 /// LayerNorm epsilon of every Mamba block.
 pub const NORM_EPS: f64 = 1e-5;

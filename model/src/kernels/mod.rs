@@ -7,12 +7,14 @@
 //! caller outside this module writes `unsafe`.
 //!
 //! Below it: gemm's kernels, split into one single-threaded block per rayon thread, and
-//! [`small`], the few-row kernels of the batched streaming steps.
+//! [`small`], the few-row kernels of the batched streaming steps. [`scan`] holds the Mamba
+//! mixer's depthwise conv and selective scan.
 
 use std::sync::OnceLock;
 
 use candle_core::Result;
 
+pub(crate) mod scan;
 mod small;
 
 pub(crate) use small::HalfWeight;

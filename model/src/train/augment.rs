@@ -53,7 +53,7 @@ impl Augment {
     pub fn window(&self, rows: &mut [f32], cfg: &FrontEndConfig, rng: &mut Rng) {
         let dims = cfg.dims();
         let m = cfg.n_mels;
-        if dims == 0 || rows.len() % dims != 0 || rng.uniform_f64() >= self.prob {
+        if dims == 0 || !rows.len().is_multiple_of(dims) || rng.uniform_f64() >= self.prob {
             return;
         }
         let ln_db = std::f64::consts::LN_10 / 10.0;
@@ -122,7 +122,7 @@ impl Augment {
         seed: u64,
         path: &[u64],
     ) {
-        if windows == 0 || features.len() % windows != 0 {
+        if windows == 0 || !features.len().is_multiple_of(windows) {
             return;
         }
         let per = features.len() / windows;

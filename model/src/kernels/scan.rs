@@ -1,13 +1,13 @@
-//! The mixer's kernels on raw memory: the causal depthwise conv with SiLU and the selective
-//! scan (AVX-512 / AVX2 where available), and the fast scalar functions they use.
+//! The Mamba mixer's kernels on raw memory: the causal depthwise conv with SiLU and the
+//! selective scan (AVX-512 / AVX2 where available), and the fast scalar functions they use.
 
-use super::*;
+use rayon::prelude::*;
 
 /// Causal depthwise conv + SiLU over the x-half of `xz [batch, frames, 2 di]` with tap-major weights
 /// `w [k, di]`, continuing `conv_state [b, di, k]`; returns `u [batch, frames, di]` and leaves the last
 /// `k` inputs in `conv_state`.
 #[allow(clippy::too_many_arguments)]
-pub(super) fn causal_conv_silu(
+pub(crate) fn causal_conv_silu(
     xz: &[f32],
     b: usize,
     t: usize,
@@ -63,20 +63,20 @@ pub(super) fn causal_conv_silu(
     u
 }
 
-pub(super) struct ScanIo<'a> {
+pub(crate) struct ScanIo<'a> {
     /// `[batch, frames, di]` conv output after SiLU
-    pub(super) u: &'a [f32],
+    pub(crate) u: &'a [f32],
     /// `[batch, frames, di]` dt_proj output (bias included), before softplus
-    pub(super) dt: &'a [f32],
+    pub(crate) dt: &'a [f32],
     /// `[batch, frames, r + 2n]` x_proj output: `[dt_low | B | C]`
-    pub(super) xd: &'a [f32],
+    pub(crate) xd: &'a [f32],
     /// `[batch, frames, 2 di]` in_proj output; the gate z is the second half
-    pub(super) xz: &'a [f32],
-    pub(super) batch: usize,
-    pub(super) frames: usize,
-    pub(super) d_inner: usize,
-    pub(super) d_state: usize,
-    pub(super) dt_rank: usize,
+    pub(crate) xz: &'a [f32],
+    pub(crate) batch: usize,
+    pub(crate) frames: usize,
+    pub(crate) d_inner: usize,
+    pub(crate) d_state: usize,
+    pub(crate) dt_rank: usize,
 }
 
 /// Channels per parallel task of the scan (and per tile of the SSM state).
@@ -86,7 +86,7 @@ const SCAN_BLOCK: usize = 64;
 const LANES: usize = 16;
 
 /// One sequence's tiled state -> `[d_inner, d_state]`.
-pub(super) fn tiled_to_standard(tiled: &[f32], di: usize, n: usize) -> Vec<f32> {
+pub(crate) fn tiled_to_standard(tiled: &[f32], di: usize, n: usize) -> Vec<f32> {
     let mut out = vec![0f32; di * n];
     for (blk, tile) in tiled.chunks(SCAN_BLOCK * n).enumerate() {
         let w = tile.len() / n;
@@ -100,7 +100,7 @@ pub(super) fn tiled_to_standard(tiled: &[f32], di: usize, n: usize) -> Vec<f32> 
 }
 
 /// `[d_inner, d_state]` -> one sequence's tiled state.
-pub(super) fn standard_to_tiled(standard: &[f32], di: usize, n: usize) -> Vec<f32> {
+pub(crate) fn standard_to_tiled(standard: &[f32], di: usize, n: usize) -> Vec<f32> {
     let mut out = vec![0f32; di * n];
     for (blk, tile) in out.chunks_mut(SCAN_BLOCK * n).enumerate() {
         let w = tile.len() / n;
@@ -116,7 +116,7 @@ pub(super) fn standard_to_tiled(standard: &[f32], di: usize, n: usize) -> Vec<f3
 /// Selective scan with softplus on dt, `D` skip and `silu(z)` gating; `ssm[b]` (`[di, n]`)
 /// is sequence `b`'s state before the chunk on entry and after it on return.
 /// Returns `y [batch, frames, di]`.
-pub(super) fn selective_scan(
+pub(crate) fn selective_scan(
     io: &ScanIo,
     a_t: &[f32],
     d_skip: &[f32],
@@ -157,7 +157,7 @@ pub(super) fn selective_scan(
 /// The loops run over channels innermost (state held as `[n, width]`), so they vectorise
 /// with no reduction inside a vector; the sum over the state index keeps the reference order.
 #[inline(always)]
-pub(super) fn scan_block(
+pub(crate) fn scan_block(
     io: &ScanIo,
     a_t: &[f32],
     d_skip: &[f32],
@@ -228,7 +228,7 @@ pub(super) fn scan_block(
 }
 
 /// [`scan_block`] compiled for the widest vector unit the CPU has.
-pub(super) fn scan_block_dispatch(
+pub(crate) fn scan_block_dispatch(
     io: &ScanIo,
     a: &[f32],
     d_skip: &[f32],
@@ -295,20 +295,20 @@ pub(crate) fn fast_exp(x: f32) -> f32 {
 }
 
 #[inline(always)]
-pub(super) fn silu(x: f32) -> f32 {
+pub(crate) fn silu(x: f32) -> f32 {
     x / (1.0 + fast_exp(-x))
 }
 
 /// PyTorch's softplus (beta 1, threshold 20) as `max(x, 0) + log1p(exp(-|x|))`, which equals
 /// `x` in f32 above 20 and vectorises (no branch).
 #[inline(always)]
-pub(super) fn softplus(x: f32) -> f32 {
+pub(crate) fn softplus(x: f32) -> f32 {
     x.max(0.0) + fast_log1p(fast_exp(-x.abs()))
 }
 
 /// `ln(1 + y)` for `y` in `[0, 1]` to ~1e-8: `2 atanh(s)` with `s = y / (2 + y) <= 1/3`.
 #[inline(always)]
-pub(super) fn fast_log1p(y: f32) -> f32 {
+pub(crate) fn fast_log1p(y: f32) -> f32 {
     let s = y / (2.0 + y);
     let s2 = s * s;
     let p = 1.0
