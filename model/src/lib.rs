@@ -5,7 +5,8 @@
 //! ## Modules, from the leaves up
 //!
 //! * [`error`]: [`ModelError`], the crate's error type.
-//! * `kernels` (private): the matrix-product kernels behind a safe, extent-checked API.
+//! * `kernels` (private): the matrix-product kernels behind a safe, extent-checked API, and the
+//!   Mamba conv and scan kernels; all of the crate's `unsafe` code.
 //! * [`nn`]: Linear, LayerNorm, Embedding, Conv1d (+ folded BatchNorm), activations.
 //! * [`mamba`]: the Mamba1 mixer with carried [`mamba::MambaState`], blocks, `MambaScan`,
 //!   `MambaModel`.
