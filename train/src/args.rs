@@ -75,7 +75,7 @@ pub struct Args {
     /// BEAT2-layout dataset root (smplxflame_30/, wave16k/, optional train_test_split.csv).
     #[arg(long)]
     pub data: PathBuf,
-    /// StreamModelConfig JSON (default: StreamModelConfig::default_stream()).
+    /// ModelConfig JSON (default: ModelConfig::default_stream()).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Output directory (checkpoints, state, history).

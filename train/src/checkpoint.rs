@@ -6,7 +6,8 @@ use std::path::Path;
 use anyhow::{Context, Result, bail};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use mambatalk_model::stream::session::{StreamModel, StreamModelConfig};
+use mambatalk_model::config::ModelConfig;
+use mambatalk_model::stream::session::StreamModel;
 use mambatalk_model::train::VqNets;
 use mambatalk_model::train::optim::Adam;
 use serde::{Deserialize, Serialize};
@@ -58,7 +59,7 @@ pub(crate) struct Nets {
     pub(crate) vq: VqNets,
 }
 
-pub(crate) fn build(cfg: &StreamModelConfig, varmap: &VarMap, dev: &Device) -> Result<Nets> {
+pub(crate) fn build(cfg: &ModelConfig, varmap: &VarMap, dev: &Device) -> Result<Nets> {
     let vb = VarBuilder::from_varmap(varmap, DType::F32, dev);
     let model = StreamModel::from_var_builder(cfg.clone(), vb.clone())?;
     let vq = VqNets::new(cfg, vb)?;
@@ -108,7 +109,7 @@ pub(crate) fn set_vars(
 /// and its config beside them, after checking that the model builds from the result.
 pub fn export(args: &ExportArgs) -> Result<u64> {
     let src = args.out.join(MODEL_FILE);
-    let mut cfg = StreamModelConfig::read_sidecar(&src)?;
+    let mut cfg = ModelConfig::read_sidecar(&src)?;
     if let Some(a) = args.smoothing {
         if !(0.0..1.0).contains(&a) {
             bail!("--smoothing {a} must be within 0..1");
@@ -130,7 +131,7 @@ pub fn export(args: &ExportArgs) -> Result<u64> {
     }
     candle_core::safetensors::save(&converted, &args.to)?;
     std::fs::write(
-        StreamModelConfig::sidecar_path(&args.to),
+        ModelConfig::sidecar_path(&args.to),
         serde_json::to_string_pretty(&cfg)?,
     )?;
     // The server's loader must accept it.
@@ -149,15 +150,14 @@ pub(crate) fn write_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>)
 pub(crate) fn save_checkpoint(
     out: &Path,
     varmap: &VarMap,
-    cfg: &StreamModelConfig,
+    cfg: &ModelConfig,
     adam: &Adam,
     state: &State,
 ) -> Result<()> {
     write_atomic(&out.join(MODEL_FILE), |p| Ok(varmap.save(p)?))?;
-    write_atomic(
-        &StreamModelConfig::sidecar_path(&out.join(MODEL_FILE)),
-        |p| Ok(std::fs::write(p, serde_json::to_string_pretty(cfg)?)?),
-    )?;
+    write_atomic(&ModelConfig::sidecar_path(&out.join(MODEL_FILE)), |p| {
+        Ok(std::fs::write(p, serde_json::to_string_pretty(cfg)?)?)
+    })?;
     write_atomic(&out.join(OPTIMIZER_FILE), |p| Ok(adam.save(p)?))?;
     write_atomic(&out.join(STATE_FILE), |p| {
         Ok(std::fs::write(p, serde_json::to_string_pretty(state)?)?)

@@ -6,9 +6,9 @@ use std::ops::Range;
 
 use anyhow::{Context, Result, bail};
 use candle_core::Tensor;
+use mambatalk_model::config::ModelConfig;
 use mambatalk_model::data::beat2::{Beat2, LoadOptions, Split};
 use mambatalk_model::stream::frontend::FrontEnd;
-use mambatalk_model::stream::session::StreamModelConfig;
 use mambatalk_model::train::batch::{Clip, Rng, WindowRef, window_starts};
 
 use crate::RNG_AUGMENT;
@@ -291,7 +291,7 @@ pub(crate) fn drop_words(words: &Tensor, unk: f64, none: f64, rng: &mut Rng) -> 
 pub(crate) fn augment_audio(
     audio: &Tensor,
     args: &Args,
-    cfg: &StreamModelConfig,
+    cfg: &ModelConfig,
     step: usize,
 ) -> Result<Tensor> {
     let front = cfg

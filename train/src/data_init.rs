@@ -4,8 +4,8 @@
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
+use mambatalk_model::config::ModelConfig;
 use mambatalk_model::skeleton::Part;
-use mambatalk_model::stream::session::StreamModelConfig;
 use mambatalk_model::train::batch::feature_stats;
 
 use crate::data::Data;
@@ -33,7 +33,7 @@ pub(crate) fn set_feature_stats(varmap: &mut VarMap, data: &Data, dev: &Device) 
 /// the mean height and contact rate (velocities 0).
 pub(crate) fn set_decoder_biases(
     varmap: &mut VarMap,
-    cfg: &StreamModelConfig,
+    cfg: &ModelConfig,
     data: &Data,
     dev: &Device,
 ) -> Result<()> {

@@ -10,7 +10,7 @@
 //! | file | what |
 //! | --- | --- |
 //! | `model.safetensors` | every network under the stream prefixes (`generator.`, `face.`, ...): loads with `StreamModel::from_weights` |
-//! | `model.safetensors.json` | the `StreamModelConfig` |
+//! | `model.safetensors.json` | the `ModelConfig` |
 //! | `optimizer.safetensors` | Adam moments (`adam.m.<name>`, `adam.v.<name>`) and `adam.step` of the current stage |
 //! | `state.json` | stage, step, epoch, seed and the batch geometry ([`State`]) |
 //! | `history.jsonl` | one line per step: stage, step, epoch, loss, gradient norm, terms |

@@ -4,8 +4,8 @@
 use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use candle_nn::VarMap;
+use mambatalk_model::config::ModelConfig;
 use mambatalk_model::stream::frontend::FrontEnd;
-use mambatalk_model::stream::session::StreamModelConfig;
 use mambatalk_model::train::init;
 
 use crate::args::{Args, StageArg};
@@ -93,15 +93,15 @@ pub fn run(args: &Args) -> Result<Summary> {
 
 /// The model configuration: the checkpoint's when resuming or continuing it (`--config`, if
 /// given, must equal it), else `--config`, else the default stream model.
-fn model_config(args: &Args) -> Result<StreamModelConfig> {
+fn model_config(args: &Args) -> Result<ModelConfig> {
     let ckpt = args.out.join(MODEL_FILE);
-    let ckpt_cfg = StreamModelConfig::sidecar_path(&ckpt);
+    let ckpt_cfg = ModelConfig::sidecar_path(&ckpt);
     let stage2_only = args.stage == StageArg::Stage2;
     let from_ckpt = args.resume || (stage2_only && args.init_from.is_none());
     if from_ckpt && ckpt_cfg.exists() {
-        let c = StreamModelConfig::read_sidecar(&ckpt)?;
+        let c = ModelConfig::read_sidecar(&ckpt)?;
         if let Some(path) = &args.config {
-            let given: StreamModelConfig = serde_json::from_str(&std::fs::read_to_string(path)?)?;
+            let given: ModelConfig = serde_json::from_str(&std::fs::read_to_string(path)?)?;
             if given != c {
                 bail!(
                     "--config differs from the checkpoint's {}",
@@ -117,7 +117,7 @@ fn model_config(args: &Args) -> Result<StreamModelConfig> {
         )
         .with_context(|| format!("parsing {}", path.display()))
     } else {
-        Ok(StreamModelConfig::default_stream())
+        Ok(ModelConfig::default_stream())
     }
 }
 
@@ -146,7 +146,7 @@ fn check_geometry(args: &Args, state: Option<&State>, window: usize, stride: usi
 /// vocabulary in `cfg` (a resumed word model keeps its own).
 fn training_data(
     args: &Args,
-    cfg: &mut StreamModelConfig,
+    cfg: &mut ModelConfig,
     state: Option<&State>,
     (window, stride): (usize, usize),
     log: &dyn Fn(String),
@@ -188,7 +188,7 @@ fn training_data(
 fn start_weights(
     args: &Args,
     state: Option<&State>,
-    cfg: &StreamModelConfig,
+    cfg: &ModelConfig,
     data: &Data,
     varmap: &mut VarMap,
     dev: &Device,

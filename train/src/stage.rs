@@ -8,8 +8,8 @@ use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use candle_nn::VarMap;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use mambatalk_model::config::ModelConfig;
 use mambatalk_model::skeleton::Part;
-use mambatalk_model::stream::session::StreamModelConfig;
 use mambatalk_model::train::batch::{Batch, Rng, WindowRef, mask_ratio};
 use mambatalk_model::train::losses::{CodebookUsage, LossTerms};
 use mambatalk_model::train::optim::{Adam, AdamConfig, clip_grad_norm};
@@ -28,7 +28,7 @@ use crate::{RNG_MASK, RNG_ORDER, RNG_REVIVE, RNG_VAL_MASK, RNG_WORDS};
 /// Everything one stage needs.
 pub(crate) struct Ctx<'a> {
     pub(crate) args: &'a Args,
-    pub(crate) cfg: &'a StreamModelConfig,
+    pub(crate) cfg: &'a ModelConfig,
     pub(crate) dev: &'a Device,
     pub(crate) data: &'a Data,
     pub(crate) window: usize,
@@ -352,7 +352,7 @@ fn save_step(ctx: &Ctx, varmap: &VarMap, steps: usize) -> Result<()> {
     let path = dir.join(format!("step_{steps}.safetensors"));
     varmap.save(&path)?;
     std::fs::write(
-        StreamModelConfig::sidecar_path(&path),
+        ModelConfig::sidecar_path(&path),
         serde_json::to_string_pretty(ctx.cfg)?,
     )?;
     Ok(())

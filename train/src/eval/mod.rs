@@ -25,9 +25,9 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use candle_core::Device;
 use candle_nn::VarMap;
+use mambatalk_model::config::ModelConfig;
 use mambatalk_model::data::beat2::{Beat2, LoadOptions};
 use mambatalk_model::kinematics::Skeleton;
-use mambatalk_model::stream::session::StreamModelConfig;
 use serde::Serialize;
 
 use crate::checkpoint::{MODEL_FILE, build, load_into};
@@ -157,7 +157,7 @@ pub fn run_eval(args: &EvalArgs) -> Result<Report> {
         .model
         .clone()
         .unwrap_or_else(|| args.out.join(MODEL_FILE));
-    let cfg = StreamModelConfig::read_sidecar(&model_path)?;
+    let cfg = ModelConfig::read_sidecar(&model_path)?;
     let varmap = VarMap::new();
     build(&cfg, &varmap, &dev)?;
     load_into(&varmap, &model_path)?;
