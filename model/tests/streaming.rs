@@ -228,7 +228,7 @@ mod generator {
     };
     use mambatalk_model::stream::frontend::FrontEndConfig;
 
-    pub fn small_stream_config() -> GeneratorConfig {
+    pub(crate) fn small_stream_config() -> GeneratorConfig {
         GeneratorConfig {
             hidden_size: 32,
             audio_f: 32,

@@ -7,9 +7,10 @@ use mambatalk_server::config::Cli;
 
 fn main() -> anyhow::Result<()> {
     // Inference runs on dedicated 1-thread workers; keep candle's GEMM single-threaded too.
-    // SAFETY: no other thread exists yet.
     for var in ["CANDLE_NUM_THREADS", "RAYON_NUM_THREADS"] {
         if std::env::var_os(var).is_none() {
+            // SAFETY: `set_var` races only with other threads reading or writing the
+            // environment, and this is the first statement of `main`: no other thread exists.
             unsafe { std::env::set_var(var, "1") };
         }
     }

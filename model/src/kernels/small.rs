@@ -20,7 +20,7 @@ const PREFETCH: usize = 8;
 
 /// The instruction sets the kernels are written for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Isa {
+pub(super) enum Isa {
     /// AVX-512F (16 lanes).
     Avx512,
     /// AVX2 + FMA + F16C (8 lanes).
@@ -31,7 +31,7 @@ impl Isa {
     /// Most rows the kernel takes; taller products go to gemm. (Measured on an AVX-512
     /// machine: 48 rows still match gemm there; the AVX2 kernel matches gemm's AVX-512
     /// kernels up to 16 rows, and AVX2-only machines were not available to measure on.)
-    pub fn max_rows(self) -> usize {
+    pub(super) fn max_rows(self) -> usize {
         match self {
             Isa::Avx512 => 48,
             Isa::Avx2 => 16,
@@ -39,7 +39,7 @@ impl Isa {
     }
 
     /// Every kernel this CPU can run, best first.
-    pub fn available() -> Vec<Isa> {
+    pub(super) fn available() -> Vec<Isa> {
         let mut out = Vec::new();
         #[cfg(target_arch = "x86_64")]
         {
@@ -59,7 +59,7 @@ impl Isa {
     /// The kernel in use (chosen once): the best this CPU runs, unless the environment
     /// variable `MAMBATALK_FEW_ROW_KERNEL` says `avx2` (if available) or `off` (gemm for
     /// everything), for comparisons and as an escape hatch.
-    pub fn best() -> Option<Isa> {
+    pub(super) fn best() -> Option<Isa> {
         static BEST: std::sync::OnceLock<Option<Isa>> = std::sync::OnceLock::new();
         *BEST.get_or_init(|| {
             let available = Isa::available();
@@ -73,7 +73,7 @@ impl Isa {
 }
 
 /// Most rows of a product the kernel in use takes (0 without one).
-pub fn max_rows() -> usize {
+pub(super) fn max_rows() -> usize {
     Isa::best().map_or(0, Isa::max_rows)
 }
 
@@ -82,7 +82,7 @@ pub fn max_rows() -> usize {
 ///
 /// # Safety
 /// As [`super::sgemm_scaled`].
-pub unsafe fn try_run(g: &Gemm, scale: f32) -> bool {
+pub(super) unsafe fn try_run(g: &Gemm, scale: f32) -> bool {
     match Isa::best() {
         // SAFETY: forwarded; the ISA is the CPU's.
         Some(isa) => unsafe { try_run_with(isa, g, scale) },
@@ -94,7 +94,7 @@ pub unsafe fn try_run(g: &Gemm, scale: f32) -> bool {
 ///
 /// # Safety
 /// As [`super::sgemm_scaled`], and `isa` must be one of [`Isa::available`].
-pub unsafe fn try_run_with(isa: Isa, g: &Gemm, scale: f32) -> bool {
+pub(super) unsafe fn try_run_with(isa: Isa, g: &Gemm, scale: f32) -> bool {
     if g.m == 0
         || g.m > isa.max_rows()
         || g.n == 0
@@ -127,7 +127,7 @@ pub unsafe fn try_run_with(isa: Isa, g: &Gemm, scale: f32) -> bool {
 
 /// A row-major weight `[k, n]` held as f16, rows padded to a multiple of 16 columns.
 #[derive(Clone, Debug)]
-pub struct HalfWeight {
+pub(crate) struct HalfWeight {
     data: Vec<u16>,
     k: usize,
     n: usize,
@@ -137,7 +137,7 @@ pub struct HalfWeight {
 impl HalfWeight {
     /// The f16 copy of `w [k, n]` (row-major), if every value converts exactly and the CPU
     /// has a kernel; None otherwise.
-    pub fn exact(w: &[f32], k: usize, n: usize) -> Option<Self> {
+    pub(crate) fn exact(w: &[f32], k: usize, n: usize) -> Option<Self> {
         if w.len() != k * n || k == 0 || n == 0 || Isa::best().is_none() {
             return None;
         }
@@ -161,7 +161,7 @@ impl HalfWeight {
 ///
 /// # Safety
 /// `lhs` and `dst` must hold the rows described; `dst` must not overlap `lhs`.
-pub unsafe fn run_half(
+pub(super) unsafe fn run_half(
     m: usize,
     lhs: *const f32,
     lhs_rs: usize,
@@ -182,7 +182,7 @@ pub unsafe fn run_half(
 /// # Safety
 /// As [`run_half`], and `isa` must be one of [`Isa::available`].
 #[allow(clippy::too_many_arguments)]
-pub unsafe fn run_half_with(
+pub(super) unsafe fn run_half_with(
     isa: Isa,
     m: usize,
     lhs: *const f32,

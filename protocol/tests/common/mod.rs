@@ -4,10 +4,10 @@
 use mambatalk_protocol::{FrameBatch, FrameLayout, MotionFrame, NUM_EXPRESSIONS, NUM_JOINTS};
 
 /// A tiny deterministic pseudo-random generator (xorshift), values in `[-1, 1)`.
-pub struct Rng(pub u64);
+pub(crate) struct Rng(pub u64);
 
 impl Rng {
-    pub fn next_f32(&mut self) -> f32 {
+    pub(crate) fn next_f32(&mut self) -> f32 {
         self.0 ^= self.0 << 13;
         self.0 ^= self.0 >> 7;
         self.0 ^= self.0 << 17;
@@ -16,7 +16,7 @@ impl Rng {
 }
 
 /// A motion frame with varied content.
-pub fn motion_frame(rng: &mut Rng) -> MotionFrame {
+pub(crate) fn motion_frame(rng: &mut Rng) -> MotionFrame {
     let mut f = MotionFrame::default();
     for j in 0..NUM_JOINTS {
         f.pose[j] = [rng.next_f32(), rng.next_f32(), rng.next_f32()];
@@ -31,7 +31,7 @@ pub fn motion_frame(rng: &mut Rng) -> MotionFrame {
 }
 
 /// A batch of `count` varied frames starting at `first`, at 16 kHz.
-pub fn batch(layout: FrameLayout, first: u64, count: usize) -> FrameBatch {
+pub(crate) fn batch(layout: FrameLayout, first: u64, count: usize) -> FrameBatch {
     let mut rng = Rng(0x9e37_79b9_7f4a_7c15 ^ first);
     let frames: Vec<MotionFrame> = (0..count).map(|_| motion_frame(&mut rng)).collect();
     FrameBatch::from_motion(first, layout, 16_000, &frames).unwrap()

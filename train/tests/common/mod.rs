@@ -9,11 +9,11 @@ use mambatalk_model::config::ModelConfig;
 use mambatalk_model::train::small_stream_config;
 use mambatalk_train::Args;
 
-pub const ID: &str = "2_scott_0_1_1";
+pub(crate) const ID: &str = "2_scott_0_1_1";
 const SAMPLE_DIR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/data/beat2");
 
 /// A fresh temporary directory for test `name`.
-pub fn temp_dir(name: &str) -> PathBuf {
+pub(crate) fn temp_dir(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("mambatalk-train-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
@@ -29,7 +29,7 @@ fn link(from: &Path, to: &Path) {
 }
 
 /// A BEAT2-layout root under `dir` with the sample take as the only training take.
-pub fn dataset(dir: &Path) -> PathBuf {
+pub(crate) fn dataset(dir: &Path) -> PathBuf {
     let root = dir.join("beat2");
     for sub in ["smplxflame_30", "wave16k"] {
         std::fs::create_dir_all(root.join(sub)).unwrap();
@@ -56,12 +56,12 @@ pub fn dataset(dir: &Path) -> PathBuf {
 }
 
 /// The test model: generator width 32, codebooks of 32 codes.
-pub fn small_config() -> ModelConfig {
+pub(crate) fn small_config() -> ModelConfig {
     small_stream_config(32, 32)
 }
 
 /// Writes the test config as JSON under `dir`.
-pub fn config_file(dir: &Path) -> PathBuf {
+pub(crate) fn config_file(dir: &Path) -> PathBuf {
     let path = dir.join("config.json");
     std::fs::write(
         &path,
@@ -72,7 +72,7 @@ pub fn config_file(dir: &Path) -> PathBuf {
 }
 
 /// Parses a command line (without the program name).
-pub fn args(line: &[&str]) -> Args {
+pub(crate) fn args(line: &[&str]) -> Args {
     let cli = mambatalk_train::Cli::parse_from(
         std::iter::once("mambatalk-train").chain(line.iter().copied()),
     );
