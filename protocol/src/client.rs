@@ -256,50 +256,8 @@ impl Start {
         if version != u64::from(PROTOCOL_VERSION) {
             return Err(ProtocolError::UnsupportedVersion { found: version });
         }
-
-        let sample_rate = f.req_u64("sample_rate")?;
-        let sample_rate = u32::try_from(sample_rate)
-            .ok()
-            .filter(|r| (MIN_SAMPLE_RATE..=MAX_SAMPLE_RATE).contains(r))
-            .ok_or(ProtocolError::UnsupportedSampleRate { found: sample_rate })?;
-        let channels = f.opt_u64("channels")?.unwrap_or(1);
-        let channels = u16::try_from(channels)
-            .ok()
-            .filter(|c| (1..=MAX_CHANNELS).contains(c))
-            .ok_or(ProtocolError::BadChannels { found: channels })?;
-        let encoding = match f.opt_str("encoding")? {
-            Some(name) => name.parse::<AudioEncoding>()?,
-            None => AudioEncoding::default(),
-        };
-
-        let rotation = match f.opt_str("rotation")? {
-            Some(name) => name
-                .parse::<RotationFormat>()
-                .map_err(|e| f.bad("rotation", e.to_string()))?,
-            None => RotationFormat::default(),
-        };
-        if let Some(order) = f.opt_str("quaternion_order")?
-            && order != QUATERNION_ORDER
-        {
-            return Err(f.bad(
-                "quaternion_order",
-                format!("only {QUATERNION_ORDER:?} is supported, got {order:?}"),
-            ));
-        }
-        let format = match f.opt_str("format")? {
-            Some(name) => name.parse::<OutputFormat>()?,
-            None => OutputFormat::default(),
-        };
-        let mut channel_set = ChannelSet::default();
-        for group in ChannelGroup::ALL {
-            if let Some(on) = f.opt_bool(group.name())? {
-                channel_set.set(group, on);
-            }
-        }
-        if channel_set.is_empty() {
-            return Err(no_channel_group());
-        }
-
+        let audio = parse_audio_format(f)?;
+        let output = parse_output(f)?;
         let speaker = Speaker::parse(f, "speaker")?;
         let intensity = parse_intensity(f, "intensity")?;
         let token = f.opt_str("token")?.map(str::to_owned);
@@ -322,18 +280,9 @@ impl Start {
                 })
             }
         };
-
         Ok(Start {
-            audio: AudioFormat {
-                sample_rate,
-                channels,
-                encoding,
-            },
-            output: OutputOptions {
-                format,
-                rotation,
-                channels: channel_set,
-            },
+            audio,
+            output,
             speaker,
             intensity,
             token,
@@ -341,6 +290,66 @@ impl Start {
             resume,
         })
     }
+}
+
+/// `sample_rate`, `channels` and `encoding` of a `start` message.
+fn parse_audio_format(f: &Fields<'_>) -> Result<AudioFormat, ProtocolError> {
+    let sample_rate = f.req_u64("sample_rate")?;
+    let sample_rate = u32::try_from(sample_rate)
+        .ok()
+        .filter(|r| (MIN_SAMPLE_RATE..=MAX_SAMPLE_RATE).contains(r))
+        .ok_or(ProtocolError::UnsupportedSampleRate { found: sample_rate })?;
+    let channels = f.opt_u64("channels")?.unwrap_or(1);
+    let channels = u16::try_from(channels)
+        .ok()
+        .filter(|c| (1..=MAX_CHANNELS).contains(c))
+        .ok_or(ProtocolError::BadChannels { found: channels })?;
+    let encoding = match f.opt_str("encoding")? {
+        Some(name) => name.parse::<AudioEncoding>()?,
+        None => AudioEncoding::default(),
+    };
+    Ok(AudioFormat {
+        sample_rate,
+        channels,
+        encoding,
+    })
+}
+
+/// `rotation`, `quaternion_order`, `format` and the channel-group switches of a `start`
+/// message.
+fn parse_output(f: &Fields<'_>) -> Result<OutputOptions, ProtocolError> {
+    let rotation = match f.opt_str("rotation")? {
+        Some(name) => name
+            .parse::<RotationFormat>()
+            .map_err(|e| f.bad("rotation", e.to_string()))?,
+        None => RotationFormat::default(),
+    };
+    if let Some(order) = f.opt_str("quaternion_order")?
+        && order != QUATERNION_ORDER
+    {
+        return Err(f.bad(
+            "quaternion_order",
+            format!("only {QUATERNION_ORDER:?} is supported, got {order:?}"),
+        ));
+    }
+    let format = match f.opt_str("format")? {
+        Some(name) => name.parse::<OutputFormat>()?,
+        None => OutputFormat::default(),
+    };
+    let mut channel_set = ChannelSet::default();
+    for group in ChannelGroup::ALL {
+        if let Some(on) = f.opt_bool(group.name())? {
+            channel_set.set(group, on);
+        }
+    }
+    if channel_set.is_empty() {
+        return Err(no_channel_group());
+    }
+    Ok(OutputOptions {
+        format,
+        rotation,
+        channels: channel_set,
+    })
 }
 
 fn no_channel_group() -> ProtocolError {
