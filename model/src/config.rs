@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
 use crate::generator::GeneratorConfig;
+use crate::skeleton::Part;
 use crate::vq::VqConfig;
 
 /// The generator, the four part VQ-VAEs and the global-motion autoencoder.
@@ -78,13 +79,13 @@ impl ModelConfig {
             causal,
         };
         Self {
-            face: vq(2, 106, k),
-            upper: vq(2, 78, k),
-            hands: vq(2, 180, k),
-            lower: vq(4, 61, k),
+            face: vq(2, Part::Face.vq_dims(), k),
+            upper: vq(2, Part::Upper.vq_dims(), k),
+            hands: vq(2, Part::Hands.vq_dims(), k),
+            lower: vq(4, Part::Lower.vq_dims(), k),
             global: VqConfig {
                 beta: 0.0,
-                ..vq(4, 61, 0)
+                ..vq(4, Part::Lower.vq_dims(), 0)
             },
             generator,
             words: Vec::new(),
@@ -103,11 +104,12 @@ impl ModelConfig {
         let k = self.generator.vae_codebook_size;
         let causal = self.is_stream();
         for (name, vq, dims) in [
-            ("face", &self.face, 106),
-            ("upper", &self.upper, 78),
-            ("hands", &self.hands, 180),
-            ("lower", &self.lower, 61),
-            ("global", &self.global, 61),
+            ("face", &self.face, Part::Face.vq_dims()),
+            ("upper", &self.upper, Part::Upper.vq_dims()),
+            ("hands", &self.hands, Part::Hands.vq_dims()),
+            ("lower", &self.lower, Part::Lower.vq_dims()),
+            // The global-motion autoencoder reads the lower-body vector.
+            ("global", &self.global, Part::Lower.vq_dims()),
         ] {
             if vq.dims != dims {
                 return Err(ModelError::Config(format!(

@@ -40,7 +40,7 @@ use npyz::WriterBuilder;
 use thiserror::Error;
 
 /// Frames per second of every export (`mocap_frame_rate`, BVH `Frame Time`).
-pub const EXPORT_FPS: u32 = 30;
+pub const EXPORT_FPS: u32 = mambatalk_model::motion::FPS as u32;
 /// Length of the BEAT2 `betas` vector.
 pub const NUM_BETAS: usize = 300;
 /// The BEAT2 `model` string.

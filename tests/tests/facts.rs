@@ -85,10 +85,10 @@ fn the_frame_clock_and_rates_agree_everywhere() {
     let fps = protocol::FPS as u64;
     assert_eq!(js_const(&js, "FPS"), fps.to_string());
     assert_eq!(mambatalk_model::stream::frontend::FPS, fps);
-    assert_eq!(mambatalk_model::pipeline::FPS as u64, fps);
+    assert_eq!(mambatalk_model::motion::FPS as u64, fps);
     assert_eq!(mambatalk_server::export::EXPORT_FPS as u64, fps);
     assert_eq!(
-        mambatalk_model::pipeline::SAMPLE_RATE as u64,
+        mambatalk_model::motion::SAMPLE_RATE as u64,
         mambatalk_model::stream::frontend::SAMPLE_RATE
     );
     assert_eq!(

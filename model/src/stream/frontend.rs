@@ -19,10 +19,10 @@ use std::sync::Arc;
 use realfft::{RealFftPlanner, RealToComplex};
 use serde::{Deserialize, Serialize};
 
-/// Samples per second of the front-end input.
-pub const SAMPLE_RATE: u64 = 16_000;
-/// Frames per second.
-pub const FPS: u64 = 30;
+/// Samples per second of the front-end input (`crate::motion::SAMPLE_RATE`, as `u64`).
+pub const SAMPLE_RATE: u64 = crate::motion::SAMPLE_RATE as u64;
+/// Frames per second (`crate::motion::FPS`, as `u64`).
+pub const FPS: u64 = crate::motion::FPS as u64;
 
 /// Front-end dimensions.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

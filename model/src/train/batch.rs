@@ -42,7 +42,7 @@ impl Clip {
     pub fn new(seq: Sequence, front_end: &FrontEnd, max_frames: Option<usize>) -> Self {
         let features = front_end.clip_features(&seq.audio);
         let dims = front_end.config().dims();
-        let audio_frames = seq.audio.len() * 30 / 16_000;
+        let audio_frames = seq.audio.len() * crate::motion::FPS / crate::motion::SAMPLE_RATE;
         let frames = seq
             .frames()
             .min(audio_frames)
