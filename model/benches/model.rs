@@ -2,7 +2,7 @@
 //!
 //! Every group runs inside rayon pools of 1 and 2 threads, so both appear in one run.
 //! Throughput is reported in "elements" = floating-point operations (2 per multiply-add,
-//! REFERENCE §9 counts), so criterion's `Gelem/s` reads as GFLOP/s.
+//! `torch.utils.flop_counter` counts of the official modules, docs/BENCHMARKS.md "FLOP counts"), so criterion's `Gelem/s` reads as GFLOP/s.
 
 use std::hint::black_box;
 
@@ -16,7 +16,7 @@ use mambatalk_model::pipeline::{OfficialInput, OfficialModel, Seed};
 use mambatalk_model::vq::VqVae;
 use mambatalk_model::weights::seeded_var_builder;
 
-/// FLOPs of one official 64-frame generator window (REFERENCE §9).
+/// FLOPs of one official 64-frame generator window (docs/BENCHMARKS.md, "FLOP counts").
 const WINDOW_FLOP: u64 = 41_500_000_000;
 
 fn pool(threads: usize) -> rayon::ThreadPool {

@@ -6,7 +6,7 @@
 //!   block's first conv and its conv shortcut (same input, kernel, stride, padding) run as one
 //!   convolution with twice the output channels.
 //! * [`amplitude_envelope`], [`normalize_waveform`], [`official_features`]: the channels of
-//!   REFERENCE §2. The CTC channel needs wav2vec2, which this crate does not run: the caller
+//!   kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:dataloaders/beat_sep_lower.py#L406-L438. The CTC channel needs wav2vec2, which this crate does not run: the caller
 //!   supplies it (per-sample ids as floats) or passes zeros.
 
 use candle_core::{Module, Result, Tensor};

@@ -1,5 +1,6 @@
 //! Forward kinematics of the SMPL-X skeleton: 55 joint positions from axis-angle poses and a
-//! global translation, and the foot-contact labels derived from them (REFERENCE §1.7).
+//! global translation, and the foot-contact labels derived from them
+//! (kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:dataloaders/beat_sep_lower.py#L277-L322).
 //!
 //! The kinematic chain is the one of `smplx.lbs` for joints only: with rest joints `J` (the
 //! joint regressor applied to the shaped template mesh), global rotations
@@ -352,7 +353,7 @@ fn shape_template(
     Ok(())
 }
 
-/// Foot-contact labels (REFERENCE §1.7) of joints (7, 8, 10, 11) = left ankle, right ankle,
+/// Foot-contact labels (kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:dataloaders/beat_sep_lower.py#L277-L322) of joints (7, 8, 10, 11) = left ankle, right ankle,
 /// left foot, right foot: `v[t] = |p[t+1] - p[t]|` for `t < T-1`, `v[T-1] = 0`; contact is
 /// `1.0` when `v < 0.01` m, else `0.0`. The last frame is therefore always in contact.
 ///

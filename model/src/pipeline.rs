@@ -1,4 +1,4 @@
-//! Official windowed inference (REFERENCE §6, `mambatalk_trainer.py: _g_test`): audio
+//! Official windowed inference (kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:mambatalk_trainer.py#L351-L588, `_g_test`): audio
 //! features, per-frame words, a speaker and seed frames in; SMPL-X axis-angle poses, FLAME
 //! expressions, global translation and foot contacts out.
 //!

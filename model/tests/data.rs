@@ -154,7 +154,7 @@ fn windows_follow_the_formula() {
     std::fs::remove_dir_all(dir).unwrap();
 }
 
-/// Part vectors have the REFERENCE §1.5 widths and carry trans and contacts where they should.
+/// Part vectors have the widths of kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:mambatalk_trainer.py#L119-L157 and carry trans and contacts where they should.
 #[test]
 fn part_vectors_have_the_reference_shapes() {
     let (dir, seq) = load_real("parts", None);
@@ -199,7 +199,7 @@ fn part_vectors_have_the_reference_shapes() {
     std::fs::remove_dir_all(dir).unwrap();
 }
 
-/// Words follow REFERENCE §3: boundaries go to the earlier interval, " " is PAD, past-the-end
+/// Words follow kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:dataloaders/beat_sep_lower.py#L536-L567: boundaries go to the earlier interval, " " is PAD, past-the-end
 /// frames are UNK; the vocabulary indexes every mark, "" included.
 #[test]
 fn word_alignment_from_a_textgrid() {

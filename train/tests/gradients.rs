@@ -2,7 +2,7 @@
 //! the generator's from the stage-2 loss. The only exceptions are parameters the stream
 //! architecture never uses (checked to receive none):
 //! * `generator.global_scan.face_q_self_attn.*`: the reference computes this layer and
-//!   discards its output (REFERENCE §10.9); it is loaded for checkpoint compatibility only;
+//!   discards its output (kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:models/mambatalk.py#L44, `GlobalScan.forward`); it is loaded for checkpoint compatibility only;
 //! * `generator.audio_pre_encoder_{face,body}.norm.{mean,std}`: fixed feature statistics set
 //!   from the data, not trained (the optimiser excludes them).
 #![allow(clippy::unwrap_used)]

@@ -1,4 +1,4 @@
-//! The BEAT2 reader (REFERENCE §1, `dataloaders/beat_sep_lower.py`): sequences, the per-part
+//! The BEAT2 reader (kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:dataloaders/beat_sep_lower.py, `CustomDataset`): sequences, the per-part
 //! vectors fed to each model, training windows and mirror augmentation.
 //!
 //! A [`Sequence`] holds one take at 30 fps with its 16 kHz audio, foot contacts (computed with
@@ -153,7 +153,7 @@ pub fn speaker_number(id: &str) -> Result<u32> {
     })
 }
 
-/// The model's speaker id of a BEAT2 speaker number (REFERENCE §1.9: 30 -> 8, 28 -> 14,
+/// The model's speaker id of a BEAT2 speaker number (kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:dataloaders/beat_sep_lower.py#L226-L231: 30 -> 8, 28 -> 14,
 /// 27 -> 19, then minus 1; speaker 2 "scott" -> 1); `None` outside `0..25`.
 pub fn speaker_id(speaker: u32) -> Option<u32> {
     let s = match speaker {
@@ -285,13 +285,13 @@ impl Sequence {
         self.poses_aa.len() / POSE_AA_DIMS
     }
 
-    /// Usable whole seconds `S = min(frames / 30, samples / 16000)` (REFERENCE §1.10;
+    /// Usable whole seconds `S = min(frames / 30, samples / 16000)` (kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:dataloaders/beat_sep_lower.py#L654-L675;
     /// expressions have as many frames as poses).
     pub fn usable_seconds(&self) -> usize {
         (self.frames() / FPS).min(self.audio.len() / SAMPLE_RATE)
     }
 
-    /// Training windows over the first `30 S` frames (REFERENCE §1.10):
+    /// Training windows over the first `30 S` frames (kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:dataloaders/beat_sep_lower.py#L677-L729):
     /// `floor((30 S - length) / stride) + 1` of them, none when `30 S < length` or when
     /// `length` or `stride` is 0. Every range lies inside the motion and the audio.
     pub fn windows(&self, length: usize, stride: usize) -> Vec<Window> {
@@ -340,7 +340,7 @@ impl Sequence {
         out
     }
 
-    /// A part's VQ-VAE input (REFERENCE §1.5): face 106 = jaw 6D + 100 expressions; upper 78
+    /// A part's VQ-VAE input (kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:mambatalk_trainer.py#L119-L135): face 106 = jaw 6D + 100 expressions; upper 78
     /// = 13 joints 6D; hands 180 = 30 joints 6D; lower 61 = 9 joints 6D, trans, contacts.
     ///
     /// Shapes: `[frames.len(), part.vq_dims()]`.
@@ -364,7 +364,7 @@ impl Sequence {
         out
     }
 
-    /// The generator's motion input (REFERENCE §1.5): 6D pose (330), trans (3), contacts (4).
+    /// The generator's motion input (kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:mambatalk_trainer.py#L155-L157): 6D pose (330), trans (3), contacts (4).
     ///
     /// Shapes: `[frames.len(), 337]`.
     pub fn motion(&self, frames: Range<usize>) -> Vec<f32> {

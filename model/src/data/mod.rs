@@ -1,7 +1,8 @@
 //! The BEAT2 dataset: file readers, vocabulary, per-frame alignment and windowing, shared by
-//! the trainer, the evaluation code and the tests (REFERENCE §1, §3).
+//! the trainer, the evaluation code and the tests (kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:dataloaders/beat_sep_lower.py,
+//! dataloaders/build_vocab.py).
 //!
-//! Layout of a dataset root (REFERENCE §1.1):
+//! Layout of a dataset root (kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:dataloaders/beat_sep_lower.py `__init__`, `cache_generation`):
 //!
 //! ```text
 //! smplxflame_30/<id>.npz     poses [N,165], expressions [N,100], trans [N,3], betas [300] (+ strings)

@@ -1,4 +1,4 @@
-//! The word vocabulary and per-frame word alignment (REFERENCE §3,
+//! The word vocabulary and per-frame word alignment (kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:dataloaders/build_vocab.py `Vocab`,
 //! `dataloaders/build_vocab.py`, `beat_sep_lower.py`).
 //!
 //! Indices 0..4 are the special tokens PAD, SOS, EOS, UNK; words follow from 4 in the order
@@ -177,7 +177,7 @@ impl Vocab {
     }
 }
 
-/// One word id per frame (REFERENCE §3). Frame `i` is the instant `t = i / 30`; the first
+/// One word id per frame (kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:dataloaders/beat_sep_lower.py#L536-L567). Frame `i` is the instant `t = i / 30`; the first
 /// interval (in file order) with `xmin <= t <= xmax` gives its word: the mark `" "` (one space)
 /// is [`PAD`], any other mark is looked up verbatim ([`UNK`] if absent). A frame no interval
 /// contains (past the end) is [`UNK`].

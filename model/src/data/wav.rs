@@ -2,7 +2,7 @@
 //!
 //! Integer PCM of 8 to 32 bits is scaled by `2^-(bits-1)` into `[-1, 1)`; 32-bit float is
 //! taken as is (64-bit float WAV is not supported by hound). No resampling happens here: the
-//! official code's librosa round trip 16 kHz -> 22.05 kHz -> 16 kHz (REFERENCE §2, step 1) is
+//! official code's librosa round trip 16 kHz -> 22.05 kHz -> 16 kHz (kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:dataloaders/beat_sep_lower.py#L385-L386) is
 //! not reproduced.
 
 use std::path::Path;

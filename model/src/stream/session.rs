@@ -1,5 +1,5 @@
 //! [`StreamModel`] (the causal generator, its VQ decoders and the global-motion VAE) and
-//! [`StreamSession`], the per-client incremental engine (DESIGN §4).
+//! [`StreamSession`], the per-client incremental engine (docs/MODEL.md, "Streaming session").
 //!
 //! A session turns 16 kHz PCM (and optional word timings) into 30 fps frames as soon as each
 //! frame's look-ahead has arrived. Weights are shared (`&StreamModel`); the session owns every

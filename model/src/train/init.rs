@@ -2,7 +2,9 @@
 //! cannot be seeded, so the values a `VarMap` draws on creation are redrawn here from
 //! [`Rng`] streams derived from the seed and each variable's name: any order, same values).
 //!
-//! Rules, by name (the reference's, REFERENCE §5.3 and §5.4):
+//! Rules, by name (the reference's: kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:models/utils/layer.py
+//! `init_weight`, models/quantizer.py, models/mamba_block.py `_init_weights`; Mamba's own from
+//! state-spaces/mamba@95d8aba8a8c75aedcaa6143713b11e745e7cd0d9:mamba_ssm/modules/mamba_simple.py):
 //! * part VQ-VAEs and the global-motion autoencoder: conv weights xavier-normal, biases 0,
 //!   codebook `U(-1/K, 1/K)`;
 //! * generator: PyTorch defaults (Linear and Conv `U(±1/sqrt(fan_in))` for weight and bias,

@@ -1,4 +1,5 @@
-//! Loss functions of both training stages (REFERENCE §5.3, §5.4), all differentiable in
+//! Loss functions of both training stages (kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55: `train` of ae_trainer.py,
+//! aeface_trainer.py, aelowerfoot_trainer.py, aelower_trainer.py; mambatalk_trainer.py `_g_training`), all differentiable in
 //! candle ops, and the codebook usage report.
 //!
 //! Stage 1 (one per network, summed; the networks share no parameter, so one optimiser over

@@ -71,7 +71,8 @@ impl VqNets {
 pub struct Stage1Options {
     /// Feed the ground-truth contacts to the global-motion autoencoder (`[57:61]` of its
     /// input). The reference trains it with zeros there but feeds decoded contacts at test
-    /// time (REFERENCE §10.18); the stream model feeds decoded contacts, so training with
+    /// time (kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:aelower_trainer.py#L98-L100 against
+    /// mambatalk_trainer.py#L560-L563); the stream model feeds decoded contacts, so training with
     /// contacts matches inference. False reproduces the reference.
     pub global_contacts: bool,
 }
@@ -164,7 +165,7 @@ pub fn part_targets(nets: &VqNets, batch: &Batch) -> Result<[PartTargets; 4]> {
     ])
 }
 
-/// Stage-2 options (REFERENCE §5.4).
+/// Stage-2 options (kkakkkka/MambaTalk@b3c30e4c2284c13e0672f17e3a5f4cdc02abba55:mambatalk_trainer.py#L189-L268, `_g_training`).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Stage2Options {
     /// Weight of each part's latent MSE (3).
