@@ -380,6 +380,14 @@ async fn main() -> anyhow::Result<()> {
                 .collect();
             (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
         };
+        let minutes: Vec<String> = (1..=(wall / 60.0) as usize)
+            .filter_map(|m| mean_over(m as f64 * 60.0 - 10.0, m as f64 * 60.0))
+            .map(|v| format!("{v:.0}"))
+            .collect();
+        println!(
+            "soak RSS (MiB) over the 10 s before each minute: {}",
+            minutes.join(" ")
+        );
         let after_warmup = mean_over(args.warmup, args.warmup + 10.0);
         let at_end = mean_over(wall - 10.0, wall + 1.0);
         println!(
