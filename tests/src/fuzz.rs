@@ -210,21 +210,21 @@ fn wav(rate: u32, n: usize) -> Vec<u8> {
     v
 }
 
-/// Every target with its seeds.
-pub fn targets() -> Vec<Target> {
-    let examples = protocol_examples();
-    let words_extra: Vec<Vec<u8>> = [
+/// Inputs a target's mutations start from.
+type Seeds = Vec<Vec<u8>>;
+
+/// Seeds of the JSON targets from PROTOCOL.md's `examples`: client messages (plus a few
+/// extremes), the bodies of its `words` messages without their `type` (as the HTTP `words`
+/// part takes them), and server messages (plus a JSON frame batch).
+fn json_seeds(examples: Vec<Vec<u8>>) -> (Seeds, Seeds, Seeds) {
+    let extremes = [
         r#"{"type":"words","words":[{"word":"a","start":1e308,"end":-1e308}]}"#,
         r#"{"type":"words","words":[]}"#,
         r#"{"type":"words","offset":-5,"words":[{"word":"x","start":0,"end":0}]}"#,
         r#"{"type":"control","speaker":3,"intensity":1.5}"#,
         r#"{"type":"ping","id":18446744073709551615}"#,
-    ]
-    .iter()
-    .map(|s| s.as_bytes().to_vec())
-    .collect();
-    // The body of a `words` message without its `type`, as the HTTP `words` part takes it.
-    let words_seeds: Vec<Vec<u8>> = examples
+    ];
+    let words: Vec<Vec<u8>> = examples
         .iter()
         .filter_map(|e| {
             let mut v: serde_json::Value = serde_json::from_slice(e).ok()?;
@@ -234,9 +234,16 @@ pub fn targets() -> Vec<Target> {
         })
         .collect();
     let mut client = examples.clone();
-    client.extend(words_extra);
+    client.extend(extremes.iter().map(|s| s.as_bytes().to_vec()));
     let mut server = examples;
     server.extend(frame_batch_seeds().into_iter().skip(1));
+    (client, words, server)
+}
+
+/// Every target with its seeds.
+pub fn targets() -> Vec<Target> {
+    let examples = protocol_examples();
+    let (client, words_seeds, server) = json_seeds(examples);
     let audio: Vec<Vec<u8>> = (0u8..8)
         .map(|h| {
             let mut v = vec![h];

@@ -94,6 +94,10 @@ fn read_wav(path: &PathBuf, seconds: f64) -> anyhow::Result<Vec<f32>> {
     Ok(x)
 }
 
+/// The two halves of a session's connection.
+type Sink = futures_util::stream::SplitSink<mambatalk_tests::Ws, Message>;
+type Source = futures_util::stream::SplitStream<mambatalk_tests::Ws>;
+
 /// One session; with `drop_after`, the connection is dropped after that many 20 ms chunks.
 async fn session(
     url: String,
@@ -121,35 +125,7 @@ async fn session(
         return res;
     }
     let t0 = Instant::now();
-    let sender = {
-        let pcm = pcm.clone();
-        tokio::spawn(async move {
-            for (k, chunk) in pcm.chunks(320).enumerate() {
-                if drop_after.is_some_and(|d| k >= d) {
-                    return tx;
-                }
-                if realtime {
-                    let due = t0 + Duration::from_millis(20 * k as u64);
-                    tokio::time::sleep_until(due.into()).await;
-                }
-                if tx
-                    .send(Message::Binary(
-                        encode_pcm(chunk, AudioEncoding::PcmS16le).into(),
-                    ))
-                    .await
-                    .is_err()
-                {
-                    return tx;
-                }
-            }
-            let _ = tx
-                .send(Message::Text(ClientMessage::End.to_json().into()))
-                .await;
-            // Keep the sink alive until the reader is done.
-            tokio::time::sleep(Duration::from_secs(600)).await;
-            tx
-        })
-    };
+    let sender = tokio::spawn(send_audio(tx, pcm.clone(), realtime, t0, drop_after));
     if drop_after.is_some() {
         // Read until the sender stops, then drop both halves: an abrupt disconnect.
         let mut sender = sender;
@@ -165,6 +141,46 @@ async fn session(
         res.dropped = true;
         return res;
     }
+    let in_order = read_frames(&mut rx, t0, &mut res).await;
+    sender.abort();
+    res.ok &= in_order && res.frames == res.expected;
+    res
+}
+
+/// The sending half of a session: 20 ms chunks (paced at real time with `realtime`), then
+/// `end`; with `drop_after`, it stops after that many chunks. Returns the sink so that the
+/// caller decides when the connection closes.
+async fn send_audio(
+    mut tx: Sink,
+    pcm: std::sync::Arc<Vec<f32>>,
+    realtime: bool,
+    t0: Instant,
+    drop_after: Option<usize>,
+) -> Sink {
+    for (k, chunk) in pcm.chunks(320).enumerate() {
+        if drop_after.is_some_and(|d| k >= d) {
+            return tx;
+        }
+        if realtime {
+            let due = t0 + Duration::from_millis(20 * k as u64);
+            tokio::time::sleep_until(due.into()).await;
+        }
+        let bytes = encode_pcm(chunk, AudioEncoding::PcmS16le);
+        if tx.send(Message::Binary(bytes.into())).await.is_err() {
+            return tx;
+        }
+    }
+    let _ = tx
+        .send(Message::Text(ClientMessage::End.to_json().into()))
+        .await;
+    // Keep the sink alive until the reader is done.
+    tokio::time::sleep(Duration::from_secs(600)).await;
+    tx
+}
+
+/// Reads a session's messages until its `status` (or an error, a close or 60 s of silence),
+/// recording frames and latencies in `res`. Returns whether the frames came in order.
+async fn read_frames(rx: &mut Source, t0: Instant, res: &mut SessionResult) -> bool {
     let mut next = 0u64;
     let mut in_order = true;
     while let Ok(Some(msg)) = tokio::time::timeout(Duration::from_secs(60), rx.next()).await {
@@ -201,9 +217,7 @@ async fn session(
             }
         }
     }
-    sender.abort();
-    res.ok &= in_order && res.frames == res.expected;
-    res
+    in_order
 }
 
 fn proc_cpu_ticks(pid: u32) -> Option<u64> {
@@ -231,6 +245,140 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * p).round() as usize]
 }
 
+/// Starts `mambatalk-server` from beside this binary on a free loopback port and waits until
+/// it accepts connections. Returns the process and the stream URL.
+async fn spawn_server(args: &Args) -> anyhow::Result<(tokio::process::Child, String)> {
+    let exe = std::env::current_exe()?.with_file_name("mambatalk-server");
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    let c = tokio::process::Command::new(&exe)
+        .args([
+            "--bind",
+            &format!("127.0.0.1:{port}"),
+            "--max-sessions",
+            // A soak's dropped sessions stay parked for the resume grace: room for them.
+            &(args.sessions.max(1) * if args.drop_every > 0 { 4 } else { 1 }).to_string(),
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .with_context(|| {
+            format!(
+                "cannot start {} (build it with cargo build --release -p mambatalk-server)",
+                exe.display()
+            )
+        })?;
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while tokio::net::TcpStream::connect(("127.0.0.1", port))
+        .await
+        .is_err()
+    {
+        if Instant::now() > deadline {
+            bail!("server did not start");
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    Ok((c, format!("ws://127.0.0.1:{port}/v1/stream")))
+}
+
+/// One session slot: a single session, or (soak) sessions back to back on new connections
+/// until `soak` has passed since `wall0`, every `drop_every`-th cut off halfway.
+async fn slot(
+    url: String,
+    pcm: std::sync::Arc<Vec<f32>>,
+    realtime: bool,
+    drop_every: u64,
+    i: usize,
+    soak: Option<Duration>,
+    wall0: Instant,
+) -> Vec<SessionResult> {
+    let delay = Duration::from_millis((i as u64 * 997) % 1000);
+    let Some(soak) = soak else {
+        return vec![session(url, pcm, realtime, delay, None).await];
+    };
+    let mut out = Vec::new();
+    let mut k = 0u64;
+    while wall0.elapsed() < soak {
+        k += 1;
+        let drop_after =
+            (drop_every > 0 && k.is_multiple_of(drop_every)).then_some(pcm.len() / 320 / 2);
+        let d = if k == 1 { delay } else { Duration::ZERO };
+        let r = session(url.clone(), pcm.clone(), realtime, d, drop_after).await;
+        if r.error.is_some() {
+            // Refused (e.g. every slot taken by parked sessions): back off.
+            tokio::time::sleep(Duration::from_secs(1)).await;
+        }
+        out.push(r);
+    }
+    out
+}
+
+/// The soak lines: RSS before each minute, after the warm-up and over the last 10 s, from
+/// `(seconds, KiB)` samples of a `wall`-second run.
+fn soak_report(samples: &[(f64, u64)], wall: f64, warmup: f64, completed: usize, dropped: usize) {
+    let mean_over = |a: f64, b: f64| {
+        let v: Vec<f64> = samples
+            .iter()
+            .filter(|(t, _)| (a..b).contains(t))
+            .map(|(_, r)| *r as f64 / 1024.0)
+            .collect();
+        (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+    };
+    let minutes: Vec<String> = (1..=(wall / 60.0) as usize)
+        .filter_map(|m| mean_over(m as f64 * 60.0 - 10.0, m as f64 * 60.0))
+        .map(|v| format!("{v:.0}"))
+        .collect();
+    println!(
+        "soak RSS (MiB) over the 10 s before each minute: {}",
+        minutes.join(" ")
+    );
+    let after_warmup = mean_over(warmup, warmup + 10.0);
+    let at_end = mean_over(wall - 10.0, wall + 1.0);
+    println!(
+        "soak {wall:.0} s: {} sessions completed, {dropped} dropped halfway | RSS after {:.0} s warm-up {} MiB, last 10 s {} MiB, drift {}",
+        completed,
+        warmup,
+        after_warmup.map_or("n/a".into(), |v| format!("{v:.0}")),
+        at_end.map_or("n/a".into(), |v| format!("{v:.0}")),
+        match (after_warmup, at_end) {
+            (Some(a), Some(b)) => format!("{:+.1} %", (b - a) / a * 100.0),
+            _ => "n/a".into(),
+        }
+    );
+}
+
+/// The load line: sessions sustained, emission latency percentiles, frames lost, the
+/// server's CPU (%) and peak RSS (KiB, 0 when unknown).
+fn print_summary(results: &[SessionResult], cpu: Option<f64>, peak_kib: u64) {
+    let sustained = results.iter().filter(|r| r.ok).count();
+    let lost: u64 = results
+        .iter()
+        .map(|r| r.expected.saturating_sub(r.frames))
+        .sum();
+    let mut lat: Vec<f64> = results
+        .iter()
+        .flat_map(|r| r.latencies_ms.iter().copied())
+        .collect();
+    lat.sort_by(f64::total_cmp);
+    println!(
+        "sessions {} sustained {} | emission latency p50 {:.0} ms p95 {:.0} ms p99 {:.0} ms | frames {} lost {} | server CPU {} RSS {}",
+        results.len(),
+        sustained,
+        percentile(&lat, 0.5),
+        percentile(&lat, 0.95),
+        percentile(&lat, 0.99),
+        lat.len(),
+        lost,
+        cpu.map_or("n/a".into(), |c| format!("{c:.0} %")),
+        match peak_kib {
+            0 => "n/a".into(),
+            kib => format!("{:.0} MiB", kib as f64 / 1024.0),
+        }
+    );
+}
+
 #[tokio::main(flavor = "multi_thread", worker_threads = 1)]
 async fn main() -> anyhow::Result<()> {
     let args = Args::parse();
@@ -245,41 +393,10 @@ async fn main() -> anyhow::Result<()> {
     let mut url = args.url.clone();
     let mut pid = args.server_pid;
     if args.spawn_server {
-        let exe = std::env::current_exe()?.with_file_name("mambatalk-server");
-        let port = std::net::TcpListener::bind("127.0.0.1:0")?
-            .local_addr()?
-            .port();
-        let c = tokio::process::Command::new(&exe)
-            .args([
-                "--bind",
-                &format!("127.0.0.1:{port}"),
-                "--max-sessions",
-                // A soak's dropped sessions stay parked for the resume grace: room for them.
-                &(args.sessions.max(1) * if args.drop_every > 0 { 4 } else { 1 }).to_string(),
-            ])
-            .stdout(std::process::Stdio::null())
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .with_context(|| {
-                format!(
-                    "cannot start {} (build it with cargo build --release -p mambatalk-server)",
-                    exe.display()
-                )
-            })?;
+        let (c, u) = spawn_server(&args).await?;
         pid = c.id();
         child = Some(c);
-        url = format!("ws://127.0.0.1:{port}/v1/stream");
-        let deadline = Instant::now() + Duration::from_secs(30);
-        while tokio::net::TcpStream::connect(("127.0.0.1", port))
-            .await
-            .is_err()
-        {
-            if Instant::now() > deadline {
-                bail!("server did not start");
-            }
-            tokio::time::sleep(Duration::from_millis(100)).await;
-        }
-        tokio::time::sleep(Duration::from_millis(500)).await;
+        url = u;
     }
     let ticks_per_s = 100.0; // Linux USER_HZ
     let cpu0 = pid.and_then(proc_cpu_ticks);
@@ -307,28 +424,7 @@ async fn main() -> anyhow::Result<()> {
         .map(|i| {
             let (url, pcm, realtime, drop_every) =
                 (url.clone(), pcm.clone(), args.realtime, args.drop_every);
-            tokio::spawn(async move {
-                let delay = Duration::from_millis((i as u64 * 997) % 1000);
-                let Some(soak) = soak else {
-                    return vec![session(url, pcm, realtime, delay, None).await];
-                };
-                // Soak: sessions back to back on new connections until the deadline.
-                let mut out = Vec::new();
-                let mut k = 0u64;
-                while wall0.elapsed() < soak {
-                    k += 1;
-                    let drop_after = (drop_every > 0 && k.is_multiple_of(drop_every))
-                        .then_some(pcm.len() / 320 / 2);
-                    let d = if k == 1 { delay } else { Duration::ZERO };
-                    let r = session(url.clone(), pcm.clone(), realtime, d, drop_after).await;
-                    if r.error.is_some() {
-                        // Refused (e.g. every slot taken by parked sessions): back off.
-                        tokio::time::sleep(Duration::from_secs(1)).await;
-                    }
-                    out.push(r);
-                }
-                out
-            })
+            tokio::spawn(slot(url, pcm, realtime, drop_every, i, soak, wall0))
         })
         .collect();
     let mut results = Vec::new();
@@ -345,62 +441,11 @@ async fn main() -> anyhow::Result<()> {
     if let Some(s) = sampler {
         s.abort();
     }
-    let sustained = results.iter().filter(|r| r.ok).count();
-    let lost: u64 = results
-        .iter()
-        .map(|r| r.expected.saturating_sub(r.frames))
-        .sum();
-    let mut lat: Vec<f64> = results
-        .iter()
-        .flat_map(|r| r.latencies_ms.iter().copied())
-        .collect();
-    lat.sort_by(f64::total_cmp);
-    println!(
-        "sessions {} sustained {} | emission latency p50 {:.0} ms p95 {:.0} ms p99 {:.0} ms | frames {} lost {} | server CPU {} RSS {}",
-        results.len(),
-        sustained,
-        percentile(&lat, 0.5),
-        percentile(&lat, 0.95),
-        percentile(&lat, 0.99),
-        lat.len(),
-        lost,
-        cpu.map_or("n/a".into(), |c| format!("{c:.0} %")),
-        match peak_rss.load(std::sync::atomic::Ordering::Relaxed) {
-            0 => "n/a".into(),
-            kib => format!("{:.0} MiB", kib as f64 / 1024.0),
-        }
-    );
+    let peak_kib = peak_rss.load(std::sync::atomic::Ordering::Relaxed);
+    print_summary(&results, cpu, peak_kib);
     if args.soak.is_some() {
         let samples = rss_samples.lock().map(|s| s.clone()).unwrap_or_default();
-        let mean_over = |a: f64, b: f64| {
-            let v: Vec<f64> = samples
-                .iter()
-                .filter(|(t, _)| (a..b).contains(t))
-                .map(|(_, r)| *r as f64 / 1024.0)
-                .collect();
-            (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
-        };
-        let minutes: Vec<String> = (1..=(wall / 60.0) as usize)
-            .filter_map(|m| mean_over(m as f64 * 60.0 - 10.0, m as f64 * 60.0))
-            .map(|v| format!("{v:.0}"))
-            .collect();
-        println!(
-            "soak RSS (MiB) over the 10 s before each minute: {}",
-            minutes.join(" ")
-        );
-        let after_warmup = mean_over(args.warmup, args.warmup + 10.0);
-        let at_end = mean_over(wall - 10.0, wall + 1.0);
-        println!(
-            "soak {wall:.0} s: {} sessions completed, {dropped} dropped halfway | RSS after {:.0} s warm-up {} MiB, last 10 s {} MiB, drift {}",
-            results.len(),
-            args.warmup,
-            after_warmup.map_or("n/a".into(), |v| format!("{v:.0}")),
-            at_end.map_or("n/a".into(), |v| format!("{v:.0}")),
-            match (after_warmup, at_end) {
-                (Some(a), Some(b)) => format!("{:+.1} %", (b - a) / a * 100.0),
-                _ => "n/a".into(),
-            }
-        );
+        soak_report(&samples, wall, args.warmup, results.len(), dropped);
     }
     for (i, r) in results.iter().enumerate().filter(|(_, r)| !r.ok).take(5) {
         println!(
