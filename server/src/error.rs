@@ -119,6 +119,9 @@ pub enum ApiError {
     /// The server is shutting down (503 `shutting_down`).
     #[error("{0}")]
     ShuttingDown(String),
+    /// A websocket upgrade beyond the connection cap (503 `too_many_connections`).
+    #[error("{0}")]
+    TooManyConnections(String),
     /// A server-side failure (500 `internal`).
     #[error("{0}")]
     Internal(String),
@@ -145,6 +148,7 @@ impl ApiError {
             ApiError::UnsupportedMedia(_) => "unsupported_media",
             ApiError::Busy(_) => "busy",
             ApiError::ShuttingDown(_) => "shutting_down",
+            ApiError::TooManyConnections(_) => "too_many_connections",
             ApiError::Internal(_) => "internal",
             ApiError::MethodNotAllowed(_) => "method_not_allowed",
         }
@@ -165,7 +169,9 @@ impl ApiError {
             ApiError::BodyTooLarge(_) | ApiError::AudioTooLong(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::UnsupportedMedia(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::Busy(_) => StatusCode::TOO_MANY_REQUESTS,
-            ApiError::ShuttingDown(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::ShuttingDown(_) | ApiError::TooManyConnections(_) => {
+                StatusCode::SERVICE_UNAVAILABLE
+            }
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
             ApiError::MethodNotAllowed(_) => StatusCode::METHOD_NOT_ALLOWED,
         }
@@ -185,7 +191,7 @@ impl IntoResponse for ApiError {
             ApiError::Unauthorized(_) => {
                 headers.insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
             }
-            ApiError::Busy(_) | ApiError::ShuttingDown(_) => {
+            ApiError::Busy(_) | ApiError::ShuttingDown(_) | ApiError::TooManyConnections(_) => {
                 headers.insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
             }
             ApiError::BodyTooLarge(_) => {

@@ -390,7 +390,11 @@ async fn disallowed_origin_is_refused_before_the_upgrade() {
         .insert("origin", "http://evil.example".parse().unwrap());
     match tokio_tungstenite::connect_async(req).await {
         Err(tokio_tungstenite::tungstenite::Error::Http(resp)) => {
-            assert_eq!(resp.status().as_u16(), 403)
+            assert_eq!(resp.status().as_u16(), 403);
+            // The refusal carries the JSON error body of PROTOCOL §14.5.
+            let body: serde_json::Value =
+                serde_json::from_slice(resp.body().as_deref().unwrap_or_default()).unwrap();
+            assert_eq!(body["error"]["code"], "forbidden_origin", "{body}");
         }
         other => panic!("expected HTTP 403, got {:?}", other.map(|_| ())),
     }

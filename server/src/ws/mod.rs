@@ -30,12 +30,13 @@ use std::sync::atomic::Ordering;
 
 use axum::extract::State;
 use axum::extract::ws::{Message, WebSocketUpgrade};
-use axum::http::{HeaderMap, StatusCode};
+use axum::http::HeaderMap;
 use axum::response::{IntoResponse, Response};
 use futures_util::{Sink, Stream};
 use tracing::{Instrument, info_span};
 
 use crate::AppState;
+use crate::error::ApiError;
 use crate::http::{bearer_token, origin_allowed};
 use crate::metrics as m;
 
@@ -61,8 +62,8 @@ impl<T> Socket for T where
 {
 }
 
-/// The upgrade handler: origin check and connection cap before the upgrade, everything else
-/// in-band.
+/// The upgrade handler: origin check, shutdown and connection cap before the upgrade (HTTP
+/// 403 / 503 with the JSON error body of PROTOCOL §14.5), everything else in-band.
 pub async fn stream_handler(
     State(state): State<AppState>,
     headers: HeaderMap,
@@ -70,11 +71,14 @@ pub async fn stream_handler(
 ) -> Response {
     if !origin_allowed(&state.config.allowed_origins, &headers) {
         m::rejected("forbidden_origin");
-        return (StatusCode::FORBIDDEN, "origin not allowed").into_response();
+        return ApiError::ForbiddenOrigin(
+            "the Origin header is not in the server's allow-list".into(),
+        )
+        .into_response();
     }
     if state.shutdown.is_cancelled() {
         m::rejected("shutting_down");
-        return (StatusCode::SERVICE_UNAVAILABLE, "server is shutting down").into_response();
+        return ApiError::ShuttingDown("the server is shutting down".into()).into_response();
     }
     // Connections that have not (yet) got a session slot are capped too, so idle sockets cannot
     // pile up; the in-band `too_many_sessions` stays the normal answer.
@@ -85,7 +89,7 @@ pub async fn stream_handler(
         .saturating_add(16);
     if state.connections.load(Ordering::Relaxed) >= cap {
         m::rejected("too_many_connections");
-        return (StatusCode::SERVICE_UNAVAILABLE, "too many connections").into_response();
+        return ApiError::TooManyConnections(format!("{cap} connections are open")).into_response();
     }
     let header_token = bearer_token(&headers);
     let max = state.config.max_message_bytes.saturating_add(SIZE_SLACK);
