@@ -97,6 +97,15 @@ impl ModelConfig {
         self.generator.stream.is_some()
     }
 
+    /// The stream model's audio front end (the default one for an official configuration).
+    pub fn front_end(&self) -> crate::stream::frontend::FrontEndConfig {
+        self.generator
+            .stream
+            .as_ref()
+            .map(|s| s.front_end.clone())
+            .unwrap_or_default()
+    }
+
     /// Checks widths and layouts, and that causality is consistent: a stream generator needs
     /// causal VQ decoders, the official one symmetric ones.
     pub fn validate(&self) -> Result<()> {

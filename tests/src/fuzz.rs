@@ -188,26 +188,22 @@ const TEXTGRID_LONG: &str = "File type = \"ooTextFile\"\nObject class = \"TextGr
 
 const TEXTGRID_SHORT: &str = "File type = \"ooTextFile\"\nObject class = \"TextGrid\"\n\n0\n1.5\n<exists>\n1\n\"IntervalTier\"\n\"words\"\n0\n1.5\n2\n0\n0.7\n\"hi\"\n0.7\n1.5\n\"\"\n";
 
-/// A 16-bit mono WAV of `n` samples at `rate`.
+/// A 16-bit mono WAV of `n` samples at `rate` (empty if hound refuses the spec).
 fn wav(rate: u32, n: usize) -> Vec<u8> {
-    let data_len = (2 * n) as u32;
-    let mut v = Vec::with_capacity(44 + 2 * n);
-    v.extend_from_slice(b"RIFF");
-    v.extend_from_slice(&(36 + data_len).to_le_bytes());
-    v.extend_from_slice(b"WAVEfmt ");
-    v.extend_from_slice(&16u32.to_le_bytes());
-    v.extend_from_slice(&1u16.to_le_bytes());
-    v.extend_from_slice(&1u16.to_le_bytes());
-    v.extend_from_slice(&rate.to_le_bytes());
-    v.extend_from_slice(&(2 * rate).to_le_bytes());
-    v.extend_from_slice(&2u16.to_le_bytes());
-    v.extend_from_slice(&16u16.to_le_bytes());
-    v.extend_from_slice(b"data");
-    v.extend_from_slice(&data_len.to_le_bytes());
-    for i in 0..n {
-        v.extend_from_slice(&(((i * 97) % 2000) as i16 - 1000).to_le_bytes());
+    let spec = hound::WavSpec {
+        channels: 1,
+        sample_rate: rate,
+        bits_per_sample: 16,
+        sample_format: hound::SampleFormat::Int,
+    };
+    let mut out = std::io::Cursor::new(Vec::new());
+    if let Ok(mut w) = hound::WavWriter::new(&mut out, spec) {
+        for i in 0..n {
+            let _ = w.write_sample(((i * 97) % 2000) as i16 - 1000);
+        }
+        let _ = w.finalize();
     }
-    v
+    out.into_inner()
 }
 
 /// Inputs a target's mutations start from.

@@ -294,12 +294,7 @@ pub(crate) fn augment_audio(
     cfg: &ModelConfig,
     step: usize,
 ) -> Result<Tensor> {
-    let front = cfg
-        .generator
-        .stream
-        .as_ref()
-        .map(|s| s.front_end.clone())
-        .unwrap_or_default();
+    let front = cfg.front_end();
     let (b, t, d) = audio.dims3()?;
     let mut v = audio.flatten_all()?.to_vec1::<f32>()?;
     mambatalk_model::train::augment::Augment::with_prob(args.augment).batch(

@@ -151,13 +151,7 @@ fn training_data(
     (window, stride): (usize, usize),
     log: &dyn Fn(String),
 ) -> Result<Data> {
-    let front = FrontEnd::new(
-        cfg.generator
-            .stream
-            .as_ref()
-            .map(|s| s.front_end.clone())
-            .unwrap_or_default(),
-    )?;
+    let front = FrontEnd::new(cfg.front_end())?;
     let known = if state.is_some() {
         cfg.words.clone()
     } else {

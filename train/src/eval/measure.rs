@@ -5,12 +5,12 @@ use anyhow::{Result, bail};
 use candle_core::{Device, Tensor};
 use mambatalk_model::data::beat2::Sequence;
 use mambatalk_model::kinematics::Skeleton;
+use mambatalk_model::quality::frame_rms;
 use mambatalk_model::rotation::rot6d_to_matrix;
 use mambatalk_model::skeleton::{JAW, NUM_EXPRESSIONS, POSE_AA_DIMS, Part, UPPER_JOINTS};
 
 use super::stats::{
-    envelope, generate, geodesic_deg, joint_speeds, mean, norm3, pearson, percentile, six,
-    sustained_speech,
+    generate, geodesic_deg, joint_speeds, mean, norm3, pearson, percentile, six, sustained_speech,
 };
 use super::{Generation, Reconstruction, Silence};
 use crate::checkpoint::Nets;
@@ -93,7 +93,7 @@ fn generation_of(
 ) -> Result<(Generation, Vec<f64>)> {
     let n = seq.frames();
     let start = n.saturating_sub(val_frames);
-    let env_all = envelope(&seq.audio, n);
+    let env_all = frame_rms(&seq.audio, n);
     let threshold = 0.1 * percentile(&env_all, 0.95);
     let gt_speed_all = joint_speeds(skeleton, &seq.poses_aa, 0..n, None)?;
     let a0 = (start as u64 * 1600 / 3) as usize;

@@ -91,22 +91,6 @@ pub(super) fn sustained_speech(env: &[f64], threshold: f64) -> Vec<bool> {
 /// Shortest silence (frames): 0.5 s.
 const MIN_SILENCE_FRAMES: usize = 15;
 
-/// RMS of the 16 kHz `audio` over each 30 fps frame (`frames` values, zero past the end).
-pub(super) fn envelope(audio: &[f32], frames: usize) -> Vec<f64> {
-    (0..frames)
-        .map(|t| {
-            let a = (t as u64 * 1600 / 3) as usize;
-            let b = (((t + 1) as u64 * 1600 / 3) as usize).min(audio.len());
-            if a >= b {
-                0.0
-            } else {
-                (audio[a..b].iter().map(|x| (*x as f64).powi(2)).sum::<f64>() / (b - a) as f64)
-                    .sqrt()
-            }
-        })
-        .collect()
-}
-
 /// Per-frame mean joint speed (m/s) of axis-angle `poses [frames, 165]` over `range`, with the
 /// root fixed at the origin: the mean over `joints` (all 55 when `None`) of the distance a
 /// joint moved since the previous frame times 30. Frame 0 gets 0.
@@ -186,7 +170,7 @@ mod tests {
         for x in &mut audio[8000..] {
             *x = 0.5;
         }
-        let e = envelope(&audio, 30);
+        let e = mambatalk_model::quality::frame_rms(&audio, 30);
         assert_eq!(e[0], 0.0);
         assert!((e[29] - 0.5).abs() < 1e-6);
     }

@@ -25,13 +25,7 @@ impl StreamModel {
                 "a stream model needs a generator with `stream` options".into(),
             ));
         }
-        let front_end = FrontEnd::new(
-            cfg.generator
-                .stream
-                .as_ref()
-                .map(|s| s.front_end.clone())
-                .unwrap_or_default(),
-        )?;
+        let front_end = FrontEnd::new(cfg.front_end())?;
         let nets = Networks::from_prefixed(cfg, &vb)?;
         let book = |vq: &VqVae| -> Result<Vec<f32>> {
             Ok(vq
