@@ -131,6 +131,27 @@ pub enum ApiError {
 }
 
 impl ApiError {
+    /// Every code [`Self::code`] returns (the metrics start a series for each).
+    pub const CODES: [&'static str; 17] = [
+        "bad_parameter",
+        "bad_multipart",
+        "bad_words",
+        "bad_textgrid",
+        "unknown_model",
+        "empty_audio",
+        "non_finite_audio",
+        "unauthorized",
+        "forbidden_origin",
+        "body_too_large",
+        "audio_too_long",
+        "unsupported_media",
+        "busy",
+        "shutting_down",
+        "too_many_connections",
+        "internal",
+        "method_not_allowed",
+    ];
+
     /// The error code of the JSON body (and of the metrics).
     pub fn code(&self) -> &'static str {
         match self {
@@ -203,5 +224,63 @@ impl IntoResponse for ApiError {
             _ => {}
         }
         response
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::ApiError;
+
+    /// One value of every variant. The match below has no wildcard: a new variant does not
+    /// compile until it is listed here, and the test then checks `CODES` has its code.
+    fn every() -> Vec<ApiError> {
+        let m = String::new;
+        let all = vec![
+            ApiError::BadParameter(m()),
+            ApiError::BadMultipart(m()),
+            ApiError::BadWords(m()),
+            ApiError::BadTextGrid(m()),
+            ApiError::UnknownModel(m()),
+            ApiError::EmptyAudio(m()),
+            ApiError::NonFiniteAudio(m()),
+            ApiError::Unauthorized(m()),
+            ApiError::ForbiddenOrigin(m()),
+            ApiError::BodyTooLarge(m()),
+            ApiError::AudioTooLong(m()),
+            ApiError::UnsupportedMedia(m()),
+            ApiError::Busy(m()),
+            ApiError::ShuttingDown(m()),
+            ApiError::TooManyConnections(m()),
+            ApiError::Internal(m()),
+            ApiError::MethodNotAllowed(m()),
+        ];
+        for e in &all {
+            match e {
+                ApiError::BadParameter(_)
+                | ApiError::BadMultipart(_)
+                | ApiError::BadWords(_)
+                | ApiError::BadTextGrid(_)
+                | ApiError::UnknownModel(_)
+                | ApiError::EmptyAudio(_)
+                | ApiError::NonFiniteAudio(_)
+                | ApiError::Unauthorized(_)
+                | ApiError::ForbiddenOrigin(_)
+                | ApiError::BodyTooLarge(_)
+                | ApiError::AudioTooLong(_)
+                | ApiError::UnsupportedMedia(_)
+                | ApiError::Busy(_)
+                | ApiError::ShuttingDown(_)
+                | ApiError::TooManyConnections(_)
+                | ApiError::Internal(_)
+                | ApiError::MethodNotAllowed(_) => {}
+            }
+        }
+        all
+    }
+
+    #[test]
+    fn codes_lists_every_variant_once() {
+        let codes: Vec<&str> = every().iter().map(ApiError::code).collect();
+        assert_eq!(codes, ApiError::CODES);
     }
 }

@@ -196,3 +196,65 @@ fn a_missing_model_file_is_named_in_the_error() {
         "stderr: {stderr}"
     );
 }
+
+/// A fresh process's `/metrics` has every series the server has, each with its `# HELP`,
+/// at zero (labelled ones for every reason and outcome), and no windowed summary.
+#[cfg(unix)]
+#[test]
+fn every_metric_is_described_and_present_from_the_start() {
+    use mambatalk_server::metrics as m;
+    let addr = free_addr();
+    let child = Command::new(env!("CARGO_BIN_EXE_mambatalk-server"))
+        .env("MAMBATALK_BIND", &addr)
+        .args(["--workers", "1", "--max-sessions", "4"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_for(&addr, "/ready");
+    let text = get(&addr, "/metrics").unwrap();
+    let names = [
+        m::SESSIONS_ACTIVE,
+        m::SESSIONS_TOTAL,
+        m::SESSIONS_PARKED,
+        m::SESSIONS_RESUMED,
+        m::FRAMES_EMITTED,
+        m::STEP_SECONDS,
+        m::STEP_BATCH,
+        m::REJECTED,
+        m::QUEUE_DEPTH,
+        m::GENERATE_REQUESTS,
+        m::GENERATE_JOBS,
+        m::GENERATE_SECONDS,
+    ];
+    for name in names {
+        assert!(
+            text.contains(&format!("# HELP {name} ")),
+            "no HELP for {name}: {text}"
+        );
+        assert!(
+            text.contains(&format!("# TYPE {name} ")),
+            "no TYPE for {name}"
+        );
+    }
+    for line in [
+        format!("{} 0", m::SESSIONS_PARKED),
+        format!("{} 0", m::FRAMES_EMITTED),
+        format!("{}_count 0", m::STEP_SECONDS),
+        format!("{}_count 0", m::GENERATE_SECONDS),
+        format!("{}{{reason=\"slow_consumer\"}} 0", m::REJECTED),
+        format!("{}{{reason=\"busy\"}} 0", m::REJECTED),
+        format!("{}{{outcome=\"ok\"}} 0", m::GENERATE_REQUESTS),
+        format!(
+            "{}{{outcome=\"unsupported_media\"}} 0",
+            m::GENERATE_REQUESTS
+        ),
+    ] {
+        assert!(
+            text.lines().any(|l| l == line),
+            "no `{line}` at start: {text}"
+        );
+    }
+    assert!(!text.contains("quantile="), "a windowed summary: {text}");
+    terminate(child);
+}

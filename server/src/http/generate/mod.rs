@@ -50,7 +50,6 @@ pub const NDJSON: &str = "application/x-ndjson";
 /// axum's own body limit is off on this route: the handler enforces `max_body_bytes` itself
 /// so that every refusal is a JSON 413.
 pub fn routes(state: &AppState) -> Router<AppState> {
-    m::describe_generate();
     let jobs = Jobs::new(state.config.max_jobs);
     Router::new()
         .route(GENERATE_PATH, post(generate).fallback(wrong_method))
