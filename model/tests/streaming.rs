@@ -548,60 +548,127 @@ mod session {
         );
     }
 
-    /// The code sampler (soft codes with seeded noise) depends on nothing but the input, the
-    /// noise seed and the frame index: chunked equals offline, a session batched with another
-    /// equals its solo run, the same seed repeats, and another seed gives other motion.
-    #[test]
-    fn sampled_codes_keep_chunking_and_batching_invariance() {
-        use mambatalk_model::generator::CodeChoice;
-        use mambatalk_model::stream::session::advance_sessions;
-        let pcm = speech();
-        let pcm = &pcm[..16000 * 6];
+    /// A model with sampled body codes (and, with `face`, sampled face codes too).
+    fn sampling_model(face: bool) -> StreamModel {
+        use mambatalk_model::generator::{CodeChoice, FaceChoice};
         let mut cfg = ModelConfig::default_stream();
         let opts = cfg.generator.stream.as_mut().expect("stream options");
         opts.body_codes = CodeChoice::Soft;
+        opts.face_codes = if face {
+            FaceChoice::Soft
+        } else {
+            FaceChoice::Nearest
+        };
         opts.noise = 1.5;
         opts.temperature = 0.5;
         opts.noise_frames = 12;
-        let model =
-            StreamModel::from_var_builder(cfg, seeded_var_builder(31, DType::F32, &Device::Cpu))
-                .expect("model");
-        let seeded = |seed: u64| SessionConfig {
+        StreamModel::from_var_builder(cfg, seeded_var_builder(31, DType::F32, &Device::Cpu))
+            .expect("model")
+    }
+
+    fn seeded(seed: u64) -> SessionConfig {
+        SessionConfig {
             speaker: 1,
             noise_seed: seed,
             ..Default::default()
-        };
-        let whole = model.offline(pcm, &seeded(5)).expect("offline");
-        for chunk in [1usize, 333, 1600] {
-            let mut s = StreamSession::new(&model, seeded(5)).expect("session");
-            let mut frames = vec![];
-            for c in pcm.chunks(chunk) {
-                frames.extend(s.push_pcm(c).expect("push"));
+        }
+    }
+
+    /// The code sampler (soft codes with seeded noise) depends on nothing but the input, the
+    /// noise seed and the frame index: chunked equals offline, a session batched with another
+    /// equals its solo run, the same seed repeats, and another seed gives other motion; with
+    /// the face sampled too, and with the body alone.
+    #[test]
+    fn sampled_codes_keep_chunking_and_batching_invariance() {
+        use mambatalk_model::stream::session::advance_sessions;
+        let pcm = speech();
+        let pcm = &pcm[..16000 * 6];
+        for face in [false, true] {
+            let model = sampling_model(face);
+            let whole = model.offline(pcm, &seeded(5)).expect("offline");
+            for chunk in [1usize, 333, 1600] {
+                let mut s = StreamSession::new(&model, seeded(5)).expect("session");
+                let mut frames = vec![];
+                for c in pcm.chunks(chunk) {
+                    frames.extend(s.push_pcm(c).expect("push"));
+                }
+                frames.extend(s.finish().expect("finish"));
+                let d = frame_diff(&frames, &whole);
+                assert!(d < 1e-4, "face {face}, chunks of {chunk}: max diff {d}");
             }
-            frames.extend(s.finish().expect("finish"));
-            let d = frame_diff(&frames, &whole);
-            assert!(d < 1e-4, "chunks of {chunk}: max diff {d}");
+            let other = model.offline(pcm, &seeded(6)).expect("offline");
+            assert!(
+                frame_diff(&other, &whole) > 1e-2,
+                "another noise seed gives other motion"
+            );
+            // Two sessions (seeds 5 and 6) advanced together equal their solo runs.
+            let mut a = StreamSession::new(&model, seeded(5)).expect("session");
+            let mut b = StreamSession::new(&model, seeded(6)).expect("session");
+            let (mut fa, mut fb) = (vec![], vec![]);
+            for c in pcm.chunks(1600) {
+                a.feed_pcm(c).expect("feed");
+                b.feed_pcm(c).expect("feed");
+                let mut out = advance_sessions(&model, &mut [&mut a, &mut b]).expect("advance");
+                fb.extend(out.pop().unwrap_or_default());
+                fa.extend(out.pop().unwrap_or_default());
+            }
+            fa.extend(a.finish().expect("finish"));
+            fb.extend(b.finish().expect("finish"));
+            assert!(frame_diff(&fa, &whole) < 1e-4);
+            assert!(frame_diff(&fb, &other) < 1e-4);
         }
-        let other = model.offline(pcm, &seeded(6)).expect("offline");
+    }
+
+    /// Sampling the face draws its own noise: the expressions change with the seed, and the
+    /// body's sample (the upper-body joints) is the one the body-only sampler gives.
+    #[test]
+    fn sampled_face_has_its_own_noise_and_leaves_the_body_unchanged() {
+        let pcm = speech();
+        let pcm = &pcm[..16000 * 4];
+        let body_only = sampling_model(false)
+            .offline(pcm, &seeded(5))
+            .expect("offline");
+        let sampled = sampling_model(true);
+        let with_face = sampled.offline(pcm, &seeded(5)).expect("offline");
+        let other = sampled.offline(pcm, &seeded(6)).expect("offline");
+        assert_eq!(body_only.len(), with_face.len());
+        let upper = |f: &Frame| -> Vec<f32> {
+            [3usize, 6, 9, 13, 14, 16, 17, 18, 19]
+                .iter()
+                .flat_map(|&j| f.poses[3 * j..3 * j + 3].to_vec())
+                .collect()
+        };
+        for (a, b) in body_only.iter().zip(&with_face) {
+            for (x, y) in upper(a).iter().zip(upper(b)) {
+                assert!((x - y).abs() < 1e-5, "body changed: {x} vs {y}");
+            }
+        }
+        let expr_diff = with_face
+            .iter()
+            .zip(&other)
+            .flat_map(|(a, b)| a.expressions.iter().zip(&b.expressions))
+            .map(|(a, b)| (a - b).abs())
+            .fold(0f32, f32::max);
+        let spread = |frames: &[Frame]| -> f32 {
+            let n = frames.len() as f32;
+            let (mut d, w) = (0f32, frames[0].expressions.len());
+            for c in 0..w {
+                let mean = frames.iter().map(|f| f.expressions[c]).sum::<f32>() / n;
+                d += frames
+                    .iter()
+                    .map(|f| (f.expressions[c] - mean).powi(2))
+                    .sum::<f32>()
+                    / n;
+            }
+            (d / w as f32).sqrt()
+        };
+        // With the face taken from the regressed latent the seed changes nothing; sampled,
+        // the two seeds differ by a sizeable part of the expressions' own spread.
+        let scale = spread(&with_face);
         assert!(
-            frame_diff(&other, &whole) > 1e-2,
-            "another noise seed gives other motion"
+            expr_diff > 0.1 * scale,
+            "the face sample follows the seed ({expr_diff} against a spread of {scale})"
         );
-        // Two sessions (seeds 5 and 6) advanced together equal their solo runs.
-        let mut a = StreamSession::new(&model, seeded(5)).expect("session");
-        let mut b = StreamSession::new(&model, seeded(6)).expect("session");
-        let (mut fa, mut fb) = (vec![], vec![]);
-        for c in pcm.chunks(1600) {
-            a.feed_pcm(c).expect("feed");
-            b.feed_pcm(c).expect("feed");
-            let mut out = advance_sessions(&model, &mut [&mut a, &mut b]).expect("advance");
-            fb.extend(out.pop().unwrap_or_default());
-            fa.extend(out.pop().unwrap_or_default());
-        }
-        fa.extend(a.finish().expect("finish"));
-        fb.extend(b.finish().expect("finish"));
-        assert!(frame_diff(&fa, &whole) < 1e-4);
-        assert!(frame_diff(&fb, &other) < 1e-4);
     }
 
     #[test]

@@ -163,6 +163,12 @@ pub struct Args {
     /// pass, which is what streaming inference runs).
     #[arg(long, default_value_t = 2.0)]
     pub masked_weight: f64,
+    /// Weight of the face code NLL in the stage-2 seeded pass (the reference's: 0, since its
+    /// inference takes the face from the regressed latent). A model decoded with
+    /// `face_codes: soft` needs a trained face classifier: with `--masked-weight 0` this is
+    /// the only term that trains it.
+    #[arg(long, default_value_t = 0.0)]
+    pub face_nll: f64,
     /// Stage 2 from a fresh generator on the stage-1 networks of this model file (e.g. an
     /// exported model) instead of the checkpoint in --out.
     #[arg(long)]

@@ -36,7 +36,7 @@ pub struct FiguresArgs {
     /// Override the model's body code choice.
     #[arg(long, value_parser = parse_code_choice)]
     pub body_codes: Option<CodeChoice>,
-    /// Override the model's face code choice (nearest | continuous).
+    /// Override the model's face code choice (nearest | continuous | soft).
     #[arg(long, value_parser = parse_face_choice)]
     pub face_codes: Option<FaceChoice>,
     /// Override the sampler's temperature.

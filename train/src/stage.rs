@@ -87,10 +87,14 @@ impl Ctx<'_> {
 }
 
 pub(crate) fn stage2_options(ctx: &Ctx, epoch: usize) -> Stage2Options {
+    let defaults = Stage2Options::default();
+    let mut seeded_cls = defaults.seeded_cls;
+    seeded_cls[0] = ctx.args.face_nll;
     Stage2Options {
         mask_ratio: mask_ratio(epoch, ctx.args.mask_epochs),
         masked_passes: ctx.args.masked_weight,
-        ..Default::default()
+        seeded_cls,
+        ..defaults
     }
 }
 

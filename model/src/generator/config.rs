@@ -44,8 +44,7 @@ pub struct StreamOptions {
     pub audio_layers: usize,
     /// Future frames the audio encoders see (their only right context).
     pub audio_lookahead: usize,
-    /// How the body parts' codes are chosen at inference (the face always takes the nearest
-    /// code of its regressed latent).
+    /// How the body parts' codes are chosen at inference (the face: [`Self::face_codes`]).
     #[serde(default)]
     pub body_codes: CodeChoice,
     /// Output smoothing: each frame's decoded part vectors (6D rotations, expressions) are
@@ -56,7 +55,8 @@ pub struct StreamOptions {
     /// How the face latent is chosen at inference ([`FaceChoice`]).
     #[serde(default)]
     pub face_codes: FaceChoice,
-    /// [`CodeChoice::Soft`]: temperature of the softmax over the classifier's logits.
+    /// [`CodeChoice::Soft`] and [`FaceChoice::Soft`]: temperature of the softmax over the
+    /// classifier's logits.
     #[serde(default = "one")]
     pub temperature: f32,
     /// [`CodeChoice::Soft`]: standard deviation of the seeded, slowly varying noise added to
@@ -94,6 +94,11 @@ pub enum FaceChoice {
     Nearest,
     /// The regressed latent itself, unquantised.
     Continuous,
+    /// The face classifier's expected code under the session's seeded sampler noise, as
+    /// [`CodeChoice::Soft`] does for the body (same temperature, noise and period; the face
+    /// draws its own noise stream). Needs a model whose face classifier was trained
+    /// (`mambatalk-train stage2 --face-nll`).
+    Soft,
 }
 
 /// How a streaming session turns the generator's outputs into body-part codes.

@@ -10,9 +10,9 @@ use super::*;
 pub struct StreamModel {
     pub(super) nets: Networks,
     pub(super) front_end: FrontEnd,
-    /// The upper, hands and lower codebooks as `[codes * width]` rows, read once for
-    /// [`CodeChoice::Soft`] (which weights every row at every step).
-    pub(super) books: [Vec<f32>; 3],
+    /// The upper, hands, lower and face codebooks as `[codes * width]` rows, read once for
+    /// [`CodeChoice::Soft`] / [`FaceChoice::Soft`] (which weight every row at every step).
+    pub(super) books: [Vec<f32>; 4],
 }
 
 impl StreamModel {
@@ -36,7 +36,12 @@ impl StreamModel {
                 .to_vec1::<f32>()?)
         };
         Ok(Self {
-            books: [book(&nets.upper)?, book(&nets.hands)?, book(&nets.lower)?],
+            books: [
+                book(&nets.upper)?,
+                book(&nets.hands)?,
+                book(&nets.lower)?,
+                book(&nets.face)?,
+            ],
             nets,
             front_end,
         })
@@ -134,6 +139,13 @@ impl StreamModel {
         let face = match opts.face_codes {
             FaceChoice::Nearest => nearest(&self.nets.face, &out.rec_face)?,
             FaceChoice::Continuous => flat(&out.rec_face)?,
+            FaceChoice::Soft => soft_latents(
+                &self.books[FACE_NOISE_PART],
+                &flat(&out.cls_face)?,
+                noise,
+                FACE_NOISE_PART,
+                opts.temperature,
+            ),
         };
         let body = |part: usize, vq: &VqVae, cls: &Tensor, rec: &Tensor| -> Result<Vec<f32>> {
             match opts.body_codes {
@@ -172,9 +184,14 @@ impl StreamModel {
     }
 }
 
+/// The sampler-noise part (and [`StreamModel::books`] index) of the face: after the body's
+/// upper (0), hands (1) and lower (2), so that adding it leaves the body's noise unchanged.
+pub(super) const FACE_NOISE_PART: usize = 3;
+
 /// [`CodeChoice::Soft`]: per row, `softmax((logits + noise) / temperature)` times `book`
-/// (`[codes * width]`, the codebook of body part `part`: 0 upper, 1 hands, 2 lower).
-/// `logits` is `[rows, codes]` row-major; `noise[row]` is `[3 * codes]` (empty: none).
+/// (`[codes * width]`, the codebook of part `part`: 0 upper, 1 hands, 2 lower, 3 face).
+/// `logits` is `[rows, codes]` row-major; `noise[row]` is `[parts * codes]` (empty or too
+/// short: no noise).
 pub(super) fn soft_latents(
     book: &[f32],
     logits: &[f32],
@@ -212,7 +229,8 @@ pub(super) fn soft_latents(
     out
 }
 
-/// The sampler noise of one session ([`CodeChoice::Soft`]): for every body part and code, a
+/// The sampler noise of one session ([`CodeChoice::Soft`], [`FaceChoice::Soft`]): for every
+/// sampled part (the three body parts, then the face when it samples too) and code, a
 /// smooth random function of the frame index with unit variance at its knots — independent
 /// normal values every `noise_frames` frames (each a function of `(seed, part, code, knot)`
 /// only), joined by smoothstep interpolation — times `noise`. The knot values in use are kept
@@ -221,15 +239,17 @@ pub(super) fn soft_latents(
 pub(super) struct SamplerNoise {
     /// The knot `j` whose values (and `j + 1`'s) `values` holds.
     pub(super) knot: Option<u64>,
-    /// `[2][3 * codes]`: knot `j`, then knot `j + 1`.
+    /// `[2][parts * codes]`: knot `j`, then knot `j + 1`.
     pub(super) values: Vec<f32>,
 }
 
 impl SamplerNoise {
-    /// The noise of frame `frame` (`[3 * codes]`, empty when the model has no sampler noise).
+    /// The noise of frame `frame` (`[parts * codes]`: 3 parts, or 4 when the face samples;
+    /// empty when the model has no sampler noise).
     pub(super) fn at(&mut self, model: &StreamModel, seed: u64, frame: u64) -> Vec<f32> {
         let opts = model.stream_options();
-        if opts.body_codes != CodeChoice::Soft || opts.noise <= 0.0 {
+        let face = opts.face_codes == FaceChoice::Soft;
+        if (opts.body_codes != CodeChoice::Soft && !face) || opts.noise <= 0.0 {
             return Vec::new();
         }
         let codes = model.nets.cfg.generator.vae_codebook_size;
@@ -241,7 +261,7 @@ impl SamplerNoise {
                 *v = crate::rng::Rng::derive(seed, &[part + 1, code, j]).normal() as f32;
             }
         };
-        let n = 3 * codes;
+        let n = if face { 4 } else { 3 } * codes;
         if self.knot != Some(knot) {
             let mut values = vec![0f32; 2 * n];
             if self.knot == Some(knot.wrapping_sub(1)) && self.values.len() == 2 * n {
