@@ -2,6 +2,15 @@
 #   docker build -f docker/Dockerfile -t mambatalk-server .
 # The runtime stage is what server/tests/binary.rs starts (entrypoint, command and every
 # ENV line below, with the bind port and the web-root path mapped to the test machine).
+#
+# BINARY picks where the server binary comes from; both give the same runtime stage:
+#   build     (default) compile it in the Rust stage below;
+#   prebuilt  take docker/prebuilt/mambatalk-server from the build context, a binary built
+#             outside (cargo build --release -p mambatalk-server, then strip), so no Rust
+#             image is needed:
+#   docker build -f docker/Dockerfile --build-arg BINARY=prebuilt -t mambatalk-server .
+# docker/smoke.sh builds and tests the image with podman (docs/DEPLOY.md).
+ARG BINARY=build
 
 FROM rust:1.95-bookworm AS build
 WORKDIR /src
@@ -9,12 +18,17 @@ COPY . .
 RUN cargo build --release -p mambatalk-server \
  && strip target/release/mambatalk-server
 
+FROM scratch AS prebuilt
+COPY docker/prebuilt/mambatalk-server /src/target/release/mambatalk-server
+
+FROM ${BINARY} AS binary
+
 FROM debian:bookworm-slim AS runtime
 RUN apt-get update \
  && apt-get install -y --no-install-recommends curl ca-certificates \
  && rm -rf /var/lib/apt/lists/* \
  && useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin mambatalk
-COPY --from=build /src/target/release/mambatalk-server /usr/local/bin/mambatalk-server
+COPY --from=binary /src/target/release/mambatalk-server /usr/local/bin/mambatalk-server
 COPY web_client /app/web_client
 ENV MAMBATALK_BIND=0.0.0.0:8080
 ENV MAMBATALK_WEB_ROOT=/app/web_client
