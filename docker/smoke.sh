@@ -193,7 +193,11 @@ start_container() {
     *) die "SMOKE_NETWORK must be host or bridge" ;;
     esac
     log "starting $ctr ($network network, port $port)"
-    podman run -d --name "$ctr" "${net_args[@]}" "$image" >/dev/null || die "podman run"
+    # No healthcheck timer (podman schedules it with systemd, absent here); the check below
+    # runs it on demand.
+    # podman 4.3 logs errors about the missing systemd: to run.log.
+    podman run -d --name "$ctr" --health-interval disable "${net_args[@]}" "$image" \
+        >/dev/null 2>>"$work/run.log" || die "podman run (log: $work/run.log)"
     local t0=$SECONDS
     until [[ $(http_code "http://127.0.0.1:$port/ready") == 200 ]]; do
         if ((SECONDS - t0 > 60)) || [[ $(podman inspect -f '{{.State.Running}}' "$ctr") != true ]]; then
@@ -289,7 +293,7 @@ check_sigterm() {
         sleep 0.1
     done
     t0=$SECONDS
-    podman stop -t 30 "$ctr" >/dev/null || true
+    podman stop -t 30 "$ctr" >/dev/null 2>>"$work/run.log" || true
     local stop_s=$((SECONDS - t0)) drain_rc=0
     wait "$drain_pid" || drain_rc=$?
     drain_pid=
@@ -330,7 +334,7 @@ check_user
 check_websocket
 check_generate
 check_sigterm
-podman rm -f "$ctr" >/dev/null
+podman rm -f "$ctr" >/dev/null 2>>"$work/run.log"
 
 log "done"
 if ((failures)); then
