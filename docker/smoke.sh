@@ -144,7 +144,7 @@ EOF
         "$r"/var/lib/apt/lists/* "$r"/var/log/apt/* "$r"/tmp/*
     find "$r/var/log" -name '*.log' -delete
     tar -C "$r" --numeric-owner -c . |
-        podman import --change 'CMD ["bash"]' - "$base" >/dev/null ||
+        podman import --change 'CMD ["bash"]' - "$base" >/dev/null 2>>"$work/debootstrap.log" ||
         die "podman import of the base image"
     rm -rf "$r"
 }
