@@ -7,9 +7,9 @@
 # 1. installs podman, runc, debootstrap, curl, binutils, python3-websockets if missing;
 # 2. writes a private containers.conf (CONTAINERS_CONF; the system config is not touched);
 # 3. makes docker.io/library/debian:bookworm-slim with debootstrap + podman import if absent;
-# 4. builds the image with --build-arg BINARY=prebuilt from a stripped copy of
+# 4. builds the image with --target prebuilt from a stripped copy of
 #    target/release/mambatalk-server (built with cargo if missing), so no Rust image is
-#    needed; the runtime stage is the one a two-stage build makes;
+#    needed; it and the default two-stage target share the runtime-base stage;
 # 5. runs it and checks: GET /ready 200, the image's HEALTHCHECK command, the server runs as
 #    uid 10001, one websocket session of the load client (tests/src/bin/load.rs), POST
 #    /v1/generate with a WAV, SIGTERM mid-session drains the session and exits 0, image size.
@@ -168,7 +168,7 @@ build_image() {
     cp -r "$root/web_client" "$ctx/web_client"
     strip -o "$ctx/docker/prebuilt/mambatalk-server" "$server_bin"
     log "building $image"
-    if podman build --format docker --pull=never --network host --build-arg BINARY=prebuilt \
+    if podman build --format docker --pull=never --network host --target prebuilt \
         -f "$root/docker/Dockerfile" -t "$image" "$ctx" >"$work/build.log" 2>&1; then
         pass "image builds ($((SECONDS - t0)) s)"
     else
