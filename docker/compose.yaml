@@ -4,6 +4,7 @@ services:
     build:
       context: ..
       dockerfile: docker/Dockerfile
+      # target: prebuilt   # a binary built outside, in docker/prebuilt/ (docs/DEPLOY.md)
     image: mambatalk-server:latest
     ports:
       - "8080:8080"

@@ -205,13 +205,14 @@ start_container() {
         fi
         sleep 0.2
     done
+    ready_s=$((SECONDS - t0))
     pid=$(podman inspect -f '{{.State.Pid}}' "$ctr")
 }
 
 check_ready() {
     local code
     code=$(http_code "http://127.0.0.1:$port/ready")
-    if [[ $code == 200 ]]; then pass "GET /ready 200"; else fail "GET /ready: HTTP $code"; fi
+    if [[ $code == 200 ]]; then pass "GET /ready 200 (${ready_s} s after podman run)"; else fail "GET /ready: HTTP $code"; fi
 }
 
 # The image's HEALTHCHECK: run by podman itself on the bridge network; on the host network
