@@ -64,6 +64,7 @@ cleanup() {
 trap cleanup EXIT
 
 [[ $(id -u) == 0 ]] || die "run as root (podman with the system storage, apt-get, debootstrap)"
+[[ $network == host || $network == bridge ]] || die "SMOKE_NETWORK must be host or bridge"
 
 install_packages() {
     local missing=() p
@@ -149,6 +150,9 @@ EOF
 }
 
 ensure_binaries() {
+    if [[ ! -x $server_bin || ! -x $load_bin ]] && ! command -v cargo >/dev/null; then
+        die "no $server_bin or $load_bin, and no cargo to build them (rustup.rs, or set SERVER_BIN and LOAD_BIN)"
+    fi
     if [[ ! -x $server_bin ]]; then
         log "building the server (cargo build --release -p mambatalk-server)"
         (cd "$root" && cargo build --release -p mambatalk-server)
@@ -189,7 +193,6 @@ start_container() {
     case $network in
     host) net_args=(--network host -e "MAMBATALK_BIND=127.0.0.1:$port") ;;
     bridge) net_args=(-p "127.0.0.1:$port:8080") ;;
-    *) die "SMOKE_NETWORK must be host or bridge" ;;
     esac
     log "starting $ctr ($network network, port $port)"
     # No healthcheck timer (podman schedules it with systemd, absent here); the check below
