@@ -7,6 +7,7 @@ usage: select_checkpoint.py TRAIN_BIN RUN_DIR WAV TEXTGRID_DIR START END
 1. Every saved step (RUN_DIR/steps/step_N.safetensors) with the default sampler settings of
    its config: figures on WAV[START, END) without and with the TextGrid's words.
 2. At the best step, a grid of sampler noise x noise period x output smoothing.
+3. At the best step and settings, the face latent's spread 1.0..1.5 in steps of 0.1.
 
 Score of one setting: the number of issue-11 targets met (jaw_r >= 0.25, frozen <= 0.05,
 snap <= 0.01, upper_speed in 0.33..0.98, jaw_std >= 0.0068, expr_std >= 0.225, each without
@@ -71,6 +72,14 @@ def main():
                 show(f"noise {noise} period {period} smoothing {smoothing}", f, sc)
                 if sc > best[0]:
                     best = (sc, model, extra)
+    model, settings = best[1], best[2]
+    for spread in ("1.0", "1.1", "1.2", "1.3", "1.4", "1.5"):
+        extra = settings + ["--face-spread", spread]
+        f = figures(train, model, wav, tg, start, end, extra)
+        sc = score(f)
+        show(f"face spread {spread}", f, sc)
+        if sc > best[0]:
+            best = (sc, model, extra)
     print(json.dumps({"model": best[1], "settings": best[2], "score": best[0][0], "tie": best[0][1]}))
 
 

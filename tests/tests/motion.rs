@@ -107,10 +107,9 @@ fn the_default_model_is_lively_on_held_out_speech_with_and_without_words() {
     assert_contacts(&with);
     let f0 = frame_figures(&without, &audio);
     let f1 = frame_figures(&with, &audio);
-    // The target on scott material is expr_std >= 0.225; the shipped model reaches
-    // 0.222 on this span (docs/TRAINING.md), so this guards that level instead.
-    assert_lively("held out, no words", &f0, 0.21);
-    assert_lively("held out, with words", &f1, 0.21);
+    // The target on scott material: expr_std >= 0.225 (the shipped model: 0.244).
+    assert_lively("held out, no words", &f0, 0.225);
+    assert_lively("held out, with words", &f1, 0.225);
     // Words are no worse than none.
     assert!(
         f1.jaw_r >= f0.jaw_r - 0.02

@@ -42,6 +42,9 @@ pub struct FiguresArgs {
     /// Override the sampler's temperature.
     #[arg(long)]
     pub temperature: Option<f32>,
+    /// Override the face latent's spread.
+    #[arg(long)]
+    pub face_spread: Option<f32>,
     /// Override the sampler's noise.
     #[arg(long)]
     pub noise: Option<f32>,
@@ -83,6 +86,9 @@ fn configure(cfg: &mut ModelConfig, args: &FiguresArgs) -> Result<()> {
     }
     if let Some(v) = args.face_codes {
         s.face_codes = v;
+    }
+    if let Some(v) = args.face_spread {
+        s.face_spread = v;
     }
     if let Some(v) = args.temperature {
         s.temperature = v;

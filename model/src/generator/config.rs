@@ -67,6 +67,13 @@ pub struct StreamOptions {
     /// interpolated in between).
     #[serde(default = "eight")]
     pub noise_frames: u32,
+    /// Spread of the face latent: the regressed face latent `z` becomes `c + spread (z - c)`,
+    /// `c` the mean of the face codebook's rows, before [`FaceChoice::Nearest`] /
+    /// [`FaceChoice::Continuous`] take it (1 = as regressed). A latent regressed under an MSE
+    /// loss is pulled towards the centre of what it cannot predict; this undoes part of that
+    /// pull, a fixed decoding setting like the temperature (it reads no audio, adds no noise).
+    #[serde(default = "one")]
+    pub face_spread: f32,
     /// Whether the face branch's text encoder sees the words (the reference's) or always PAD:
     /// then words drive the body only and the face follows the audio alone.
     #[serde(default = "yes")]
@@ -164,6 +171,7 @@ impl GeneratorConfig {
                 temperature: 1.0,
                 noise: 0.0,
                 noise_frames: 8,
+                face_spread: 1.0,
                 face_words: true,
             }),
         }

@@ -13,6 +13,9 @@ pub struct StreamModel {
     /// The upper, hands, lower and face codebooks as `[codes * width]` rows, read once for
     /// [`CodeChoice::Soft`] / [`FaceChoice::Soft`] (which weight every row at every step).
     pub(super) books: [Vec<f32>; 4],
+    /// The mean of the face codebook's rows `[width]` (the centre of
+    /// [`crate::generator::StreamOptions::face_spread`]).
+    face_centre: Vec<f32>,
 }
 
 impl StreamModel {
@@ -35,13 +38,23 @@ impl StreamModel {
                 .flatten_all()?
                 .to_vec1::<f32>()?)
         };
+        let face = book(&nets.face)?;
+        let width = nets.face.quantizer().codebook().dim(1)?;
+        let rows = face.len() / width.max(1);
+        let mut face_centre = vec![0f32; width];
+        for row in face.chunks_exact(width) {
+            for (c, v) in face_centre.iter_mut().zip(row) {
+                *c += v / rows as f32;
+            }
+        }
         Ok(Self {
             books: [
                 book(&nets.upper)?,
                 book(&nets.hands)?,
                 book(&nets.lower)?,
-                book(&nets.face)?,
+                face,
             ],
+            face_centre,
             nets,
             front_end,
         })
@@ -136,9 +149,10 @@ impl StreamModel {
                     .get_codebook_entry(&vq.quantizer().map2index(rec)?)?,
             )
         };
+        let rec_face = self.spread_face(&out.rec_face, opts.face_spread)?;
         let face = match opts.face_codes {
-            FaceChoice::Nearest => nearest(&self.nets.face, &out.rec_face)?,
-            FaceChoice::Continuous => flat(&out.rec_face)?,
+            FaceChoice::Nearest => nearest(&self.nets.face, &rec_face)?,
+            FaceChoice::Continuous => flat(&rec_face)?,
             FaceChoice::Soft => soft_latents(
                 &self.books[FACE_NOISE_PART],
                 &flat(&out.cls_face)?,
@@ -169,6 +183,24 @@ impl StreamModel {
             body(1, &self.nets.hands, &out.cls_hands, &out.rec_hands)?,
             body(2, &self.nets.lower, &out.cls_lower, &out.rec_lower)?,
         ])
+    }
+
+    /// `rec [.., width]` widened about the face codebook's centre by `spread`
+    /// ([`crate::generator::StreamOptions::face_spread`]); itself when `spread` is 1.
+    fn spread_face(&self, rec: &Tensor, spread: f32) -> Result<Tensor> {
+        if spread == 1.0 {
+            return Ok(rec.clone());
+        }
+        let centre = Tensor::from_vec(
+            self.face_centre.clone(),
+            self.face_centre.len(),
+            rec.device(),
+        )?
+        .to_dtype(rec.dtype())?;
+        Ok(rec
+            .broadcast_sub(&centre)?
+            .affine(f64::from(spread), 0.0)?
+            .broadcast_add(&centre)?)
     }
 
     /// The stream options (the default configuration's for a model without them).
