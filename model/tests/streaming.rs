@@ -548,7 +548,8 @@ mod session {
         );
     }
 
-    /// A model with sampled body codes (and, with `face`, sampled face codes too).
+    /// A model with sampled body codes (and, with `face`, sampled face codes too; without,
+    /// the nearest code of the widened face latent).
     fn sampling_model(face: bool) -> StreamModel {
         use mambatalk_model::generator::{CodeChoice, FaceChoice};
         let mut cfg = ModelConfig::default_stream();
@@ -562,6 +563,8 @@ mod session {
         opts.noise = 1.5;
         opts.temperature = 0.5;
         opts.noise_frames = 12;
+        // Spread only applies to a regressed face latent (the body-only model here).
+        opts.face_spread = 1.3;
         StreamModel::from_var_builder(cfg, seeded_var_builder(31, DType::F32, &Device::Cpu))
             .expect("model")
     }
