@@ -154,11 +154,12 @@ pub fn axis_angle_to_quaternion(axis_angle: [f32; 3]) -> [f32; 4] {
     ]
 }
 
-/// Converts axis-angle to a row-major 3×3 rotation matrix (Rodrigues' formula).
+/// Converts axis-angle to a row-major 3×3 rotation matrix (Rodrigues' formula), computed
+/// and returned in f64 (the BVH export's Euler decomposition needs the extra digits).
 ///
 /// `R = I + (sin θ / θ) K + ((1 − cos θ) / θ²) K²`, with `K` the cross-product matrix
-/// of the axis-angle vector.
-pub fn axis_angle_to_matrix(axis_angle: [f32; 3]) -> [f32; 9] {
+/// of the axis-angle vector. Rows are `m[0]`, `m[1]`, `m[2]`.
+pub fn axis_angle_to_matrix_f64(axis_angle: [f32; 3]) -> [[f64; 3]; 3] {
     let [x, y, z] = to_f64(axis_angle);
     let theta2 = x * x + y * y + z * z;
     let (a, b) = if theta2.sqrt() < SMALL_ANGLE {
@@ -167,18 +168,33 @@ pub fn axis_angle_to_matrix(axis_angle: [f32; 3]) -> [f32; 9] {
         let theta = theta2.sqrt();
         (theta.sin() / theta, (1.0 - theta.cos()) / theta2)
     };
-    let m = [
-        1.0 - b * (y * y + z * z),
-        b * x * y - a * z,
-        b * x * z + a * y,
-        b * x * y + a * z,
-        1.0 - b * (x * x + z * z),
-        b * y * z - a * x,
-        b * x * z - a * y,
-        b * y * z + a * x,
-        1.0 - b * (x * x + y * y),
-    ];
-    m.map(|v| v as f32)
+    [
+        [
+            1.0 - b * (y * y + z * z),
+            b * x * y - a * z,
+            b * x * z + a * y,
+        ],
+        [
+            b * x * y + a * z,
+            1.0 - b * (x * x + z * z),
+            b * y * z - a * x,
+        ],
+        [
+            b * x * z - a * y,
+            b * y * z + a * x,
+            1.0 - b * (x * x + y * y),
+        ],
+    ]
+}
+
+/// Converts axis-angle to a row-major 3×3 rotation matrix, flattened:
+/// [`axis_angle_to_matrix_f64`] rounded to f32.
+pub fn axis_angle_to_matrix(axis_angle: [f32; 3]) -> [f32; 9] {
+    let [r0, r1, r2] = axis_angle_to_matrix_f64(axis_angle);
+    [
+        r0[0], r0[1], r0[2], r1[0], r1[1], r1[2], r2[0], r2[1], r2[2],
+    ]
+    .map(|v| v as f32)
 }
 
 /// Converts axis-angle to the 6D representation: the first two rows of the matrix.

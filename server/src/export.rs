@@ -36,6 +36,7 @@ use std::io::Cursor;
 use mambatalk_model::kinematics::Skeleton;
 use mambatalk_model::skeleton::{JOINT_NAMES, NUM_EXPRESSIONS, NUM_JOINTS, POSE_AA_DIMS};
 use mambatalk_model::stream::session::Frame;
+use mambatalk_protocol::rotation::axis_angle_to_matrix_f64;
 use npyz::WriterBuilder;
 use thiserror::Error;
 
@@ -346,23 +347,6 @@ fn sub(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
 
 fn vec3(v: [f32; 3]) -> String {
     format!("{:.6} {:.6} {:.6}", v[0], v[1], v[2])
-}
-
-/// Axis-angle (radians, axis scaled by the angle) -> row-major rotation matrix (Rodrigues, f64).
-pub fn axis_angle_to_matrix_f64(aa: [f32; 3]) -> [[f64; 3]; 3] {
-    let v = [f64::from(aa[0]), f64::from(aa[1]), f64::from(aa[2])];
-    let theta = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-    if theta < 1e-12 {
-        return [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-    }
-    let [x, y, z] = [v[0] / theta, v[1] / theta, v[2] / theta];
-    let (s, c) = theta.sin_cos();
-    let t = 1.0 - c;
-    [
-        [c + x * x * t, x * y * t - z * s, x * z * t + y * s],
-        [y * x * t + z * s, c + y * y * t, y * z * t - x * s],
-        [z * x * t - y * s, z * y * t + x * s, c + z * z * t],
-    ]
 }
 
 /// Decomposes a rotation matrix as `R = Rz(z) · Ry(y) · Rx(x)`; returns `[z, y, x]` in degrees

@@ -100,3 +100,57 @@ fn the_frame_clock_and_rates_agree_everywhere() {
         protocol::MAX_SAMPLE_RATE.to_string()
     );
 }
+
+/// The rotation conversions exist twice: the model's follow the reference's f32 arithmetic
+/// (through the quaternion, for the conformance fixtures) and the protocol's are the wire's
+/// (f64 inside, canonical `w >= 0`, degenerate input -> identity). Both must describe the same
+/// rotations: axis-angle -> matrix and -> quaternion agree to f32 precision on angles up to
+/// 2π, the tiny-angle series included.
+#[test]
+fn model_and_protocol_rotations_agree() {
+    use mambatalk_model::rotation as model_rot;
+    use protocol::rotation as wire_rot;
+    let mut state = 0x2545_f491_4f6c_dd1du64;
+    let mut next = || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        (state >> 11) as f32 / (1u64 << 53) as f32 * 2.0 - 1.0
+    };
+    let mut cases: Vec<[f32; 3]> = (0..2000)
+        .map(|k| {
+            let scale = if k % 10 == 0 {
+                1e-7
+            } else {
+                std::f32::consts::TAU / 1.8
+            };
+            [next() * scale, next() * scale, next() * scale]
+        })
+        .collect();
+    cases.extend([[0.0; 3], [3.0, 0.0, 0.0], [0.0, -3.1, 0.0]]);
+    for aa in cases {
+        let m = model_rot::axis_angle_to_matrix(aa);
+        let w = wire_rot::axis_angle_to_matrix(aa);
+        for r in 0..3 {
+            for c in 0..3 {
+                let d = (m[r][c] - w[3 * r + c]).abs();
+                assert!(
+                    d < 2e-6,
+                    "{aa:?}: matrix [{r}][{c}] {} vs {}",
+                    m[r][c],
+                    w[3 * r + c]
+                );
+            }
+        }
+        let qm = model_rot::axis_angle_to_quaternion(aa);
+        let qw = wire_rot::axis_angle_to_quaternion(aa);
+        // Same rotation: equal up to the sign the wire canonicalises.
+        let sign = if qm[0] < 0.0 { -1.0 } else { 1.0 };
+        for k in 0..4 {
+            assert!(
+                (sign * qm[k] - qw[k]).abs() < 2e-6,
+                "{aa:?}: {qm:?} vs {qw:?}"
+            );
+        }
+    }
+}
