@@ -212,3 +212,76 @@ async fn a_ping_before_start_gets_its_pong_before_ready() {
     }
     server.shutdown().await.unwrap();
 }
+
+/// Frames received until the server has been quiet for `quiet`.
+async fn frames_until_quiet(ws: &mut Ws, quiet: std::time::Duration) -> u64 {
+    let mut n = 0;
+    while let Ok(Some(Ok(msg))) =
+        tokio::time::timeout(quiet, futures_util::StreamExt::next(ws)).await
+    {
+        if let tokio_tungstenite::tungstenite::Message::Binary(b) = msg {
+            n += mambatalk_protocol::FrameBatch::from_binary(&b)
+                .unwrap()
+                .count() as u64;
+        }
+    }
+    n
+}
+
+/// `word_wait_ms` counts on the audio clock (PROTOCOL §4.3): with 3 s of audio sent at once
+/// and a 1000 ms wait, exactly the frames with 1 s of audio past their look-ahead come, however
+/// long the client then waits; words covering the rest release the frames whose look-ahead
+/// has arrived, and `end` the remainder.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn word_wait_counts_audio_past_the_frames_look_ahead() {
+    use mambatalk_model::stream::frontend::frame_centre;
+    let server = TestServer::start(test_config()).await;
+    let (la, extra) = model().latency();
+    let audio = beat2_16k(3.0);
+    let n = audio.len() as u64;
+    let ready_with = |wait: u64| {
+        (0..90u64)
+            .take_while(|&i| frame_centre(i + la as u64) + extra as u64 + wait <= n)
+            .count() as u64
+    };
+    let mut s = start(16_000, 1, AudioEncoding::PcmF32le);
+    s.output.format = OutputFormat::Binary;
+    s.word_wait_ms = Some(1000);
+    let mut ws = connect(&server.url()).await;
+    send_msg(
+        &mut ws,
+        &mambatalk_protocol::ClientMessage::Start(s.clone()),
+    )
+    .await;
+    assert!(matches!(
+        recv(&mut ws).await,
+        Received::Msg(mambatalk_protocol::ServerMessage::Ready(_))
+    ));
+    send_binary(&mut ws, s.audio.encode(&audio)).await;
+    let quiet = std::time::Duration::from_millis(1500);
+    let first = frames_until_quiet(&mut ws, quiet).await;
+    assert_eq!(
+        first,
+        ready_with(16_000),
+        "frames with 1 s of audio past their look-ahead"
+    );
+    assert!(first > 20 && first < 60, "{first}");
+    // Words known to 3 s: every frame whose look-ahead has arrived may run.
+    send_text(
+        &mut ws,
+        r#"{"type":"words","words":[{"word":"the","start":0.0,"end":3.0}]}"#,
+    )
+    .await;
+    let second = frames_until_quiet(&mut ws, quiet).await;
+    assert_eq!(
+        first + second,
+        ready_with(0),
+        "frames whose look-ahead arrived"
+    );
+    send_text(&mut ws, r#"{"type":"end"}"#).await;
+    let mut t = Transcript::default();
+    collect(&mut ws, &mut t).await;
+    assert_eq!(first + second + t.indices().len() as u64, 90);
+    assert!(t.done.is_some());
+    server.shutdown().await.unwrap();
+}
