@@ -174,21 +174,39 @@ impl MambaState {
     }
 }
 
+/// How a [`MambaMixer`] runs, fixed when it is built from its weights
+/// ([`MambaMixer::new`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MixerMode {
+    /// Frozen weights (a loaded checkpoint): the fused conv and scan kernels, over copies of
+    /// the parameters taken at build time. An input that tracks gradients (a trained network
+    /// upstream) still takes the differentiable formulation, so no gradient is dropped.
+    Inference,
+    /// Trainable weights (candle `Var`s, e.g. from a `VarMap`): every forward takes the
+    /// differentiable formulation, which reads the parameters live; no copies are kept,
+    /// because they would go stale at the first optimiser step.
+    Training,
+}
+
 /// One Mamba1 mixer (`mamba_simple.Mamba`, `bias=False`, `conv_bias=True`).
 #[derive(Clone, Debug)]
 pub struct MambaMixer {
     cfg: MambaConfig,
+    /// Kernels or differentiable formulation ([`MixerMode`]).
+    mode: MixerMode,
     in_proj: Linear,
     x_proj: Linear,
     dt_proj: Linear,
     out_proj: Linear,
-    /// `[d_conv, d_inner]` (tap-major, so the per-tap loop over channels is contiguous)
+    /// [`MixerMode::Inference`]: `[d_conv, d_inner]` (tap-major, so the per-tap loop over
+    /// channels is contiguous); empty in training.
     conv_w: Vec<f32>,
-    /// `[d_inner]`
+    /// [`MixerMode::Inference`]: `[d_inner]`; empty in training.
     conv_b: Vec<f32>,
-    /// `A = -exp(A_log)`, transposed: `[d_state, d_inner]`
+    /// [`MixerMode::Inference`]: `A = -exp(A_log)`, transposed: `[d_state, d_inner]`; empty in
+    /// training.
     a_t: Vec<f32>,
-    /// `[d_inner]`
+    /// [`MixerMode::Inference`]: `[d_inner]`; empty in training.
     d: Vec<f32>,
     /// The parameters as tensors (`conv1d.weight [di,1,k]`, `conv1d.bias [di]`, `A_log [di,n]`,
     /// `D [di]`) for the differentiable path.
@@ -197,6 +215,8 @@ pub struct MambaMixer {
 
 impl MambaMixer {
     /// Loads `in_proj`, `conv1d`, `x_proj`, `dt_proj`, `A_log`, `D`, `out_proj` under `vb`.
+    /// The mode is [`MixerMode::Training`] when the parameters are trainable variables,
+    /// [`MixerMode::Inference`] otherwise.
     pub fn new(cfg: MambaConfig, vb: VarBuilder) -> Result<Self> {
         let (d, di, n, r, k) = (
             cfg.d_model,
@@ -220,36 +240,56 @@ impl MambaMixer {
         let a_log = vb.get_with_hints((di, n), "A_log", Init::Const(0.0))?;
         let d_skip = vb.get_with_hints(di, "D", Init::Const(1.0))?;
         let out_proj = Linear::new(di, d, false, vb.pp("out_proj"))?;
-        let a_t = a_log
-            .exp()?
-            .neg()?
-            .t()?
-            .contiguous()?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
-        let conv_w_rows = conv_w
-            .reshape((di, k))?
-            .t()?
-            .contiguous()?
-            .flatten_all()?
-            .to_vec1()?;
+        let tensors = [conv_w, conv_b, a_log, d_skip];
+        let mode = if tensors.iter().any(Tensor::track_op) {
+            MixerMode::Training
+        } else {
+            MixerMode::Inference
+        };
+        let [conv_w, conv_b, a_log, d_skip] = &tensors;
+        let (conv_w, conv_b, a_t, d) = match mode {
+            MixerMode::Training => Default::default(),
+            MixerMode::Inference => (
+                conv_w
+                    .reshape((di, k))?
+                    .t()?
+                    .contiguous()?
+                    .flatten_all()?
+                    .to_vec1()?,
+                conv_b.to_vec1()?,
+                a_log
+                    .exp()?
+                    .neg()?
+                    .t()?
+                    .contiguous()?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?,
+                d_skip.to_vec1()?,
+            ),
+        };
         Ok(Self {
             cfg,
+            mode,
             in_proj,
             x_proj,
             dt_proj,
             out_proj,
-            conv_w: conv_w_rows,
-            conv_b: conv_b.to_vec1()?,
+            conv_w,
+            conv_b,
             a_t,
-            d: d_skip.to_vec1()?,
-            tensors: [conv_w, conv_b, a_log, d_skip],
+            d,
+            tensors,
         })
     }
 
     /// The mixer's dimensions.
     pub fn config(&self) -> &MambaConfig {
         &self.cfg
+    }
+
+    /// How the mixer runs ([`MixerMode`]).
+    pub fn mode(&self) -> MixerMode {
+        self.mode
     }
 
     /// Full-sequence forward from the zero state: `x [batch, frames, d_model]` -> same shape.
@@ -313,7 +353,7 @@ impl MambaMixer {
                 conv_states.len()
             );
         }
-        if x.track_op() || self.tensors.iter().any(Tensor::track_op) {
+        if self.mode == MixerMode::Training || x.track_op() {
             return self.forward_diff(x, conv_states, ssm_states);
         }
         let device = x.device().clone();

@@ -5,7 +5,7 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use mambatalk_model::mamba::{MambaConfig, MambaMixer, MambaScan, MambaState};
+use mambatalk_model::mamba::{MambaConfig, MambaMixer, MambaScan, MambaState, MixerMode};
 use mambatalk_model::weights::Weights;
 
 fn frozen(varmap: &VarMap) -> Weights {
@@ -27,6 +27,9 @@ fn mamba_mixer_training_path_equals_the_kernels_and_trains_every_parameter() {
     let fast = frozen(&varmap)
         .build(DType::F32, &dev, |vb| MambaMixer::new(cfg, vb))
         .expect("fast");
+    // The mode follows the weights: trainable variables train, a loaded copy infers.
+    assert_eq!(trainable.mode(), MixerMode::Training);
+    assert_eq!(fast.mode(), MixerMode::Inference);
     let x = Tensor::randn(0f32, 1.0, (2, 24, 32), &dev).expect("x");
     // Whole sequence, and a chunk continuing a state.
     let a = trainable.forward(&x).expect("diff");
@@ -95,6 +98,26 @@ fn mamba_mixer_training_path_equals_the_kernels_and_trains_every_parameter() {
             .expect("s");
         assert!(norm > 0.0, "zero gradient for {name}");
     }
+    drop(data);
+    // A frozen mixer still passes gradients to a trained network upstream of it.
+    let xv = candle_core::Var::from_tensor(&x).expect("var");
+    let loss = fast
+        .forward(xv.as_tensor())
+        .expect("forward")
+        .sqr()
+        .expect("sqr")
+        .mean_all()
+        .expect("mean");
+    let grads = loss.backward().expect("backward");
+    let gx = grads.get(xv.as_tensor()).expect("a gradient for the input");
+    let norm = gx
+        .sqr()
+        .expect("sqr")
+        .sum_all()
+        .expect("sum")
+        .to_scalar::<f32>()
+        .expect("s");
+    assert!(norm > 0.0, "zero gradient for the input of a frozen mixer");
 }
 
 #[test]
