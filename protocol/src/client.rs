@@ -354,7 +354,7 @@ fn parse_output(f: &Fields<'_>) -> Result<OutputOptions, ProtocolError> {
 
 fn no_channel_group() -> ProtocolError {
     ProtocolError::BadField {
-        field: "body/hands/face/trans/contacts/joint_positions".into(),
+        field: "body/hands/face/trans/contacts/joint_positions/vrm".into(),
         reason: "at least one channel group must be enabled".into(),
     }
 }
@@ -452,6 +452,7 @@ impl ClientMessage {
                 trans: s.output.channels.trans,
                 contacts: s.output.channels.contacts,
                 joint_positions: s.output.channels.joint_positions,
+                vrm: s.output.channels.vrm,
                 speaker: s.speaker.as_ref(),
                 intensity: s.intensity,
                 token: s.token.as_deref(),
@@ -510,6 +511,9 @@ struct StartWire<'a> {
     trans: bool,
     contacts: bool,
     joint_positions: bool,
+    // Sent only when on, so that a `start` without the VRM group reads as it always did.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    vrm: bool,
     #[serde(skip_serializing_if = "Option::is_none")]
     speaker: Option<&'a Speaker>,
     #[serde(skip_serializing_if = "Option::is_none")]

@@ -12,6 +12,7 @@
 //! | `trans`           | 1     | 3               | root translation x, y, z (metres)        |
 //! | `contacts`        | 4     | 1               | foot contact probabilities               |
 //! | `joint_positions` | 55    | 3               | joint positions x, y, z (metres)         |
+//! | `vrm`             | 57    | 4               | VRM bones, hips, expressions ([`crate::vrm`]) |
 //!
 //! A [`FrameBatch`] holds consecutive frames `first .. first + count` with their time
 //! codes (see [`crate::clock`]) and is sent either as a JSON `frames` message or as a
@@ -22,7 +23,10 @@ use std::ops::Range;
 use crate::clock::time_code;
 use crate::error::ProtocolError;
 use crate::rotation::RotationFormat;
-use crate::skeleton::{MotionFrame, NUM_BODY_JOINTS, NUM_CONTACTS, NUM_EXPRESSIONS, NUM_JOINTS};
+use crate::skeleton::{MotionFrame, NUM_BODY_JOINTS};
+
+mod groups;
+pub use groups::{ChannelGroup, ChannelSet};
 
 /// Magic bytes opening every binary frame batch.
 pub const FRAME_MAGIC: [u8; 4] = *b"MTF1";
@@ -30,210 +34,12 @@ pub const FRAME_MAGIC: [u8; 4] = *b"MTF1";
 pub const FRAME_FORMAT_VERSION: u16 = 1;
 /// Size of the fixed binary header in bytes.
 pub const FRAME_HEADER_LEN: usize = 24;
-/// Mask of the flag bits that select channel groups (bits 0–5).
-pub const FLAGS_GROUP_MASK: u16 = 0x003f;
+/// Mask of the flag bits that select channel groups (bits 0–6).
+pub const FLAGS_GROUP_MASK: u16 = 0x007f;
 /// Mask of the flag bits holding the rotation format code (bits 8–9).
 pub const FLAGS_ROTATION_MASK: u16 = 0x0300;
 /// Shift of the rotation format code within the flags.
 pub const FLAGS_ROTATION_SHIFT: u16 = 8;
-
-/// One group of output channels.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum ChannelGroup {
-    /// Rotations of joints 0–24 (root, body, jaw, eyes).
-    Body,
-    /// Rotations of joints 25–54 (fingers).
-    Hands,
-    /// The 100 expression coefficients.
-    Face,
-    /// Root translation, metres.
-    Trans,
-    /// The 4 foot-contact probabilities.
-    Contacts,
-    /// Positions of the 55 joints, metres.
-    JointPositions,
-}
-
-impl ChannelGroup {
-    /// Every group, in wire order.
-    pub const ALL: [ChannelGroup; 6] = [
-        ChannelGroup::Body,
-        ChannelGroup::Hands,
-        ChannelGroup::Face,
-        ChannelGroup::Trans,
-        ChannelGroup::Contacts,
-        ChannelGroup::JointPositions,
-    ];
-
-    /// The wire name (also the `start` flag and the JSON frame key).
-    pub const fn name(self) -> &'static str {
-        match self {
-            ChannelGroup::Body => "body",
-            ChannelGroup::Hands => "hands",
-            ChannelGroup::Face => "face",
-            ChannelGroup::Trans => "trans",
-            ChannelGroup::Contacts => "contacts",
-            ChannelGroup::JointPositions => "joint_positions",
-        }
-    }
-
-    /// The group with this wire name.
-    pub fn from_name(name: &str) -> Option<Self> {
-        ChannelGroup::ALL.into_iter().find(|g| g.name() == name)
-    }
-
-    /// Its bit in the binary frame flags.
-    pub const fn bit(self) -> u16 {
-        1 << (self as u16)
-    }
-
-    /// Number of items (joints, coefficients, vectors) in the group.
-    pub const fn items(self) -> usize {
-        match self {
-            ChannelGroup::Body => NUM_BODY_JOINTS,
-            ChannelGroup::Hands => NUM_JOINTS - NUM_BODY_JOINTS,
-            ChannelGroup::Face => NUM_EXPRESSIONS,
-            ChannelGroup::Trans => 1,
-            ChannelGroup::Contacts => NUM_CONTACTS,
-            ChannelGroup::JointPositions => NUM_JOINTS,
-        }
-    }
-
-    /// Floats per item under `rotation`.
-    pub const fn components(self, rotation: RotationFormat) -> usize {
-        match self {
-            ChannelGroup::Body | ChannelGroup::Hands => rotation.components(),
-            ChannelGroup::Face | ChannelGroup::Contacts => 1,
-            ChannelGroup::Trans | ChannelGroup::JointPositions => 3,
-        }
-    }
-
-    /// Floats of the group per frame under `rotation`.
-    pub const fn len(self, rotation: RotationFormat) -> usize {
-        self.items() * self.components(rotation)
-    }
-
-    /// Index of the first SMPL-X joint the group covers, for joint groups.
-    pub const fn first_joint(self) -> Option<usize> {
-        match self {
-            ChannelGroup::Body | ChannelGroup::JointPositions => Some(0),
-            ChannelGroup::Hands => Some(NUM_BODY_JOINTS),
-            ChannelGroup::Face | ChannelGroup::Trans | ChannelGroup::Contacts => None,
-        }
-    }
-}
-
-/// Which channel groups a client receives (`start.body`, `start.hands`, ...).
-///
-/// The default is `body`, `hands`, `face` and `trans` on, `contacts` and
-/// `joint_positions` off.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub struct ChannelSet {
-    /// Joints 0–24 rotations. Default on.
-    pub body: bool,
-    /// Joints 25–54 rotations. Default on.
-    pub hands: bool,
-    /// Expression coefficients. Default on.
-    pub face: bool,
-    /// Root translation. Default on.
-    pub trans: bool,
-    /// Foot contacts. Default off.
-    pub contacts: bool,
-    /// Joint positions. Default off.
-    pub joint_positions: bool,
-}
-
-impl Default for ChannelSet {
-    fn default() -> Self {
-        ChannelSet {
-            body: true,
-            hands: true,
-            face: true,
-            trans: true,
-            contacts: false,
-            joint_positions: false,
-        }
-    }
-}
-
-impl ChannelSet {
-    /// No group.
-    pub const NONE: ChannelSet = ChannelSet {
-        body: false,
-        hands: false,
-        face: false,
-        trans: false,
-        contacts: false,
-        joint_positions: false,
-    };
-
-    /// Every group.
-    pub const ALL: ChannelSet = ChannelSet {
-        body: true,
-        hands: true,
-        face: true,
-        trans: true,
-        contacts: true,
-        joint_positions: true,
-    };
-
-    /// Whether `group` is selected.
-    pub const fn contains(&self, group: ChannelGroup) -> bool {
-        match group {
-            ChannelGroup::Body => self.body,
-            ChannelGroup::Hands => self.hands,
-            ChannelGroup::Face => self.face,
-            ChannelGroup::Trans => self.trans,
-            ChannelGroup::Contacts => self.contacts,
-            ChannelGroup::JointPositions => self.joint_positions,
-        }
-    }
-
-    /// Selects or deselects `group`.
-    pub fn set(&mut self, group: ChannelGroup, on: bool) {
-        let slot = match group {
-            ChannelGroup::Body => &mut self.body,
-            ChannelGroup::Hands => &mut self.hands,
-            ChannelGroup::Face => &mut self.face,
-            ChannelGroup::Trans => &mut self.trans,
-            ChannelGroup::Contacts => &mut self.contacts,
-            ChannelGroup::JointPositions => &mut self.joint_positions,
-        };
-        *slot = on;
-    }
-
-    /// This set with `group` selected or deselected.
-    pub fn with(mut self, group: ChannelGroup, on: bool) -> Self {
-        self.set(group, on);
-        self
-    }
-
-    /// The selected groups, in wire order.
-    pub fn groups(self) -> impl Iterator<Item = ChannelGroup> {
-        ChannelGroup::ALL
-            .into_iter()
-            .filter(move |g| self.contains(*g))
-    }
-
-    /// Whether no group is selected.
-    pub fn is_empty(&self) -> bool {
-        self.groups().next().is_none()
-    }
-
-    /// The group bits of the binary frame flags.
-    pub fn bits(&self) -> u16 {
-        self.groups().fold(0, |acc, g| acc | g.bit())
-    }
-
-    /// The set encoded by the group bits `bits` (other bits are ignored).
-    pub fn from_bits(bits: u16) -> Self {
-        let mut set = ChannelSet::NONE;
-        for g in ChannelGroup::ALL {
-            set.set(g, bits & g.bit() != 0);
-        }
-        set
-    }
-}
 
 /// The float layout of every frame of a session: which groups, which rotation format.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
@@ -268,7 +74,7 @@ impl FrameLayout {
         None
     }
 
-    /// The 16-bit flags of the binary header: group bits 0–5, rotation code in bits 8–9.
+    /// The 16-bit flags of the binary header: group bits 0–6, rotation code in bits 8–9.
     pub fn flags(&self) -> u16 {
         self.channels.bits() | (self.rotation.code() << FLAGS_ROTATION_SHIFT)
     }
@@ -315,6 +121,7 @@ impl FrameLayout {
                         out.extend_from_slice(p);
                     }
                 }
+                ChannelGroup::Vrm => crate::vrm::encode_vrm(frame, out),
             }
         }
     }
@@ -511,7 +318,7 @@ impl FrameBatch {
         out.extend_from_slice(&FRAME_FORMAT_VERSION.to_le_bytes());
         out.extend_from_slice(&self.layout.flags().to_le_bytes());
         out.extend_from_slice(&self.first.to_le_bytes());
-        // Both fit: `new` bounds the count by u32::MAX and fpf is at most 767.
+        // Both fit: `new` bounds the count by u32::MAX and fpf is at most 995.
         out.extend_from_slice(&(self.count() as u32).to_le_bytes());
         out.extend_from_slice(&(self.layout.floats_per_frame() as u32).to_le_bytes());
         for t in &self.time_codes {
@@ -560,7 +367,7 @@ impl FrameBatch {
         if count == 0 {
             return Err(ProtocolError::EmptyBatch);
         }
-        // count < 2^32 and fpf ≤ 767, so this cannot overflow a 64-bit usize; checked
+        // count < 2^32 and fpf ≤ 995, so this cannot overflow a 64-bit usize; checked
         // anyway for 32-bit targets.
         let needed = count
             .checked_mul(8 + 4 * fpf)

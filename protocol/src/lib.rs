@@ -20,6 +20,7 @@
 //! | [`rotation`]    | [`RotationFormat`] and axis-angle conversions                  |
 //! | [`clock`]       | frame ↔ sample time codes, end-of-stream frame count           |
 //! | [`skeleton`]    | SMPL-X joint / expression / contact names, [`MotionFrame`]     |
+//! | [`vrm`]         | VRM 1.0 bone mapping, the `vrm` group, `aa` from the jaw       |
 //! | [`error`]       | [`ProtocolError`], [`ErrorCode`], [`CloseCode`]                |
 //!
 //! ```
@@ -47,6 +48,7 @@ mod json;
 pub mod rotation;
 pub mod server;
 pub mod skeleton;
+pub mod vrm;
 pub mod words;
 
 pub use audio::{AudioEncoding, AudioFormat, decode_pcm, downmix, encode_pcm};
@@ -60,7 +62,7 @@ pub use rotation::{QUATERNION_ORDER, RotationFormat};
 pub use server::{Done, ErrorMessage, LayoutWire, Limits, Ready, ServerMessage, Status};
 pub use skeleton::{
     CONTACT_NAMES, JOINT_NAMES, JOINT_PARENTS, MotionFrame, NUM_EXPRESSIONS, NUM_JOINTS,
-    expression_names,
+    VRM_BONE_NAMES, expression_names,
 };
 pub use words::{Word, parse_words};
 

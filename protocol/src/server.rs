@@ -14,7 +14,8 @@ use crate::error::{CloseCode, ErrorCode, ProtocolError};
 use crate::frames::{ChannelGroup, ChannelSet, FrameBatch, FrameLayout, FramesJson};
 use crate::json::{Fields, message_type, parse_object};
 use crate::rotation::{QUATERNION_ORDER, RotationFormat};
-use crate::skeleton::{contact_names, expression_names, joint_names};
+use crate::skeleton::{contact_names, expression_names, joint_names, vrm_bone_names};
+use crate::vrm::vrm_expression_names;
 
 /// Server limits, announced in `ready.limits`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -74,6 +75,11 @@ pub struct Ready {
     pub expression_names: Vec<String>,
     /// The 4 contact names.
     pub contact_names: Vec<String>,
+    /// The 55 VRM 1.0 humanoid bone names, in the order of the `vrm` group (empty when
+    /// decoded from a server that does not send them).
+    pub vrm_bone_names: Vec<String>,
+    /// The VRM expression presets of the `vrm` group, in order (`["aa"]`).
+    pub vrm_expression_names: Vec<String>,
     /// Server limits.
     pub limits: Limits,
     /// Whether this `ready` continues an earlier session.
@@ -110,6 +116,8 @@ impl Ready {
             joint_names: joint_names(),
             expression_names: expression_names(),
             contact_names: contact_names(),
+            vrm_bone_names: vrm_bone_names(),
+            vrm_expression_names: vrm_expression_names(),
             limits,
             resumed: false,
             next_frame: 0,
@@ -134,6 +142,8 @@ impl Ready {
             joint_names: self.joint_names.clone(),
             expression_names: self.expression_names.clone(),
             contact_names: self.contact_names.clone(),
+            vrm_bone_names: self.vrm_bone_names.clone(),
+            vrm_expression_names: self.vrm_expression_names.clone(),
             limits: self.limits,
             resumed: self.resumed,
             next_frame: self.next_frame,
@@ -167,6 +177,8 @@ impl Ready {
             joint_names: w.joint_names,
             expression_names: w.expression_names,
             contact_names: w.contact_names,
+            vrm_bone_names: w.vrm_bone_names,
+            vrm_expression_names: w.vrm_expression_names,
             limits: w.limits,
             resumed: w.resumed,
             next_frame: w.next_frame,
@@ -192,6 +204,10 @@ struct ReadyWire {
     joint_names: Vec<String>,
     expression_names: Vec<String>,
     contact_names: Vec<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    vrm_bone_names: Vec<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    vrm_expression_names: Vec<String>,
     limits: Limits,
     resumed: bool,
     next_frame: u64,

@@ -75,6 +75,77 @@ pub const JOINT_NAMES: [&str; NUM_JOINTS] = [
     "right_thumb3",
 ];
 
+/// The VRM 1.0 humanoid bone of each SMPL-X joint, in pose order (see [`crate::vrm`]).
+///
+/// SMPL-X "left" joints sit at +X, which is the character's left in VRM 1.0 (the model faces
+/// +Z), so left maps to left. All 55 joints have a bone and the VRM parent of each bone is
+/// the bone of the SMPL-X parent, so a joint's local rotation is the normalized bone's local
+/// rotation unchanged. The eyes (`leftEye`, `rightEye`) are bones of the stream's `vrm` group;
+/// a VRM Animation file carries them as its `lookAt` node instead, never as bones.
+pub const VRM_BONE_NAMES: [&str; NUM_JOINTS] = [
+    "hips",
+    "leftUpperLeg",
+    "rightUpperLeg",
+    "spine",
+    "leftLowerLeg",
+    "rightLowerLeg",
+    "chest",
+    "leftFoot",
+    "rightFoot",
+    "upperChest",
+    "leftToes",
+    "rightToes",
+    "neck",
+    "leftShoulder",
+    "rightShoulder",
+    "head",
+    "leftUpperArm",
+    "rightUpperArm",
+    "leftLowerArm",
+    "rightLowerArm",
+    "leftHand",
+    "rightHand",
+    "jaw",
+    "leftEye",
+    "rightEye",
+    "leftIndexProximal",
+    "leftIndexIntermediate",
+    "leftIndexDistal",
+    "leftMiddleProximal",
+    "leftMiddleIntermediate",
+    "leftMiddleDistal",
+    "leftLittleProximal",
+    "leftLittleIntermediate",
+    "leftLittleDistal",
+    "leftRingProximal",
+    "leftRingIntermediate",
+    "leftRingDistal",
+    "leftThumbMetacarpal",
+    "leftThumbProximal",
+    "leftThumbDistal",
+    "rightIndexProximal",
+    "rightIndexIntermediate",
+    "rightIndexDistal",
+    "rightMiddleProximal",
+    "rightMiddleIntermediate",
+    "rightMiddleDistal",
+    "rightLittleProximal",
+    "rightLittleIntermediate",
+    "rightLittleDistal",
+    "rightRingProximal",
+    "rightRingIntermediate",
+    "rightRingDistal",
+    "rightThumbMetacarpal",
+    "rightThumbProximal",
+    "rightThumbDistal",
+];
+
+/// Joint indices of the two eyes (`left_eye_smplhf`, `right_eye_smplhf`).
+pub const EYE_JOINTS: [usize; 2] = [23, 24];
+
+/// Index of the jaw joint.
+pub const JAW_JOINT: usize = 22;
+
 /// Parent of each joint in the SMPL-X kinematic tree (`-1` for the root), in pose
 /// order. Each rotation is relative to its parent joint's frame.
 pub const JOINT_PARENTS: [i8; NUM_JOINTS] = [
@@ -108,6 +179,11 @@ pub fn joint_names() -> Vec<String> {
     JOINT_NAMES.iter().map(|s| (*s).to_owned()).collect()
 }
 
+/// [`VRM_BONE_NAMES`] as owned strings (the content of `ready.vrm_bone_names`).
+pub fn vrm_bone_names() -> Vec<String> {
+    VRM_BONE_NAMES.iter().map(|s| (*s).to_owned()).collect()
+}
+
 /// [`CONTACT_NAMES`] as owned strings (the content of `ready.contact_names`).
 pub fn contact_names() -> Vec<String> {
     CONTACT_NAMES.iter().map(|s| (*s).to_owned()).collect()
@@ -131,6 +207,10 @@ pub struct MotionFrame {
     pub contacts: [f32; NUM_CONTACTS],
     /// World-space joint positions in metres (after translation).
     pub joint_positions: [[f32; 3]; NUM_JOINTS],
+    /// Position of the hips (the pelvis joint) in metres, in SMPL-X space shifted so that
+    /// the ground is the plane y = 0 (the `vrm` group's hips translation, see
+    /// [`crate::vrm`]).
+    pub hips: [f32; 3],
 }
 
 impl Default for MotionFrame {
@@ -141,6 +221,7 @@ impl Default for MotionFrame {
             trans: [0.0; 3],
             contacts: [0.0; NUM_CONTACTS],
             joint_positions: [[0.0; 3]; NUM_JOINTS],
+            hips: [0.0; 3],
         }
     }
 }
@@ -161,5 +242,31 @@ mod tests {
         assert_eq!(JOINT_NAMES[joint_parent(25).unwrap_or(0)], "left_wrist");
         assert_eq!(JOINT_NAMES[joint_parent(40).unwrap_or(0)], "right_wrist");
         assert_eq!(expression_names()[99], "expr_099");
+    }
+
+    #[test]
+    fn vrm_bones_follow_the_joint_table() {
+        // Each bone's side is its joint's side; SMPL-X left is +X, VRM 1.0 left is +X.
+        for (joint, bone) in JOINT_NAMES.iter().zip(VRM_BONE_NAMES) {
+            assert_eq!(
+                joint.starts_with("left_"),
+                bone.starts_with("left"),
+                "{joint}"
+            );
+            assert_eq!(
+                joint.starts_with("right_"),
+                bone.starts_with("right"),
+                "{joint}"
+            );
+        }
+        let mut unique = VRM_BONE_NAMES.to_vec();
+        unique.sort_unstable();
+        unique.dedup();
+        assert_eq!(unique.len(), NUM_JOINTS);
+        assert_eq!(VRM_BONE_NAMES[JAW_JOINT], "jaw");
+        assert_eq!(
+            EYE_JOINTS.map(|j| VRM_BONE_NAMES[j]),
+            ["leftEye", "rightEye"]
+        );
     }
 }

@@ -52,7 +52,7 @@ fn binary_layout_is_byte_exact() {
 fn flags_encode_groups_and_rotation() {
     assert_eq!(
         FrameLayout::new(ChannelSet::ALL, RotationFormat::AxisAngle).flags(),
-        0x003f
+        0x007f
     );
     assert_eq!(
         FrameLayout::new(ChannelSet::default(), RotationFormat::Quaternion).flags(),
@@ -63,7 +63,7 @@ fn flags_encode_groups_and_rotation() {
         0x030f
     );
     for rotation in RotationFormat::ALL {
-        for bits in 1u16..64 {
+        for bits in 1u16..128 {
             let layout = FrameLayout::new(ChannelSet::from_bits(bits), rotation);
             assert_eq!(FrameLayout::from_flags(layout.flags()).unwrap(), layout);
         }
@@ -73,15 +73,32 @@ fn flags_encode_groups_and_rotation() {
 #[test]
 fn floats_per_frame_follow_the_table() {
     let sizes = |r: RotationFormat| ChannelGroup::ALL.map(|g| g.len(r));
-    assert_eq!(sizes(RotationFormat::AxisAngle), [75, 90, 100, 3, 4, 165]);
+    assert_eq!(
+        sizes(RotationFormat::AxisAngle),
+        [75, 90, 100, 3, 4, 165, 228]
+    );
     assert_eq!(
         sizes(RotationFormat::Quaternion),
-        [100, 120, 100, 3, 4, 165]
+        [100, 120, 100, 3, 4, 165, 228]
     );
-    assert_eq!(sizes(RotationFormat::Rot6d), [150, 180, 100, 3, 4, 165]);
-    assert_eq!(sizes(RotationFormat::Matrix), [225, 270, 100, 3, 4, 165]);
+    assert_eq!(
+        sizes(RotationFormat::Rot6d),
+        [150, 180, 100, 3, 4, 165, 228]
+    );
+    assert_eq!(
+        sizes(RotationFormat::Matrix),
+        [225, 270, 100, 3, 4, 165, 228]
+    );
     assert_eq!(
         FrameLayout::new(ChannelSet::ALL, RotationFormat::Matrix).floats_per_frame(),
+        995
+    );
+    assert_eq!(
+        FrameLayout::new(
+            ChannelSet::ALL.with(ChannelGroup::Vrm, false),
+            RotationFormat::Matrix
+        )
+        .floats_per_frame(),
         767
     );
 }
@@ -95,6 +112,7 @@ fn group_ranges_are_in_canonical_order() {
     assert_eq!(layout.range(ChannelGroup::Trans), Some(320..323));
     assert_eq!(layout.range(ChannelGroup::Contacts), Some(323..327));
     assert_eq!(layout.range(ChannelGroup::JointPositions), Some(327..492));
+    assert_eq!(layout.range(ChannelGroup::Vrm), Some(492..720));
     let sparse = FrameLayout::new(
         ChannelSet::NONE.with(ChannelGroup::Face, true),
         RotationFormat::Matrix,

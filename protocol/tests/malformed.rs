@@ -826,7 +826,8 @@ fn unsupported_binary_frame_version_is_rejected() {
 #[test]
 fn binary_frame_with_reserved_flag_bits_is_rejected() {
     let mut bytes = sample_binary();
-    for flags in [0x0040u16 | 0x0f, 0x0400 | 0x0f, 0x8001] {
+    // Bit 6 is the `vrm` group; bit 7 and bits 10–15 stay reserved.
+    for flags in [0x0080u16 | 0x0f, 0x0400 | 0x0f, 0x8001] {
         bytes[6..8].copy_from_slice(&flags.to_le_bytes());
         let err = FrameBatch::from_binary(&bytes).unwrap_err();
         assert_eq!(err, ProtocolError::BadFrameFlags { flags });

@@ -121,3 +121,21 @@ fn error_table_matches_error_codes() {
     listed.sort_unstable();
     assert_eq!(listed, all, "the table must list every code exactly once");
 }
+
+#[test]
+fn ready_example_names_the_crate_tables() {
+    let spec = spec();
+    let ready = blocks(&spec, "json")
+        .into_iter()
+        .find_map(|b| match ServerMessage::from_json(&b) {
+            Ok(ServerMessage::Ready(r)) => Some(r),
+            _ => None,
+        })
+        .expect("a ready example");
+    assert_eq!(ready.joint_names, mambatalk_protocol::JOINT_NAMES);
+    assert_eq!(ready.vrm_bone_names, mambatalk_protocol::VRM_BONE_NAMES);
+    assert_eq!(
+        ready.vrm_expression_names,
+        mambatalk_protocol::vrm::VRM_EXPRESSION_NAMES
+    );
+}

@@ -1,5 +1,6 @@
-//! Motion file encoders of `POST /v1/generate`: the BEAT2 `.npz` layout and a BVH of the
-//! SMPL-X skeleton. Pure functions over model [`Frame`]s, no I/O.
+//! Motion file encoders of `POST /v1/generate`: the BEAT2 `.npz` layout, a BVH of the
+//! SMPL-X skeleton, and glTF binaries ([`gltf`]: the SMPL-X skeleton; [`vrma`]: VRM
+//! Animation). Pure functions over model [`Frame`]s, no I/O.
 //!
 //! # npz (BEAT2 layout)
 //!
@@ -81,6 +82,12 @@ pub enum ExportError {
     /// The zip container failed.
     #[error("zip writer: {0}")]
     Zip(String),
+    /// A glTF file needs at least one frame (an animation sampler needs a keyframe).
+    #[error("no frames to animate")]
+    Empty,
+    /// The glTF JSON could not be serialised.
+    #[error("glTF JSON: {0}")]
+    Json(String),
 }
 
 /// Checks that every frame has the SMPL-X shape and finite values.
@@ -384,5 +391,7 @@ pub fn unwrap_degrees(angle: f64, previous: f64) -> f64 {
     angle + 360.0 * ((previous - angle) / 360.0).round()
 }
 
+pub mod gltf;
 #[cfg(test)]
 mod tests;
+pub mod vrma;

@@ -100,3 +100,36 @@ fn the_frame_clock_and_rates_agree_everywhere() {
         protocol::MAX_SAMPLE_RATE.to_string()
     );
 }
+
+#[test]
+fn channel_groups_agree_in_protocol_and_web_client() {
+    let js = web_protocol_js();
+    let start = js
+        .find("export const GROUPS = [")
+        .expect("protocol.js has GROUPS");
+    let end = start + js[start..].find("].map(").expect("GROUPS is closed");
+    // One `{ name: "...", items: N, ... }` entry per group, in wire order.
+    let entries: Vec<&str> = js[start..end]
+        .lines()
+        .map(str::trim)
+        .filter(|l| l.starts_with("{ name:"))
+        .collect();
+    assert_eq!(entries.len(), protocol::ChannelGroup::ALL.len());
+    let rotation = protocol::RotationFormat::default();
+    for (entry, group) in entries.iter().zip(protocol::ChannelGroup::ALL) {
+        assert!(
+            entry.contains(&format!("name: \"{}\"", group.name())),
+            "{entry}"
+        );
+        assert!(
+            entry.contains(&format!("items: {},", group.items())),
+            "{entry}"
+        );
+        if !entry.contains("rotation: true") {
+            assert!(
+                entry.contains(&format!("components: {}", group.components(rotation))),
+                "{entry}"
+            );
+        }
+    }
+}

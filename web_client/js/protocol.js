@@ -51,6 +51,9 @@ export const GROUPS = [
   { name: "trans", items: 1, components: 3 },
   { name: "contacts", items: 4, components: 1 },
   { name: "joint_positions", items: 55, components: 3, firstJoint: 0 },
+  // 55 VRM bone quaternions (w, x, y, z), [hips x, y, z, 0], [aa, 0, 0, 0] (§6.3). Sent in
+  // `start` only when on, as the crate does.
+  { name: "vrm", items: 57, components: 4, optIn: true },
 ].map((g, i) => ({ ...g, bit: 1 << i }));
 
 export const ERROR_CLOSE_CODES = {
@@ -122,7 +125,7 @@ export function makeLayout(channels, rotation) {
 
 /** The layout encoded by binary header flags; throws on reserved bits / no group. */
 export function layoutFromFlags(flags) {
-  if ((flags & ~0x033f) !== 0 || (flags & 0x3f) === 0) {
+  if ((flags & ~0x037f) !== 0 || (flags & 0x7f) === 0) {
     throw new ProtocolViolation(`bad frame flags 0x${flags.toString(16).padStart(4, "0")}`);
   }
   const channels = {};
@@ -170,7 +173,7 @@ export function startMessage(opts) {
     rotation: opts.rotation ?? "axis_angle",
     format: opts.format ?? "json",
   };
-  for (const g of GROUPS) msg[g.name] = Boolean(groups[g.name]);
+  for (const g of GROUPS) if (!g.optIn || groups[g.name]) msg[g.name] = Boolean(groups[g.name]);
   if (opts.speaker !== undefined && opts.speaker !== null) msg.speaker = opts.speaker;
   if (opts.intensity !== undefined && opts.intensity !== null) msg.intensity = opts.intensity;
   if (opts.token) msg.token = opts.token;

@@ -188,11 +188,7 @@ pub(super) async fn open(
     let resampler = StreamResampler::new(start.audio.sample_rate)?;
     let handle = state.pool.open(config).await?;
     let layout = start.output.layout();
-    let skeleton = start
-        .output
-        .channels
-        .joint_positions
-        .then(Skeleton::default_smplx);
+    let skeleton = crate::ws::frames::skeleton_for(start.output.channels);
     Ok(Active {
         session_id: uuid::Uuid::new_v4().to_string(),
         start,

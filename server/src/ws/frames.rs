@@ -4,7 +4,9 @@
 
 use mambatalk_model::kinematics::Skeleton;
 use mambatalk_model::stream::session::Frame;
-use mambatalk_protocol::{FrameBatch, FrameLayout, MotionFrame, NUM_EXPRESSIONS, NUM_JOINTS};
+use mambatalk_protocol::{
+    ChannelSet, FrameBatch, FrameLayout, MotionFrame, NUM_EXPRESSIONS, NUM_JOINTS,
+};
 use thiserror::Error;
 
 /// Most frames per batch message.
@@ -22,10 +24,38 @@ pub enum FrameError {
     Encoding(String),
 }
 
+/// The skeleton the frames of `channels` need: joint positions and the VRM hips are computed
+/// from the built-in SMPL-X skeleton; no skeleton when neither group is on.
+pub fn skeleton_for(channels: ChannelSet) -> Option<Skeleton> {
+    (channels.joint_positions || channels.vrm).then(Skeleton::default_smplx)
+}
+
+/// Height (m) of the ground below `skeleton`: the lowest joint of its rest pose (the toe
+/// joints; PROTOCOL §6.3).
+pub fn ground_height(skeleton: &Skeleton) -> f32 {
+    skeleton
+        .rest()
+        .iter()
+        .map(|p| p[1])
+        .fold(f32::INFINITY, f32::min)
+}
+
+/// The pelvis position (m) with `trans` (m), SMPL-X axes, the ground of [`ground_height`] at
+/// y = 0: the hips translation of the `vrm` group and of the `.vrma` files.
+pub fn hips_above_ground(skeleton: &Skeleton, trans: [f32; 3]) -> [f32; 3] {
+    let pelvis = skeleton.rest().first().copied().unwrap_or([0.0; 3]);
+    let ground = ground_height(skeleton);
+    [
+        pelvis[0] + trans[0],
+        pelvis[1] + trans[1] - ground,
+        pelvis[2] + trans[2],
+    ]
+}
+
 /// A model frame as the protocol's [`MotionFrame`]: pose (`NUM_JOINTS` axis-angle triples,
 /// radians), expressions (at most `NUM_EXPRESSIONS`, the rest zero), translation (metres) and
-/// contacts; joint positions (metres, forward kinematics of `skeleton`) only when a skeleton
-/// is given.
+/// contacts; joint positions (metres, forward kinematics of `skeleton`) and the VRM hips
+/// ([`hips_above_ground`]) only when a skeleton is given.
 pub fn motion_frame(f: &Frame, skeleton: Option<&Skeleton>) -> MotionFrame {
     let mut out = MotionFrame::default();
     for (j, aa) in f.poses.chunks_exact(3).enumerate() {
@@ -39,6 +69,7 @@ pub fn motion_frame(f: &Frame, skeleton: Option<&Skeleton>) -> MotionFrame {
         {
             *dst = p;
         }
+        out.hips = hips_above_ground(s, f.trans);
     }
     let n = f.expressions.len().min(NUM_EXPRESSIONS);
     out.expression[..n].copy_from_slice(&f.expressions[..n]);

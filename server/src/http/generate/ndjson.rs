@@ -8,7 +8,6 @@ use std::time::Instant;
 use axum::body::{Body, Bytes};
 use axum::http::{HeaderValue, header};
 use axum::response::Response;
-use mambatalk_model::kinematics::Skeleton;
 use mambatalk_model::stream::session::Frame;
 use mambatalk_protocol::FPS;
 use serde::Serialize;
@@ -124,10 +123,7 @@ async fn run(
     params: &Params,
     tx: &mpsc::Sender<Bytes>,
 ) -> Result<(), Stop> {
-    let skeleton = params
-        .channels
-        .joint_positions
-        .then(Skeleton::default_smplx);
+    let skeleton = crate::ws::frames::skeleton_for(params.channels);
     let layout = params.layout();
     let rate = metadata.sample_rate;
     let mut running = job.start().await?;

@@ -21,6 +21,10 @@ pub enum ExportFormat {
     Npz,
     /// BVH of the SMPL-X skeleton.
     Bvh,
+    /// glTF binary skeleton animation of the 55 SMPL-X joints.
+    Glb,
+    /// VRM Animation 1.0 (glTF binary with `VRMC_vrm_animation`).
+    Vrma,
 }
 
 impl ExportFormat {
@@ -29,8 +33,10 @@ impl ExportFormat {
             "json" => Ok(ExportFormat::Json),
             "npz" => Ok(ExportFormat::Npz),
             "bvh" => Ok(ExportFormat::Bvh),
+            "glb" => Ok(ExportFormat::Glb),
+            "vrma" => Ok(ExportFormat::Vrma),
             other => Err(ApiError::BadParameter(format!(
-                "invalid parameter `format`: {other:?} (expected \"json\", \"npz\" or \"bvh\")"
+                "invalid parameter `format`: {other:?} (expected \"json\", \"npz\", \"bvh\", \"glb\" or \"vrma\")"
             ))),
         }
     }
@@ -40,12 +46,14 @@ impl ExportFormat {
             ExportFormat::Json => "json",
             ExportFormat::Npz => "npz",
             ExportFormat::Bvh => "bvh",
+            ExportFormat::Glb => "glb",
+            ExportFormat::Vrma => "vrma",
         }
     }
 }
 
 /// Every parameter name, in documentation order.
-pub(super) const PARAMETERS: [&str; 13] = [
+pub(super) const PARAMETERS: [&str; 14] = [
     "format",
     "stream",
     "speaker",
@@ -59,6 +67,7 @@ pub(super) const PARAMETERS: [&str; 13] = [
     "trans",
     "contacts",
     "joint_positions",
+    "vrm",
 ];
 
 /// The parameters of a request (query string, and text parts of a multipart body).
@@ -203,7 +212,7 @@ impl Params {
     fn check(&self) -> Result<(), ApiError> {
         let p = self;
         if p.channels.is_empty() {
-            return Err(ApiError::BadParameter("at least one channel group (body, hands, face, trans, contacts, joint_positions) must be enabled".into()));
+            return Err(ApiError::BadParameter("at least one channel group (body, hands, face, trans, contacts, joint_positions, vrm) must be enabled".into()));
         }
         if p.format != ExportFormat::Json {
             if p.json_options {

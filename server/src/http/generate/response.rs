@@ -40,6 +40,8 @@ pub(super) struct Metadata {
     joint_names: Vec<String>,
     expression_names: Vec<String>,
     contact_names: Vec<String>,
+    vrm_bone_names: Vec<String>,
+    vrm_expression_names: Vec<String>,
 }
 
 impl Metadata {
@@ -70,6 +72,8 @@ impl Metadata {
             joint_names: mambatalk_protocol::skeleton::joint_names(),
             expression_names: mambatalk_protocol::expression_names(),
             contact_names: mambatalk_protocol::skeleton::contact_names(),
+            vrm_bone_names: mambatalk_protocol::skeleton::vrm_bone_names(),
+            vrm_expression_names: mambatalk_protocol::vrm::vrm_expression_names(),
         }
     }
 }
@@ -122,10 +126,7 @@ pub(super) fn encode_batch(
 
 /// The JSON body: the metadata with the frames as one websocket `frames` batch under `batch`.
 fn json_body(frames: &[Frame], metadata: &Metadata, params: &Params) -> Result<Vec<u8>, ApiError> {
-    let skeleton = params
-        .channels
-        .joint_positions
-        .then(Skeleton::default_smplx);
+    let skeleton = crate::ws::frames::skeleton_for(params.channels);
     let head = serde_json::to_string(metadata).map_err(|e| ApiError::Internal(e.to_string()))?;
     let batch = if frames.is_empty() {
         "null".to_owned()
@@ -150,6 +151,9 @@ fn json_body(frames: &[Frame], metadata: &Metadata, params: &Params) -> Result<V
     Ok(out)
 }
 
+/// The media type of `format=glb` and `format=vrma` (a VRM Animation is a glTF binary).
+const GLTF_BINARY: &str = "model/gltf-binary";
+
 /// The response body of a non-streamed request and its content type.
 pub(super) fn encode_body(
     format: ExportFormat,
@@ -169,6 +173,14 @@ pub(super) fn encode_body(
             export::bvh_smplx(frames, &Skeleton::default_smplx())
                 .map_err(export)?
                 .into_bytes(),
+        )),
+        ExportFormat::Glb => Ok((
+            GLTF_BINARY,
+            export::gltf::glb_smplx(frames, &Skeleton::default_smplx()).map_err(export)?,
+        )),
+        ExportFormat::Vrma => Ok((
+            GLTF_BINARY,
+            export::vrma::vrma(frames, &Skeleton::default_smplx()).map_err(export)?,
         )),
     }
 }
