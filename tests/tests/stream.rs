@@ -212,3 +212,64 @@ async fn a_ping_before_start_gets_its_pong_before_ready() {
     }
     server.shutdown().await.unwrap();
 }
+
+/// The opt-in `vrm` group over the websocket (PROTOCOL §6.3): named in `ready`, flag bit 6 in
+/// binary batches, each bone's quaternion the SMPL-X joint's local rotation, the hips above the
+/// ground (rest pelvis + trans, ground = lowest rest joint), `aa` from the jaw.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_vrm_group_streams_bones_hips_and_aa() {
+    use mambatalk_protocol::rotation::axis_angle_to_quaternion;
+    use mambatalk_protocol::vrm::{VRM_EXPRESSIONS_ITEM, VRM_HIPS_ITEM, aa_weight};
+
+    let server = TestServer::start(test_config()).await;
+    let audio = beat2_16k(2.0);
+    let mut s = start(16_000, 1, AudioEncoding::PcmS16le);
+    s.output.format = OutputFormat::Binary;
+    s.output.channels.vrm = true;
+    let bytes = s.audio.encode(&audio);
+    let t = stream_session(&server.url(), &s, &bytes, 3200).await;
+    check_completed(&t, audio.len() as u64, 16_000);
+    let ready = t.ready.as_ref().unwrap();
+    assert_eq!(ready.vrm_bone_names, mambatalk_protocol::VRM_BONE_NAMES);
+    assert_eq!(ready.vrm_expression_names, ["aa"]);
+    assert!(ready.layout.channels.vrm);
+    let skeleton = mambatalk_model::kinematics::Skeleton::default_smplx();
+    let ground = skeleton
+        .rest()
+        .iter()
+        .map(|p| p[1])
+        .fold(f32::MAX, f32::min);
+    let pelvis = skeleton.rest()[0];
+    for batch in &t.batches {
+        assert_ne!(batch.layout().flags() & 0x0040, 0);
+        for i in 0..batch.count() {
+            let vrm = batch.group(i, ChannelGroup::Vrm).unwrap();
+            let body = batch.group(i, ChannelGroup::Body).unwrap();
+            let trans = batch.group(i, ChannelGroup::Trans).unwrap();
+            for j in 0..25 {
+                let aa = [body[3 * j], body[3 * j + 1], body[3 * j + 2]];
+                let q = axis_angle_to_quaternion(aa);
+                for k in 0..4 {
+                    assert!((vrm[4 * j + k] - q[k]).abs() < 1e-6, "bone {j}");
+                }
+            }
+            let hips = &vrm[4 * VRM_HIPS_ITEM..4 * VRM_HIPS_ITEM + 4];
+            let expected = [
+                pelvis[0] + trans[0],
+                pelvis[1] + trans[1] - ground,
+                pelvis[2] + trans[2],
+                0.0,
+            ];
+            for k in 0..4 {
+                assert!(
+                    (hips[k] - expected[k]).abs() < 1e-5,
+                    "hips {hips:?} vs {expected:?}"
+                );
+            }
+            let jaw = [body[66], body[67], body[68]];
+            assert!((vrm[4 * VRM_EXPRESSIONS_ITEM] - aa_weight(jaw)).abs() < 1e-6);
+            assert_eq!(&vrm[4 * VRM_EXPRESSIONS_ITEM + 1..], &[0.0; 3]);
+        }
+    }
+    server.shutdown().await.unwrap();
+}

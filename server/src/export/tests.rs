@@ -1,4 +1,4 @@
-//! Unit tests of the npz and BVH exports.
+//! Unit tests of the npz, BVH and glTF exports.
 
 #![allow(clippy::unwrap_used)]
 
@@ -210,4 +210,47 @@ fn bad_frames_are_errors_not_panics() {
         npz_beat2(&[f]),
         Err(ExportError::NonFinite { what: "trans", .. })
     ));
+}
+
+#[test]
+fn glb_chunks_are_padded_to_four_bytes() {
+    let out = gltf::glb(b"{}".to_vec(), vec![1, 2, 3, 4, 5]);
+    assert_eq!(&out[..4], b"glTF");
+    assert_eq!(out.len(), 12 + 8 + 4 + 8 + 8);
+    assert_eq!(u32::from_le_bytes(out[8..12].try_into().unwrap()), 40);
+    assert_eq!(&out[20..24], b"{}  ");
+    assert_eq!(&out[32..40], &[1, 2, 3, 4, 5, 0, 0, 0]);
+}
+
+#[test]
+fn gltf_exports_refuse_no_frames_and_bad_shapes() {
+    let skeleton = Skeleton::default_smplx();
+    assert!(matches!(
+        gltf::glb_smplx(&[], &skeleton),
+        Err(ExportError::Empty)
+    ));
+    assert!(matches!(
+        vrma::vrma(&[], &skeleton),
+        Err(ExportError::Empty)
+    ));
+    let mut bad = frame(0, 1.0);
+    bad.trans[1] = f32::NAN;
+    assert!(matches!(
+        vrma::vrma(&[bad], &skeleton),
+        Err(ExportError::NonFinite { .. })
+    ));
+    let frames = [frame(0, 1.0), frame(1, 2.0)];
+    assert!(gltf::glb_smplx(&frames, &skeleton).is_ok());
+    assert!(vrma::vrma(&frames, &skeleton).is_ok());
+}
+
+#[test]
+fn vrma_bone_nodes_skip_the_eyes() {
+    let nodes = vrma::bone_nodes();
+    assert_eq!(nodes.iter().flatten().count(), 53);
+    assert_eq!(nodes[0], Some(0));
+    assert_eq!(nodes[23], None);
+    assert_eq!(nodes[24], None);
+    assert_eq!(nodes[25], Some(23));
+    assert_eq!(nodes[54], Some(52));
 }
