@@ -146,6 +146,9 @@ pub const EYE_JOINTS: [usize; 2] = [23, 24];
 /// Index of the jaw joint.
 pub const JAW_JOINT: usize = 22;
 
+/// Index of the head joint.
+pub const HEAD_JOINT: usize = 15;
+
 /// Parent of each joint in the SMPL-X kinematic tree (`-1` for the root), in pose
 /// order. Each rotation is relative to its parent joint's frame.
 pub const JOINT_PARENTS: [i8; NUM_JOINTS] = [
@@ -264,6 +267,7 @@ mod tests {
         unique.dedup();
         assert_eq!(unique.len(), NUM_JOINTS);
         assert_eq!(VRM_BONE_NAMES[JAW_JOINT], "jaw");
+        assert_eq!(JOINT_NAMES[HEAD_JOINT], "head");
         assert_eq!(
             EYE_JOINTS.map(|j| VRM_BONE_NAMES[j]),
             ["leftEye", "rightEye"]

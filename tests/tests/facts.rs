@@ -133,3 +133,15 @@ fn channel_groups_agree_in_protocol_and_web_client() {
         }
     }
 }
+
+#[test]
+fn jaw_and_eye_joints_agree_in_protocol_and_model() {
+    assert_eq!(
+        mambatalk_model::skeleton::JAW,
+        protocol::skeleton::JAW_JOINT
+    );
+    assert_eq!(
+        mambatalk_model::skeleton::EYE_JOINTS,
+        protocol::skeleton::EYE_JOINTS
+    );
+}

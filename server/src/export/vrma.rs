@@ -24,7 +24,7 @@
 
 use mambatalk_model::kinematics::Skeleton;
 use mambatalk_model::stream::session::Frame;
-use mambatalk_protocol::skeleton::{EYE_JOINTS, JAW_JOINT, NUM_JOINTS, VRM_BONE_NAMES};
+use mambatalk_protocol::skeleton::{EYE_JOINTS, HEAD_JOINT, JAW_JOINT, NUM_JOINTS, VRM_BONE_NAMES};
 use mambatalk_protocol::vrm::aa_weight;
 use serde_json::{Map, Value, json};
 
@@ -36,8 +36,6 @@ use crate::ws::frames::hips_above_ground;
 pub const VRMA_EXTENSION: &str = "VRMC_vrm_animation";
 /// Its `specVersion`.
 pub const VRMA_SPEC_VERSION: &str = "1.0";
-/// Index of the head joint.
-const HEAD_JOINT: usize = 15;
 
 /// The node index of each SMPL-X joint in the file (`None` for the eyes).
 pub fn bone_nodes() -> [Option<usize>; NUM_JOINTS] {
