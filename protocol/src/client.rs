@@ -19,7 +19,7 @@ use crate::json::{Fields, message_type, parse_object};
 use crate::rotation::{QUATERNION_ORDER, RotationFormat};
 use crate::words::{Word, parse_words_message};
 use crate::{
-    MAX_CHANNELS, MAX_INTENSITY, MAX_SAMPLE_RATE, MAX_SPEAKER_ID, MAX_SPEAKER_NAME_BYTES,
+    MAX_CHANNELS, MAX_INTENSITY, MAX_SAMPLE_RATE, MAX_SEED, MAX_SPEAKER_ID, MAX_SPEAKER_NAME_BYTES,
     MAX_WORD_WAIT_MS, MIN_SAMPLE_RATE, PROTOCOL_VERSION,
 };
 
@@ -197,9 +197,12 @@ pub struct Start {
     pub intensity: Option<f32>,
     /// Authentication token (alternative to an `Authorization: Bearer` header).
     pub token: Option<String>,
-    /// Longest wall-clock wait for word timings before generating a frame, ms
+    /// Longest wait for word timings before generating a frame, in ms of further audio
     /// (`0..=`[`MAX_WORD_WAIT_MS`]); 0 if `None`.
     pub word_wait_ms: Option<u32>,
+    /// Seed of the model's sampler (`0..=`[`MAX_SEED`]); 0 if `None`. The same audio, words
+    /// and seed give the same motion; another seed, other motion of the same kind.
+    pub seed: Option<u64>,
     /// Continue an earlier session instead of starting a new one.
     pub resume: Option<Resume>,
 }
@@ -214,6 +217,7 @@ impl Start {
             intensity: None,
             token: None,
             word_wait_ms: None,
+            seed: None,
             resume: None,
         }
     }
@@ -236,6 +240,14 @@ impl Start {
             return Err(ProtocolError::BadField {
                 field: "word_wait_ms".into(),
                 reason: format!("{ms} exceeds {MAX_WORD_WAIT_MS}"),
+            });
+        }
+        if let Some(seed) = self.seed
+            && seed > MAX_SEED
+        {
+            return Err(ProtocolError::BadField {
+                field: "seed".into(),
+                reason: format!("{seed} exceeds {MAX_SEED}"),
             });
         }
         if let Some(resume) = &self.resume
@@ -267,6 +279,12 @@ impl Start {
         {
             return Err(f.bad("word_wait_ms", format!("{ms} exceeds {MAX_WORD_WAIT_MS}")));
         }
+        let seed = f.opt_u64("seed")?;
+        if let Some(seed) = seed
+            && seed > MAX_SEED
+        {
+            return Err(f.bad("seed", format!("{seed} exceeds {MAX_SEED}")));
+        }
         let resume = match f.opt_object("resume")? {
             None => None,
             Some(r) => {
@@ -287,6 +305,7 @@ impl Start {
             intensity,
             token,
             word_wait_ms,
+            seed,
             resume,
         })
     }
@@ -457,6 +476,7 @@ impl ClientMessage {
                 intensity: s.intensity,
                 token: s.token.as_deref(),
                 word_wait_ms: s.word_wait_ms,
+                seed: s.seed,
                 resume: s.resume.as_ref(),
             }),
             ClientMessage::Words(words) => ClientWire::Words { words },
@@ -522,6 +542,8 @@ struct StartWire<'a> {
     token: Option<&'a str>,
     #[serde(skip_serializing_if = "Option::is_none")]
     word_wait_ms: Option<u32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    seed: Option<u64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     resume: Option<&'a Resume>,
 }

@@ -84,6 +84,9 @@ pub const MAX_SPEAKER_NAME_BYTES: usize = 64;
 pub const MAX_INTENSITY: f32 = 2.0;
 /// Highest `start.word_wait_ms`.
 pub const MAX_WORD_WAIT_MS: u32 = 5_000;
+/// Highest `start.seed` (and the HTTP `seed` parameter): `2^53 − 1`, the largest integer
+/// every JSON implementation reads exactly.
+pub const MAX_SEED: u64 = (1 << 53) - 1;
 
 /// A websocket message ready to send: text (JSON) or binary.
 #[derive(Debug, Clone, PartialEq)]

@@ -271,6 +271,24 @@ fn negative_word_wait_ms_is_rejected() {
 }
 
 #[test]
+fn seeds_outside_the_exact_json_integers_are_rejected() {
+    for bad in [
+        r#","seed":9007199254740992"#,
+        r#","seed":-1"#,
+        r#","seed":1.5"#,
+        r#","seed":"7""#,
+    ] {
+        let err = reject(&start_with(bad), ErrorCode::BadField);
+        assert_eq!(field_of(&err), "seed", "{bad}");
+    }
+    let ok = start_with(r#","seed":9007199254740991"#);
+    let ClientMessage::Start(s) = ClientMessage::from_json(&ok).unwrap() else {
+        panic!("not a start")
+    };
+    assert_eq!(s.seed, Some(mambatalk_protocol::MAX_SEED));
+}
+
+#[test]
 fn non_string_token_is_rejected() {
     let err = reject(&start_with(r#","token":123"#), ErrorCode::BadField);
     assert_eq!(field_of(&err), "token");

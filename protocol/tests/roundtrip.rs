@@ -54,6 +54,7 @@ fn start_full_roundtrips() {
     client_roundtrip(ClientMessage::Start(full_start()));
     let mut start = full_start();
     start.speaker = Some(Speaker::Id(24));
+    start.seed = Some(mambatalk_protocol::MAX_SEED);
     start.resume = Some(Resume {
         session_id: "s-1".into(),
         last_frame: None,
@@ -77,6 +78,7 @@ fn start_defaults_are_as_documented() {
     assert_eq!(s.intensity, None);
     assert_eq!(s.token, None);
     assert_eq!(s.word_wait_ms, None);
+    assert_eq!(s.seed, None);
     assert_eq!(s.resume, None);
     s.validate().unwrap();
 }

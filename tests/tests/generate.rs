@@ -956,6 +956,8 @@ async fn bad_parameters_words_and_textgrids_get_a_400_json() {
         "?format=bvh&stream=true",
         "?speaker=99",
         "?intensity=-1",
+        "?seed=-1",
+        "?seed=9007199254740992",
         "?fromat=npz",
         "?format=npz&format=bvh",
         "?body=maybe",

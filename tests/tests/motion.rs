@@ -196,3 +196,47 @@ async fn ready_and_models_say_the_default_model_uses_words() {
     }
     server.shutdown().await.unwrap();
 }
+
+/// `start.seed` reaches the shipped model's sampler: the same seed repeats the motion exactly,
+/// another seed gives other motion, and `POST /v1/generate?seed=` is the same sampler.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_session_seed_picks_the_sample() {
+    let server = TestServer::start(mambatalk_server::Config {
+        model: ModelSource::Embedded,
+        ..test_config()
+    })
+    .await;
+    let audio = beat2_16k(3.0);
+    let run = |seed: Option<u64>| {
+        let url = server.url();
+        let audio = audio.clone();
+        async move {
+            let mut s = start(16_000, 1, AudioEncoding::PcmF32le);
+            s.seed = seed;
+            let bytes = s.audio.encode(&audio);
+            stream_session(&url, &s, &bytes, 16_000 * 4).await.frames()
+        }
+    };
+    let (a, b, c, none) = (
+        run(Some(7)).await,
+        run(Some(7)).await,
+        run(Some(8)).await,
+        run(None).await,
+    );
+    assert_eq!(a.len(), 90);
+    assert_eq!(a, b, "the same seed repeats the motion");
+    let diff = |x: &[Vec<f32>], y: &[Vec<f32>]| {
+        x.iter()
+            .zip(y)
+            .flat_map(|(p, q)| p.iter().zip(q))
+            .map(|(p, q)| (p - q).abs())
+            .fold(0f32, f32::max)
+    };
+    assert!(
+        diff(&a, &c) > 0.05,
+        "another seed, other motion: {}",
+        diff(&a, &c)
+    );
+    assert!(diff(&a, &none) > 0.05, "no seed is seed 0, not 7");
+    server.shutdown().await.unwrap();
+}

@@ -183,6 +183,7 @@ pub(super) async fn open(
         intensity: start.intensity.unwrap_or(1.0),
         word_wait_ms: start.word_wait_ms.unwrap_or(0),
         vocab: (*state.model_info.vocab).clone(),
+        noise_seed: start.seed.unwrap_or(0),
         ..SessionConfig::default()
     };
     let resampler = StreamResampler::new(start.audio.sample_rate)?;

@@ -87,6 +87,7 @@ impl Job {
                 speaker: params.speaker,
                 intensity: params.intensity,
                 vocab: (*state.model_info.vocab).clone(),
+                noise_seed: params.seed,
                 ..SessionConfig::default()
             },
             total_frames,

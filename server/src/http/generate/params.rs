@@ -4,7 +4,7 @@
 
 use axum::http::{HeaderMap, header};
 use mambatalk_protocol::{
-    ChannelGroup, ChannelSet, FrameLayout, MAX_INTENSITY, MAX_SPEAKER_ID, ProtocolError,
+    ChannelGroup, ChannelSet, FrameLayout, MAX_INTENSITY, MAX_SEED, MAX_SPEAKER_ID, ProtocolError,
     QUATERNION_ORDER, RotationFormat, Speaker, validate_intensity,
 };
 
@@ -53,11 +53,12 @@ impl ExportFormat {
 }
 
 /// Every parameter name, in documentation order.
-pub(super) const PARAMETERS: [&str; 14] = [
+pub(super) const PARAMETERS: [&str; 15] = [
     "format",
     "stream",
     "speaker",
     "intensity",
+    "seed",
     "model",
     "rotation",
     "quaternion_order",
@@ -81,6 +82,8 @@ pub struct Params {
     pub speaker: u32,
     /// Motion intensity.
     pub intensity: f32,
+    /// Seed of the model's sampler (`start.seed`).
+    pub seed: u64,
     /// Requested model id, if any.
     pub model: Option<String>,
     /// Rotation encoding of the JSON frames.
@@ -98,6 +101,7 @@ impl Default for Params {
             stream: None,
             speaker: 0,
             intensity: 1.0,
+            seed: 0,
             model: None,
             rotation: RotationFormat::default(),
             channels: ChannelSet::default(),
@@ -176,6 +180,13 @@ impl Params {
                 })?;
                 validate_intensity(v, name).map_err(|e| protocol_error(name, e))?;
                 p.intensity = v;
+            }
+            "seed" => {
+                p.seed = value
+                    .parse::<u64>()
+                    .ok()
+                    .filter(|&v| v <= MAX_SEED)
+                    .ok_or_else(|| bad(format!("{value:?} is not an integer 0..={MAX_SEED}")))?;
             }
             "model" => {
                 if value.is_empty() {

@@ -55,10 +55,10 @@ fn tone(n: usize, rate: u32) -> Vec<f32> {
 
 #[test]
 fn parameters_parse_and_refuse() {
-    let p = Params::parse(&pairs("format=npz&speaker=3&intensity=1.5&model=x")).unwrap();
+    let p = Params::parse(&pairs("format=npz&speaker=3&intensity=1.5&model=x&seed=42")).unwrap();
     assert_eq!(
-        (p.format, p.speaker, p.intensity, p.model.as_deref()),
-        (ExportFormat::Npz, 3, 1.5, Some("x"))
+        (p.format, p.speaker, p.intensity, p.model.as_deref(), p.seed),
+        (ExportFormat::Npz, 3, 1.5, Some("x"), 42)
     );
     let p = Params::parse(&pairs(
         "rotation=quaternion&contacts=true&face=0&quaternion_order=wxyz",
@@ -74,6 +74,8 @@ fn parameters_parse_and_refuse() {
         "speaker=alice",
         "intensity=3",
         "intensity=nan",
+        "seed=1.5",
+        "seed=x",
         "stream=maybe",
         "format=npz&stream=true",
         "format=bvh&rotation=matrix",
