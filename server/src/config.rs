@@ -43,6 +43,15 @@ pub mod defaults {
     pub const MAX_AUDIO_SECONDS: u32 = 600;
     /// Most concurrent `POST /v1/generate` jobs.
     pub const MAX_JOBS: usize = 2;
+    /// Longest wait for a complete HTTP request head, seconds: after the connection opens and
+    /// between the requests of a kept-alive connection (the keep-alive idle timeout).
+    pub const HEADER_TIMEOUT_SECONDS: u64 = 10;
+    /// Longest time a `POST /v1/generate` body may take to arrive, seconds.
+    pub const BODY_TIMEOUT_SECONDS: u64 = 60;
+    /// Most open HTTP connections (websockets included) served normally.
+    pub const MAX_CONNECTIONS: usize = 1024;
+    /// Longest drain after SIGTERM, seconds; then every connection still open is dropped.
+    pub const SHUTDOWN_TIMEOUT_SECONDS: u64 = 20;
 }
 
 pub use defaults::{
@@ -185,8 +194,19 @@ pub struct Config {
     pub max_body_bytes: usize,
     /// Longest audio file `POST /v1/generate` accepts, seconds (`audio_too_long`, 413).
     pub max_audio_seconds: u32,
-    /// Most `POST /v1/generate` jobs decoding or running at once; more get `busy` (429).
+    /// Most `POST /v1/generate` jobs reading their body, decoding or running at once; more
+    /// get `busy` (429).
     pub max_jobs: usize,
+    /// Longest wait for a complete HTTP request head, on a new connection and between the
+    /// requests of a kept-alive one (the connection is then closed).
+    pub header_timeout: Duration,
+    /// Longest time a `POST /v1/generate` body may take to arrive (`body_timeout`, 408).
+    pub body_timeout: Duration,
+    /// Most HTTP connections served normally; beyond it a few more are answered on `/health`
+    /// and `/ready` only ([`crate::listen`]).
+    pub max_connections: usize,
+    /// Longest drain after the shutdown signal; then every connection still open is dropped.
+    pub shutdown_timeout: Duration,
 }
 
 impl Default for Config {
@@ -208,6 +228,10 @@ impl Default for Config {
             max_body_bytes: defaults::MAX_BODY_BYTES,
             max_audio_seconds: defaults::MAX_AUDIO_SECONDS,
             max_jobs: defaults::MAX_JOBS,
+            header_timeout: Duration::from_secs(defaults::HEADER_TIMEOUT_SECONDS),
+            body_timeout: Duration::from_secs(defaults::BODY_TIMEOUT_SECONDS),
+            max_connections: defaults::MAX_CONNECTIONS,
+            shutdown_timeout: Duration::from_secs(defaults::SHUTDOWN_TIMEOUT_SECONDS),
         }
     }
 }
@@ -302,6 +326,18 @@ pub struct Cli {
     /// Most concurrent `POST /v1/generate` jobs.
     #[arg(long, env = "MAMBATALK_MAX_JOBS", default_value_t = defaults::MAX_JOBS)]
     pub max_jobs: usize,
+    /// Longest wait for a complete HTTP request head (and keep-alive idle time), seconds.
+    #[arg(long, env = "MAMBATALK_HEADER_TIMEOUT_SECONDS", default_value_t = defaults::HEADER_TIMEOUT_SECONDS)]
+    pub header_timeout_seconds: u64,
+    /// Longest time a `POST /v1/generate` body may take to arrive, seconds.
+    #[arg(long, env = "MAMBATALK_BODY_TIMEOUT_SECONDS", default_value_t = defaults::BODY_TIMEOUT_SECONDS)]
+    pub body_timeout_seconds: u64,
+    /// Most HTTP connections served normally (websockets included).
+    #[arg(long, env = "MAMBATALK_MAX_CONNECTIONS", default_value_t = defaults::MAX_CONNECTIONS)]
+    pub max_connections: usize,
+    /// Longest drain after SIGTERM, seconds.
+    #[arg(long, env = "MAMBATALK_SHUTDOWN_TIMEOUT_SECONDS", default_value_t = defaults::SHUTDOWN_TIMEOUT_SECONDS)]
+    pub shutdown_timeout_seconds: u64,
 }
 
 impl Cli {
@@ -333,6 +369,10 @@ impl Cli {
             max_body_bytes: self.max_body_bytes,
             max_audio_seconds: self.max_audio_seconds,
             max_jobs: self.max_jobs.max(1),
+            header_timeout: Duration::from_secs(self.header_timeout_seconds.max(1)),
+            body_timeout: Duration::from_secs(self.body_timeout_seconds.max(1)),
+            max_connections: self.max_connections.max(1),
+            shutdown_timeout: Duration::from_secs(self.shutdown_timeout_seconds),
         }
     }
 }
@@ -367,6 +407,38 @@ mod tests {
         );
         assert!(Cli::try_parse_from(["mambatalk-server", "--batch-window-ms", "-1"]).is_err());
         assert_eq!(parse(&["--workers", "3"]).workers, 3);
+    }
+
+    #[test]
+    fn connection_timeouts_default_parse_and_are_bounded() {
+        let c = parse(&[]);
+        assert_eq!(c.header_timeout, Duration::from_secs(10));
+        assert_eq!(c.body_timeout, Duration::from_secs(60));
+        assert_eq!(c.max_connections, 1024);
+        assert_eq!(c.shutdown_timeout, Duration::from_secs(20));
+        let c = parse(&[
+            "--header-timeout-seconds",
+            "0",
+            "--body-timeout-seconds",
+            "5",
+            "--max-connections",
+            "0",
+            "--shutdown-timeout-seconds",
+            "3",
+        ]);
+        assert_eq!(c.header_timeout, Duration::from_secs(1));
+        assert_eq!(c.body_timeout, Duration::from_secs(5));
+        assert_eq!(c.max_connections, 1);
+        assert_eq!(c.shutdown_timeout, Duration::from_secs(3));
+        let d = Config::default();
+        assert_eq!(
+            (d.header_timeout, d.body_timeout, d.shutdown_timeout),
+            (
+                Duration::from_secs(10),
+                Duration::from_secs(60),
+                Duration::from_secs(20)
+            )
+        );
     }
 
     /// The protocol crate's default limits (PROTOCOL §10) are this server's: the command

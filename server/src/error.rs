@@ -107,6 +107,9 @@ pub enum ApiError {
     /// Body larger than `max_body_bytes` (413 `body_too_large`).
     #[error("{0}")]
     BodyTooLarge(String),
+    /// The body did not arrive within `body_timeout` (408 `body_timeout`).
+    #[error("{0}")]
+    BodyTimeout(String),
     /// Audio longer than `max_audio_seconds` (413 `audio_too_long`).
     #[error("{0}")]
     AudioTooLong(String),
@@ -144,6 +147,7 @@ impl ApiError {
             ApiError::Unauthorized(_) => "unauthorized",
             ApiError::ForbiddenOrigin(_) => "forbidden_origin",
             ApiError::BodyTooLarge(_) => "body_too_large",
+            ApiError::BodyTimeout(_) => "body_timeout",
             ApiError::AudioTooLong(_) => "audio_too_long",
             ApiError::UnsupportedMedia(_) => "unsupported_media",
             ApiError::Busy(_) => "busy",
@@ -166,6 +170,7 @@ impl ApiError {
             | ApiError::NonFiniteAudio(_) => StatusCode::BAD_REQUEST,
             ApiError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
             ApiError::ForbiddenOrigin(_) => StatusCode::FORBIDDEN,
+            ApiError::BodyTimeout(_) => StatusCode::REQUEST_TIMEOUT,
             ApiError::BodyTooLarge(_) | ApiError::AudioTooLong(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::UnsupportedMedia(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::Busy(_) => StatusCode::TOO_MANY_REQUESTS,
@@ -194,7 +199,7 @@ impl IntoResponse for ApiError {
             ApiError::Busy(_) | ApiError::ShuttingDown(_) | ApiError::TooManyConnections(_) => {
                 headers.insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
             }
-            ApiError::BodyTooLarge(_) => {
+            ApiError::BodyTooLarge(_) | ApiError::BodyTimeout(_) => {
                 headers.insert(header::CONNECTION, HeaderValue::from_static("close"));
             }
             ApiError::MethodNotAllowed(_) => {

@@ -32,15 +32,18 @@
 //! | [`resume`]                   | sessions kept across a dropped connection, waiting for a resume |
 //! | [`export`]                   | BEAT2 `.npz` and BVH encodings of a frame sequence |
 //! | [`metrics`]                  | Prometheus recorder and the metric names |
+//! | [`listen`]                   | the accept loop: HTTP/1.1 connections, their timeouts and cap, the bounded drain |
 //!
 //! [`serve`] runs the whole server on a bound listener until its shutdown future resolves,
-//! then drains every session (flush, `done`, `status`, close) before returning.
+//! then drains every session (flush, `done`, `status`, close) before returning, within
+//! `shutdown_timeout`.
 
 pub mod config;
 pub mod error;
 pub mod export;
 pub mod http;
 pub mod infer;
+pub mod listen;
 pub mod metrics;
 pub mod resample;
 pub mod resume;
@@ -64,8 +67,11 @@ pub struct AppState {
     pub config: Arc<Config>,
     /// The inference workers.
     pub pool: Arc<infer::Pool>,
-    /// Cancelled when the server starts shutting down.
+    /// Cancelled when the server starts shutting down (the drain).
     pub shutdown: CancellationToken,
+    /// Cancelled at the drain deadline (`shutdown_timeout`): every connection and session
+    /// still open is dropped.
+    pub abort: CancellationToken,
     /// Tracks every websocket session task.
     pub tasks: TaskTracker,
     /// Session slots (`max_sessions`).
@@ -101,6 +107,7 @@ impl AppState {
             config: Arc::new(config),
             pool,
             shutdown: CancellationToken::new(),
+            abort: CancellationToken::new(),
             tasks: TaskTracker::new(),
             metrics,
             model_info,
@@ -109,8 +116,11 @@ impl AppState {
     }
 }
 
-/// Runs the server on `listener` until `shutdown` resolves, then stops accepting, tells every
-/// session to finish (flush its frames, send `done` and `status`, close) and waits for them.
+/// Runs the server on `listener` until `shutdown` resolves, then drains: tells every session
+/// to finish (flush its frames, send `done` and `status`, close), lets every connection finish
+/// its request, and waits for them, at most `shutdown_timeout`, after which whatever is still
+/// open is dropped ([`listen`]). During the drain new connections are still accepted: `/ready`
+/// answers 503 and new work is refused with `shutting_down`.
 ///
 /// The model is loaded (or built) before the first connection is accepted; `/ready` answers
 /// 200 from then on.
@@ -130,32 +140,29 @@ pub async fn serve(
         .map_err(|e| ServerError::Internal(format!("model loader panicked: {e}")))??
     };
     let state = AppState::new(config, model)?;
-    let token = state.shutdown.clone();
-    let pool = state.pool.clone();
-    let tasks = state.tasks.clone();
-    let resumable = state.resumable.clone();
-    let model_id = state.config.model.id();
-    let app = http::router(state);
-    info!(addr = ?listener.local_addr().ok(), workers = pool.workers(), model = %model_id, "serving");
-    let stop = token.clone();
-    let signal = async move {
-        shutdown.await;
-        info!("shutdown requested: draining sessions");
-        stop.cancel();
-    };
-    // Frames are small and latency-sensitive: no Nagle.
-    let listener = axum::serve::ListenerExt::tap_io(listener, |tcp| {
-        let _ = tcp.set_nodelay(true);
-    });
-    axum::serve(listener, app)
-        .with_graceful_shutdown(signal)
-        .await?;
-    // axum does not wait for upgraded connections: the tracker does. Parked sessions cannot
-    // be resumed any more.
-    token.cancel();
-    resumable.clear_parked();
-    tasks.close();
-    tasks.wait().await;
+    let app = http::router(state.clone());
+    let server = listen::Server::new(listener, app, &state);
+    info!(
+        addr = ?server.local_addr(),
+        workers = state.pool.workers(),
+        model = %state.config.model.id(),
+        "serving"
+    );
+    let stop_accepting = CancellationToken::new();
+    let accepting = tokio::spawn(server.clone().accept_loop(stop_accepting.clone()));
+    shutdown.await;
+    info!(
+        bound_seconds = state.config.shutdown_timeout.as_secs_f64(),
+        "shutdown requested: draining sessions"
+    );
+    state.shutdown.cancel();
+    // Parked sessions cannot be resumed any more.
+    state.resumable.clear_parked();
+    server
+        .drain(&state.tasks, state.config.shutdown_timeout)
+        .await;
+    stop_accepting.cancel();
+    let _ = accepting.await;
     info!("all sessions finished");
     Ok(())
 }

@@ -1,5 +1,5 @@
 //! `mambatalk-server`: parses flags and environment, sets up logging, serves until SIGTERM or
-//! ctrl-c, then drains every session and exits 0.
+//! ctrl-c, then drains every session (at most `--shutdown-timeout-seconds`) and exits 0.
 
 use anyhow::Context;
 use clap::Parser;
@@ -26,7 +26,7 @@ fn main() -> anyhow::Result<()> {
         .enable_all()
         .build()
         .context("tokio runtime")?;
-    runtime.block_on(async move {
+    let served = runtime.block_on(async move {
         // Handlers first: a SIGTERM that arrives while the model loads, or just after the
         // server first answers, must start a drain rather than kill the process.
         let shutdown = shutdown_signal()?;
@@ -37,7 +37,10 @@ fn main() -> anyhow::Result<()> {
             .await
             .context("server")?;
         Ok(())
-    })
+    });
+    // A decode still running on the blocking pool must not hold the exit back.
+    runtime.shutdown_timeout(std::time::Duration::from_secs(1));
+    served
 }
 
 /// Installs the SIGTERM and ctrl-c handlers now (signal streams register when created, not

@@ -196,3 +196,70 @@ fn a_missing_model_file_is_named_in_the_error() {
         "stderr: {stderr}"
     );
 }
+
+/// SIGTERM with hostile clients (an unfinished request head, an upload trickling one byte per
+/// 100 ms): the process still exits 0 within `--shutdown-timeout-seconds` (plus a second), and
+/// `/ready` answers 503 with the JSON error body meanwhile instead of refusing connections.
+#[cfg(unix)]
+#[test]
+fn sigterm_exits_within_the_drain_bound_despite_hostile_clients() {
+    let addr = free_addr();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_mambatalk-server"))
+        .env("MAMBATALK_BIND", &addr)
+        .args(["--workers", "1", "--shutdown-timeout-seconds", "2"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    assert!(wait_for(&addr, "/ready").starts_with("HTTP/1.1 200"));
+    let mut head = TcpStream::connect(&addr).unwrap();
+    head.write_all(b"GET /health HTTP/1.1\r\nHost: loc")
+        .unwrap();
+    let mut upload = TcpStream::connect(&addr).unwrap();
+    upload
+        .write_all(
+            b"POST /v1/generate HTTP/1.1\r\nHost: localhost\r\nContent-Type: audio/wav\r\n\
+              Content-Length: 10000000\r\n\r\nRIFF",
+        )
+        .unwrap();
+    let trickle = std::thread::spawn(move || {
+        for _ in 0..100 {
+            std::thread::sleep(Duration::from_millis(100));
+            if upload.write_all(&[0]).is_err() {
+                return;
+            }
+        }
+    });
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(
+        Command::new("kill")
+            .args(["-TERM", &child.id().to_string()])
+            .status()
+            .unwrap()
+            .success()
+    );
+    let signalled = Instant::now();
+    std::thread::sleep(Duration::from_millis(300));
+    let ready = get(&addr, "/ready").expect("/ready answers during the drain");
+    assert!(ready.starts_with("HTTP/1.1 503"), "{ready}");
+    assert!(ready.contains("\"shutting_down\""), "{ready}");
+    let code = loop {
+        if let Some(code) = child.try_wait().unwrap() {
+            break code;
+        }
+        assert!(
+            signalled.elapsed() < Duration::from_secs(10),
+            "server did not exit"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let took = signalled.elapsed();
+    eprintln!("exited {took:?} after SIGTERM");
+    assert!(code.success(), "exit status {code}");
+    assert!(
+        took >= Duration::from_millis(1800) && took < Duration::from_millis(3500),
+        "exit {took:?} after SIGTERM (drain bound 2 s)"
+    );
+    drop(head);
+    let _ = trickle.join();
+}

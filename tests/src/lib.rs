@@ -65,6 +65,14 @@ pub fn test_config() -> Config {
         max_body_bytes: 32 << 20,
         max_audio_seconds: 120,
         max_jobs: 2,
+        header_timeout: Duration::from_secs(
+            mambatalk_server::config::defaults::HEADER_TIMEOUT_SECONDS,
+        ),
+        body_timeout: Duration::from_secs(mambatalk_server::config::defaults::BODY_TIMEOUT_SECONDS),
+        max_connections: mambatalk_server::config::defaults::MAX_CONNECTIONS,
+        shutdown_timeout: Duration::from_secs(
+            mambatalk_server::config::defaults::SHUTDOWN_TIMEOUT_SECONDS,
+        ),
     }
 }
 

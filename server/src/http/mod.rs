@@ -5,7 +5,7 @@
 
 pub mod auth;
 pub mod generate;
-mod health;
+pub(crate) mod health;
 mod models;
 mod static_files;
 

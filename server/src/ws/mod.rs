@@ -28,8 +28,8 @@ mod tests;
 
 use std::sync::atomic::Ordering;
 
-use axum::extract::State;
 use axum::extract::ws::{Message, WebSocketUpgrade};
+use axum::extract::{Extension, State};
 use axum::http::HeaderMap;
 use axum::response::{IntoResponse, Response};
 use futures_util::{Sink, Stream};
@@ -38,6 +38,7 @@ use tracing::{Instrument, info_span};
 use crate::AppState;
 use crate::error::ApiError;
 use crate::http::{bearer_token, origin_allowed};
+use crate::listen::ConnectionSlot;
 use crate::metrics as m;
 
 pub use active::Active;
@@ -64,8 +65,12 @@ impl<T> Socket for T where
 
 /// The upgrade handler: origin check, shutdown and connection cap before the upgrade (HTTP
 /// 403 / 503 with the JSON error body of PROTOCOL §14.5), everything else in-band.
+///
+/// The session keeps its connection's slot of `max_connections` ([`ConnectionSlot`]) and is
+/// dropped at the drain deadline ([`AppState::abort`]).
 pub async fn stream_handler(
     State(state): State<AppState>,
+    slot: Option<Extension<ConnectionSlot>>,
     headers: HeaderMap,
     ws: WebSocketUpgrade,
 ) -> Response {
@@ -98,6 +103,14 @@ pub async fn stream_handler(
         .max_frame_size(max)
         .on_upgrade(move |socket| {
             let span = info_span!("session", id = tracing::field::Empty);
-            tasks.track_future(session::run(socket, state, header_token).instrument(span))
+            let abort = state.abort.clone();
+            let session = session::run(socket, state, header_token).instrument(span);
+            tasks.track_future(async move {
+                let _slot = slot;
+                tokio::select! {
+                    _ = session => {},
+                    _ = abort.cancelled() => tracing::warn!("drain deadline: session dropped"),
+                }
+            })
         })
 }

@@ -3,6 +3,10 @@
 //! audio file (parameters in the query) or `multipart/form-data` with the parts `audio`,
 //! `words` or `textgrid`, and any parameter as a text part.
 //!
+//! The job slot (`max_jobs`, else `busy`) is taken before the body is read, so at most
+//! `max_jobs` bodies (each at most `max_body_bytes`) are buffered at once; the whole body must
+//! arrive within `body_timeout` (else `body_timeout`, 408).
+//!
 //! A refusal before the body drains the unread body first (bounded in bytes and time) unless
 //! the client waits for `100 Continue`, so that the client reads the JSON error instead of a
 //! connection reset.
@@ -15,6 +19,9 @@ use axum::http::{HeaderMap, header};
 use futures_util::StreamExt;
 use mambatalk_protocol::Word;
 
+use tokio::sync::OwnedSemaphorePermit;
+
+use super::job::Jobs;
 use super::params::{PARAMETERS, Params, parse_query};
 use super::words::{check_word_count, parse_textgrid_part, parse_words_part};
 use crate::AppState;
@@ -41,8 +48,13 @@ pub(super) struct Input {
     pub(super) headers: HeaderMap,
 }
 
-/// Checks a request and reads its body (steps 1 and 2 of the module description).
-pub(super) async fn read_input(state: &AppState, request: Request) -> Result<Input, ApiError> {
+/// Checks a request, takes a job slot and reads its body (steps 1 and 2 of the module
+/// description). The slot is returned with the request.
+pub(super) async fn read_input(
+    state: &AppState,
+    jobs: &Jobs,
+    request: Request,
+) -> Result<(Input, OwnedSemaphorePermit), ApiError> {
     let (parts, body) = request.into_parts();
     let headers = parts.headers.clone();
     let expect_continue = headers
@@ -52,13 +64,15 @@ pub(super) async fn read_input(state: &AppState, request: Request) -> Result<Inp
     // With a raw body every parameter is in the query: parse them before the body.
     let multipart = is_multipart(&headers);
     let early = early_checks(state, &headers, parts.uri.query()).and_then(|pairs| {
-        if multipart {
-            Ok((pairs, None))
+        let (pairs, params) = if multipart {
+            (pairs, None)
         } else {
-            Params::parse(&pairs).map(|p| (Vec::new(), Some(p)))
-        }
+            (Vec::new(), Some(Params::parse(&pairs)?))
+        };
+        let permit = jobs.acquire(state.config.max_jobs)?;
+        Ok((pairs, params, permit))
     });
-    let (pairs, raw_params) = match early {
+    let (pairs, raw_params, permit) = match early {
         Ok(x) => x,
         Err(e) => {
             if !expect_continue {
@@ -67,9 +81,18 @@ pub(super) async fn read_input(state: &AppState, request: Request) -> Result<Inp
             return Err(e);
         }
     };
-    let bytes = read_limited(body, state.config.max_body_bytes).await?;
-    match raw_params {
-        None => read_multipart(Request::from_parts(parts, Body::from(bytes)), pairs).await,
+    let config = &state.config;
+    let deadline = config.body_timeout;
+    let bytes = tokio::time::timeout(deadline, read_limited(body, config.max_body_bytes))
+        .await
+        .map_err(|_| {
+            ApiError::BodyTimeout(format!(
+                "the request body did not arrive within {} s",
+                deadline.as_secs_f64()
+            ))
+        })??;
+    let input = match raw_params {
+        None => read_multipart(Request::from_parts(parts, Body::from(bytes)), pairs).await?,
         Some(params) => {
             let hints = headers
                 .get(header::CONTENT_TYPE)
@@ -77,16 +100,17 @@ pub(super) async fn read_input(state: &AppState, request: Request) -> Result<Inp
                 .map(media_type)
                 .into_iter()
                 .collect();
-            Ok(Input {
+            Input {
                 audio: bytes,
                 hints,
                 file_stem: None,
                 params,
                 words: Vec::new(),
                 headers,
-            })
+            }
         }
-    }
+    };
+    Ok((input, permit))
 }
 
 /// Origin, token, shutdown, declared length and the query string; returns the query pairs.

@@ -3,10 +3,10 @@
 //!
 //! A request is handled in four steps, one module each:
 //!
-//! 1. **Checks before the body** and 2. **the body** ([`body`], with [`params`] for the
-//!    parameters and [`words`] for the word timings).
-//! 3. **Decode** ([`decode`], on tokio's blocking pool, inside a job slot: `max_jobs`, else
-//!    429).
+//! 1. **Checks before the body**, the job slot (`max_jobs`, else 429), and 2. **the body**,
+//!    within `body_timeout` ([`body`], with [`params`] for the parameters and [`words`] for
+//!    the word timings).
+//! 3. **Decode** ([`decode`], on tokio's blocking pool, still inside the job slot).
 //! 4. **Inference** ([`job`]: a session on the inference workers of [`crate::infer`], like a
 //!    websocket session); the frames are then encoded in the requested format ([`response`],
 //!    blocking pool), or streamed as they come ([`ndjson`]).
@@ -114,7 +114,7 @@ async fn handle(
     request: Request,
     started: Instant,
 ) -> Result<Response, ApiError> {
-    let input = body::read_input(&state, request).await?;
+    let (input, permit) = body::read_input(&state, &jobs, request).await?;
     check_model(&state, input.params.model.as_deref())?;
     let stream = input.params.streams(&input.headers);
     let format = if stream {
@@ -123,7 +123,6 @@ async fn handle(
         input.params.format.as_str()
     };
     Span::current().record("format", format);
-    let permit = jobs.acquire(state.config.max_jobs)?;
     let gauge = JobGauge::new();
     let Input {
         audio,
@@ -139,7 +138,12 @@ async fn handle(
     let job = Job::new(&state, decoded, words, &params);
     if stream {
         return Ok(ndjson::stream_ndjson(
-            job, metadata, params, permit, gauge, started,
+            job,
+            metadata,
+            params,
+            (permit, gauge),
+            started,
+            state.config.write_timeout,
         ));
     }
     let cancelled = CountCancelled::armed();

@@ -1,9 +1,14 @@
 //! The NDJSON response (`stream=true`, or `Accept: application/x-ndjson` with `format=json`):
 //! a `metadata` line, then `frames` batches and `progress` lines while the session runs, then
 //! `done` (or `error`). One line per JSON object, each ending in `\n`.
+//!
+//! Each line must be taken by the connection within `write_timeout` (the websocket's
+//! slow-consumer rule): a client that stops reading loses its job, its slot is freed at once
+//! and its response is aborted (the connection closes when it is next written).
 
-use std::convert::Infallible;
-use std::time::Instant;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
 
 use axum::body::{Body, Bytes};
 use axum::http::{HeaderValue, header};
@@ -61,38 +66,65 @@ fn line(kind: &str, body: impl Serialize) -> Bytes {
 /// The NDJSON response: a `metadata` line, then `frames` batches and `progress` lines as the
 /// session produces them (about one of each per second of audio), then `done` (or `error`).
 /// The job runs in its own task and holds its slot (`permit`) and the jobs gauge until it
-/// ends; a client that goes away ends it.
+/// ends; a client that goes away, or does not take a line within `write_timeout`, ends it.
 pub(super) fn stream_ndjson(
     job: Job,
     metadata: Metadata,
     params: Params,
-    permit: OwnedSemaphorePermit,
-    gauge: JobGauge,
+    (permit, gauge): (OwnedSemaphorePermit, JobGauge),
     started: Instant,
+    write_timeout: Duration,
 ) -> Response {
     let (tx, rx) = mpsc::channel::<Bytes>(16);
+    let aborted = Arc::new(AtomicBool::new(false));
+    let out = Out {
+        tx,
+        deadline: write_timeout,
+    };
+    let abort = aborted.clone();
     let task = async move {
         let _permit = permit;
         let _gauge = gauge;
-        if tx.send(line("metadata", &metadata)).await.is_err() {
-            record("cancelled");
-            return;
-        }
         let total = job.total_frames;
-        let error = match run(job, &metadata, &params, &tx).await {
+        let sent = match out.send(line("metadata", &metadata)).await {
+            Ok(()) => run(job, &metadata, &params, &out).await,
+            Err(stop) => Err(stop),
+        };
+        let error = match sent {
             Ok(()) => None,
             Err(Stop::Cancelled) => {
                 info!("cancelled: the client disconnected");
                 record("cancelled");
                 return;
             }
+            Err(Stop::SlowConsumer) => {
+                warn!(
+                    seconds = write_timeout.as_secs_f64(),
+                    "slow consumer: a line waited too long, the job is dropped"
+                );
+                abort.store(true, Ordering::Release);
+                record("slow_consumer");
+                return;
+            }
             Err(Stop::Failed(e)) => Some(e),
         };
-        finish(error, total, &metadata, started, &tx).await;
+        finish(error, total, &metadata, started, &out).await;
     };
     tokio::spawn(task.instrument(Span::current()));
-    let stream = futures_util::stream::unfold(rx, |mut rx| async move {
-        rx.recv().await.map(|b| (Ok::<Bytes, Infallible>(b), rx))
+    let stream = futures_util::stream::unfold((rx, aborted), |(mut rx, aborted)| async move {
+        match rx.recv().await {
+            Some(b) => Some((Ok(b), (rx, aborted))),
+            // A dropped job ends the body with an error: the connection is closed instead of
+            // ending the response as if it were complete.
+            None if aborted.load(Ordering::Acquire) => Some((
+                Err(std::io::Error::new(
+                    std::io::ErrorKind::TimedOut,
+                    "slow consumer",
+                )),
+                (rx, aborted),
+            )),
+            None => None,
+        }
     });
     let mut response = Response::new(Body::from_stream(stream));
     response
@@ -101,10 +133,29 @@ pub(super) fn stream_ndjson(
     response
 }
 
+/// The sending side of the response body, with its write deadline.
+struct Out {
+    tx: mpsc::Sender<Bytes>,
+    deadline: Duration,
+}
+
+impl Out {
+    /// Queues one line for the connection, waiting at most the write deadline for room.
+    async fn send(&self, line: Bytes) -> Result<(), Stop> {
+        match tokio::time::timeout(self.deadline, self.tx.send(line)).await {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(_)) => Err(Stop::Cancelled),
+            Err(_) => Err(Stop::SlowConsumer),
+        }
+    }
+}
+
 /// Why a streamed job stopped early.
 enum Stop {
     /// The client went away: nothing more is sent.
     Cancelled,
+    /// The client did not take a line within the write deadline: the response is aborted.
+    SlowConsumer,
     /// A failure, reported in an `error` line.
     Failed(ApiError),
 }
@@ -118,12 +169,7 @@ impl From<JobError> for Stop {
 /// Runs the job. Its frames are gathered until a second of frames ([`FPS`]) is complete (or
 /// the stream ends), then sent as `frames` lines of at most [`MAX_BATCH`] frames followed by
 /// a `progress` line.
-async fn run(
-    job: Job,
-    metadata: &Metadata,
-    params: &Params,
-    tx: &mpsc::Sender<Bytes>,
-) -> Result<(), Stop> {
+async fn run(job: Job, metadata: &Metadata, params: &Params, out: &Out) -> Result<(), Stop> {
     let skeleton = params
         .channels
         .joint_positions
@@ -152,9 +198,7 @@ async fn run(
                 .map_err(Stop::Failed)?;
             let mut text = batch.to_json();
             text.push('\n');
-            tx.send(Bytes::from(text))
-                .await
-                .map_err(|_| Stop::Cancelled)?;
+            out.send(Bytes::from(text)).await?;
         }
         pending.clear();
         let progress = line(
@@ -164,7 +208,7 @@ async fn run(
                 total,
             },
         );
-        tx.send(progress).await.map_err(|_| Stop::Cancelled)?;
+        out.send(progress).await?;
         if end {
             return Ok(());
         }
@@ -177,7 +221,7 @@ async fn finish(
     total: u64,
     metadata: &Metadata,
     started: Instant,
-    tx: &mpsc::Sender<Bytes>,
+    out: &Out,
 ) {
     match error {
         None => {
@@ -194,12 +238,12 @@ async fn finish(
                 total_samples: metadata.total_samples,
                 elapsed_ms: elapsed.as_millis() as u64,
             };
-            let _ = tx.send(line("done", done)).await;
+            let _ = out.send(line("done", done)).await;
         }
         Some(e) => {
             warn!(code = e.code(), "failed while streaming: {e}");
             record(e.code());
-            let _ = tx.send(line("error", e.to_json())).await;
+            let _ = out.send(line("error", e.to_json())).await;
         }
     }
 }

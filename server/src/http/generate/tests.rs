@@ -268,6 +268,9 @@ fn error_bodies_are_json() {
         r.headers().get(header::CONTENT_TYPE).unwrap(),
         "application/json"
     );
+    let r = ApiError::BodyTimeout("slow".into()).into_response();
+    assert_eq!(r.status(), StatusCode::REQUEST_TIMEOUT);
+    assert_eq!(r.headers().get(header::CONNECTION).unwrap(), "close");
     assert_eq!(
         safe_stem("../dir/My File (1).wav").as_deref(),
         Some("MyFile1")
