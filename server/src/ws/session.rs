@@ -208,15 +208,29 @@ enum Received {
     End(Outcome),
 }
 
+/// Sorts what the socket gave. A message the websocket layer refused for its size (beyond
+/// the slack, or a frame header declaring more) ends the session with `message_too_large`
+/// in band, like one within the slack, not as a lost connection.
 fn classify(msg: Option<Result<Message, axum::Error>>) -> Received {
     match msg {
         Some(Ok(Message::Close(Some(frame)))) if frame.code == 1000 => {
             Received::End(Outcome::Abandoned)
         }
+        Some(Err(e)) if too_large(&e) => Received::End(Outcome::Failed(Failure::new(
+            ErrorCode::MessageTooLarge,
+            format!("a client message exceeds the limit of the connection ({e})"),
+        ))),
         None | Some(Err(_)) | Some(Ok(Message::Close(_))) => Received::End(Outcome::Gone),
         Some(Ok(Message::Ping(_) | Message::Pong(_))) => Received::Control,
         Some(Ok(msg)) => Received::Data(msg),
     }
+}
+
+/// Whether a socket error is the websocket layer's refusal of a message or frame too large.
+fn too_large(e: &axum::Error) -> bool {
+    std::error::Error::source(e)
+        .and_then(|inner| inner.downcast_ref::<tungstenite::Error>())
+        .is_some_and(|inner| matches!(inner, tungstenite::Error::Capacity(_)))
 }
 
 /// The turn's result of a message handler.

@@ -4,7 +4,7 @@
 //!
 //! Each line must be taken by the connection within `write_timeout` (the websocket's
 //! slow-consumer rule): a client that stops reading loses its job, its slot is freed at once
-//! and its response is aborted (the connection closes when it is next written).
+//! and its response is aborted (the connection closes when the client next reads).
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
