@@ -46,10 +46,19 @@ pub const OVERFLOW_HEADER_TIMEOUT: Duration = Duration::from_secs(2);
 const ABORT_GRACE: Duration = Duration::from_secs(1);
 
 /// A connection's slot of `max_connections`, shared by the requests of the connection (an
-/// upgraded websocket session keeps a clone for its whole life).
+/// upgraded websocket session keeps a clone for its whole life), and a handle that closes
+/// the connection.
 #[derive(Clone)]
 pub struct ConnectionSlot {
     _permit: Arc<OwnedSemaphorePermit>,
+    close: CancellationToken,
+}
+
+impl ConnectionSlot {
+    /// Drops the connection now (an HTTP connection; an upgraded one is not affected).
+    pub fn close(&self) {
+        self.close.cancel();
+    }
 }
 
 /// The accepting side of a running server (cheap to clone).
@@ -134,8 +143,10 @@ impl Server {
             } else {
                 self.header_timeout
             });
+        let close = CancellationToken::new();
         let slot = ConnectionSlot {
             _permit: Arc::new(permit),
+            close: close.clone(),
         };
         let app = if overflow {
             self.overflow_app.clone()
@@ -164,11 +175,13 @@ impl Server {
             tokio::select! {
                 _ = conn.as_mut() => return,
                 _ = abort.cancelled() => return,
+                _ = close.cancelled() => return,
                 _ = drain_starts => conn.as_mut().graceful_shutdown(),
             }
             tokio::select! {
                 _ = conn.as_mut() => {},
                 _ = abort.cancelled() => {},
+                _ = close.cancelled() => {},
             }
         });
     }

@@ -179,7 +179,12 @@ async fn a_non_reading_ndjson_client_loses_its_slot_at_the_write_deadline() {
         metrics.contains("mambatalk_generate_requests_total{outcome=\"slow_consumer\"}"),
         "{metrics}"
     );
-    drop(hog);
+    // Its connection is closed too: what was sent drains, then the end of the stream.
+    let (_, closed) = read_until_closed(&mut hog, Duration::from_secs(10)).await;
+    assert!(
+        closed.is_some(),
+        "the slow consumer's connection stays open"
+    );
     server.shutdown().await.unwrap();
 }
 

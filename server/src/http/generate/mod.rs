@@ -33,6 +33,7 @@ use tracing::{Instrument, Span, info, info_span};
 
 use crate::AppState;
 use crate::error::ApiError;
+use crate::listen::ConnectionSlot;
 use crate::metrics as m;
 use body::Input;
 use decode::{DecodedAudio, decode_audio};
@@ -114,6 +115,7 @@ async fn handle(
     request: Request,
     started: Instant,
 ) -> Result<Response, ApiError> {
+    let connection = request.extensions().get::<ConnectionSlot>().cloned();
     let (input, permit) = body::read_input(&state, &jobs, request).await?;
     check_model(&state, input.params.model.as_deref())?;
     let stream = input.params.streams(&input.headers);
@@ -143,7 +145,7 @@ async fn handle(
             params,
             (permit, gauge),
             started,
-            state.config.write_timeout,
+            (state.config.write_timeout, connection),
         ));
     }
     let cancelled = CountCancelled::armed();

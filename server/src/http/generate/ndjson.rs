@@ -4,7 +4,7 @@
 //!
 //! Each line must be taken by the connection within `write_timeout` (the websocket's
 //! slow-consumer rule): a client that stops reading loses its job, its slot is freed at once
-//! and its response is aborted (the connection closes when the client next reads).
+//! and its connection is closed.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -26,6 +26,7 @@ use super::params::Params;
 use super::response::{MAX_BATCH, Metadata, encode_batch};
 use super::{NDJSON, record};
 use crate::error::ApiError;
+use crate::listen::ConnectionSlot;
 use crate::metrics as m;
 
 /// An NDJSON line: `{"type": kind, ..fields of body}`.
@@ -73,7 +74,7 @@ pub(super) fn stream_ndjson(
     params: Params,
     (permit, gauge): (OwnedSemaphorePermit, JobGauge),
     started: Instant,
-    write_timeout: Duration,
+    (write_timeout, connection): (Duration, Option<ConnectionSlot>),
 ) -> Response {
     let (tx, rx) = mpsc::channel::<Bytes>(16);
     let aborted = Arc::new(AtomicBool::new(false));
@@ -103,6 +104,9 @@ pub(super) fn stream_ndjson(
                     "slow consumer: a line waited too long, the job is dropped"
                 );
                 abort.store(true, Ordering::Release);
+                if let Some(connection) = connection {
+                    connection.close();
+                }
                 record("slow_consumer");
                 return;
             }
