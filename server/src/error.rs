@@ -107,6 +107,9 @@ pub enum ApiError {
     /// Body larger than `max_body_bytes` (413 `body_too_large`).
     #[error("{0}")]
     BodyTooLarge(String),
+    /// The body did not arrive within `body_timeout` (408 `body_timeout`).
+    #[error("{0}")]
+    BodyTimeout(String),
     /// Audio longer than `max_audio_seconds` (413 `audio_too_long`).
     #[error("{0}")]
     AudioTooLong(String),
@@ -132,7 +135,7 @@ pub enum ApiError {
 
 impl ApiError {
     /// Every code [`Self::code`] returns (the metrics start a series for each).
-    pub const CODES: [&'static str; 17] = [
+    pub const CODES: [&'static str; 18] = [
         "bad_parameter",
         "bad_multipart",
         "bad_words",
@@ -143,6 +146,7 @@ impl ApiError {
         "unauthorized",
         "forbidden_origin",
         "body_too_large",
+        "body_timeout",
         "audio_too_long",
         "unsupported_media",
         "busy",
@@ -165,6 +169,7 @@ impl ApiError {
             ApiError::Unauthorized(_) => "unauthorized",
             ApiError::ForbiddenOrigin(_) => "forbidden_origin",
             ApiError::BodyTooLarge(_) => "body_too_large",
+            ApiError::BodyTimeout(_) => "body_timeout",
             ApiError::AudioTooLong(_) => "audio_too_long",
             ApiError::UnsupportedMedia(_) => "unsupported_media",
             ApiError::Busy(_) => "busy",
@@ -187,6 +192,7 @@ impl ApiError {
             | ApiError::NonFiniteAudio(_) => StatusCode::BAD_REQUEST,
             ApiError::Unauthorized(_) => StatusCode::UNAUTHORIZED,
             ApiError::ForbiddenOrigin(_) => StatusCode::FORBIDDEN,
+            ApiError::BodyTimeout(_) => StatusCode::REQUEST_TIMEOUT,
             ApiError::BodyTooLarge(_) | ApiError::AudioTooLong(_) => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::UnsupportedMedia(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             ApiError::Busy(_) => StatusCode::TOO_MANY_REQUESTS,
@@ -215,7 +221,7 @@ impl IntoResponse for ApiError {
             ApiError::Busy(_) | ApiError::ShuttingDown(_) | ApiError::TooManyConnections(_) => {
                 headers.insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
             }
-            ApiError::BodyTooLarge(_) => {
+            ApiError::BodyTooLarge(_) | ApiError::BodyTimeout(_) => {
                 headers.insert(header::CONNECTION, HeaderValue::from_static("close"));
             }
             ApiError::MethodNotAllowed(_) => {
@@ -246,6 +252,7 @@ mod tests {
             ApiError::Unauthorized(m()),
             ApiError::ForbiddenOrigin(m()),
             ApiError::BodyTooLarge(m()),
+            ApiError::BodyTimeout(m()),
             ApiError::AudioTooLong(m()),
             ApiError::UnsupportedMedia(m()),
             ApiError::Busy(m()),
@@ -266,6 +273,7 @@ mod tests {
                 | ApiError::Unauthorized(_)
                 | ApiError::ForbiddenOrigin(_)
                 | ApiError::BodyTooLarge(_)
+                | ApiError::BodyTimeout(_)
                 | ApiError::AudioTooLong(_)
                 | ApiError::UnsupportedMedia(_)
                 | ApiError::Busy(_)

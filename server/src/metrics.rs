@@ -136,10 +136,9 @@ fn describe() {
     for reason in reasons() {
         metrics::counter!(REJECTED, "reason" => reason).absolute(0);
     }
-    for outcome in ["ok", "cancelled"]
-        .into_iter()
-        .chain(crate::error::ApiError::CODES)
-    {
+    // `slow_consumer`: a streamed (NDJSON) response whose client stopped reading.
+    let outcomes = ["ok", "cancelled", "slow_consumer"];
+    for outcome in outcomes.into_iter().chain(crate::error::ApiError::CODES) {
         metrics::counter!(GENERATE_REQUESTS, "outcome" => outcome).absolute(0);
     }
 }
