@@ -521,3 +521,16 @@ pub async fn assert_serves(url: &str) {
     check_completed(&t, audio.len() as u64, 16_000);
     assert_eq!(t.close, Some(1000));
 }
+
+/// The value of one series of a Prometheus text exposition, `series` as rendered
+/// (`name{label="value"}`); `None` if the text has no such line. Every series the server has
+/// exists from the start at 0, so a test of an event reads the value, not the name.
+pub fn metric_value(text: &str, series: &str) -> Option<f64> {
+    text.lines().find_map(|l| {
+        l.strip_prefix(series)?
+            .strip_prefix(' ')?
+            .trim()
+            .parse()
+            .ok()
+    })
+}

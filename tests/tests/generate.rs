@@ -1177,10 +1177,11 @@ async fn busy_gets_a_429_json_and_a_slot_frees_when_the_client_leaves() {
         .text()
         .await
         .unwrap();
-    assert!(
-        metrics.contains("mambatalk_generate_requests_total{outcome=\"busy\"}"),
-        "{metrics}"
-    );
-    assert!(metrics.contains("mambatalk_generate_requests_total{outcome=\"ok\"}"));
+    let count = |outcome: &str| {
+        let series = format!("mambatalk_generate_requests_total{{outcome=\"{outcome}\"}}");
+        metric_value(&metrics, &series).unwrap_or(0.0)
+    };
+    assert!(count("busy") >= 1.0, "{metrics}");
+    assert!(count("ok") >= 1.0, "{metrics}");
     server.shutdown().await.unwrap();
 }

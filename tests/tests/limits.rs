@@ -175,8 +175,9 @@ async fn a_non_reading_ndjson_client_loses_its_slot_at_the_write_deadline() {
     };
     eprintln!("slot freed {freed:?} after the upload");
     let metrics = http_get(&server.addr, "/metrics").await;
+    let series = "mambatalk_generate_requests_total{outcome=\"slow_consumer\"}";
     assert!(
-        metrics.contains("mambatalk_generate_requests_total{outcome=\"slow_consumer\"}"),
+        mambatalk_tests::metric_value(&metrics, series).unwrap_or(0.0) >= 1.0,
         "{metrics}"
     );
     // Its connection is closed too: what was sent drains, then the end of the stream.

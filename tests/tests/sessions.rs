@@ -170,10 +170,8 @@ async fn a_client_that_does_not_read_is_a_slow_consumer() {
     });
     // Only once the server has given up on us, read: everything queued, then the error.
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
-    while !http_get(&server.addr, "/metrics")
-        .await
-        .contains("reason=\"slow_consumer\"")
-    {
+    let series = "mambatalk_rejected_total{reason=\"slow_consumer\"}";
+    while metric_value(&http_get(&server.addr, "/metrics").await, series).unwrap_or(0.0) < 1.0 {
         assert!(std::time::Instant::now() < deadline, "no slow_consumer");
         tokio::time::sleep(std::time::Duration::from_millis(100)).await;
     }
