@@ -361,13 +361,15 @@ pub enum ErrorCode {
     BadResume,
     /// The server is shutting down.
     ShuttingDown,
+    /// A resume on another connection took the session over: it goes on there, not here.
+    SessionTakenOver,
     /// A server-side failure.
     Internal,
 }
 
 impl ErrorCode {
     /// Every code, in documentation order.
-    pub const ALL: [ErrorCode; 24] = [
+    pub const ALL: [ErrorCode; 25] = [
         ErrorCode::BadJson,
         ErrorCode::UnknownType,
         ErrorCode::BadField,
@@ -391,6 +393,7 @@ impl ErrorCode {
         ErrorCode::UnknownSession,
         ErrorCode::BadResume,
         ErrorCode::ShuttingDown,
+        ErrorCode::SessionTakenOver,
         ErrorCode::Internal,
     ];
 
@@ -420,6 +423,7 @@ impl ErrorCode {
             ErrorCode::UnknownSession => "unknown_session",
             ErrorCode::BadResume => "bad_resume",
             ErrorCode::ShuttingDown => "shutting_down",
+            ErrorCode::SessionTakenOver => "session_taken_over",
             ErrorCode::Internal => "internal",
         }
     }
@@ -448,6 +452,7 @@ impl ErrorCode {
             ErrorCode::MessageTooLarge | ErrorCode::SessionTooLong => CloseCode::TooLarge,
             ErrorCode::TooManySessions | ErrorCode::SlowConsumer => CloseCode::Busy,
             ErrorCode::ShuttingDown => CloseCode::GoingAway,
+            ErrorCode::SessionTakenOver => CloseCode::TakenOver,
             ErrorCode::Internal => CloseCode::Internal,
         }
     }
@@ -501,6 +506,8 @@ pub enum CloseCode {
     Unauthorized,
     /// 4408: the client was idle too long.
     IdleTimeout,
+    /// 4409: the session was taken over by a resume on another connection.
+    TakenOver,
     /// 4413: a message or the session is too large.
     TooLarge,
     /// 4429: the server is busy, or the client does not keep up.
@@ -511,12 +518,13 @@ pub enum CloseCode {
 
 impl CloseCode {
     /// Every close code, in numeric order.
-    pub const ALL: [CloseCode; 8] = [
+    pub const ALL: [CloseCode; 9] = [
         CloseCode::Normal,
         CloseCode::GoingAway,
         CloseCode::BadInput,
         CloseCode::Unauthorized,
         CloseCode::IdleTimeout,
+        CloseCode::TakenOver,
         CloseCode::TooLarge,
         CloseCode::Busy,
         CloseCode::Internal,
@@ -530,6 +538,7 @@ impl CloseCode {
             CloseCode::BadInput => 4400,
             CloseCode::Unauthorized => 4401,
             CloseCode::IdleTimeout => 4408,
+            CloseCode::TakenOver => 4409,
             CloseCode::TooLarge => 4413,
             CloseCode::Busy => 4429,
             CloseCode::Internal => 4500,

@@ -29,6 +29,7 @@ fn every_error_code_has_the_specified_close_code() {
         ("unknown_session", 4400),
         ("bad_resume", 4400),
         ("shutting_down", 1001),
+        ("session_taken_over", 4409),
         ("internal", 4500),
     ];
     assert_eq!(expected.len(), ErrorCode::ALL.len());

@@ -199,3 +199,28 @@ fn jaw_and_eye_joints_agree_in_protocol_and_model() {
         protocol::skeleton::EYE_JOINTS
     );
 }
+
+/// The web client's error -> close code table is the protocol crate's, code for code.
+#[test]
+fn error_close_codes_agree_in_protocol_and_web_client() {
+    let js = web_protocol_js();
+    let open = "export const ERROR_CLOSE_CODES = {";
+    let start = js.find(open).expect("protocol.js has ERROR_CLOSE_CODES") + open.len();
+    let end = start + js[start..].find("};").expect("ERROR_CLOSE_CODES is closed");
+    let mut table: Vec<(String, u16)> = js[start..end]
+        .split(',')
+        .map(str::trim)
+        .filter(|e| !e.is_empty())
+        .map(|e| {
+            let (name, code) = e.split_once(':').expect("name: code");
+            (name.trim().to_owned(), code.trim().parse().expect("a close code"))
+        })
+        .collect();
+    let mut expected: Vec<(String, u16)> = protocol::ErrorCode::ALL
+        .iter()
+        .map(|c| (c.as_str().to_owned(), c.close_code().as_u16()))
+        .collect();
+    table.sort();
+    expected.sort();
+    assert_eq!(table, expected);
+}

@@ -201,11 +201,18 @@ async fn a_resume_takes_the_session_over_from_a_stale_connection() {
     let again = expect_ready(&mut ws2).await;
     assert!(again.resumed);
     assert_eq!(again.next_frame, last + 1);
-    // The old connection is closed with 1001 (after whatever frames it still had in flight).
+    // The old connection ends with `session_taken_over` and 4409 (after whatever frames it
+    // still had in flight): not the 1001 of a shutdown, and never `done`.
     let mut old = Transcript::default();
     collect(&mut ws1, &mut old).await;
-    assert_eq!(old.close, Some(1001), "stale connection close");
-    assert!(old.status.is_none() && old.done.is_none());
+    assert_eq!(old.close, Some(4409), "stale connection close");
+    assert_eq!(
+        old.error.as_ref().map(|e| e.code.as_str()),
+        Some("session_taken_over")
+    );
+    let status = old.status.as_ref().expect("a status on the old connection");
+    assert!(!status.ok && status.reason == "session_taken_over");
+    assert!(old.done.is_none() && old.after_status == 0);
     let t = continue_session(&mut ws2, &bytes, again.received_samples).await;
     check_whole_stream(&first, last, &t, &audio);
 }

@@ -63,7 +63,7 @@ export const ERROR_CLOSE_CODES = {
   non_finite_audio: 4400, empty_audio: 4400, bad_words: 4400, binary_after_end: 4400,
   unknown_session: 4400, bad_resume: 4400, unauthorized: 4401, idle_timeout: 4408,
   message_too_large: 4413, session_too_long: 4413, too_many_sessions: 4429,
-  slow_consumer: 4429, shutting_down: 1001, internal: 4500,
+  slow_consumer: 4429, shutting_down: 1001, session_taken_over: 4409, internal: 4500,
 };
 
 /** A client-side protocol violation by the server (the page reports it as an error). */

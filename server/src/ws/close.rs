@@ -29,7 +29,8 @@ pub(super) enum Outcome {
     Gone,
     /// The client closed with 1000 before the end: the session is abandoned.
     Abandoned,
-    /// A resume on another connection claimed the session: close this one with 1001.
+    /// A resume on another connection claimed the session: `error`/`status`
+    /// `session_taken_over`, close 4409.
     TakenOver,
     /// Shutdown ended the stream before the client's `end`: every frame of the received
     /// audio and `done` were sent; `error`/`status` `shutting_down`, close 1001.
@@ -45,7 +46,23 @@ pub(super) async fn finish<S: Socket>(mut socket: S, outcome: Outcome, write_tim
             return;
         }
         Outcome::Abandoned => (1000, "abandoned"),
-        Outcome::TakenOver => (1001, "session resumed on another connection"),
+        Outcome::TakenOver => {
+            let code = ErrorCode::SessionTakenOver;
+            let message = "a resume on another connection took this session over; it continues there";
+            let _ = send_text(
+                &mut socket,
+                ServerMessage::Error(ErrorMessage::new(code, message)).to_json(),
+                write_timeout,
+            )
+            .await;
+            let _ = send_text(
+                &mut socket,
+                ServerMessage::Status(Status::failed(code)).to_json(),
+                write_timeout,
+            )
+            .await;
+            (code.close_code().as_u16(), code.as_str())
+        }
         Outcome::Completed => {
             let _ = send_text(
                 &mut socket,
