@@ -110,6 +110,10 @@ pub enum ApiError {
     /// The body did not arrive within `body_timeout` (408 `body_timeout`).
     #[error("{0}")]
     BodyTimeout(String),
+    /// The connection ended, or failed, before the declared body had arrived (400
+    /// `incomplete_body`).
+    #[error("{0}")]
+    IncompleteBody(String),
     /// Audio longer than `max_audio_seconds` (413 `audio_too_long`).
     #[error("{0}")]
     AudioTooLong(String),
@@ -135,7 +139,7 @@ pub enum ApiError {
 
 impl ApiError {
     /// Every code [`Self::code`] returns (the metrics start a series for each).
-    pub const CODES: [&'static str; 18] = [
+    pub const CODES: [&'static str; 19] = [
         "bad_parameter",
         "bad_multipart",
         "bad_words",
@@ -147,6 +151,7 @@ impl ApiError {
         "forbidden_origin",
         "body_too_large",
         "body_timeout",
+        "incomplete_body",
         "audio_too_long",
         "unsupported_media",
         "busy",
@@ -170,6 +175,7 @@ impl ApiError {
             ApiError::ForbiddenOrigin(_) => "forbidden_origin",
             ApiError::BodyTooLarge(_) => "body_too_large",
             ApiError::BodyTimeout(_) => "body_timeout",
+            ApiError::IncompleteBody(_) => "incomplete_body",
             ApiError::AudioTooLong(_) => "audio_too_long",
             ApiError::UnsupportedMedia(_) => "unsupported_media",
             ApiError::Busy(_) => "busy",
@@ -184,6 +190,7 @@ impl ApiError {
     pub fn status(&self) -> StatusCode {
         match self {
             ApiError::BadParameter(_)
+            | ApiError::IncompleteBody(_)
             | ApiError::BadMultipart(_)
             | ApiError::BadWords(_)
             | ApiError::BadTextGrid(_)
@@ -253,6 +260,7 @@ mod tests {
             ApiError::ForbiddenOrigin(m()),
             ApiError::BodyTooLarge(m()),
             ApiError::BodyTimeout(m()),
+            ApiError::IncompleteBody(m()),
             ApiError::AudioTooLong(m()),
             ApiError::UnsupportedMedia(m()),
             ApiError::Busy(m()),
@@ -274,6 +282,7 @@ mod tests {
                 | ApiError::ForbiddenOrigin(_)
                 | ApiError::BodyTooLarge(_)
                 | ApiError::BodyTimeout(_)
+                | ApiError::IncompleteBody(_)
                 | ApiError::AudioTooLong(_)
                 | ApiError::UnsupportedMedia(_)
                 | ApiError::Busy(_)

@@ -138,6 +138,9 @@ impl Server {
         builder
             .timer(TokioTimer::new())
             .keep_alive(!overflow && !during_drain)
+            // A client may shut its write side after its body and still read the answer
+            // (e.g. `incomplete_body` for a body shorter than it declared).
+            .half_close(true)
             .header_read_timeout(if overflow {
                 self.header_timeout.min(OVERFLOW_HEADER_TIMEOUT)
             } else {

@@ -268,3 +268,21 @@ async fn health_answers_under_a_connection_flood() {
     }
     server.shutdown().await.unwrap();
 }
+
+/// B.13: a raw body that ends before its `Content-Length` (the client half-closes after
+/// 1 KB of a declared 8 MB) is `400 incomplete_body`, not a multipart error.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_truncated_body_is_an_incomplete_body() {
+    let server = TestServer::start(test_config()).await;
+    let mut tcp = TcpStream::connect(server.addr).await.unwrap();
+    tcp.write_all(post_head("", 8 << 20, "").as_bytes())
+        .await
+        .unwrap();
+    tcp.write_all(&tone_wav(0.5)[..1024]).await.unwrap();
+    tcp.shutdown().await.unwrap();
+    let (response, closed) = read_until_closed(&mut tcp, Duration::from_secs(10)).await;
+    assert!(response.starts_with("HTTP/1.1 400"), "{response}");
+    assert_eq!(error_code(&response).as_deref(), Some("incomplete_body"), "{response}");
+    assert!(closed.is_some());
+    server.shutdown().await.unwrap();
+}

@@ -169,7 +169,7 @@ async fn read_limited(body: Body, limit: usize) -> Result<Bytes, ApiError> {
     let mut buf: Vec<u8> = Vec::new();
     while let Some(chunk) = stream.next().await {
         let chunk = chunk
-            .map_err(|e| ApiError::BadMultipart(format!("could not read the request body: {e}")))?;
+            .map_err(|e| ApiError::IncompleteBody(format!("the request body ended early: {e}")))?;
         if buf.len() + chunk.len() > limit {
             let read = (buf.len() + chunk.len()) as u64;
             drop(buf);
