@@ -213,7 +213,10 @@ fn error_close_codes_agree_in_protocol_and_web_client() {
         .filter(|e| !e.is_empty())
         .map(|e| {
             let (name, code) = e.split_once(':').expect("name: code");
-            (name.trim().to_owned(), code.trim().parse().expect("a close code"))
+            (
+                name.trim().to_owned(),
+                code.trim().parse().expect("a close code"),
+            )
         })
         .collect();
     let mut expected: Vec<(String, u16)> = protocol::ErrorCode::ALL

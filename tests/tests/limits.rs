@@ -282,7 +282,11 @@ async fn a_truncated_body_is_an_incomplete_body() {
     tcp.shutdown().await.unwrap();
     let (response, closed) = read_until_closed(&mut tcp, Duration::from_secs(10)).await;
     assert!(response.starts_with("HTTP/1.1 400"), "{response}");
-    assert_eq!(error_code(&response).as_deref(), Some("incomplete_body"), "{response}");
+    assert_eq!(
+        error_code(&response).as_deref(),
+        Some("incomplete_body"),
+        "{response}"
+    );
     assert!(closed.is_some());
     server.shutdown().await.unwrap();
 }

@@ -48,7 +48,8 @@ pub(super) async fn finish<S: Socket>(mut socket: S, outcome: Outcome, write_tim
         Outcome::Abandoned => (1000, "abandoned"),
         Outcome::TakenOver => {
             let code = ErrorCode::SessionTakenOver;
-            let message = "a resume on another connection took this session over; it continues there";
+            let message =
+                "a resume on another connection took this session over; it continues there";
             let _ = send_text(
                 &mut socket,
                 ServerMessage::Error(ErrorMessage::new(code, message)).to_json(),
