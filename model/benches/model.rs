@@ -12,7 +12,7 @@ use mambatalk_model::audio::official_features;
 use mambatalk_model::config::ModelConfig;
 use mambatalk_model::generator::{Generator, GeneratorConfig, GeneratorInput};
 use mambatalk_model::mamba::{MambaConfig, MambaMixer, MambaState};
-use mambatalk_model::pipeline::{OfficialInput, OfficialModel, Seed};
+use mambatalk_model::pipeline::{Motion, OfficialInput, OfficialModel};
 use mambatalk_model::vq::VqVae;
 use mambatalk_model::weights::seeded_var_builder;
 
@@ -140,7 +140,7 @@ fn official_pipeline(c: &mut Criterion) {
         .map(|i| ((i as f32) * 0.07).sin() * (1.0 + ((i as f32) * 1e-4).sin()) * 0.2)
         .collect();
     let features = official_features(&x, None).expect("features");
-    let seed = Seed::rest(4);
+    let seed = Motion::rest(4);
     let input = OfficialInput {
         audio: &features,
         frames: 30 * seconds,

@@ -1,6 +1,6 @@
 //! Motion shared by both inference paths, the official windowed one ([`crate::pipeline`])
-//! and streaming ([`crate::stream`]): the output [`Frame`], a whole generated clip
-//! ([`Motion`]), the [`Seed`] frames a run starts from, the translation [`Integrator`], and the
+//! and streaming ([`crate::stream`]): the output [`Frame`], a clip of frames ([`Motion`]:
+//! generated, or the seed frames a run starts from), the translation [`Integrator`], and the
 //! conversions between decoded part vectors, axis-angle poses and generator motion rows.
 
 use crate::error::{ModelError, Result};
@@ -15,46 +15,6 @@ use crate::stream::frontend::frame_centre;
 pub const FPS: usize = 30;
 /// Audio sample rate of the features.
 pub const SAMPLE_RATE: usize = 16000;
-/// Seed motion for the first window: `pre_frames` frames.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Seed {
-    /// `[frames, 165]` axis-angle poses.
-    pub poses: Vec<f32>,
-    /// `[frames, 3]` absolute translation (metres); frame 0 is also the integration origin.
-    pub trans: Vec<f32>,
-    /// `[frames, 4]` foot contacts.
-    pub contacts: Vec<f32>,
-}
-
-impl Seed {
-    /// `frames` frames of the rest pose at the origin, feet on the ground.
-    pub fn rest(frames: usize) -> Self {
-        Self {
-            poses: vec![0.0; frames * POSE_AA_DIMS],
-            trans: vec![0.0; frames * 3],
-            contacts: vec![1.0; frames * NUM_CONTACTS],
-        }
-    }
-
-    /// Errors unless the seed holds `pre` frames of poses, translation and contacts.
-    pub(crate) fn check(&self, pre: usize) -> Result<()> {
-        if self.poses.len() < pre * POSE_AA_DIMS
-            || self.trans.len() < 3 * pre
-            || self.contacts.len() < NUM_CONTACTS * pre
-        {
-            return Err(ModelError::Input(format!(
-                "the seed needs {pre} frames of poses, translation and contacts"
-            )));
-        }
-        Ok(())
-    }
-
-    /// Frame 0's translation: the origin of the integrated translation.
-    pub(crate) fn origin(&self) -> [f32; 3] {
-        [self.trans[0], self.trans[1], self.trans[2]]
-    }
-}
-
 /// One output frame.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Frame {
@@ -72,9 +32,12 @@ pub struct Frame {
     pub contacts: [f32; 4],
 }
 
-/// Generated motion, `frames` rows each.
+/// A clip of motion, `frames` rows each: generated, or the seed a run starts from (a seed's
+/// first `pre_frames` rows of poses, translation and contacts make the generator's seed
+/// rows; its expressions are not used).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Motion {
+    /// Number of frames.
     pub frames: usize,
     /// `[frames, 165]` SMPL-X axis-angle (eyes zero).
     pub poses: Vec<f32>,
@@ -87,6 +50,36 @@ pub struct Motion {
 }
 
 impl Motion {
+    /// `frames` frames of the rest pose at the origin, neutral face, feet on the ground.
+    pub fn rest(frames: usize) -> Self {
+        Self {
+            frames,
+            poses: vec![0.0; frames * POSE_AA_DIMS],
+            expressions: vec![0.0; frames * NUM_EXPRESSIONS],
+            trans: vec![0.0; frames * 3],
+            contacts: vec![1.0; frames * NUM_CONTACTS],
+        }
+    }
+
+    /// Errors unless the motion holds `pre` frames of poses, translation and contacts (what a
+    /// seed needs).
+    pub(crate) fn check_seed(&self, pre: usize) -> Result<()> {
+        if self.poses.len() < pre * POSE_AA_DIMS
+            || self.trans.len() < 3 * pre
+            || self.contacts.len() < NUM_CONTACTS * pre
+        {
+            return Err(ModelError::Input(format!(
+                "the seed needs {pre} frames of poses, translation and contacts"
+            )));
+        }
+        Ok(())
+    }
+
+    /// Frame 0's translation: as a seed, the origin of the integrated translation.
+    pub(crate) fn origin(&self) -> [f32; 3] {
+        [self.trans[0], self.trans[1], self.trans[2]]
+    }
+
     /// Row `t` as the output [`Frame`] of index `index`.
     pub(crate) fn frame(&self, t: usize, index: u64) -> Frame {
         let mut poses = [0f32; POSE_AA_DIMS];
@@ -179,8 +172,8 @@ pub(crate) fn pose_to_6d(frame: &[f32]) -> Vec<f32> {
         .collect()
 }
 
-/// Seed frames as generator motion rows `[frames, 337]`.
-pub(crate) fn seed_motion(seed: &Seed, frames: usize) -> Vec<f32> {
+/// Motion frames as generator motion rows `[frames, 337]`.
+pub(crate) fn seed_motion(seed: &Motion, frames: usize) -> Vec<f32> {
     let mut rows = Vec::with_capacity(frames * MOTION_DIMS);
     for t in 0..frames {
         rows.extend_from_slice(&pose_to_6d(

@@ -23,7 +23,7 @@ use candle_core::{D, DType, Device, Tensor};
 use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
 use crate::generator::{Generator, NUM_SPEAKERS};
-pub use crate::motion::{FPS, Motion, SAMPLE_RATE, Seed};
+pub use crate::motion::{FPS, Motion, SAMPLE_RATE};
 use crate::motion::{
     Frame, Integrator, assemble_pose, global_input_row, pose_to_6d, seed_motion, six,
 };
@@ -62,7 +62,7 @@ pub struct OfficialInput<'a> {
     /// Speaker id, `< 25` (BEAT2 mapping: speaker 2 "scott" -> 1).
     pub speaker: u32,
     /// Seed frames for window 0.
-    pub seed: &'a Seed,
+    pub seed: &'a Motion,
 }
 
 /// Frames the official inference outputs for `n` input frames: `60 floor((n8 - 4) / 60) + 4`
@@ -157,7 +157,7 @@ impl OfficialModel {
                 input.speaker
             )));
         }
-        input.seed.check(pre)?;
+        input.seed.check_seed(pre)?;
         let n = input.frames - input.frames % 8;
         let total = official_output_frames(input.frames, len, pre);
         if total == 0 {

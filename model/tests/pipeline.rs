@@ -4,7 +4,7 @@ use candle_core::{DType, Device};
 use mambatalk_model::audio::official_features;
 use mambatalk_model::config::ModelConfig;
 use mambatalk_model::generator::GeneratorConfig;
-use mambatalk_model::pipeline::{OfficialInput, OfficialModel, Seed, official_output_frames};
+use mambatalk_model::pipeline::{Motion, OfficialInput, OfficialModel, official_output_frames};
 use mambatalk_model::vq::VqConfig;
 use mambatalk_model::weights::seeded_var_builder;
 
@@ -59,9 +59,9 @@ fn windowed_inference_produces_the_official_frame_count_and_finite_motion() {
     let seconds = 5;
     let x = signal(16000 * seconds);
     let features = official_features(&x, None).expect("features");
-    let seed = Seed {
+    let seed = Motion {
         trans: [0.1f32, 0.9, -0.2].repeat(4),
-        ..Seed::rest(4)
+        ..Motion::rest(4)
     };
     let frames = 30 * seconds;
     let input = OfficialInput {
@@ -109,7 +109,7 @@ fn inputs_that_cannot_be_served_are_clear_errors() {
     let model = model();
     let x = signal(16000 * 3);
     let features = official_features(&x, None).expect("features");
-    let seed = Seed::rest(4);
+    let seed = Motion::rest(4);
     let ok = OfficialInput {
         audio: &features,
         frames: 90,
@@ -156,7 +156,7 @@ fn inputs_that_cannot_be_served_are_clear_errors() {
             .is_err(),
         "NaN audio"
     );
-    let short_seed = Seed::rest(2);
+    let short_seed = Motion::rest(2);
     assert!(
         model
             .infer(&OfficialInput {
@@ -178,9 +178,9 @@ fn official_session_streams_the_windowed_inference() {
     let seconds = 9;
     let x = signal(16000 * seconds + 777);
     let features = official_features(&x, None).expect("features");
-    let seed = Seed {
+    let seed = Motion {
         trans: [0.2f32, 0.8, 0.1].repeat(4),
-        ..Seed::rest(4)
+        ..Motion::rest(4)
     };
     let frames = x.len() * 30 / 16000;
     let offline = model

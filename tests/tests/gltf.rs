@@ -363,7 +363,8 @@ fn check_vrma(vrma: &Glb, batch: &FrameBatch) {
             }
         }
     }
-    // Forward kinematics equals the joint positions above the ground (§6.3).
+    // Forward kinematics equals the joint positions (the hips are the world pelvis, §6.3; the
+    // offset below is 0 and stays in so that a shifted root would still be named).
     let ground = batch.group(0, ChannelGroup::JointPositions).unwrap()[1]
         - batch.group(0, ChannelGroup::Vrm).unwrap()[4 * VRM_HIPS_ITEM + 1];
     for k in [0, frames / 2, frames - 1] {

@@ -287,8 +287,8 @@ async fn word_wait_counts_audio_past_the_frames_look_ahead() {
 }
 
 /// The opt-in `vrm` group over the websocket (PROTOCOL §6.3): named in `ready`, flag bit 6 in
-/// binary batches, each bone's quaternion the SMPL-X joint's local rotation, the hips above the
-/// ground (rest pelvis + trans, ground = lowest rest joint), `aa` from the jaw.
+/// binary batches, each bone's quaternion the SMPL-X joint's local rotation, the hips the
+/// pelvis in the model's world (rest pelvis + trans), `aa` from the jaw.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_vrm_group_streams_bones_hips_and_aa() {
     use mambatalk_protocol::rotation::axis_angle_to_quaternion;
@@ -307,11 +307,6 @@ async fn the_vrm_group_streams_bones_hips_and_aa() {
     assert_eq!(ready.vrm_expression_names, ["aa"]);
     assert!(ready.layout.channels.vrm);
     let skeleton = mambatalk_model::kinematics::Skeleton::default_smplx();
-    let ground = skeleton
-        .rest()
-        .iter()
-        .map(|p| p[1])
-        .fold(f32::MAX, f32::min);
     let pelvis = skeleton.rest()[0];
     for batch in &t.batches {
         assert_ne!(batch.layout().flags() & 0x0040, 0);
@@ -329,7 +324,7 @@ async fn the_vrm_group_streams_bones_hips_and_aa() {
             let hips = &vrm[4 * VRM_HIPS_ITEM..4 * VRM_HIPS_ITEM + 4];
             let expected = [
                 pelvis[0] + trans[0],
-                pelvis[1] + trans[1] - ground,
+                pelvis[1] + trans[1],
                 pelvis[2] + trans[2],
                 0.0,
             ];

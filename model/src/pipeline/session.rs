@@ -28,14 +28,14 @@ pub struct OfficialSession<'m> {
 
 impl<'m> OfficialSession<'m> {
     /// Starts a stream for `speaker` from `seed`.
-    pub fn new(model: &'m OfficialModel, speaker: u32, seed: &Seed) -> Result<Self> {
+    pub fn new(model: &'m OfficialModel, speaker: u32, seed: &Motion) -> Result<Self> {
         let pre = model.nets.cfg.generator.pre_frames;
         if speaker as usize >= NUM_SPEAKERS {
             return Err(ModelError::Input(format!(
                 "speaker id {speaker} is out of range (0..{NUM_SPEAKERS})"
             )));
         }
-        seed.check(pre)?;
+        seed.check_seed(pre)?;
         let init_trans = seed.origin();
         Ok(Self {
             model,

@@ -23,7 +23,7 @@ use crate::generator::{
     CodeChoice, FaceChoice, Generator, GeneratorConfig, GeneratorState, NUM_SPEAKERS, StepInput,
 };
 pub use crate::motion::Frame;
-use crate::motion::{Integrator, Seed, global_input_row, seed_motion, six};
+use crate::motion::{Integrator, Motion, global_input_row, seed_motion, six};
 pub use crate::networks::NETWORKS;
 use crate::networks::Networks;
 use crate::rotation as rot;
@@ -114,8 +114,8 @@ impl<'m> StreamSession<'m> {
             )));
         }
         let pre = model.nets.cfg.generator.pre_frames;
-        let seed = cfg.seed.clone().unwrap_or_else(|| Seed::rest(pre));
-        seed.check(pre)?;
+        let seed = cfg.seed.clone().unwrap_or_else(|| Motion::rest(pre));
+        seed.check_seed(pre)?;
         let seed_rows = seed_motion(&seed, pre);
         Ok(Self {
             model,

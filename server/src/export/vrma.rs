@@ -12,7 +12,7 @@
 //!   normalized bone.
 //! - **Animation**: one, 30 fps, `LINEAR`: a `rotation` channel per bone node (SMPL-X local
 //!   rotation, mean hand pose added, quaternion `x, y, z, w`) and a `translation` channel on
-//!   `hips` (pelvis above the ground, metres, SMPL-X axes).
+//!   `hips` (the pelvis in the model's world, whose floor is at y = 0, metres, SMPL-X axes).
 //! - **Expressions**: a root node `aa` (`expressions.preset.aa.node`) whose translation x is the
 //!   `aa` weight ([`aa_weight`] of the jaw); no other preset (PROTOCOL §6.3 says why).
 //! - **LookAt**: a root node `lookAt` (`lookAt.node`) whose rotation is the gaze: the mean of the
@@ -30,7 +30,7 @@ use serde_json::{Map, Value, json};
 
 use super::gltf::{Builder, GENERATOR, frame_times, local_rotation, rest_offset, rotation_track};
 use super::{ExportError, check_frames};
-use crate::ws::frames::hips_above_ground;
+use crate::ws::frames::{hips_position, rest_hips_above_ground};
 
 /// The extension name.
 pub const VRMA_EXTENSION: &str = "VRMC_vrm_animation";
@@ -74,7 +74,7 @@ pub fn vrma(frames: &[Frame], skeleton: &Skeleton) -> Result<Vec<u8>, ExportErro
 
     let hips: Vec<f32> = frames
         .iter()
-        .flat_map(|f| hips_above_ground(skeleton, f.trans))
+        .flat_map(|f| hips_position(skeleton, f.trans))
         .collect();
     let hips = b.floats(&hips, "VEC3", 3, false);
     sampler(hips, 0, "translation");
@@ -121,7 +121,7 @@ fn nodes(skeleton: &Skeleton, nodes_of: &[Option<usize>; NUM_JOINTS]) -> Vec<Val
             .filter_map(|c| nodes_of[c])
             .collect();
         let translation = if j == 0 {
-            hips_above_ground(skeleton, [0.0; 3])
+            rest_hips_above_ground(skeleton)
         } else {
             rest_offset(skeleton, j)
         };

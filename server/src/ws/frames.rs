@@ -40,22 +40,30 @@ pub fn ground_height(skeleton: &Skeleton) -> f32 {
         .fold(f32::INFINITY, f32::min)
 }
 
-/// The pelvis position (m) with `trans` (m), SMPL-X axes, the ground of [`ground_height`] at
-/// y = 0: the hips translation of the `vrm` group and of the `.vrma` files.
-pub fn hips_above_ground(skeleton: &Skeleton, trans: [f32; 3]) -> [f32; 3] {
+/// The pelvis position (m) with `trans` (m), SMPL-X axes, in the model's world, whose floor is
+/// its training data's at y = 0 (BEAT2's standing `trans.y` of about 1.3 m puts the feet
+/// there): the hips translation of the `vrm` group and of the `.vrma` files.
+pub fn hips_position(skeleton: &Skeleton, trans: [f32; 3]) -> [f32; 3] {
     let pelvis = skeleton.rest().first().copied().unwrap_or([0.0; 3]);
-    let ground = ground_height(skeleton);
     [
         pelvis[0] + trans[0],
-        pelvis[1] + trans[1] - ground,
+        pelvis[1] + trans[1],
         pelvis[2] + trans[2],
     ]
+}
+
+/// The rest pose's pelvis standing on the ground of [`ground_height`] (about
+/// `(0.0031, 0.9354, 0.0120)` m): the `.vrma` hips node's rest translation, which players
+/// scale an avatar's hips motion by.
+pub fn rest_hips_above_ground(skeleton: &Skeleton) -> [f32; 3] {
+    let pelvis = skeleton.rest().first().copied().unwrap_or([0.0; 3]);
+    [pelvis[0], pelvis[1] - ground_height(skeleton), pelvis[2]]
 }
 
 /// A model frame as the protocol's [`MotionFrame`]: pose (`NUM_JOINTS` axis-angle triples,
 /// radians), expressions (at most `NUM_EXPRESSIONS`, the rest zero), translation (metres) and
 /// contacts; joint positions (metres, forward kinematics of `skeleton`) and the VRM hips
-/// ([`hips_above_ground`]) only when a skeleton is given.
+/// ([`hips_position`]) only when a skeleton is given.
 pub fn motion_frame(f: &Frame, skeleton: Option<&Skeleton>) -> MotionFrame {
     let mut out = MotionFrame::default();
     for (j, aa) in f.poses.chunks_exact(3).enumerate() {
@@ -69,7 +77,7 @@ pub fn motion_frame(f: &Frame, skeleton: Option<&Skeleton>) -> MotionFrame {
         {
             *dst = p;
         }
-        out.hips = hips_above_ground(s, f.trans);
+        out.hips = hips_position(s, f.trans);
     }
     let n = f.expressions.len().min(NUM_EXPRESSIONS);
     out.expression[..n].copy_from_slice(&f.expressions[..n]);

@@ -1,6 +1,6 @@
 //! The per-session inputs: [`Word`] timings and the [`SessionConfig`].
 
-use crate::motion::Seed;
+use crate::motion::Motion;
 
 /// A word with its timing on the audio clock (seconds from the stream start).
 #[derive(Clone, Debug, PartialEq)]
@@ -48,7 +48,7 @@ pub struct SessionConfig {
     /// Word -> id of the model's vocabulary (PAD = 0, UNK = 3); empty for audio-only models.
     pub vocab: std::collections::HashMap<String, u32>,
     /// Motion of the first frames (rest pose by default).
-    pub seed: Option<Seed>,
+    pub seed: Option<Motion>,
     /// Seed of the code sampler's noise ([`crate::generator::CodeChoice::Soft`] with noise); the same seed and
     /// input give the same motion.
     pub noise_seed: u64,
