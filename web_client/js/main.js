@@ -17,8 +17,11 @@ import { RateMeter, StatusPanel } from "./status.js";
 const $ = (id) => document.getElementById(id);
 
 // The channel groups this page asks for: joint positions for the skeleton, body for
-// the jaw (joint 22), face for the expressions, contacts to mark the feet.
+// the jaw (joint 22), face for the expressions, contacts to mark the feet; and the VRM
+// humanoid group (§6.3) when the avatar view is available.
 const GROUPS = { body: true, hands: false, face: true, trans: false, contacts: true, joint_positions: true };
+const DEFAULT_AVATAR = { url: "avatars/Godette_vrm_v4.vrm", name: "Godette" };
+const ENABLE_AVATAR_NOTE = "skeleton only: run `npm ci --prefix web_client` on the server to enable the avatar view";
 const WORD_SECONDS = 0.4; // mic mode: assumed speaking pace for typed words
 
 const ui = {
@@ -42,6 +45,14 @@ const ui = {
   intensity: $("settings-intensity"),
   intensityValue: $("settings-intensity-value"),
   delay: $("status-delay"),
+  tabAvatar: $("tab-avatar"),
+  tabSkeleton: $("tab-skeleton"),
+  avatarPane: $("avatar-pane"),
+  skeletonPane: $("skeleton-pane"),
+  avatarNote: $("avatar-note"),
+  avatarInput: $("avatar-input"),
+  avatarName: $("avatar-name"),
+  avatarCredit: $("avatar-credit"),
 };
 
 const status = new StatusPanel(document);
@@ -70,6 +81,8 @@ const state = {
   clockSample: null, // the stream sample being heard (the audio clock), last tick
   inputPeak: 0, // peak |sample| (0..1) of the captured audio over about the last second
   inputPeakAt: 0,
+  avatar: null, // the AvatarView once its modules loaded, else null
+  view: "skeleton", // the visible tab
 };
 
 /** Tracks the input level: the peak of the captured chunks, held for 1 s. */
@@ -179,6 +192,7 @@ async function connect() {
   player.reset(audio.sampleRate);
   skeleton.clear();
   face.clear();
+  if (state.avatar) state.avatar.clear();
   receivedMeter.reset();
   displayedMeter.reset();
   Object.assign(state, { clockSample: null, inputPeak: 0, inputPeakAt: 0, ready: null, layout: null, delayS: null, emissionMs: null, rttMs: null, lastStatus: null, done: null });
@@ -193,7 +207,7 @@ async function connect() {
       encoding: "pcm_s16le",
       rotation: ui.rotation.value,
       format: ui.format.value,
-      groups: GROUPS,
+      groups: { ...GROUPS, vrm: Boolean(state.avatar) },
       speaker: speaker.value,
       intensity: readIntensity(),
       token: token || undefined,
@@ -241,6 +255,7 @@ async function onReady(r, resumed) {
   state.ready = r;
   state.layout = state.session.layout;
   face.setNames(r.expression_names);
+  if (state.avatar) state.avatar.setBoneNames(r.vrm_bone_names);
   if (resumed) return; // audio, clock and playback simply continue
   const jitter = Math.max(0, Number(ui.jitter.value) || 0);
   state.delayS = (r.latency_ms + jitter) / 1000;
@@ -386,6 +401,69 @@ function bindUi() {
   });
 }
 
+// ------------------------------------------------------------------ views
+
+function showView(view) {
+  state.view = view === "avatar" && state.avatar ? "avatar" : "skeleton";
+  const avatar = state.view === "avatar";
+  ui.avatarPane.hidden = !avatar;
+  ui.skeletonPane.hidden = avatar;
+  ui.tabAvatar.setAttribute("aria-selected", String(avatar));
+  ui.tabSkeleton.setAttribute("aria-selected", String(!avatar));
+  if (!avatar) skeleton.dirty = true;
+}
+
+async function loadAvatar(view, source, name) {
+  try {
+    const info = await view.load(source, name);
+    ui.avatarName.textContent = `${name} (VRM ${info.metaVersion === "0" ? "0.x" : "1.0"})`;
+    ui.avatarCredit.hidden = source !== DEFAULT_AVATAR.url;
+    if (state.ready) view.setBoneNames(state.ready.vrm_bone_names);
+  } catch (e) {
+    reportError("avatar", `cannot load ${name}: ${e.message || e}`);
+  }
+}
+
+/** Loads the avatar modules if they are installed (else keeps the skeleton view and says how). */
+async function initAvatar() {
+  ui.tabAvatar.addEventListener("click", () => showView("avatar"));
+  ui.tabSkeleton.addEventListener("click", () => showView("skeleton"));
+  let installed = false;
+  try {
+    installed = (await fetch("node_modules/three/package.json", { method: "HEAD" })).ok;
+  } catch {
+    installed = false;
+  }
+  if (!installed) {
+    ui.avatarNote.textContent = ENABLE_AVATAR_NOTE;
+    return;
+  }
+  let view;
+  try {
+    const { AvatarView } = await import("./avatar.js");
+    ui.avatarPane.hidden = false; // sized before the renderer measures it
+    view = new AvatarView($("avatar"));
+  } catch (e) {
+    ui.avatarPane.hidden = true;
+    ui.avatarNote.textContent = `${ENABLE_AVATAR_NOTE} (${e.message || e})`;
+    return;
+  }
+  state.avatar = view;
+  ui.tabAvatar.disabled = false;
+  ui.avatarNote.textContent = "";
+  showView("avatar");
+  ui.avatarInput.addEventListener("change", () => {
+    const file = ui.avatarInput.files[0];
+    if (!file) return;
+    file.arrayBuffer().then(
+      (bytes) => loadAvatar(view, bytes, file.name),
+      (e) => reportError("avatar", `cannot read ${file.name}: ${e.message}`),
+    );
+  });
+  Object.defineProperty(window, "__avatarState", { get: () => view.state(), enumerable: true });
+  await loadAvatar(view, DEFAULT_AVATAR.url, DEFAULT_AVATAR.name);
+}
+
 // ------------------------------------------------------------------ render loop
 
 function lerpPositions(a, b, alpha, range) {
@@ -415,9 +493,12 @@ function frame(now) {
         skeleton.setPose(pos, contacts, `frame ${t.current.index}`);
       }
       if (t.changed) face.update(t.current.values, state.layout);
+      const vr = state.avatar ? groupRange(state.layout, "vrm") : null;
+      if (vr) state.avatar.setPose(t.current.values, t.next ? t.next.values : null, t.alpha, vr, t.current.index);
     }
   }
-  skeleton.render();
+  if (state.view === "skeleton") skeleton.render();
+  else if (state.avatar) state.avatar.render();
   if (now - lastStatusUpdate > 200) {
     lastStatusUpdate = now;
     status.update(snapshot());
@@ -460,6 +541,8 @@ function snapshot() {
     lastError: state.lastError ? { ...state.lastError } : null,
     errors: state.errors.map((e) => ({ ...e })),
     jaw: face.jaw,
+    view: state.view,
+    avatar: state.avatar ? state.avatar.state() : null,
     topExpressions: face.top.map((e) => ({ name: face.names[e.i] || `expr_${String(e.i).padStart(3, "0")}`, value: e.v })),
   };
 }
@@ -487,3 +570,4 @@ bindUi();
 updateButtons();
 status.update(snapshot());
 requestAnimationFrame(frame);
+initAvatar();
