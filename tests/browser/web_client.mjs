@@ -3,10 +3,14 @@
 //
 //   node tests/browser/web_client.mjs --url http://127.0.0.1:PORT/ --wav speech.wav \
 //     [--auth-url http://127.0.0.1:PORT2/] [--screenshot page.png] [--chromium /usr/bin/chromium]
+//     [--avatar [--avatar-screenshot avatar.png]]
 //
 // `--url`: a server without a token; `--auth-url`: a server that requires a bearer token
 // (the page connects without one, then with a wrong one, and must show the server's
-// `unauthorized` error in words). Debian's chromium runs headless with a fake microphone
+// `unauthorized` error in words). `--avatar`: web_client/node_modules is installed, so the
+// page must show the avatar view (Godette) and move its mouth (`aa`) and arms (normalized
+// bone rotations, from `window.__avatarState`) with the speech, on a canvas that is not
+// blank. Debian's chromium runs headless with a fake microphone
 // that plays `--wav` (PCM16). Every check that fails is printed as `FAIL: ...`; the
 // last line is `RESULT {json}`; the exit status is 0 only if every check passed.
 // Uses only playwright-core (no browser download) and node's standard library.
@@ -25,6 +29,8 @@ const { values: opts } = parseArgs({
     "auth-url": { type: "string" },
     wav: { type: "string" },
     screenshot: { type: "string" },
+    avatar: { type: "boolean", default: false },
+    "avatar-screenshot": { type: "string" },
     chromium: { type: "string", default: "/usr/bin/chromium" },
     "stream-seconds": { type: "string", default: "4" },
     "timeout-seconds": { type: "string", default: "100" },
@@ -162,7 +168,69 @@ const errorBanner = (page) =>
     return { visible: !box.hidden && box.offsetParent !== null, text: document.getElementById("error-text").textContent, code: box.dataset.code ?? null };
   });
 
+/** Pixels of an image that differ from its top-left pixel (the clear colour) by more than 24. */
+function nonBackgroundPixels(img) {
+  const [r, g, b] = img.px;
+  let n = 0;
+  for (let o = 0; o < img.px.length; o += 4) {
+    if (Math.abs(img.px[o] - r) + Math.abs(img.px[o + 1] - g) + Math.abs(img.px[o + 2] - b) > 24) n += 1;
+  }
+  return n;
+}
+
+/** The angle in degrees between two unit quaternions [x, y, z, w]. */
+function quatAngle(a, b) {
+  const d = Math.abs(a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]);
+  return (2 * Math.acos(Math.min(1, d)) * 180) / Math.PI;
+}
+
 // ------------------------------------------------------------------ the scenarios
+
+/** The avatar view while speech plays: mouth, arms, pixels (and the avatar screenshot). */
+async function avatarChecks(page) {
+  const first = await page.evaluate(() => window.__avatarState ?? null);
+  if (!check(first !== null && first.loaded, "the avatar view loaded an avatar", first)) return;
+  check(first.name === "Godette" && first.metaVersion === "0" && first.hasAa, "the default avatar is Godette (VRM 0.x) with an `aa` expression", first);
+  const tab = await page.evaluate(() => ({ visible: !document.getElementById("avatar-pane").hidden, credit: document.getElementById("avatar-credit").textContent }));
+  check(/Godette by SirRichard94 \(CC BY 3\.0\)/.test(tab.credit) && /Lyuma/.test(tab.credit), "the page shows Godette's credit line", tab.credit);
+  // Sample the avatar for 3 s while the speech plays.
+  const samples = [];
+  for (let i = 0; i < 30; i++) {
+    samples.push(await page.evaluate(() => window.__avatarState));
+    await page.waitForTimeout(100);
+  }
+  const aa = samples.map((x) => x.aa);
+  const aaRange = Math.max(...aa) - Math.min(...aa);
+  const armMoves = {};
+  for (const bone of ["rightUpperArm", "rightLowerArm"]) {
+    const qs = samples.map((x) => x.bones[bone]).filter(Boolean);
+    let most = 0;
+    for (const q of qs) most = Math.max(most, quatAngle(qs[0], q));
+    armMoves[bone] = most;
+  }
+  const applied = samples[samples.length - 1].framesApplied - samples[0].framesApplied;
+  result.avatar = { aaMin: Math.min(...aa), aaMax: Math.max(...aa), armMovesDegrees: armMoves, framesApplied: applied };
+  check(applied > 0, "the avatar is driven by the frames", applied);
+  check(aaRange > 0.05, "the avatar's mouth (`aa`) opens and closes with the speech", result.avatar);
+  check(armMoves.rightUpperArm > 1 || armMoves.rightLowerArm > 1, "the avatar's right arm moves (> 1° within 3 s)", armMoves);
+  const canvas = page.locator("#avatar");
+  const shotA = decodePng(await canvas.screenshot());
+  await page.waitForTimeout(700);
+  const shotB = decodePng(await canvas.screenshot());
+  const filled = nonBackgroundPixels(shotA);
+  const diff = changedPixels(shotA, shotB, 0);
+  result.avatar.filledPixels = filled;
+  result.avatar.changedPixels = diff.changed;
+  check(filled > 0.02 * shotA.width * shotA.height, "the avatar canvas is not blank (> 2% of its pixels drawn)", { filled, total: shotA.width * shotA.height });
+  check(diff.changed >= 20, "the avatar canvas changes while speech plays", diff);
+  if (opts["avatar-screenshot"]) {
+    await page.mouse.move(1, 1);
+    const png = await page.screenshot({ fullPage: false });
+    await writeFile(opts["avatar-screenshot"], png);
+    log(`avatar screenshot written (${png.length} bytes)`);
+  }
+}
+
 
 /** Streams the fake microphone (the BEAT2 speech) and checks frames, animation, readouts. */
 async function micSession(context) {
@@ -184,6 +252,13 @@ async function micSession(context) {
   const streamMs = Math.max(2, Number(opts["stream-seconds"])) * 1000;
   const warm = await waitSnapshot(page, "frames displayed in step with the audio", (s) => s.displayedFrame !== null && s.displayedFrame >= 30 && s.audioClock > 1.5, 2 * STEP_TIMEOUT_MS);
   if (!warm) return page;
+
+  if (opts.avatar) {
+    const v = await snapshot(page);
+    check(v.view === "avatar" && v.avatar !== null, "the avatar tab is shown by default", { view: v.view, avatar: v.avatar });
+  }
+  await page.click("#tab-skeleton");
+  check((await snapshot(page)).view === "skeleton", "the skeleton tab shows the skeleton view");
 
   // Two screenshots of the skeleton canvas, 1 s apart: the avatar moves. A heavily loaded
   // machine can starve the renderer for a while, so up to 5 pairs are taken.
@@ -233,6 +308,11 @@ async function micSession(context) {
   check(Number.isFinite(Number(latency.declared)) && latency.declared !== "", "the declared latency readout is a number", latency.declared);
   const fpsText = await page.textContent("#status-fps");
   check(/^\d+(\.\d)? received \/ \d+(\.\d)? displayed$/.test(fpsText.trim()), "the fps readout shows numbers", fpsText);
+  if (opts.avatar) {
+    await page.click("#tab-avatar");
+    await avatarChecks(page);
+    await page.click("#tab-skeleton");
+  }
   result.mic = { framesReceived: mid.framesReceived, framesDisplayed: mid.framesDisplayed, underruns: mid.underruns, sampleRate: mid.sampleRate, latencyMs: mid.latencyMs, emissionMs: mid.emissionMs, inputPeak: mid.inputPeak };
 
   if (opts.screenshot) {

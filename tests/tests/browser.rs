@@ -5,10 +5,16 @@
 //! microphone, receives and animates frames, shows a numeric latency, shows the server's
 //! `unauthorized` error in words, and logs no console error.
 //!
-//! Needs `node`, `/usr/bin/chromium` and `npm ci --prefix tests/browser`. Without them the test
-//! prints a skip note and passes, unless `MAMBATALK_REQUIRE_BROWSER=1` (CI), where it fails.
+//! With `npm ci --prefix web_client` (three.js and three-vrm for the page's avatar view) it also
+//! drives the avatar view: Godette's mouth (`aa`) and right arm (normalized bone rotations, read
+//! from `window.__avatarState`) move with the speech and the canvas is not blank.
+//!
+//! Needs `node`, `/usr/bin/chromium`, `npm ci --prefix tests/browser` and
+//! `npm ci --prefix web_client`. Without them the test prints a skip note and passes, unless
+//! `MAMBATALK_REQUIRE_BROWSER=1` (CI), where it fails.
 //! `MAMBATALK_SCREENSHOT=PATH` (relative to the repository root) also saves a screenshot of the
-//! page while it animates (`docs/web_client.png`).
+//! page while it animates (`docs/web_client.png`), `MAMBATALK_AVATAR_SCREENSHOT=PATH` one of the
+//! avatar view (`docs/avatar.png`).
 
 #![allow(clippy::unwrap_used)]
 
@@ -83,6 +89,15 @@ async fn missing_prerequisite(root: &Path) -> Option<String> {
     {
         return Some(
             "tests/browser/node_modules is missing (npm ci --prefix tests/browser)".into(),
+        );
+    }
+    if !root
+        .join("web_client/node_modules/@pixiv/three-vrm/package.json")
+        .exists()
+    {
+        return Some(
+            "web_client/node_modules is missing (npm ci --prefix web_client, the avatar view)"
+                .into(),
         );
     }
     let node = tokio::process::Command::new("node")
@@ -177,12 +192,20 @@ async fn web_client_in_chromium() {
         CHROMIUM.to_owned(),
         "--timeout-seconds".to_owned(),
         SCRIPT_TIMEOUT_SECONDS.to_string(),
+        "--avatar".to_owned(),
     ];
     let screenshot = std::env::var_os("MAMBATALK_SCREENSHOT")
         .filter(|p| !p.is_empty())
         .map(|p| root.join(p));
     if let Some(path) = &screenshot {
         args.push("--screenshot".to_owned());
+        args.push(path.to_string_lossy().into_owned());
+    }
+    let avatar_screenshot = std::env::var_os("MAMBATALK_AVATAR_SCREENSHOT")
+        .filter(|p| !p.is_empty())
+        .map(|p| root.join(p));
+    if let Some(path) = &avatar_screenshot {
+        args.push("--avatar-screenshot".to_owned());
         args.push(path.to_string_lossy().into_owned());
     }
 
@@ -258,6 +281,27 @@ async fn web_client_in_chromium() {
             "the screenshot is a PNG"
         );
         eprintln!("screenshot: {} ({} bytes)", path.display(), png.len());
+    }
+    let avatar = &result["avatar"];
+    assert!(
+        avatar["aaMax"].as_f64().unwrap_or(0.0) - avatar["aaMin"].as_f64().unwrap_or(0.0) > 0.05,
+        "the avatar's mouth did not move: {avatar}"
+    );
+    assert!(
+        avatar["filledPixels"].as_u64().unwrap_or(0) > 0,
+        "the avatar canvas is blank: {avatar}"
+    );
+    if let Some(path) = &avatar_screenshot {
+        let png = std::fs::read(path).expect("the avatar screenshot was written");
+        assert!(
+            png.starts_with(b"\x89PNG\r\n\x1a\n"),
+            "the avatar screenshot is a PNG"
+        );
+        eprintln!(
+            "avatar screenshot: {} ({} bytes)",
+            path.display(),
+            png.len()
+        );
     }
 
     tokio::time::timeout(Duration::from_secs(60), async {

@@ -95,7 +95,7 @@ export class AvatarView {
     const center = box.getCenter(new THREE.Vector3());
     const height = Math.max(0.3, size.y);
     this.target.set(center.x, box.min.y + height * 0.55, center.z);
-    const distance = (height * 0.75) / Math.tan(THREE.MathUtils.degToRad(this.camera.fov / 2));
+    const distance = (height * 0.62) / Math.tan(THREE.MathUtils.degToRad(this.camera.fov / 2));
     this.camera.position.set(this.target.x + distance * 0.25, this.target.y + height * 0.05, this.target.z + distance);
     this.camera.lookAt(this.target);
   }
