@@ -161,6 +161,7 @@ function reportError(code, message, fromServer = false) {
 
 async function connect() {
   if (state.session && state.session.active) return;
+  await avatarInit;
   status.hideError();
   const speaker = readSpeaker();
   if (speaker.error) return reportError("settings", speaker.error);
@@ -424,7 +425,11 @@ async function loadAvatar(view, source, name) {
   }
 }
 
-/** Loads the avatar modules if they are installed (else keeps the skeleton view and says how). */
+/**
+ * Loads the avatar modules if they are installed (else keeps the skeleton view and says how),
+ * then starts loading the default avatar. `connect` waits for this so that a session started
+ * early still asks for the `vrm` group.
+ */
 async function initAvatar() {
   ui.tabAvatar.addEventListener("click", () => showView("avatar"));
   ui.tabSkeleton.addEventListener("click", () => showView("skeleton"));
@@ -461,7 +466,7 @@ async function initAvatar() {
     );
   });
   Object.defineProperty(window, "__avatarState", { get: () => view.state(), enumerable: true });
-  await loadAvatar(view, DEFAULT_AVATAR.url, DEFAULT_AVATAR.name);
+  loadAvatar(view, DEFAULT_AVATAR.url, DEFAULT_AVATAR.name);
 }
 
 // ------------------------------------------------------------------ render loop
@@ -570,4 +575,4 @@ bindUi();
 updateButtons();
 status.update(snapshot());
 requestAnimationFrame(frame);
-initAvatar();
+const avatarInit = initAvatar().catch((e) => reportError("avatar", e.message || String(e)));
