@@ -37,6 +37,20 @@ pub(super) enum Outcome {
     Drained,
 }
 
+/// Sends `error` and `status` (`ok: false`) with `code`; returns the close code and reason.
+async fn send_failure<S: Socket>(
+    socket: &mut S,
+    code: ErrorCode,
+    message: impl Into<String>,
+    write_timeout: Duration,
+) -> (u16, &'static str) {
+    let error = ServerMessage::Error(ErrorMessage::new(code, message));
+    let _ = send_text(socket, error.to_json(), write_timeout).await;
+    let status = ServerMessage::Status(Status::failed(code));
+    let _ = send_text(socket, status.to_json(), write_timeout).await;
+    (code.close_code().as_u16(), code.as_str())
+}
+
 /// Sends the closing messages of an outcome and closes the socket.
 pub(super) async fn finish<S: Socket>(mut socket: S, outcome: Outcome, write_timeout: Duration) {
     let write_timeout = write_timeout.max(FINAL_WRITE_TIMEOUT);
@@ -47,22 +61,15 @@ pub(super) async fn finish<S: Socket>(mut socket: S, outcome: Outcome, write_tim
         }
         Outcome::Abandoned => (1000, "abandoned"),
         Outcome::TakenOver => {
-            let code = ErrorCode::SessionTakenOver;
             let message =
                 "a resume on another connection took this session over; it continues there";
-            let _ = send_text(
+            send_failure(
                 &mut socket,
-                ServerMessage::Error(ErrorMessage::new(code, message)).to_json(),
+                ErrorCode::SessionTakenOver,
+                message,
                 write_timeout,
             )
-            .await;
-            let _ = send_text(
-                &mut socket,
-                ServerMessage::Status(Status::failed(code)).to_json(),
-                write_timeout,
-            )
-            .await;
-            (code.close_code().as_u16(), code.as_str())
+            .await
         }
         Outcome::Completed => {
             let _ = send_text(
@@ -77,37 +84,12 @@ pub(super) async fn finish<S: Socket>(mut socket: S, outcome: Outcome, write_tim
             let code = ErrorCode::ShuttingDown;
             m::rejected(code.as_str());
             let message = "the server is shutting down: every frame of the audio received was sent, the session cannot continue";
-            let _ = send_text(
-                &mut socket,
-                ServerMessage::Error(ErrorMessage::new(code, message)).to_json(),
-                write_timeout,
-            )
-            .await;
-            let _ = send_text(
-                &mut socket,
-                ServerMessage::Status(Status::failed(code)).to_json(),
-                write_timeout,
-            )
-            .await;
-            (code.close_code().as_u16(), code.as_str())
+            send_failure(&mut socket, code, message, write_timeout).await
         }
         Outcome::Failed(f) => {
             m::rejected(f.code.as_str());
             info!(code = f.code.as_str(), "session failed: {}", f.message);
-            let close = f.code.close_code().as_u16();
-            let _ = send_text(
-                &mut socket,
-                ServerMessage::Error(ErrorMessage::new(f.code, f.message)).to_json(),
-                write_timeout,
-            )
-            .await;
-            let _ = send_text(
-                &mut socket,
-                ServerMessage::Status(Status::failed(f.code)).to_json(),
-                write_timeout,
-            )
-            .await;
-            (close, f.code.as_str())
+            send_failure(&mut socket, f.code, f.message, write_timeout).await
         }
     };
     let frame = CloseFrame {
