@@ -108,6 +108,40 @@ pub fn glb(mut json: Vec<u8>, mut bin: Vec<u8>) -> Vec<u8> {
     out
 }
 
+/// The one animation of an export: `LINEAR` samplers over the frame times, one channel each.
+#[derive(Debug)]
+pub struct Animation {
+    time: usize,
+    samplers: Vec<Value>,
+    channels: Vec<Value>,
+}
+
+impl Animation {
+    /// An animation of `frames` keyframes (`i / 30` s, an accessor of `b`).
+    pub fn new(b: &mut Builder, frames: usize) -> Self {
+        let time = b.floats(&frame_times(frames), "SCALAR", 1, true);
+        Animation {
+            time,
+            samplers: Vec::new(),
+            channels: Vec::new(),
+        }
+    }
+
+    /// Animates `path` (`translation` or `rotation`) of `node` with the accessor `output`.
+    pub fn track(&mut self, output: usize, node: usize, path: &str) {
+        self.samplers
+            .push(json!({"input": self.time, "output": output, "interpolation": "LINEAR"}));
+        self.channels.push(
+            json!({"sampler": self.samplers.len() - 1, "target": {"node": node, "path": path}}),
+        );
+    }
+
+    /// The `animations` entry.
+    pub fn into_json(self) -> Value {
+        json!({"name": "motion", "samplers": self.samplers, "channels": self.channels})
+    }
+}
+
 /// The times of `frames` frames, `i / 30` s.
 pub fn frame_times(frames: usize) -> Vec<f32> {
     (0..frames)
@@ -176,23 +210,16 @@ pub fn glb_smplx(frames: &[Frame], skeleton: &Skeleton) -> Result<Vec<u8>, Expor
     let parents = skeleton.parents();
     let rest = skeleton.rest();
     let mut b = Builder::default();
-    let time = b.floats(&frame_times(frames.len()), "SCALAR", 1, true);
-    let mut samplers = Vec::new();
-    let mut channels = Vec::new();
-    let mut sampler = |output: usize, node: usize, path: &str| {
-        samplers.push(json!({"input": time, "output": output, "interpolation": "LINEAR"}));
-        channels
-            .push(json!({"sampler": samplers.len() - 1, "target": {"node": node, "path": path}}));
-    };
+    let mut animation = Animation::new(&mut b, frames.len());
     let root_track: Vec<f32> = frames
         .iter()
         .flat_map(|f| (0..3).map(|k| rest[0][k] + f.trans[k]))
         .collect();
     let root = b.floats(&root_track, "VEC3", 3, false);
-    sampler(root, 0, "translation");
+    animation.track(root, 0, "translation");
     for j in 0..NUM_JOINTS {
         let track = rotation_track(&mut b, frames, |f| local_rotation(f, skeleton, j));
-        sampler(track, j, "rotation");
+        animation.track(track, j, "rotation");
     }
     let inverse_bind: Vec<f32> = rest
         .iter()
@@ -227,7 +254,7 @@ pub fn glb_smplx(frames: &[Frame], skeleton: &Skeleton) -> Result<Vec<u8>, Expor
         "scenes": [{"name": "smplx", "nodes": [0]}],
         "nodes": nodes,
         "skins": [{"name": "smplx", "skeleton": 0, "joints": (0..NUM_JOINTS).collect::<Vec<_>>(), "inverseBindMatrices": inverse_bind}],
-        "animations": [{"name": "motion", "samplers": samplers, "channels": channels}],
+        "animations": [animation.into_json()],
     });
     b.into_glb(root)
 }

@@ -28,7 +28,7 @@ use mambatalk_protocol::skeleton::{EYE_JOINTS, HEAD_JOINT, JAW_JOINT, NUM_JOINTS
 use mambatalk_protocol::vrm::aa_weight;
 use serde_json::{Map, Value, json};
 
-use super::gltf::{Builder, GENERATOR, frame_times, local_rotation, rest_offset, rotation_track};
+use super::gltf::{Animation, Builder, GENERATOR, local_rotation, rest_offset, rotation_track};
 use super::{ExportError, check_frames};
 use crate::ws::frames::{hips_position, rest_hips_above_ground};
 
@@ -63,25 +63,18 @@ pub fn vrma(frames: &[Frame], skeleton: &Skeleton) -> Result<Vec<u8>, ExportErro
     let bones = nodes_of.iter().flatten().count();
     let (aa_node, look_node) = (bones, bones + 1);
     let mut b = Builder::default();
-    let time = b.floats(&frame_times(frames.len()), "SCALAR", 1, true);
-    let mut samplers = Vec::new();
-    let mut channels = Vec::new();
-    let mut sampler = |output: usize, node: usize, path: &str| {
-        samplers.push(json!({"input": time, "output": output, "interpolation": "LINEAR"}));
-        channels
-            .push(json!({"sampler": samplers.len() - 1, "target": {"node": node, "path": path}}));
-    };
+    let mut animation = Animation::new(&mut b, frames.len());
 
     let hips: Vec<f32> = frames
         .iter()
         .flat_map(|f| hips_position(skeleton, f.trans))
         .collect();
     let hips = b.floats(&hips, "VEC3", 3, false);
-    sampler(hips, 0, "translation");
+    animation.track(hips, 0, "translation");
     for (j, node) in nodes_of.iter().enumerate() {
         if let Some(node) = *node {
             let track = rotation_track(&mut b, frames, |f| local_rotation(f, skeleton, j));
-            sampler(track, node, "rotation");
+            animation.track(track, node, "rotation");
         }
     }
     let aa: Vec<f32> = frames
@@ -89,12 +82,12 @@ pub fn vrma(frames: &[Frame], skeleton: &Skeleton) -> Result<Vec<u8>, ExportErro
         .flat_map(|f| [aa_weight(local_rotation(f, skeleton, JAW_JOINT)), 0.0, 0.0])
         .collect();
     let aa = b.floats(&aa, "VEC3", 3, false);
-    sampler(aa, aa_node, "translation");
+    animation.track(aa, aa_node, "translation");
     let gaze = rotation_track(&mut b, frames, |f| {
         let [l, r] = EYE_JOINTS.map(|j| local_rotation(f, skeleton, j));
         [0, 1, 2].map(|k| 0.5 * (l[k] + r[k]))
     });
-    sampler(gaze, look_node, "rotation");
+    animation.track(gaze, look_node, "rotation");
 
     let root = json!({
         "asset": {"version": "2.0", "generator": GENERATOR},
@@ -103,7 +96,7 @@ pub fn vrma(frames: &[Frame], skeleton: &Skeleton) -> Result<Vec<u8>, ExportErro
         "scene": 0,
         "scenes": [{"name": "vrma", "nodes": [0, aa_node, look_node]}],
         "nodes": nodes(skeleton, &nodes_of),
-        "animations": [{"name": "motion", "samplers": samplers, "channels": channels}],
+        "animations": [animation.into_json()],
     });
     b.into_glb(root)
 }
