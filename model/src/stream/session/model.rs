@@ -13,9 +13,9 @@ pub struct StreamModel {
     /// The upper, hands, lower and face codebooks as `[codes * width]` rows, read once for
     /// [`CodeChoice::Soft`] / [`FaceChoice::Soft`] (which weight every row at every step).
     pub(super) books: [Vec<f32>; 4],
-    /// The mean of the face codebook's rows `[width]` (the centre of
+    /// The mean of the face codebook's rows `[width]`, f32 on the model's device (the centre of
     /// [`crate::generator::StreamOptions::face_spread`]).
-    face_centre: Vec<f32>,
+    face_centre: Tensor,
 }
 
 impl StreamModel {
@@ -54,7 +54,7 @@ impl StreamModel {
                 book(&nets.lower)?,
                 face,
             ],
-            face_centre,
+            face_centre: Tensor::from_vec(face_centre, width, &nets.device)?,
             nets,
             front_end,
         })
@@ -191,16 +191,11 @@ impl StreamModel {
         if spread == 1.0 {
             return Ok(rec.clone());
         }
-        let centre = Tensor::from_vec(
-            self.face_centre.clone(),
-            self.face_centre.len(),
-            rec.device(),
-        )?
-        .to_dtype(rec.dtype())?;
+        let centre = self.face_centre.to_dtype(rec.dtype())?;
+        // c + s (z - c) = s z + (1 - s) c
         Ok(rec
-            .broadcast_sub(&centre)?
             .affine(f64::from(spread), 0.0)?
-            .broadcast_add(&centre)?)
+            .broadcast_add(&centre.affine(f64::from(1.0 - spread), 0.0)?)?)
     }
 
     /// The stream options (the default configuration's for a model without them).
