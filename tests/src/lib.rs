@@ -534,3 +534,30 @@ pub fn metric_value(text: &str, series: &str) -> Option<f64> {
             .ok()
     })
 }
+
+/// `samples` (16 kHz mono, nominally -1..1) as a WAV file: PCM16, rounding `s * 32767`
+/// after clamping, or 32-bit float when `float`.
+pub fn wav_16k(samples: &[f32], float: bool) -> Vec<u8> {
+    let spec = hound::WavSpec {
+        channels: 1,
+        sample_rate: 16_000,
+        bits_per_sample: if float { 32 } else { 16 },
+        sample_format: if float {
+            hound::SampleFormat::Float
+        } else {
+            hound::SampleFormat::Int
+        },
+    };
+    let mut out = std::io::Cursor::new(Vec::new());
+    let mut w = hound::WavWriter::new(&mut out, spec).unwrap();
+    for &s in samples {
+        if float {
+            w.write_sample(s).unwrap();
+        } else {
+            w.write_sample((s.clamp(-1.0, 1.0) * 32767.0).round() as i16)
+                .unwrap();
+        }
+    }
+    w.finalize().unwrap();
+    out.into_inner()
+}

@@ -64,18 +64,8 @@ impl Drop for TempDir {
 
 /// Writes the first `seconds` of the BEAT2 sample (16 kHz float) as 16 kHz mono PCM16.
 fn write_pcm16_wav(path: &Path, seconds: f64) {
-    let spec = hound::WavSpec {
-        channels: 1,
-        sample_rate: 16_000,
-        bits_per_sample: 16,
-        sample_format: hound::SampleFormat::Int,
-    };
-    let mut w = hound::WavWriter::create(path, spec).expect("create the WAV");
-    for s in beat2_16k(seconds) {
-        w.write_sample((s.clamp(-1.0, 1.0) * 32767.0).round() as i16)
-            .expect("write a sample");
-    }
-    w.finalize().expect("finish the WAV");
+    std::fs::write(path, mambatalk_tests::wav_16k(&beat2_16k(seconds), false))
+        .expect("write the WAV");
 }
 
 /// Why the browser test cannot run here, if it cannot.

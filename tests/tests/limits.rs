@@ -6,7 +6,6 @@
 
 #![allow(clippy::unwrap_used)]
 
-use std::io::Cursor;
 use std::time::{Duration, Instant};
 
 use mambatalk_tests::{TestServer, http_get, test_config};
@@ -16,21 +15,14 @@ use tokio::net::{TcpSocket, TcpStream};
 
 /// A 16 kHz mono PCM16 WAV of `seconds` of a warbling tone.
 fn tone_wav(seconds: f64) -> Vec<u8> {
-    let spec = hound::WavSpec {
-        channels: 1,
-        sample_rate: 16_000,
-        bits_per_sample: 16,
-        sample_format: hound::SampleFormat::Int,
-    };
-    let mut out = Cursor::new(Vec::new());
-    let mut w = hound::WavWriter::new(&mut out, spec).unwrap();
-    for i in 0..(seconds * 16_000.0) as usize {
-        let t = i as f64 / 16_000.0;
-        let s = (t * 2.0 * std::f64::consts::PI * (180.0 + 40.0 * (t * 3.0).sin())).sin();
-        w.write_sample((s * 8000.0) as i16).unwrap();
-    }
-    w.finalize().unwrap();
-    out.into_inner()
+    let tone: Vec<f32> = (0..(seconds * 16_000.0) as usize)
+        .map(|i| {
+            let t = i as f64 / 16_000.0;
+            let s = (t * 2.0 * std::f64::consts::PI * (180.0 + 40.0 * (t * 3.0).sin())).sin();
+            (s * 0.25) as f32
+        })
+        .collect();
+    mambatalk_tests::wav_16k(&tone, false)
 }
 
 /// Reads what the server sends until it closes the connection (or `limit` passes); returns

@@ -45,17 +45,7 @@ async fn the_python_client_streams_a_wav_and_writes_npz_and_vrma() {
     std::fs::create_dir_all(&dir).unwrap();
     let audio = beat2_16k(2.0);
     let wav = dir.join("speech.wav");
-    let spec = hound::WavSpec {
-        channels: 1,
-        sample_rate: 16_000,
-        bits_per_sample: 32,
-        sample_format: hound::SampleFormat::Float,
-    };
-    let mut w = hound::WavWriter::create(&wav, spec).unwrap();
-    for &s in &audio {
-        w.write_sample(s).unwrap();
-    }
-    w.finalize().unwrap();
+    std::fs::write(&wav, mambatalk_tests::wav_16k(&audio, true)).unwrap();
     let (npz, vrma) = (dir.join("motion.npz"), dir.join("motion.vrma"));
     let script = repo_root().join("clients/python/mambatalk_client.py");
     let url = server.url();

@@ -10,7 +10,6 @@
 
 #![allow(clippy::unwrap_used)]
 
-use std::io::Cursor;
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
 use std::time::Duration;
@@ -54,20 +53,7 @@ fn missing_prerequisite(root: &Path) -> Option<String> {
 }
 
 fn wav(samples: &[f32]) -> Vec<u8> {
-    let spec = hound::WavSpec {
-        channels: 1,
-        sample_rate: 16_000,
-        bits_per_sample: 16,
-        sample_format: hound::SampleFormat::Int,
-    };
-    let mut out = Cursor::new(Vec::new());
-    let mut w = hound::WavWriter::new(&mut out, spec).unwrap();
-    for s in samples {
-        w.write_sample((s.clamp(-1.0, 1.0) * 32767.0).round() as i16)
-            .unwrap();
-    }
-    w.finalize().unwrap();
-    out.into_inner()
+    mambatalk_tests::wav_16k(samples, false)
 }
 
 async fn post(server: &TestServer, query: &str, body: &[u8]) -> Vec<u8> {
