@@ -48,6 +48,17 @@ fn wait_for(addr: &str, path: &str) -> String {
     }
 }
 
+/// The binary serving on `addr` with `args`, its output discarded.
+fn spawn_server(addr: &str, args: &[&str]) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_mambatalk-server"))
+        .env("MAMBATALK_BIND", addr)
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
 /// Sends SIGTERM and asserts a clean exit.
 fn terminate(mut child: std::process::Child) {
     assert!(
@@ -72,13 +83,7 @@ fn terminate(mut child: std::process::Child) {
 #[test]
 fn serves_health_and_exits_cleanly_on_sigterm() {
     let addr = free_addr();
-    let child = Command::new(env!("CARGO_BIN_EXE_mambatalk-server"))
-        .env("MAMBATALK_BIND", &addr)
-        .args(["--workers", "1", "--max-sessions", "4"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let child = spawn_server(&addr, &["--workers", "1", "--max-sessions", "4"]);
     let ready = wait_for(&addr, "/ready");
     assert!(ready.starts_with("HTTP/1.1 200"), "{ready}");
     assert!(get(&addr, "/health").unwrap().starts_with("HTTP/1.1 200"));
@@ -204,13 +209,10 @@ fn a_missing_model_file_is_named_in_the_error() {
 #[test]
 fn sigterm_exits_within_the_drain_bound_despite_hostile_clients() {
     let addr = free_addr();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_mambatalk-server"))
-        .env("MAMBATALK_BIND", &addr)
-        .args(["--workers", "1", "--shutdown-timeout-seconds", "2"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut child = spawn_server(
+        &addr,
+        &["--workers", "1", "--shutdown-timeout-seconds", "2"],
+    );
     assert!(wait_for(&addr, "/ready").starts_with("HTTP/1.1 200"));
     let mut head = TcpStream::connect(&addr).unwrap();
     head.write_all(b"GET /health HTTP/1.1\r\nHost: loc")
@@ -271,13 +273,7 @@ fn sigterm_exits_within_the_drain_bound_despite_hostile_clients() {
 fn every_metric_is_described_and_present_from_the_start() {
     use mambatalk_server::metrics as m;
     let addr = free_addr();
-    let child = Command::new(env!("CARGO_BIN_EXE_mambatalk-server"))
-        .env("MAMBATALK_BIND", &addr)
-        .args(["--workers", "1", "--max-sessions", "4"])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let child = spawn_server(&addr, &["--workers", "1", "--max-sessions", "4"]);
     wait_for(&addr, "/ready");
     let text = get(&addr, "/metrics").unwrap();
     let names = [
