@@ -17,6 +17,16 @@ fn frozen(varmap: &VarMap) -> Weights {
     Weights::from_map(map)
 }
 
+/// `mean(t²)`, a scalar loss.
+fn mean_square(t: &Tensor) -> Tensor {
+    t.sqr().expect("sqr").mean_all().expect("mean")
+}
+
+/// `mean(t²)` as a number (zero exactly when `t` is).
+fn mean_square_value(t: &Tensor) -> f32 {
+    mean_square(t).to_scalar::<f32>().expect("scalar")
+}
+
 #[test]
 fn mamba_mixer_training_path_equals_the_kernels_and_trains_every_parameter() {
     let dev = Device::Cpu;
@@ -76,48 +86,27 @@ fn mamba_mixer_training_path_equals_the_kernels_and_trains_every_parameter() {
         .expect("s");
     assert!(sd < 1e-5, "states: {sd}");
     // Gradients reach every parameter.
-    let loss = trainable
-        .forward(&x)
-        .expect("forward")
-        .sqr()
-        .expect("sqr")
-        .mean_all()
-        .expect("mean");
-    let grads = loss.backward().expect("backward");
+    let grads = mean_square(&trainable.forward(&x).expect("forward"))
+        .backward()
+        .expect("backward");
     let data = varmap.data().lock().expect("var map");
     for (name, var) in data.iter() {
         let g = grads
             .get(var.as_tensor())
             .unwrap_or_else(|| panic!("no gradient for {name}"));
-        let norm = g
-            .sqr()
-            .expect("sqr")
-            .sum_all()
-            .expect("sum")
-            .to_scalar::<f32>()
-            .expect("s");
-        assert!(norm > 0.0, "zero gradient for {name}");
+        assert!(mean_square_value(g) > 0.0, "zero gradient for {name}");
     }
     drop(data);
     // A frozen mixer still passes gradients to a trained network upstream of it.
     let xv = candle_core::Var::from_tensor(&x).expect("var");
-    let loss = fast
-        .forward(xv.as_tensor())
-        .expect("forward")
-        .sqr()
-        .expect("sqr")
-        .mean_all()
-        .expect("mean");
-    let grads = loss.backward().expect("backward");
+    let grads = mean_square(&fast.forward(xv.as_tensor()).expect("forward"))
+        .backward()
+        .expect("backward");
     let gx = grads.get(xv.as_tensor()).expect("a gradient for the input");
-    let norm = gx
-        .sqr()
-        .expect("sqr")
-        .sum_all()
-        .expect("sum")
-        .to_scalar::<f32>()
-        .expect("s");
-    assert!(norm > 0.0, "zero gradient for the input of a frozen mixer");
+    assert!(
+        mean_square_value(gx) > 0.0,
+        "zero gradient for the input of a frozen mixer"
+    );
 }
 
 #[test]
