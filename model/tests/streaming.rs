@@ -692,8 +692,14 @@ mod session {
                 .take_while(|&i| frame_centre(i + la as u64) + extra as u64 <= received)
                 .count() as u64;
             assert_eq!(emitted, ready, "after {received} samples");
+            // The same rule in the one number the server declares.
+            let declared = (0..)
+                .take_while(|&i| frame_centre(i) + model.latency_samples() <= received)
+                .count() as u64;
+            assert_eq!(emitted, declared, "after {received} samples");
         }
         assert!(k > 10 && emitted > 80);
+        assert_eq!(model.latency_samples(), 1856);
         assert!(
             model.latency_ms() <= 150.0,
             "declared latency {} ms",

@@ -51,6 +51,28 @@ pub fn frame_at_or_after(sample: u64, sample_rate: u32) -> u64 {
     frame_count(sample, sample_rate)
 }
 
+/// The declared latency in whole milliseconds: `ceil(latency_samples × 1000 / sample_rate)`
+/// plus `word_wait_ms` (PROTOCOL §8.3). `latency_samples` is the look-ahead of
+/// [`crate::Ready::latency_samples`]: frame `i` is emitted once `time_code(i) + latency_samples`
+/// samples have been received. A `sample_rate` of 0 gives `word_wait_ms`; saturates at
+/// `u32::MAX`.
+pub fn latency_ms(latency_samples: u64, sample_rate: u32, word_wait_ms: u32) -> u32 {
+    let audio = if sample_rate == 0 {
+        0
+    } else {
+        (u128::from(latency_samples) * 1000).div_ceil(u128::from(sample_rate))
+    };
+    u32::try_from(audio + u128::from(word_wait_ms)).unwrap_or(u32::MAX)
+}
+
+/// The declared look-ahead in whole frames: `frame_count(latency_samples, sample_rate)`, the
+/// smallest `L` with `time_code(i + L) ≥ time_code(i) + latency_samples` for every `i`, so
+/// frame `i` is emitted at the latest once `frame_count(n) > i + L` (PROTOCOL §8.3).
+/// Saturates at `u32::MAX`.
+pub fn latency_frames(latency_samples: u64, sample_rate: u32) -> u32 {
+    u32::try_from(frame_count(latency_samples, sample_rate)).unwrap_or(u32::MAX)
+}
+
 /// Seconds of audio in `samples` sample frames at `sample_rate` (0 if the rate is 0).
 pub fn samples_to_seconds(samples: u64, sample_rate: u32) -> f64 {
     if sample_rate == 0 {
@@ -63,6 +85,27 @@ pub fn samples_to_seconds(samples: u64, sample_rate: u32) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn latency_in_ms_and_frames_rounds_up() {
+        assert_eq!(latency_ms(1856, 16_000, 0), 116);
+        assert_eq!(latency_ms(1856, 16_000, 100), 216);
+        assert_eq!(latency_ms(1600, 16_000, 0), 100);
+        assert_eq!(latency_ms(5117, 44_100, 0), 117);
+        assert_eq!(latency_ms(7, 0, 5), 5);
+        assert_eq!(latency_frames(1856, 16_000), 4);
+        assert_eq!(latency_frames(1600, 16_000), 3);
+        assert_eq!(latency_frames(0, 16_000), 0);
+        // The whole-frame form never asks for less audio than the sample form.
+        for rate in [8_000, 11_025, 16_000, 22_050, 44_100, 48_000] {
+            for samples in [0, 1, 255, 1856, 5117, 9999] {
+                let l = u64::from(latency_frames(samples, rate));
+                for i in 0..200 {
+                    assert!(time_code(i + l, rate) >= time_code(i, rate) + samples);
+                }
+            }
+        }
+    }
 
     #[test]
     fn time_codes_round_down() {

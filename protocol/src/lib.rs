@@ -55,7 +55,7 @@ pub use audio::{AudioEncoding, AudioFormat, decode_pcm, downmix, encode_pcm};
 pub use client::{
     ClientMessage, Control, OutputFormat, OutputOptions, Resume, Speaker, Start, validate_intensity,
 };
-pub use clock::{FPS, frame_count, time_code};
+pub use clock::{FPS, frame_count, latency_frames, latency_ms, time_code};
 pub use error::{CloseCode, ErrorCode, ProtocolError};
 pub use frames::{ChannelGroup, ChannelSet, FRAME_MAGIC, FrameBatch, FrameLayout};
 pub use rotation::{QUATERNION_ORDER, RotationFormat};

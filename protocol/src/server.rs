@@ -60,11 +60,16 @@ pub struct Ready {
     pub fps: u32,
     /// The client's input sample rate (echo of `start.sample_rate`), the unit of time codes.
     pub sample_rate: u32,
-    /// Expected wall-clock delay from receiving the audio of an instant to sending its
-    /// frame, milliseconds (lookahead + word wait + compute).
+    /// The declared latency, ms: [`crate::clock::latency_ms`] of `latency_samples` plus
+    /// `start.word_wait_ms` (computation and network come on top).
     pub latency_ms: u32,
-    /// Algorithmic lookahead in frames: frame `i` needs audio up to frame `i + latency_frames`.
+    /// The look-ahead in whole frames ([`crate::clock::latency_frames`]): frame `i` is
+    /// emitted at the latest once `frame_count(n) > i + latency_frames`.
     pub latency_frames: u32,
+    /// The look-ahead in samples at `sample_rate`: frame `i` is emitted once
+    /// `time_code(i) + latency_samples` samples have been received (PROTOCOL §8.3; 0 when
+    /// decoded from a server that does not send it).
+    pub latency_samples: u64,
     /// How frame batches are sent (echo of `start.format`).
     pub format: OutputFormat,
     /// Channel groups and rotation encoding of every frame.
@@ -95,22 +100,29 @@ pub struct Ready {
 }
 
 impl Ready {
-    /// A `ready` for a new session opened by `start`, with the standard names.
+    /// A `ready` for a new session opened by `start`, with the standard names, whose frames
+    /// need `latency_samples` samples (at `start.audio.sample_rate`) past their time codes;
+    /// `latency_ms` and `latency_frames` follow from it and `start.word_wait_ms`.
     pub fn new(
         session_id: impl Into<String>,
         model: impl Into<String>,
         start: &Start,
-        latency_frames: u32,
-        latency_ms: u32,
+        latency_samples: u64,
         limits: Limits,
     ) -> Self {
+        let rate = start.audio.sample_rate;
         Ready {
             session_id: session_id.into(),
             model: model.into(),
             fps: FPS,
-            sample_rate: start.audio.sample_rate,
-            latency_ms,
-            latency_frames,
+            sample_rate: rate,
+            latency_ms: crate::clock::latency_ms(
+                latency_samples,
+                rate,
+                start.word_wait_ms.unwrap_or(0),
+            ),
+            latency_frames: crate::clock::latency_frames(latency_samples, rate),
+            latency_samples,
             format: start.output.format,
             layout: start.output.layout(),
             joint_names: joint_names(),
@@ -135,6 +147,7 @@ impl Ready {
             sample_rate: self.sample_rate,
             latency_ms: self.latency_ms,
             latency_frames: self.latency_frames,
+            latency_samples: self.latency_samples,
             format: self.format,
             rotation: self.layout.rotation,
             quaternion_order: QUATERNION_ORDER.to_owned(),
@@ -172,6 +185,7 @@ impl Ready {
             sample_rate: w.sample_rate,
             latency_ms: w.latency_ms,
             latency_frames: w.latency_frames,
+            latency_samples: w.latency_samples,
             format: w.format,
             layout,
             joint_names: w.joint_names,
@@ -197,6 +211,8 @@ struct ReadyWire {
     sample_rate: u32,
     latency_ms: u32,
     latency_frames: u32,
+    #[serde(default)]
+    latency_samples: u64,
     format: OutputFormat,
     rotation: RotationFormat,
     quaternion_order: String,

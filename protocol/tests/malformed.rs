@@ -1090,8 +1090,7 @@ fn ready_json() -> serde_json::Value {
         "s",
         "m",
         &Start::new(AudioFormat::mono_s16(16_000)),
-        3,
-        150,
+        1856,
         Limits::default(),
     );
     serde_json::from_str(&ServerMessage::from(ready).to_json()).unwrap()

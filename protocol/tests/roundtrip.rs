@@ -134,8 +134,7 @@ fn ready(start: &Start) -> Ready {
         "s-0001",
         "mambatalk-beat2-v1",
         start,
-        3,
-        180,
+        1856,
         Limits::default(),
     )
 }

@@ -25,6 +25,20 @@ pub fn resampled_len(input_frames: u64, rate: u32) -> u64 {
     (input_frames * u64::from(MODEL_RATE)).div_ceil(u64::from(rate))
 }
 
+/// Input frames per resampler call at `rate`: about 10 ms, rounded up to a whole number of
+/// the FFT resampler's blocks (`rate / gcd(rate, 16000)` frames), so that every call turns
+/// its input into the same number of output samples and none is held back between calls.
+/// 80 at 8 kHz, 441 at 22.05 and 44.1 kHz, 480 at 48 kHz; a rate sharing no factor with
+/// 16000 gets one-second blocks.
+pub fn chunk_frames(rate: u32) -> usize {
+    let (mut a, mut b) = (rate as usize, MODEL_RATE as usize);
+    while b != 0 {
+        (a, b) = (b, a % b);
+    }
+    let block = (rate as usize / a.max(1)).max(1);
+    (rate as usize / 100).max(1).div_ceil(block) * block
+}
+
 /// A streaming mono resampler to 16 kHz.
 pub struct StreamResampler {
     rate: u32,
@@ -53,7 +67,7 @@ impl StreamResampler {
         let inner = if rate == MODEL_RATE {
             None
         } else {
-            let chunk = (rate as usize / 100).max(1);
+            let chunk = chunk_frames(rate);
             let fft = Fft::<f32>::new(
                 rate as usize,
                 MODEL_RATE as usize,
@@ -83,11 +97,32 @@ impl StreamResampler {
     }
 
     /// Output samples (16 kHz) by which the resampler delays audio: its filter delay plus
-    /// one chunk of buffering (0 at 16 kHz).
+    /// one call's output (0 at 16 kHz).
     pub fn latency_samples(&self) -> u64 {
         self.inner
             .as_ref()
             .map_or(0, |r| (r.output_delay() + r.output_frames_next()) as u64)
+    }
+
+    /// The look-ahead of a session at this resampler's input rate, in input samples, for a
+    /// model that needs `model_samples` 16 kHz samples past a frame's instant
+    /// (PROTOCOL §8.3): frame `i` is emitted at the latest once
+    /// `time_code(i) + session_latency(model_samples)` input samples have arrived. At 16 kHz
+    /// this is `model_samples` itself, and exact.
+    ///
+    /// Otherwise the resampler hands on its output a whole call at a time, `delay` samples
+    /// late: after `n` inputs it has emitted at least `(n / C − 1)·C_out − delay` samples
+    /// (`C` = [`chunk_frames`] inputs and `C_out = C·16000/rate` outputs per call). The frame needs
+    /// `frame_centre(i) + model_samples`, and `time_code(i)·16000/rate` falls short of
+    /// `frame_centre(i)` by less than `16000/rate`, so
+    /// `ceil((model_samples + delay + C_out)·rate/16000) + 1` inputs past the time code
+    /// are enough.
+    pub fn session_latency(&self, model_samples: u64) -> u64 {
+        if self.inner.is_none() {
+            return model_samples;
+        }
+        let rate = u64::from(self.rate);
+        ((model_samples + self.latency_samples()) * rate).div_ceil(u64::from(MODEL_RATE)) + 1
     }
 
     /// Input frames received.

@@ -341,3 +341,113 @@ async fn the_vrm_group_streams_bones_hips_and_aa() {
     }
     server.shutdown().await.unwrap();
 }
+
+/// PROTOCOL §8.3: one latency, `ready.latency_samples` = D. At 16 kHz frame `i` comes exactly
+/// once `time_code(i) + D` samples have arrived; at other rates (through the server's
+/// resampler) no later than that and at most one resampler chunk earlier. Checked after every
+/// piece of audio, with the server's own resampler and session code.
+#[test]
+fn frames_come_on_the_declared_latency_at_every_rate() {
+    use mambatalk_model::stream::session::StreamSession;
+    use mambatalk_protocol::time_code;
+    use mambatalk_server::resample::StreamResampler;
+    let model = model();
+    let speech = beat2_16k(2.5);
+    for rate in [16_000u32, 8_000, 11_025, 22_050, 44_100, 48_000, 44_099] {
+        let audio = resample_linear(&speech, 16_000, rate);
+        let mut res = StreamResampler::new(rate).unwrap();
+        let d = res.session_latency(model.latency_samples());
+        // One resampler call's input (about 10 ms), plus rounding.
+        let slack = if rate == 16_000 {
+            0
+        } else {
+            mambatalk_server::resample::chunk_frames(rate) as u64 + 2
+        };
+        let due = |n: u64, extra: u64| {
+            (0..)
+                .take_while(|&i| time_code(i, rate) + d <= n + extra)
+                .count() as u64
+        };
+        let mut s = StreamSession::new(&model, SessionConfig::default()).unwrap();
+        let (mut n, mut emitted, mut pieces) = (0u64, 0u64, 0usize);
+        let sizes = [1usize, 7, 160, 33, 441, 2, 97];
+        let mut rest = &audio[..];
+        while !rest.is_empty() {
+            let k = sizes[pieces % sizes.len()].min(rest.len());
+            let (now, later) = rest.split_at(k);
+            rest = later;
+            pieces += 1;
+            n += k as u64;
+            let pcm = res.process(now).unwrap();
+            emitted += s.push_pcm(&pcm).unwrap().len() as u64;
+            assert!(
+                emitted >= due(n, 0),
+                "{rate} Hz: {emitted} frames after {n} samples, the rule says {}",
+                due(n, 0)
+            );
+            assert!(
+                emitted <= due(n, slack),
+                "{rate} Hz: {emitted} frames after {n} samples, more than a chunk early"
+            );
+        }
+        println!("{rate} Hz: latency_samples {d}, {emitted} frames before `end`");
+        assert!(emitted > 20, "{rate} Hz: {emitted}");
+        if rate == 16_000 {
+            assert_eq!(d, 1856);
+        }
+    }
+}
+
+/// `ready` and `GET /v1/models` state the same latency: at 16 kHz without a word wait the
+/// same three numbers; the word wait adds to `latency_ms` only; 48 kHz adds the resampler.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ready_and_models_declare_one_latency() {
+    let server = TestServer::start(test_config()).await;
+    let body = reqwest::get(server.http("/v1/models"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let models: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let m = &models["models"][0];
+    let ready_at = |rate: u32, wait: Option<u32>| {
+        let url = server.url();
+        async move {
+            let mut s = start(rate, 1, AudioEncoding::PcmS16le);
+            s.word_wait_ms = wait;
+            let mut ws = connect(&url).await;
+            send_msg(&mut ws, &mambatalk_protocol::ClientMessage::Start(s)).await;
+            match recv(&mut ws).await {
+                Received::Msg(mambatalk_protocol::ServerMessage::Ready(r)) => r,
+                other => panic!("expected ready, got {other:?}"),
+            }
+        }
+    };
+    let r = ready_at(16_000, None).await;
+    assert_eq!(r.latency_samples, model().latency_samples());
+    assert_eq!(m["latency_samples"], r.latency_samples);
+    assert_eq!(m["latency_frames"], r.latency_frames);
+    assert_eq!(m["latency_ms"], r.latency_ms);
+    assert!(m["latency_ms"].is_u64(), "{m}");
+    assert_eq!(
+        (r.latency_samples, r.latency_frames, r.latency_ms),
+        (1856, 4, 116)
+    );
+    let w = ready_at(16_000, Some(250)).await;
+    assert_eq!((w.latency_samples, w.latency_frames), (1856, 4));
+    assert_eq!(w.latency_ms, 116 + 250);
+    let h = ready_at(48_000, None).await;
+    let res = mambatalk_server::resample::StreamResampler::new(48_000).unwrap();
+    assert_eq!(h.latency_samples, res.session_latency(1856));
+    assert!(h.latency_samples > 3 * 1856, "{}", h.latency_samples);
+    assert_eq!(
+        h.latency_frames,
+        mambatalk_protocol::latency_frames(h.latency_samples, 48_000)
+    );
+    assert_eq!(
+        h.latency_ms,
+        mambatalk_protocol::latency_ms(h.latency_samples, 48_000, 0)
+    );
+    server.shutdown().await.unwrap();
+}

@@ -2,9 +2,11 @@
 
 use axum::extract::State;
 use axum::response::Json;
+use mambatalk_protocol::{latency_frames, latency_ms};
 use serde_json::json;
 
 use crate::AppState;
+use crate::resample::MODEL_RATE;
 
 /// The served model(s).
 pub(super) async fn models(State(state): State<AppState>) -> Json<serde_json::Value> {
@@ -16,13 +18,14 @@ pub(super) async fn models(State(state): State<AppState>) -> Json<serde_json::Va
             "default": true,
             "trained": info.trained,
             "weights": if info.trained { "trained" } else { "random (seeded, untrained): motion is not meaningful" },
-            "latency_ms": info.latency_ms,
-            "latency_frames": info.latency.0,
-            "latency_extra_samples_16k": info.latency.1,
+            // The `ready` of a 16 kHz session without a word wait (PROTOCOL §8.3).
+            "latency_samples": info.latency_samples,
+            "latency_frames": latency_frames(info.latency_samples, MODEL_RATE),
+            "latency_ms": latency_ms(info.latency_samples, MODEL_RATE, 0),
             "uses_words": info.uses_words(),
             "vocabulary_size": info.vocab.len(),
             "fps": mambatalk_protocol::FPS,
-            "sample_rate": crate::resample::MODEL_RATE,
+            "sample_rate": MODEL_RATE,
             "summary": {
                 "pre_frames": g.get("pre_frames"),
                 "vae_codebook_size": g.get("vae_codebook_size"),

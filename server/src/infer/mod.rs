@@ -81,10 +81,9 @@ pub struct ModelInfo {
     pub id: String,
     /// Whether the weights are trained.
     pub trained: bool,
-    /// Audio look-ahead in frames and extra samples (16 kHz).
-    pub latency: (usize, usize),
-    /// Declared algorithmic latency, ms.
-    pub latency_ms: f64,
+    /// The model's look-ahead in 16 kHz samples
+    /// ([`mambatalk_model::stream::session::StreamModel::latency_samples`]).
+    pub latency_samples: u64,
     /// The model configuration, as JSON.
     pub config: serde_json::Value,
     /// Word -> id of the model's vocabulary, for every session.
@@ -162,8 +161,7 @@ impl Pool {
         ModelInfo {
             id: source.id(),
             trained: source.trained(),
-            latency: self.model.latency(),
-            latency_ms: self.model.latency_ms(),
+            latency_samples: self.model.latency_samples(),
             config: serde_json::to_value(self.model.config()).unwrap_or(serde_json::Value::Null),
             vocab: Arc::new(self.model.config().vocab_map()),
         }

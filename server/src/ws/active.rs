@@ -23,13 +23,11 @@ use crate::error::SessionError as Failure;
 use crate::http::check_token;
 use crate::infer::SessionHandle;
 use crate::metrics as m;
-use crate::resample::{MODEL_RATE, StreamResampler};
+use crate::resample::StreamResampler;
 use crate::resume::Take;
 
 /// How long a resume waits for the session's old connection to hand it over.
 const TAKEOVER_WAIT: Duration = Duration::from_secs(3);
-/// Estimated compute time added to `ready.latency_ms`.
-const COMPUTE_MARGIN_MS: f64 = 10.0;
 
 /// A started session (what a dropped connection parks for a resume).
 pub struct Active {
@@ -215,14 +213,7 @@ impl Active {
         let session_id = self.session_id.clone();
         tracing::Span::current().record("id", session_id.as_str());
         let info = &state.model_info;
-        let (frames, samples) = info.latency;
-        // Look-ahead in 16 kHz samples past the frame's own look-ahead frames: the front-end's
-        // window plus the resampler's delay and chunk.
-        let extra = samples as u64 + self.resampler.latency_samples();
-        let latency_frames = frames as u64 + (extra * 30).div_ceil(u64::from(MODEL_RATE));
-        let latency_ms = latency_frames as f64 * 1000.0 / 30.0
-            + f64::from(self.start.word_wait_ms.unwrap_or(0))
-            + COMPUTE_MARGIN_MS;
+        let latency_samples = self.resampler.session_latency(info.latency_samples);
         info!(
             rate = self.start.audio.sample_rate,
             format = self.start.output.format.as_str(),
@@ -232,8 +223,7 @@ impl Active {
             session_id,
             info.id.clone(),
             &self.start,
-            u32::try_from(latency_frames).unwrap_or(u32::MAX),
-            latency_ms.ceil() as u32,
+            latency_samples,
             state.config.limits(),
         );
         ready.uses_words = info.uses_words();

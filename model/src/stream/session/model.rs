@@ -122,10 +122,19 @@ impl StreamModel {
             .map_or_else(CodeChoice::default, |s| s.body_codes)
     }
 
-    /// The declared latency in milliseconds.
-    pub fn latency_ms(&self) -> f64 {
+    /// The declared look-ahead in 16 kHz samples: frame `i` is emitted once samples up to
+    /// `frame_centre(i) + latency_samples()` have arrived. This is exactly the rule of
+    /// [`Self::latency`] when its frames are a multiple of 3 (a whole number of samples
+    /// apart at 30 fps, as for the default model's 3); otherwise it is the worst case over
+    /// frames.
+    pub fn latency_samples(&self) -> u64 {
         let (f, s) = self.latency();
-        f as f64 * 1000.0 / FPS as f64 + s as f64 * 1000.0 / SAMPLE_RATE as f64
+        (f as u64 * SAMPLE_RATE).div_ceil(FPS) + s as u64
+    }
+
+    /// The declared latency in milliseconds ([`Self::latency_samples`] at 16 kHz).
+    pub fn latency_ms(&self) -> f64 {
+        self.latency_samples() as f64 * 1000.0 / SAMPLE_RATE as f64
     }
 }
 
