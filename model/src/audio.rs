@@ -398,14 +398,17 @@ impl FrameEncoder {
         Ok(FrameEncoderState { convs })
     }
 
-    /// One input frame for each of `n` streams: `x [n, features]` (raw front-end features,
-    /// or `None` for the zero frames that flush the look-ahead at the end of a stream).
-    /// Returns the encodings `[m, out_dim]` of the streams whose output became ready, and
-    /// their indices: stream `i`'s output is its frame `lookahead()` steps back, and nothing
-    /// comes out during its first `lookahead()` steps.
+    /// `frames` input frames for each of `n` streams: `x [n, frames, features]` (raw
+    /// front-end features, stream-major; or `None` for the zero frames that flush the
+    /// look-ahead at the end of a stream). Returns the encodings `[m, out_dim]` of the frames
+    /// whose output became ready, and for each of those rows its stream's index: a stream's
+    /// output is its frame `lookahead()` steps back, and nothing comes out during its first
+    /// `lookahead()` steps. With `frames > 1`, all streams must be equally far past that
+    /// warm-up (one stream, or streams that started together).
     pub fn step_multi(
         &self,
         x: Option<&[f32]>,
+        frames: usize,
         states: &mut [&mut FrameEncoderState],
         device: &candle_core::Device,
     ) -> Result<(Tensor, Vec<usize>)> {
@@ -418,33 +421,47 @@ impl FrameEncoder {
                 v
             }
             // Zeros in the normalised domain, as the whole-sequence padding.
-            None => vec![0.0; n * f],
+            None => vec![0.0; n * frames * f],
         };
+        if v.len() != n * frames * f {
+            candle_core::bail!(
+                "audio encoder step: {} values for {n} streams of {frames} frames",
+                v.len()
+            );
+        }
         let mut cs: Vec<&mut crate::nn::ConvState> =
             states.iter_mut().map(|s| &mut s.convs[0]).collect();
         let (h, ready) = self.conv0.step_multi(&v, &mut cs)?;
         let c = self.conv0.out_channels();
-        let idx: Vec<usize> = (0..n).filter(|&i| ready[i]).collect();
-        let mut h: Vec<f32> = idx
+        let rows: Vec<usize> = (0..n * frames).filter(|&r| ready[r]).collect();
+        let idx: Vec<usize> = rows.iter().map(|&r| r / frames).collect();
+        let per_stream = |i: usize| idx.iter().filter(|&&s| s == i).count();
+        let live: Vec<usize> = (0..n).filter(|&i| per_stream(i) > 0).collect();
+        if live.iter().any(|&i| per_stream(i) != per_stream(live[0])) {
+            candle_core::bail!("audio encoder streams stepped together must be equally warm");
+        }
+        let mut h: Vec<f32> = rows
             .iter()
-            .flat_map(|&i| {
-                h[i * c..(i + 1) * c]
+            .flat_map(|&r| {
+                h[r * c..(r + 1) * c]
                     .iter()
                     .map(|&v| if v < 0.0 { v * FRAME_SLOPE } else { v })
             })
             .collect();
-        for (j, conv) in self.convs.iter().enumerate() {
-            let mut cs: Vec<&mut crate::nn::ConvState> = Vec::with_capacity(idx.len());
-            for (i, s) in states.iter_mut().enumerate() {
-                if ready[i] {
-                    cs.push(&mut s.convs[j + 1]);
+        if !rows.is_empty() {
+            for (j, conv) in self.convs.iter().enumerate() {
+                let mut cs: Vec<&mut crate::nn::ConvState> = Vec::with_capacity(live.len());
+                for (i, s) in states.iter_mut().enumerate() {
+                    if live.contains(&i) {
+                        cs.push(&mut s.convs[j + 1]);
+                    }
                 }
+                let (mut y, _) = conv.step_multi(&h, &mut cs)?;
+                for (a, b) in y.iter_mut().zip(&h) {
+                    *a = if *a < 0.0 { *a * FRAME_SLOPE } else { *a } + b;
+                }
+                h = y;
             }
-            let (mut y, _) = conv.step_multi(&h, &mut cs)?;
-            for (a, b) in y.iter_mut().zip(&h) {
-                *a = if *a < 0.0 { *a * FRAME_SLOPE } else { *a } + b;
-            }
-            h = y;
         }
         let out = self
             .out

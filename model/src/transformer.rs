@@ -137,13 +137,15 @@ impl MultiheadAttention {
         self.attend(&q, &k, &v, span.bias(tq, tk, x.device())?.as_ref())
     }
 
-    /// One streaming step of causal self-attention for `n` sessions: `x [n, d]` (one frame
-    /// each) -> `[n, d]`; each session's keys and values are appended to its cache first.
+    /// Streaming steps of causal self-attention for `n` sessions: `x [n * t, d]` (`t` frames
+    /// each, session-major) -> `[n * t, d]`; each frame's key and value are appended to its
+    /// session's cache before the frame attends.
     pub fn step_self(&self, x: &Tensor, caches: &mut [&mut KvCache]) -> Result<Tensor> {
         let qkv = self.qkv.forward(x)?;
         let d = self.d;
+        let rows = x.dim(0)?;
         let o = with_f32(&qkv, |p| {
-            self.step_attend(caches, |i| {
+            self.step_attend(caches, rows, |i| {
                 (
                     &p[i * 3 * d..i * 3 * d + d],
                     &p[i * 3 * d + d..i * 3 * d + 2 * d],
@@ -152,11 +154,12 @@ impl MultiheadAttention {
             })
         })??;
         self.out_proj
-            .forward(&Tensor::from_vec(o, (caches.len(), d), x.device())?)
+            .forward(&Tensor::from_vec(o, (rows, d), x.device())?)
     }
 
-    /// One streaming step of causal cross-attention: queries `x [n, d]`, this frame's memory
-    /// `memory [n, d]` (appended to each session's cache) -> `[n, d]`.
+    /// Streaming steps of causal cross-attention: queries `x [n * t, d]`, their frames'
+    /// memory `memory [n * t, d]` (each appended to its session's cache before the frame
+    /// attends) -> `[n * t, d]`.
     pub fn step_cross(
         &self,
         x: &Tensor,
@@ -166,9 +169,10 @@ impl MultiheadAttention {
         let q = self.q.forward(x)?;
         let kv = self.kv.forward(memory)?;
         let d = self.d;
+        let rows = x.dim(0)?;
         let o = with_f32(&q, |qp| {
             with_f32(&kv, |kvp| {
-                self.step_attend(caches, |i| {
+                self.step_attend(caches, rows, |i| {
                     (
                         &qp[i * d..(i + 1) * d],
                         &kvp[i * 2 * d..i * 2 * d + d],
@@ -178,28 +182,38 @@ impl MultiheadAttention {
             })
         })???;
         self.out_proj
-            .forward(&Tensor::from_vec(o, (caches.len(), d), x.device())?)
+            .forward(&Tensor::from_vec(o, (rows, d), x.device())?)
     }
 
+    /// Pushes and attends `rows` rows (`row(r)` gives `(q, k, v)` of row `r`), `rows /
+    /// caches.len()` consecutive rows per cache, in order.
     fn step_attend<'a>(
         &self,
         caches: &mut [&mut KvCache],
-        rows: impl Fn(usize) -> (&'a [f32], &'a [f32], &'a [f32]),
+        rows: usize,
+        row: impl Fn(usize) -> (&'a [f32], &'a [f32], &'a [f32]),
     ) -> Result<Vec<f32>> {
         let d = self.d;
-        let mut out = vec![0f32; caches.len() * d];
+        let n = caches.len();
+        if n == 0 || !rows.is_multiple_of(n) {
+            candle_core::bail!("attention step: {rows} rows for {n} caches");
+        }
+        let t = rows / n;
+        let mut out = vec![0f32; rows * d];
         let mut scratch = Vec::new();
         for (i, cache) in caches.iter_mut().enumerate() {
-            let (q, k, v) = rows(i);
-            cache.push(k, v)?;
-            attend_one(
-                q,
-                cache.keys(),
-                cache.values(),
-                self.n_head,
-                &mut scratch,
-                &mut out[i * d..(i + 1) * d],
-            );
+            for r in i * t..(i + 1) * t {
+                let (q, k, v) = row(r);
+                cache.push(k, v)?;
+                attend_one(
+                    q,
+                    cache.keys(),
+                    cache.values(),
+                    self.n_head,
+                    &mut scratch,
+                    &mut out[r * d..(r + 1) * d],
+                );
+            }
         }
         Ok(out)
     }
@@ -323,7 +337,8 @@ impl TransformerEncoderLayer {
         self.norm2.forward(&(&x + self.ff.forward(&x)?)?)
     }
 
-    /// One causal streaming step: `x [n, d]` (one frame of `n` sessions) -> `[n, d]`.
+    /// Causal streaming steps: `x [n * t, d]` (`t` frames of each of `n` sessions,
+    /// session-major) -> `[n * t, d]`.
     pub fn step(&self, x: &Tensor, caches: &mut [&mut KvCache]) -> Result<Tensor> {
         let x = self
             .norm1
@@ -373,7 +388,7 @@ impl TransformerDecoderLayer {
         self.norm3.forward(&(&x + self.ff.forward(&x)?)?)
     }
 
-    /// One causal streaming step: `x, memory [n, d]` -> `[n, d]`.
+    /// Causal streaming steps: `x, memory [n * t, d]` (session-major) -> `[n * t, d]`.
     pub fn step(
         &self,
         x: &Tensor,

@@ -311,14 +311,14 @@ mod generator {
         };
         for i in 0..t {
             let (face, body, idx) = g
-                .step_audio(Some(&fv[i * f..(i + 1) * f]), &mut [&mut st])
+                .step_audio(Some(&fv[i * f..(i + 1) * f]), 1, &mut [&mut st])
                 .expect("audio");
             if !idx.is_empty() {
                 core(&face, &body, &mut st, &mut outs);
             }
         }
         for _ in 0..g.audio_lookahead() {
-            let (face, body, idx) = g.step_audio(None, &mut [&mut st]).expect("flush");
+            let (face, body, idx) = g.step_audio(None, 1, &mut [&mut st]).expect("flush");
             assert_eq!(idx, vec![0]);
             core(&face, &body, &mut st, &mut outs);
         }
@@ -847,6 +847,92 @@ mod session {
                 d < 1e-5,
                 "a session batched with others differs from its solo run by {d}"
             );
+        }
+    }
+
+    /// A session advanced many frames per network call ([`StreamSession::advance_frames`],
+    /// the HTTP path) gives the frames of one advanced frame by frame, whatever the bound
+    /// and however the audio came: with the sampler's noise, with words, and with the shipped
+    /// f16 model (whose weights the few-row kernel and the GEMM read alike).
+    #[test]
+    fn frames_in_bulk_equal_frames_one_at_a_time() {
+        use mambatalk_model::stream::session::Word;
+        let pcm = speech()[16000 * 3..16000 * 11].to_vec();
+        let shipped = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../server/weights/default.safetensors"
+        );
+        let shipped = StreamModel::from_checkpoint(shipped.as_ref(), &Device::Cpu).expect("model");
+        let words = [
+            Word {
+                word: "the".into(),
+                start: 0.2,
+                end: 0.5,
+            },
+            Word {
+                word: "so".into(),
+                start: 1.0,
+                end: 1.6,
+            },
+        ];
+        let cases: [(&StreamModel, SessionConfig); 2] = [
+            (&sampling_model(false), seeded(9)),
+            (
+                &shipped,
+                SessionConfig {
+                    speaker: 1,
+                    noise_seed: 4,
+                    vocab: shipped.config().vocab_map(),
+                    ..Default::default()
+                },
+            ),
+        ];
+        for (model, cfg) in cases {
+            let mut one = StreamSession::new(model, cfg.clone()).expect("session");
+            let mut reference = one.push_words(&words).expect("words");
+            for c in pcm.chunks(533) {
+                reference.extend(one.push_pcm(c).expect("push"));
+            }
+            reference.extend(one.finish().expect("finish"));
+            let rows = mambatalk_model::nn::few_row_kernel_rows();
+            for (bound, piece) in [
+                (1usize, 16000usize),
+                (7, 5000),
+                (rows.clamp(1, 32), 48000),
+                (64, 48000),
+                (4096, pcm.len()),
+            ] {
+                let mut s = StreamSession::new(model, cfg.clone()).expect("session");
+                let mut frames = s.push_words(&words).expect("words");
+                let mut largest = 0;
+                for c in pcm.chunks(piece) {
+                    s.feed_pcm(c).expect("feed");
+                    while s.pending_frames() > 0 {
+                        let got = s.advance_frames(bound).expect("bulk");
+                        assert!(
+                            got.len() <= bound,
+                            "{} frames for a bound of {bound}",
+                            got.len()
+                        );
+                        largest = largest.max(got.len());
+                        frames.extend(got);
+                    }
+                }
+                frames.extend(s.finish().expect("finish"));
+                assert!(s.is_done());
+                // Every frame but the look-ahead's last 3 can come in one call.
+                assert!(
+                    largest >= bound.min(piece * 30 / 16000 - 3),
+                    "{largest} frames per call"
+                );
+                let d = frame_diff(&frames, &reference);
+                if bound <= rows {
+                    // Every row through the same few-row kernel as a frame of its own.
+                    assert_eq!(d, 0.0, "bound {bound}, pieces of {piece}");
+                } else {
+                    assert!(d < 1e-4, "bound {bound}, pieces of {piece}: max diff {d}");
+                }
+            }
         }
     }
 

@@ -224,7 +224,12 @@ async fn websocket_stream_equals_generate_on_the_same_wav() {
     );
     assert_eq!(batch.time_codes(), &t.time_codes()[..], "same time codes");
     let diff = max_abs_diff(&batch_frames(&batch), &t.frames());
-    assert!(diff <= 1e-5, "max difference {diff}");
+    if mambatalk_model::nn::few_row_kernel_rows() > 0 {
+        // PROTOCOL §14.6: the job's rows go through the live frames' kernels.
+        assert_eq!(diff, 0.0, "the job's frames differ from the websocket's");
+    } else {
+        assert!(diff <= 1e-5, "max difference {diff}");
+    }
     server.shutdown().await.unwrap();
 }
 

@@ -2,7 +2,7 @@
 //! layers and the face and body scans, as a whole-sequence [`GlobalScan::forward`] and the
 //! streaming [`GlobalScan::step`] beside it (same sub-layers, one frame per session).
 
-use candle_core::{D, Module, Result, Tensor};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use super::{GeneratorConfig, Trace, join, positional, record};
@@ -167,10 +167,11 @@ impl GlobalScan {
         })
     }
 
-    /// One streaming step of [`Self::forward`] for `n` sessions: `motion` is each session's
-    /// seed row `[337]` (None: the learnable query), `speaker_body [n, 1, hidden]`,
-    /// `fusion_face [n, 1, audio_f]`, `positions` each session's frame index. Returns
-    /// `(global_motion, global_features)`, both `[n, 1, hidden]`.
+    /// Streaming steps of [`Self::forward`] for `n` sessions, `t` frames each (`n` = the
+    /// states): `motion [n * t]` is each frame's seed row `[337]` (None: the learnable
+    /// query), `speaker_body [n, t, hidden]`, `fusion_face [n, t, audio_f]`, `positions
+    /// [n * t]` each frame's index (session-major throughout). Returns `(global_motion,
+    /// global_features)`, both `[n, t, hidden]`.
     pub(super) fn step(
         &self,
         motion: &[Option<&[f32]>],
@@ -179,12 +180,19 @@ impl GlobalScan {
         positions: &[usize],
         states: &mut [&mut GlobalScanState],
     ) -> Result<(Tensor, Tensor)> {
-        let n = motion.len();
+        let (n, t, h) = speaker_body.dims3()?;
+        let rows_n = n * t;
+        if motion.len() != rows_n || states.len() != n {
+            candle_core::bail!(
+                "global scan step: {} motion rows and {} states for [{n}, {t}] inputs",
+                motion.len(),
+                states.len()
+            );
+        }
         let dev = self.device().clone();
-        let h = speaker_body.dim(D::Minus1)?;
         let md = self.learnable_query.elem_count();
         let query = self.learnable_query.flatten_all()?.to_vec1::<f32>()?;
-        let mut rows = Vec::with_capacity(n * md);
+        let mut rows = Vec::with_capacity(rows_n * md);
         for m in motion {
             match m {
                 Some(m) if m.len() == md => rows.extend_from_slice(m),
@@ -197,22 +205,22 @@ impl GlobalScan {
         let mut me: Vec<&mut ConvStackState> =
             states.iter_mut().map(|s| &mut s.motion_encoder).collect();
         let body_features = self.motion_encoder.step_multi(&rows, &mut me)?;
-        let mf = body_features.len() / n.max(1);
-        let body_features = Tensor::from_vec(body_features, (n, 1, mf), &dev)?;
+        let mf = body_features.len() / rows_n.max(1);
+        let body_features = Tensor::from_vec(body_features, (n, t, mf), &dev)?;
         let motion_features = self
             .motion_proj2
             .forward(&self.motion_proj1.forward(&body_features)?)?;
         let mut caches: Vec<&mut KvCache> = states.iter_mut().map(|s| &mut s.body_q).collect();
         let speaker_body_att = self
             .body_q_self_attn
-            .step(&speaker_body.reshape((n, h))?, &mut caches)?;
+            .step(&speaker_body.reshape((rows_n, h))?, &mut caches)?;
         let pe_g = self.position_embeddings.rows(positions, self.period)?;
-        let pe_in = ((speaker_body_att + motion_features.reshape((n, h))?)? + &pe_g)?;
+        let pe_in = ((speaker_body_att + motion_features.reshape((rows_n, h))?)? + &pe_g)?;
         let mut caches: Vec<&mut KvCache> = states.iter_mut().map(|s| &mut s.motion_self).collect();
         let global_motion = self
             .motion_self_encoder
             .step(&pe_in, &mut caches)?
-            .reshape((n, 1, h))?;
+            .reshape((n, t, h))?;
         let mut fs: Vec<&mut [MambaState]> =
             states.iter_mut().map(|s| s.face.as_mut_slice()).collect();
         let face = self.face_scan.step_multi(fusion_face, &mut fs)?;

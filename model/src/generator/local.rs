@@ -195,9 +195,9 @@ impl LocalScan {
         }
     }
 
-    /// One streaming step of [`Self::forward`] for `n` sessions: `global_motion,
-    /// global_features, speaker_face, speaker_body [n, 1, hidden]`, `fusion_body [n, 1,
-    /// audio_f]`, `positions` each session's frame index.
+    /// Streaming steps of [`Self::forward`] for `n` sessions, `t` frames each: `global_motion,
+    /// global_features, speaker_face, speaker_body [n, t, hidden]`, `fusion_body [n, t,
+    /// audio_f]`, `positions [n * t]` the frame index of every row (session-major).
     #[allow(clippy::too_many_arguments)]
     pub(super) fn step(
         &self,
@@ -209,17 +209,17 @@ impl LocalScan {
         positions: &[usize],
         states: &mut [&mut LocalScanState],
     ) -> Result<GeneratorOutput> {
-        let (n, _, h) = global_motion.dims3()?;
+        let (n, t, h) = global_motion.dims3()?;
         let pe_l = self
             .position_embeddings
             .rows(positions, self.period)?
-            .reshape((n, 1, h))?;
-        let memory = self.body_proj.forward(fusion_body)?.reshape((n, h))?;
+            .reshape((n, t, h))?;
+        let memory = self.body_proj.forward(fusion_body)?.reshape((n * t, h))?;
         let q = global_motion
-            .reshape((n, h))?
-            .broadcast_add(&pe_l.reshape((n, h))?)?;
+            .reshape((n * t, h))?
+            .broadcast_add(&pe_l.reshape((n * t, h))?)?;
         let q = self.step_cross_attention(q, &memory, states)?;
-        let gm = (global_motion + q.reshape((n, 1, h))?)?;
+        let gm = (global_motion + q.reshape((n, t, h))?)?;
         let upper = self.motion2latent_upper.forward(&gm)?;
         let hands = self.motion2latent_hands.forward(&gm)?;
         let lower = self.motion2latent_lower.forward(&gm)?;
@@ -278,8 +278,8 @@ impl LocalScan {
         self.heads(&face, [(mu, upper), (mh, hands), (ml, lower)])
     }
 
-    /// The cross-attention decoder's step: `q, memory [n, hidden]`, every layer's self and
-    /// memory windows in `states`.
+    /// The cross-attention decoder's step: `q, memory [n * t, hidden]` (session-major), every
+    /// layer's self and memory windows in `states`.
     fn step_cross_attention(
         &self,
         mut q: Tensor,

@@ -81,53 +81,61 @@ impl Generator {
         })
     }
 
-    /// One front-end frame for each of `n` sessions (`features [n, dims]`, or None for the
-    /// zero frames that flush the look-ahead at the end): returns the face and body audio
-    /// encodings `[m, audio_f]` of the sessions whose encoded frame became ready (the frame
-    /// `audio_lookahead()` back), and those sessions' indices.
+    /// `frames` front-end frames for each of `n` sessions (`features [n, frames, dims]`,
+    /// session-major, or None for the zero frames that flush the look-ahead at the end):
+    /// returns the face and body audio encodings `[m, audio_f]` of the frames whose encoding
+    /// became ready (each the frame `audio_lookahead()` back), and for each row its session's
+    /// index. With `frames > 1` the sessions must be equally far into their streams
+    /// ([`FrameEncoder::step_multi`]).
     pub fn step_audio(
         &self,
         features: Option<&[f32]>,
+        frames: usize,
         states: &mut [&mut GeneratorState],
     ) -> Result<(Tensor, Tensor, Vec<usize>)> {
         let (fe, be) = self.frame_encoders()?;
         let dev = self.global_scan.device().clone();
         let mut fs: Vec<&mut FrameEncoderState> =
             states.iter_mut().map(|s| &mut s.audio_face).collect();
-        let (face, idx) = fe.step_multi(features, &mut fs, &dev)?;
+        let (face, idx) = fe.step_multi(features, frames, &mut fs, &dev)?;
         let mut bs: Vec<&mut FrameEncoderState> =
             states.iter_mut().map(|s| &mut s.audio_body).collect();
-        let (body, idx_b) = be.step_multi(features, &mut bs, &dev)?;
+        let (body, idx_b) = be.step_multi(features, frames, &mut bs, &dev)?;
         if idx != idx_b {
             candle_core::bail!("face and body audio encoders disagree on readiness");
         }
         Ok((face, body, idx))
     }
 
-    /// Advances `n` sessions by one frame each (batched: every projection is one GEMM over
-    /// the sessions). Returns the per-part outputs as `[n, 1, codebook]` tensors.
+    /// Advances `n` sessions (`n` = the states) by `t` frames each, `inputs [n * t]`
+    /// session-major (the `t` frames of session 0 in order, then session 1, ...). Batched:
+    /// every projection is one GEMM over all `n * t` rows; the conv buffers, attention
+    /// windows and scans advance each session frame by frame. One frame of many live
+    /// sessions (`t = 1`) and many frames of one known clip (`n = 1`) are the same call.
+    /// Returns the per-part outputs as `[n, t, codebook]` tensors.
     pub fn step(
         &self,
         inputs: &[StepInput],
         states: &mut [&mut GeneratorState],
     ) -> Result<GeneratorOutput> {
-        let n = inputs.len();
-        if states.len() != n || n == 0 {
+        let n = states.len();
+        if n == 0 || inputs.is_empty() || !inputs.len().is_multiple_of(n) {
             candle_core::bail!(
-                "step needs one state per input ({} inputs, {} states)",
-                n,
-                states.len()
+                "step needs the same number of frames for each state ({} inputs, {} states)",
+                inputs.len(),
+                n
             );
         }
+        let t = inputs.len() / n;
         let dev = self.global_scan.device().clone();
         let ids = |f: &dyn Fn(&StepInput) -> u32| {
-            Tensor::from_vec(inputs.iter().map(f).collect::<Vec<u32>>(), (n, 1), &dev)
+            Tensor::from_vec(inputs.iter().map(f).collect::<Vec<u32>>(), (n, t), &dev)
         };
         let speakers = ids(&|i| i.speaker)?;
-        let (fusion_face, fusion_body) = self.step_fusion(inputs)?;
-        let speaker_face = self.speaker_encoder_face.forward(&speakers)?; // [n, 1, h]
+        let (fusion_face, fusion_body) = self.step_fusion(inputs, n, t)?;
+        let speaker_face = self.speaker_encoder_face.forward(&speakers)?; // [n, t, h]
         let speaker_body = self.speaker_encoder_body.forward(&speakers)?;
-        let positions: Vec<usize> = states.iter().map(|s| s.frame).collect();
+        let positions: Vec<usize> = states.iter().flat_map(|s| s.frame..s.frame + t).collect();
         let motion: Vec<Option<&[f32]>> = inputs.iter().map(|i| i.motion).collect();
         let mut global: Vec<&mut GlobalScanState> =
             states.iter_mut().map(|s| &mut s.global).collect();
@@ -149,23 +157,22 @@ impl Generator {
             &mut local,
         )?;
         for s in states.iter_mut() {
-            s.frame += 1;
+            s.frame += t;
         }
         Ok(out)
     }
 
-    /// The gated audio/text fusion of one frame per session: `(fusion_face, fusion_body)`,
-    /// both `[n, 1, audio_f]`.
-    fn step_fusion(&self, inputs: &[StepInput]) -> Result<(Tensor, Tensor)> {
-        let n = inputs.len();
+    /// The gated audio/text fusion of `inputs [n * t]`: `(fusion_face, fusion_body)`, both
+    /// `[n, t, audio_f]` (frame by frame, no state).
+    fn step_fusion(&self, inputs: &[StepInput], n: usize, t: usize) -> Result<(Tensor, Tensor)> {
         let af = self.cfg.audio_f;
         let dev = self.global_scan.device().clone();
         let ids = |f: &dyn Fn(&StepInput) -> u32| {
-            Tensor::from_vec(inputs.iter().map(f).collect::<Vec<u32>>(), (n, 1), &dev)
+            Tensor::from_vec(inputs.iter().map(f).collect::<Vec<u32>>(), (n, t), &dev)
         };
         let words = ids(&|i| i.word)?;
         let rows = |audio_face: bool, w: usize| -> Result<Tensor> {
-            let mut v = Vec::with_capacity(n * w);
+            let mut v = Vec::with_capacity(n * t * w);
             for i in inputs {
                 let r = if audio_face {
                     i.audio_face
@@ -177,7 +184,7 @@ impl Generator {
                 }
                 v.extend_from_slice(r);
             }
-            Tensor::from_vec(v, (n, 1, w), &dev)
+            Tensor::from_vec(v, (n, t, w), &dev)
         };
         let audio_face = rows(true, af)?;
         let audio_body = rows(false, af)?;

@@ -258,18 +258,18 @@ impl MambaModel {
         zero_states(&self.layers, 1)
     }
 
-    /// One causal streaming step of `n` sessions: `x [n, 1, d]` -> `[n, 1, d]`.
+    /// Causal streaming steps of `n` sessions, `t` frames each: `x [n, t, d]` -> `[n, t, d]`.
     pub fn step_multi(
         &self,
         x: &Tensor,
         caches: &mut [&mut KvCache],
         states: &mut [&mut [MambaState]],
     ) -> Result<Tensor> {
-        let (n, _, d) = x.dims3()?;
+        let (n, t, d) = x.dims3()?;
         let h = self
             .attention
-            .step(&x.reshape((n, d))?, caches)?
-            .reshape((n, 1, d))?;
+            .step(&x.reshape((n * t, d))?, caches)?
+            .reshape((n, t, d))?;
         let h = run_blocks_multi(&self.layers, &h, states)?;
         self.norm_f.forward(&h)
     }

@@ -283,9 +283,11 @@ impl Conv1d {
         self.pad_right
     }
 
-    /// One streaming step for `n` streams: `x [n, in]` (one new input frame each) ->
-    /// `[n, out]`, the output frame `lookahead()` frames back; `ready[i]` is false while
-    /// stream `i` is still warming up (its row is then meaningless and must be dropped).
+    /// Streaming steps for `n` streams, `t` frames each: `x [n, t, in]` (stream-major: the
+    /// `t` new input frames of stream 0, then of stream 1, ...; `t = x.len() / (n * in)`)
+    /// -> `[n, t, out]`, each output the frame `lookahead()` back. `ready[i * t + j]` is false
+    /// while stream `i` is still warming up at its frame `j` (that row is then meaningless and
+    /// must be dropped). All `n * t` rows go through one matrix product.
     pub fn step_multi(
         &self,
         x: &[f32],
@@ -293,7 +295,9 @@ impl Conv1d {
     ) -> Result<(Vec<f32>, Vec<bool>)> {
         let (out_c, in_c, k) = self.weight.dims3()?;
         let n = states.len();
-        if x.len() != n * in_c || states.iter().any(|s| s.buf.len() != (k - 1) * in_c) {
+        let t = x.len().checked_div(n * in_c).unwrap_or(0);
+        if t == 0 || x.len() != n * t * in_c || states.iter().any(|s| s.buf.len() != (k - 1) * in_c)
+        {
             candle_core::bail!(
                 "conv step: {} values for {n} streams of {in_c} channels",
                 x.len()
@@ -301,20 +305,26 @@ impl Conv1d {
         }
         let (w, bias) = self.packed()?;
         let kin = k * in_c;
-        let mut cols = Vec::with_capacity(n * kin);
+        let hist = (k - 1) * in_c;
+        let mut cols = Vec::with_capacity(n * t * kin);
+        let mut padded = Vec::with_capacity(hist + t * in_c);
         for (i, s) in states.iter_mut().enumerate() {
-            cols.extend_from_slice(&s.buf);
-            cols.extend_from_slice(&x[i * in_c..(i + 1) * in_c]);
-            // Shift: keep the last k-1 inputs.
-            let start = cols.len() - (k - 1) * in_c;
-            s.buf.copy_from_slice(&cols[start..]);
+            // The stream's last k-1 inputs, then its t new ones: output j reads the k
+            // consecutive input frames starting at j.
+            padded.clear();
+            padded.extend_from_slice(&s.buf);
+            padded.extend_from_slice(&x[i * t * in_c..(i + 1) * t * in_c]);
+            for j in 0..t {
+                cols.extend_from_slice(&padded[j * in_c..j * in_c + kin]);
+            }
+            s.buf.copy_from_slice(&padded[padded.len() - hist..]);
         }
-        let mut out = Vec::with_capacity(n * out_c);
-        for _ in 0..n {
+        let mut out = Vec::with_capacity(n * t * out_c);
+        for _ in 0..n * t {
             out.extend_from_slice(bias);
         }
         let product = MatMul {
-            m: n,
+            m: n * t,
             n: out_c,
             k: kin,
             dst: &mut out,
@@ -327,17 +337,17 @@ impl Conv1d {
             accumulate: true,
         };
         matmul_weight(product, &self.half)?;
-        let ready = states
-            .iter_mut()
-            .map(|s| {
+        let mut ready = Vec::with_capacity(n * t);
+        for s in states.iter_mut() {
+            for _ in 0..t {
                 if s.warmup > 0 {
                     s.warmup -= 1;
-                    false
+                    ready.push(false);
                 } else {
-                    true
+                    ready.push(true);
                 }
-            })
-            .collect();
+            }
+        }
         Ok((out, ready))
     }
 

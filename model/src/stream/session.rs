@@ -341,6 +341,58 @@ impl<'m> StreamSession<'m> {
         Ok(out.pop().unwrap_or_default())
     }
 
+    /// Front-end frames received but not yet emitted as output frames (waiting for the audio
+    /// encoders or the generator).
+    pub fn pending_frames(&self) -> usize {
+        self.features.len() + self.encoded.len()
+    }
+
+    /// Advances this session alone by up to `max_frames` output frames, running many frames
+    /// through each network call (the way a whole known clip goes fastest): at most
+    /// `max_frames` front-end frames through the audio encoders, then at most `max_frames`
+    /// encoded frames through the generator and decoders. Call it again while
+    /// [`Self::pending_frames`] is not zero. The frames equal those of [`advance_sessions`]
+    /// up to the accumulation order of the products (docs/MODEL.md). A session that waits
+    /// for words (`word_wait_ms > 0`) steps frame by frame instead, with no bound.
+    pub fn advance_frames(&mut self, max_frames: usize) -> Result<Vec<Frame>> {
+        if self.cfg.word_wait_ms > 0 && !self.words_released {
+            return self.advance();
+        }
+        let model = self.model;
+        let max = max_frames.max(1);
+        let take = self.features.len().min(max);
+        if take > 0 {
+            let rows: Vec<f32> = self.features.drain(..take).flatten().collect();
+            self.encode_audio(Some(&rows), take)?;
+        }
+        if self.features.is_empty() && self.flush > 0 {
+            let n = std::mem::take(&mut self.flush);
+            self.encode_audio(None, n)?;
+        }
+        let t = self.encoded.len().min(max);
+        if t == 0 {
+            return Ok(Vec::new());
+        }
+        core_step(model, &mut [self], &[0], t)
+    }
+
+    /// `frames` front-end frames of this session alone through the audio encoders (`None`:
+    /// the zero frames of the end-of-stream flush); the encodings that became ready join
+    /// [`Self::encoded`].
+    fn encode_audio(&mut self, rows: Option<&[f32]>, frames: usize) -> Result<()> {
+        let (face, body, ready) =
+            self.model
+                .nets
+                .generator
+                .step_audio(rows, frames, &mut [&mut self.generator])?;
+        let face = face.to_vec2::<f32>()?;
+        let body = body.to_vec2::<f32>()?;
+        for (f, b) in face.into_iter().zip(body).take(ready.len()) {
+            self.encoded.push_back((f, b));
+        }
+        Ok(())
+    }
+
     /// True when the next encoded frame may run: its word timings are known or waited for.
     fn words_ready(&self) -> bool {
         if self.cfg.word_wait_ms == 0 || self.words_released {
@@ -416,10 +468,11 @@ pub fn advance_sessions(
                 }
             }
             let mut states = select(sessions, &idx, |s| &mut s.generator);
-            let (face, body, ready) = model
-                .nets
-                .generator
-                .step_audio(if flush { None } else { Some(&rows) }, &mut states)?;
+            let (face, body, ready) = model.nets.generator.step_audio(
+                if flush { None } else { Some(&rows) },
+                1,
+                &mut states,
+            )?;
             let face = face.to_vec2::<f32>()?;
             let body = body.to_vec2::<f32>()?;
             for (k, &r) in ready.iter().enumerate() {
@@ -434,7 +487,7 @@ pub fn advance_sessions(
             .collect();
         if !idx.is_empty() {
             progressed = true;
-            let new = core_step(model, sessions, &idx)?;
+            let new = core_step(model, sessions, &idx, 1)?;
             for (k, f) in new.into_iter().enumerate() {
                 frames[idx[k]].push(f);
             }
@@ -445,87 +498,85 @@ pub fn advance_sessions(
     }
 }
 
-/// One generator + decoder step for the sessions `idx`.
+/// One generator + decoder step of `t` frames for each of the sessions `idx` (each holds at
+/// least `t` encoded frames whose words may run): their frames, session by session.
 fn core_step(
     model: &StreamModel,
     sessions: &mut [&mut StreamSession],
     idx: &[usize],
+    t: usize,
 ) -> Result<Vec<Frame>> {
     let pre = model.nets.cfg.generator.pre_frames as u64;
-    let encoded: Vec<(Vec<f32>, Vec<f32>)> = idx
-        .iter()
-        .map(|&i| sessions[i].encoded.pop_front().unwrap_or_default())
-        .collect();
-    let words: Vec<u32> = idx
-        .iter()
-        .map(|&i| {
-            let s = &mut *sessions[i];
-            s.word_at(s.next_frame)
-        })
-        .collect();
-    // Copies of what the step reads from the sessions, so their states can be borrowed.
-    let seeds: Vec<Option<Vec<f32>>> = idx
-        .iter()
-        .map(|&i| {
-            let (s, f) = (&sessions[i], sessions[i].next_frame);
-            (f < pre).then(|| {
+    // Row `k * t + j` is frame `j` of session `idx[k]`. Copies of what the step reads from
+    // the sessions, so that their states can be borrowed.
+    let mut encoded: Vec<(Vec<f32>, Vec<f32>)> = Vec::with_capacity(idx.len() * t);
+    let mut words: Vec<u32> = Vec::with_capacity(idx.len() * t);
+    let mut seeds: Vec<Option<Vec<f32>>> = Vec::with_capacity(idx.len() * t);
+    let mut speakers: Vec<u32> = Vec::with_capacity(idx.len() * t);
+    for &i in idx {
+        let s = &mut *sessions[i];
+        for f in s.next_frame..s.next_frame + t as u64 {
+            encoded.push(s.encoded.pop_front().unwrap_or_default());
+            words.push(s.word_at(f));
+            seeds.push((f < pre).then(|| {
                 s.seed_rows[f as usize * MOTION_DIMS..(f as usize + 1) * MOTION_DIMS].to_vec()
-            })
-        })
-        .collect();
-    let speakers: Vec<u32> = idx.iter().map(|&i| sessions[i].cfg.speaker).collect();
-    let inputs: Vec<StepInput> = (0..idx.len())
-        .map(|k| StepInput {
-            audio_face: &encoded[k].0,
-            audio_body: &encoded[k].1,
-            word: words[k],
-            speaker: speakers[k],
-            motion: seeds[k].as_deref(),
+            }));
+            speakers.push(s.cfg.speaker);
+        }
+    }
+    let inputs: Vec<StepInput> = (0..encoded.len())
+        .map(|r| StepInput {
+            audio_face: &encoded[r].0,
+            audio_body: &encoded[r].1,
+            word: words[r],
+            speaker: speakers[r],
+            motion: seeds[r].as_deref(),
         })
         .collect();
     let mut states = select(sessions, idx, |s| &mut s.generator);
     let out = model.nets.generator.step(&inputs, &mut states)?;
-    let n = idx.len();
 
     // Codes -> latents (StreamOptions: face and body code choice, the sampler's noise).
-    let noise: Vec<Vec<f32>> = idx
-        .iter()
-        .map(|&i| {
-            let s = &mut *sessions[i];
-            s.noise.at(model, s.cfg.noise_seed, s.next_frame)
-        })
-        .collect();
+    let mut noise: Vec<Vec<f32>> = Vec::with_capacity(inputs.len());
+    for &i in idx {
+        let s = &mut *sessions[i];
+        for f in s.next_frame..s.next_frame + t as u64 {
+            noise.push(s.noise.at(model, s.cfg.noise_seed, f));
+        }
+    }
     let latents = model.part_latents(&out, &noise)?;
     let [face, up, hd, lo, g_out] = decode_step(model, sessions, idx, &latents)?;
 
-    let mut frames = Vec::with_capacity(n);
+    let mut frames = Vec::with_capacity(inputs.len());
     for (k, &i) in idx.iter().enumerate() {
         let s = &mut *sessions[i];
-        let index = s.next_frame;
-        s.next_frame += 1;
-        let parts = Decoded {
-            upper: &up[k * 78..(k + 1) * 78],
-            hands: &hd[k * 180..(k + 1) * 180],
-            lower: &lo[k * 61..(k + 1) * 61],
-            face: &face[k * 106..(k + 1) * 106],
-            global: &g_out[k * 61..(k + 1) * 61],
-        };
-        let intensity = s.cfg.intensity;
-        frames.push(s.motion.frame(index, &parts, intensity));
+        for r in k * t..(k + 1) * t {
+            let index = s.next_frame;
+            s.next_frame += 1;
+            let parts = Decoded {
+                upper: &up[r * 78..(r + 1) * 78],
+                hands: &hd[r * 180..(r + 1) * 180],
+                lower: &lo[r * 61..(r + 1) * 61],
+                face: &face[r * 106..(r + 1) * 106],
+                global: &g_out[r * 61..(r + 1) * 61],
+            };
+            let intensity = s.cfg.intensity;
+            frames.push(s.motion.frame(index, &parts, intensity));
+        }
     }
     Ok(frames)
 }
 
 /// The causal VQ decoders and the global-motion autoencoder of one step for the sessions
-/// `idx`, from their part latents (face, upper, hands, lower): the decoded face, upper, hands
-/// and lower vectors and the global-motion output, `[n * width]` each.
+/// `idx`, from their part latents (face, upper, hands, lower; `t` rows per session,
+/// session-major): the decoded face, upper, hands and lower vectors and the global-motion
+/// output, `[n * t * width]` each.
 fn decode_step(
     model: &StreamModel,
     sessions: &mut [&mut StreamSession],
     idx: &[usize],
     latents: &[Vec<f32>; 4],
 ) -> Result<[Vec<f32>; 5]> {
-    let n = idx.len();
     let [face_z, up_z, hd_z, lo_z] = latents;
     let decode = |vq: &VqVae,
                   z: &[f32],
@@ -541,9 +592,9 @@ fn decode_step(
     let lo = decode(&model.nets.lower, lo_z, 3, sessions)?;
 
     // Global motion: re-orthonormalised leg 6D, zero translation, decoded contacts.
-    let mut g_in = Vec::with_capacity(n * 61);
-    for k in 0..n {
-        global_input_row(&lo[k * 61..(k + 1) * 61], &mut g_in);
+    let mut g_in = Vec::with_capacity(lo.len());
+    for row in lo.chunks_exact(61) {
+        global_input_row(row, &mut g_in);
     }
     let mut ge = select(sessions, idx, |s| &mut s.global_encoder);
     let g_lat = model.nets.global.encoder().step_multi(&g_in, &mut ge)?;

@@ -18,7 +18,7 @@ use mambatalk_model::stream::session::{Frame, StreamSession};
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
-use super::Event;
+use super::{Event, Pace};
 use crate::metrics as m;
 
 /// State shared between a session task and its worker.
@@ -60,6 +60,7 @@ pub(super) const FEED_PER_ROUND: usize = 4 * SAMPLES_PER_FRAME;
 /// A session inside a worker.
 pub(super) struct Slot<'m> {
     pub(super) session: StreamSession<'m>,
+    pub(super) pace: Pace,
     pub(super) events: mpsc::Sender<Event>,
     pub(super) shared: Arc<SessionShared>,
     /// 16 kHz audio received but not yet fed (waiting for output budget).
@@ -126,6 +127,17 @@ impl Slot<'_> {
 
     /// Whether the worker has work for this session without new commands.
     pub(super) fn runnable(&self) -> bool {
-        !self.backlog.is_empty() && self.room() > 0
+        let work = match self.pace {
+            Pace::Live => !self.backlog.is_empty(),
+            Pace::Clip => !self.backlog.is_empty() || self.session.pending_frames() > 0,
+        };
+        work && self.room() > 0
+    }
+
+    /// Whether the stream has ended and everything but the final flush has been computed.
+    pub(super) fn ready_to_finish(&self) -> bool {
+        self.ending
+            && self.backlog.is_empty()
+            && (self.pace == Pace::Live || self.session.pending_frames() == 0)
     }
 }

@@ -30,6 +30,18 @@ pub use flow::SessionShared;
 /// Capacity of each worker's command channel.
 const COMMAND_QUEUE: usize = 1024;
 
+/// How a worker steps a session.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pace {
+    /// A live stream: each round, the frames its new audio made ready, batched with every
+    /// other live session of the worker (one frame of every session per network call).
+    Live,
+    /// A whole known clip (`POST /v1/generate`): many frames of this session per network
+    /// call, in bounded time slices after each round's live step, so live sessions keep
+    /// their latency while clips run at batch speed.
+    Clip,
+}
+
 /// What a session task asks of its worker.
 #[derive(Debug)]
 pub enum Command {
@@ -39,6 +51,8 @@ pub enum Command {
         id: u64,
         /// Model settings.
         config: SessionConfig,
+        /// How it is stepped.
+        pace: Pace,
         /// Where its frames go.
         events: mpsc::Sender<Event>,
         /// Budget and flags shared with the session task.
@@ -168,7 +182,11 @@ impl Pool {
     }
 
     /// Opens a session on the least loaded worker.
-    pub async fn open(&self, config: SessionConfig) -> Result<SessionHandle, ServerError> {
+    pub async fn open(
+        &self,
+        config: SessionConfig,
+        pace: Pace,
+    ) -> Result<SessionHandle, ServerError> {
         let worker = self
             .workers
             .iter()
@@ -191,6 +209,7 @@ impl Pool {
             .send(Command::Open {
                 id,
                 config,
+                pace,
                 events: events_tx,
                 shared: shared.clone(),
             })

@@ -1,6 +1,6 @@
 //! The body of one inference worker thread: it applies its sessions' [`Command`]s, feeds their
-//! audio within the output budget ([`super::flow`]) and steps every session that received
-//! audio in one batch.
+//! audio within the output budget ([`super::flow`]), steps every live session that received
+//! audio in one batch, then gives clip sessions ([`Pace::Clip`]) a bounded time slice.
 
 use std::collections::{HashMap, HashSet};
 use std::time::{Duration, Instant};
@@ -11,11 +11,27 @@ use tokio::sync::mpsc;
 use tracing::{debug, warn};
 
 use super::flow::{FEED_PER_ROUND, SAMPLES_PER_FRAME, Slot};
-use super::{Command, Event};
+use super::{Command, Event, Pace};
 use crate::metrics as m;
 
 /// A worker's sessions, by session key.
 type Slots<'m> = HashMap<u64, Slot<'m>>;
+
+/// Frames a clip session advances per network call: rows enough for the products to run at
+/// matrix-product speed, few enough that a call takes a few milliseconds (about 5 ms for the
+/// default model on one core of the reference machine), and no more than the few-row kernel
+/// takes, so that every row is computed exactly as a live session's frame is (the clip's
+/// frames equal the websocket's bit for bit).
+fn clip_frames() -> usize {
+    match mambatalk_model::nn::few_row_kernel_rows() {
+        0 => 32,
+        rows => rows.min(32),
+    }
+}
+
+/// Longest a worker spends on clip sessions per round before it serves its live sessions
+/// again (a call that starts inside the slice finishes, so a round can overrun it by one call).
+const CLIP_SLICE: Duration = Duration::from_millis(8);
 
 /// The body of one worker thread.
 pub(super) fn worker_loop(
@@ -94,13 +110,14 @@ fn gather<'m>(
     }
 }
 
-/// One round: feed, one batched step, then the final frames of the sessions that ended.
+/// One round: feed, one batched step of the live sessions, a time slice for the clips, then
+/// the final frames of the sessions that ended.
 fn round<'m>(model: &'m StreamModel, slots: &mut Slots<'m>, dirty: &mut HashSet<u64>) {
-    // Feed each session as much audio as its output budget allows, at most a few frames'
+    // Feed each live session as much audio as its output budget allows, at most a few frames'
     // worth per round: frames leave after every round, so a client that sends a whole
     // utterance at once gets its first frames after one round, not after all of them.
     let mut failed = Vec::new();
-    for (id, slot) in slots.iter_mut() {
+    for (id, slot) in slots.iter_mut().filter(|(_, s)| s.pace == Pace::Live) {
         let budget = slot
             .room()
             .saturating_mul(SAMPLES_PER_FRAME)
@@ -122,7 +139,73 @@ fn round<'m>(model: &'m StreamModel, slots: &mut Slots<'m>, dirty: &mut HashSet<
         dirty.remove(&id);
     }
     advance(model, slots, dirty);
+    clips(slots);
     finish_ended(slots);
+}
+
+/// Advances the clip sessions for up to [`CLIP_SLICE`], [`clip_frames`] frames of one session
+/// per call, taking the sessions in turn; each is fed just ahead of what it computes.
+fn clips(slots: &mut Slots<'_>) {
+    let mut ids: Vec<u64> = slots
+        .iter()
+        .filter(|(_, s)| s.pace == Pace::Clip)
+        .map(|(id, _)| *id)
+        .collect();
+    if ids.is_empty() {
+        return;
+    }
+    ids.sort_unstable();
+    let per_call = clip_frames();
+    let started = Instant::now();
+    loop {
+        let mut progressed = false;
+        for id in &ids {
+            if started.elapsed() >= CLIP_SLICE {
+                return;
+            }
+            let Some(slot) = slots.get_mut(id) else {
+                continue;
+            };
+            let frames = per_call.min(slot.room());
+            if frames == 0 {
+                continue;
+            }
+            let pending = slot.session.pending_frames();
+            let fed = if pending < frames {
+                slot.feed((frames - pending) * SAMPLES_PER_FRAME + SAMPLES_PER_FRAME)
+            } else {
+                Ok(false)
+            };
+            let step = fed.and_then(|fed| {
+                let call = Instant::now();
+                let out = slot
+                    .session
+                    .advance_frames(frames)
+                    .map_err(|e| e.to_string())?;
+                if !out.is_empty() {
+                    metrics::histogram!(m::STEP_SECONDS).record(call.elapsed().as_secs_f64());
+                    metrics::histogram!(m::STEP_BATCH).record(1.0);
+                }
+                Ok((fed, out))
+            });
+            let keep = match step {
+                Ok((fed, out)) => {
+                    progressed |= fed || !out.is_empty();
+                    slot.deliver(out)
+                }
+                Err(e) => {
+                    slot.fail(e);
+                    false
+                }
+            };
+            if !keep {
+                slots.remove(id);
+            }
+        }
+        if !progressed {
+            return;
+        }
+    }
 }
 
 /// Sessions whose stream has ended and whose audio is all in: the final frames, then
@@ -130,7 +213,7 @@ fn round<'m>(model: &'m StreamModel, slots: &mut Slots<'m>, dirty: &mut HashSet<
 fn finish_ended(slots: &mut Slots<'_>) {
     let ended: Vec<u64> = slots
         .iter()
-        .filter(|(_, s)| s.ending && s.backlog.is_empty())
+        .filter(|(_, s)| s.ready_to_finish())
         .map(|(id, _)| *id)
         .collect();
     for id in ended {
@@ -210,6 +293,7 @@ fn open<'m>(model: &'m StreamModel, slots: &mut Slots<'m>, cmd: Command) {
     let Command::Open {
         id,
         config,
+        pace,
         events,
         shared,
     } = cmd
@@ -222,6 +306,7 @@ fn open<'m>(model: &'m StreamModel, slots: &mut Slots<'m>, cmd: Command) {
                 id,
                 Slot {
                     session,
+                    pace,
                     events,
                     shared,
                     backlog: Vec::new(),

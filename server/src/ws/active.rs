@@ -185,7 +185,7 @@ pub(super) async fn open(
         ..SessionConfig::default()
     };
     let resampler = StreamResampler::new(start.audio.sample_rate)?;
-    let handle = state.pool.open(config).await?;
+    let handle = state.pool.open(config, crate::infer::Pace::Live).await?;
     let layout = start.output.layout();
     let skeleton = crate::ws::frames::skeleton_for(start.output.channels);
     Ok(Active {

@@ -10,6 +10,11 @@
 //! time code was due to be sent), frames lost, and the server's CPU and peak RSS (from /proc,
 //! with `--server-pid` or `--spawn-server`).
 //!
+//! `--http-jobs J` adds `J` loops of back-to-back `POST /v1/generate` requests (the first
+//! `--http-seconds` of the WAV, `--http-format`) that run while the sessions stream, and
+//! reports each request's wall time; with `--sessions 0` it measures the requests alone
+//! (`--http-count` of them per loop).
+//!
 //! `--soak SECONDS` keeps the sessions going for that long instead: each of the `--sessions`
 //! slots runs session after session on a new connection, every `--drop-every`-th of them cut
 //! off halfway (the connection dropped without `end`). It adds the server's RSS after the
@@ -60,6 +65,68 @@ struct Args {
     /// Soak: seconds before the reference RSS is taken.
     #[arg(long, default_value_t = 60.0)]
     warmup: f64,
+    /// Concurrent loops of back-to-back `POST /v1/generate` requests.
+    #[arg(long, default_value_t = 0)]
+    http_jobs: usize,
+    /// Seconds of the WAV each request sends.
+    #[arg(long, default_value_t = 60.0)]
+    http_seconds: f64,
+    /// Response format of the requests.
+    #[arg(long, default_value = "npz")]
+    http_format: String,
+    /// Requests per loop when there are no sessions (otherwise: until the sessions end).
+    #[arg(long, default_value_t = 5)]
+    http_count: usize,
+}
+
+/// One loop of back-to-back `POST /v1/generate` requests with `wav` (a whole WAV file), until
+/// `stop` is set (or `count` requests without it). Returns each request's wall time, or the
+/// first failure.
+async fn http_jobs(
+    url: String,
+    wav: std::sync::Arc<Vec<u8>>,
+    count: Option<usize>,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+) -> anyhow::Result<Vec<f64>> {
+    let client = reqwest::Client::new();
+    let mut times = Vec::new();
+    while count.is_none_or(|c| times.len() < c) && !stop.load(std::sync::atomic::Ordering::Acquire)
+    {
+        let t = Instant::now();
+        let r = client
+            .post(url.as_str())
+            .header("content-type", "audio/wav")
+            .body(wav.as_ref().clone())
+            .send()
+            .await?;
+        let status = r.status();
+        let body = r.bytes().await?;
+        if !status.is_success() {
+            bail!(
+                "POST /v1/generate: {status}: {}",
+                String::from_utf8_lossy(&body)
+            );
+        }
+        times.push(t.elapsed().as_secs_f64());
+    }
+    Ok(times)
+}
+
+/// A 16 kHz mono PCM16 WAV file of `pcm`.
+fn wav_bytes(pcm: &[f32]) -> anyhow::Result<Vec<u8>> {
+    let spec = hound::WavSpec {
+        channels: 1,
+        sample_rate: 16_000,
+        bits_per_sample: 16,
+        sample_format: hound::SampleFormat::Int,
+    };
+    let mut out = std::io::Cursor::new(Vec::new());
+    let mut w = hound::WavWriter::new(&mut out, spec)?;
+    for v in pcm {
+        w.write_sample((v.clamp(-1.0, 1.0) * 32767.0).round() as i16)?;
+    }
+    w.finalize()?;
+    Ok(out.into_inner())
 }
 
 #[derive(Default)]
@@ -420,6 +487,23 @@ async fn main() -> anyhow::Result<()> {
         })
     });
     let soak = args.soak.map(Duration::from_secs_f64);
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut http_audio_s = 0.0;
+    let http = if args.http_jobs > 0 {
+        let audio = read_wav(&wav, args.http_seconds)?;
+        http_audio_s = audio.len() as f64 / 16_000.0;
+        let body = std::sync::Arc::new(wav_bytes(&audio)?);
+        let base = url
+            .replacen("ws://", "http://", 1)
+            .replace("/v1/stream", "/v1/generate");
+        let target = format!("{base}?format={}", args.http_format);
+        let count = (args.sessions == 0).then_some(args.http_count);
+        (0..args.http_jobs)
+            .map(|_| tokio::spawn(http_jobs(target.clone(), body.clone(), count, stop.clone())))
+            .collect()
+    } else {
+        Vec::new()
+    };
     let tasks: Vec<_> = (0..args.sessions)
         .map(|i| {
             let (url, pcm, realtime, drop_every) =
@@ -430,6 +514,14 @@ async fn main() -> anyhow::Result<()> {
     let mut results = Vec::new();
     for t in tasks {
         results.extend(t.await?);
+    }
+    if args.sessions > 0 {
+        // The requests run while the sessions stream (alone, each loop makes `http_count`).
+        stop.store(true, std::sync::atomic::Ordering::Release);
+    }
+    let mut http_times = Vec::new();
+    for h in http {
+        http_times.extend(h.await??);
     }
     let dropped = results.iter().filter(|r| r.dropped).count();
     results.retain(|r| !r.dropped);
@@ -442,7 +534,23 @@ async fn main() -> anyhow::Result<()> {
         s.abort();
     }
     let peak_kib = peak_rss.load(std::sync::atomic::Ordering::Relaxed);
-    print_summary(&results, cpu, peak_kib);
+    if !results.is_empty() {
+        print_summary(&results, cpu, peak_kib);
+    }
+    if args.http_jobs > 0 {
+        http_times.sort_by(f64::total_cmp);
+        println!(
+            "http {} jobs of {:.0} s ({}) in {} loops | wall p50 {:.3} s min {:.3} s max {:.3} s | server CPU {}",
+            http_times.len(),
+            http_audio_s,
+            args.http_format,
+            args.http_jobs,
+            percentile(&http_times, 0.5),
+            http_times.first().copied().unwrap_or(f64::NAN),
+            http_times.last().copied().unwrap_or(f64::NAN),
+            cpu.map_or("n/a".into(), |c| format!("{c:.0} %")),
+        );
+    }
     if args.soak.is_some() {
         let samples = rss_samples.lock().map(|s| s.clone()).unwrap_or_default();
         soak_report(&samples, wall, args.warmup, results.len(), dropped);

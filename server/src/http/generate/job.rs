@@ -1,5 +1,6 @@
 //! The inference job of a request: one session on an inference worker ([`crate::infer`]),
-//! the same workers, batching, output budget and scheduling as the live websocket sessions.
+//! the same workers and output budget as the live websocket sessions, stepped as a known
+//! clip ([`Pace::Clip`]: many frames per network call, in time slices between live rounds).
 //! The session gets the words first, then the whole file's 16 kHz audio and the end of the
 //! stream; its frames are read run by run ([`Running::next`]) and truncated to the protocol's
 //! `frame_count(samples, sample_rate)`. Requests hold a job slot while they decode and run
@@ -17,7 +18,7 @@ use super::Params;
 use super::decode::DecodedAudio;
 use crate::AppState;
 use crate::error::ApiError;
-use crate::infer::{Event, Pool, SessionHandle};
+use crate::infer::{Event, Pace, Pool, SessionHandle};
 use crate::metrics as m;
 
 /// The job slots (`max_jobs`), shared by the requests of one server.
@@ -98,7 +99,11 @@ impl Job {
     /// audio and the end of the stream.
     pub(super) async fn start(self) -> Result<Running, JobError> {
         let failed = |e: crate::ServerError| JobError(e.to_string());
-        let mut handle = self.pool.open(self.session).await.map_err(failed)?;
+        let mut handle = self
+            .pool
+            .open(self.session, Pace::Clip)
+            .await
+            .map_err(failed)?;
         let events = handle
             .events
             .take()
