@@ -116,18 +116,52 @@ pub(crate) fn matmul(mut p: MatMul<'_>, scale: f32) -> Result<()> {
 /// [`matmul`]. `half` must belong to this weight.
 pub(crate) fn matmul_weight(mut p: MatMul<'_>, half: &OnceLock<Option<HalfWeight>>) -> Result<()> {
     let g = p.checked()?;
-    if g.m <= small::max_rows() && p.rhs_cs == 1 && p.rhs_rs == p.n {
+    let max = small::max_rows();
+    if max > 0 && g.m <= BLOCKED_ROWS * max && p.rhs_cs == 1 && p.rhs_rs == p.n {
         let w = &p.rhs[..p.k * p.n];
         if let Some(hw) = half.get_or_init(|| HalfWeight::exact(w, p.k, p.n)) {
-            // SAFETY: as in `matmul`; `hw` is the f16 copy of this row-major `[k, n]` weight.
-            if unsafe { small::run_half(g.m, g.lhs, g.lhs_rs, hw, g.dst, g.dst_rs, g.accumulate) } {
+            // Taller products in equal blocks of at most `max` rows: the kernel computes each
+            // row alike whatever the block, and the f16 weight stays in cache between blocks.
+            let blocks = g.m.div_ceil(max).max(1);
+            let rows = g.m.div_ceil(blocks);
+            let mut r0 = 0;
+            while r0 < g.m {
+                let m = rows.min(g.m - r0);
+                // SAFETY: as in `matmul`: rows `r0..r0 + m` of a checked product are inside
+                // `lhs` and `dst`; `hw` is the f16 copy of this row-major `[k, n]` weight.
+                let done = unsafe {
+                    small::run_half(
+                        m,
+                        g.lhs.add(r0 * g.lhs_rs),
+                        g.lhs_rs,
+                        hw,
+                        g.dst.add(r0 * g.dst_rs),
+                        g.dst_rs,
+                        g.accumulate,
+                    )
+                };
+                if !done {
+                    break;
+                }
+                r0 += m;
+            }
+            if r0 == g.m {
                 return Ok(());
+            }
+            if r0 > 0 {
+                // A block was refused after others ran (the kernel's limits are fixed, so
+                // this cannot happen): the product is half done; say so rather than redo it.
+                candle_core::bail!("few-row kernel refused a block of a blocked product");
             }
         }
     }
     // SAFETY: as in `matmul`.
     unsafe { sgemm_scaled(&g, 1.0) }
 }
+
+/// Products of up to this many times the few-row kernel's rows run through it in blocks
+/// (a server worker's batch of live sessions); taller ones go to gemm.
+const BLOCKED_ROWS: usize = 4;
 
 /// One f32 matrix product `dst[m, n] (+)= lhs[m, k] * rhs[k, n]`; `lhs` has unit column
 /// stride, `rhs` any strides (a transposed weight is `rhs_rs = 1, rhs_cs = k`).

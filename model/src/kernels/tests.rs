@@ -1,7 +1,7 @@
 //! The kernels against an f64 reference, and the few-row kernels against each other.
 
 use super::small::{self, Isa};
-use super::{Gemm, sgemm_scaled};
+use super::{Gemm, MatMul, matmul_weight, sgemm_scaled};
 
 /// `dst (+)= scale * lhs * rhs` in f64, as the reference.
 #[allow(clippy::too_many_arguments)]
@@ -202,6 +202,64 @@ fn products_of_every_shape_match_the_reference() {
                         "{isa:?} {m}x{n}x{k}: a row alone differs from the same row in a batch"
                     );
                 }
+            }
+        }
+    }
+}
+
+/// A product of a layer's f16-exact weight with more rows than the few-row kernel takes (a
+/// worker's batch of many live sessions) runs in blocks through it: every row comes out
+/// bit for bit as it does alone, and matches the reference.
+#[test]
+fn tall_weight_products_run_in_blocks_row_for_row() {
+    let (n, k) = (72, 96);
+    let w: Vec<f32> = values(k * n, 3)
+        .iter()
+        .map(|&v| half::f16::from_f32(v).to_f32())
+        .collect();
+    let max = small::max_rows();
+    for m in [max + 1, 2 * max + 7, 4 * max] {
+        let lhs = values(m * k, 8);
+        let half = std::sync::OnceLock::new();
+        let mut all = vec![0f32; m * n];
+        fn product<'a>(
+            lhs: &'a [f32],
+            w: &'a [f32],
+            dst: &'a mut [f32],
+            (m, n, k): (usize, usize, usize),
+        ) -> MatMul<'a> {
+            MatMul {
+                m,
+                n,
+                k,
+                dst,
+                dst_rs: n,
+                lhs,
+                lhs_rs: k,
+                rhs: w,
+                rhs_rs: n,
+                rhs_cs: 1,
+                accumulate: false,
+            }
+        }
+        matmul_weight(product(&lhs, &w, &mut all, (m, n, k)), &half).unwrap();
+        let mut reference = vec![0f32; m * n];
+        naive(m, n, k, &lhs, k, &w, n, &mut reference, n, false, 1.0);
+        for r in 0..m {
+            let mut one = vec![0f32; n];
+            matmul_weight(
+                product(&lhs[r * k..(r + 1) * k], &w, &mut one, (1, n, k)),
+                &half,
+            )
+            .unwrap();
+            if max > 0 {
+                assert_eq!(&all[r * n..(r + 1) * n], &one[..], "row {r} of {m}");
+            }
+            for (a, b) in all[r * n..(r + 1) * n]
+                .iter()
+                .zip(&reference[r * n..(r + 1) * n])
+            {
+                assert!((a - b).abs() < 1e-4, "row {r} of {m}: {a} vs {b}");
             }
         }
     }

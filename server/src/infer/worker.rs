@@ -1,6 +1,6 @@
 //! The body of one inference worker thread: it applies its sessions' [`Command`]s, feeds their
 //! audio within the output budget ([`super::flow`]), steps every live session that received
-//! audio in one batch, then gives clip sessions ([`Pace::Clip`]) a bounded time slice.
+//! audio in one batch, then runs clip sessions ([`Pace::Clip`]) until the next round is due.
 
 use std::collections::{HashMap, HashSet};
 use std::time::{Duration, Instant};
@@ -18,20 +18,19 @@ use crate::metrics as m;
 type Slots<'m> = HashMap<u64, Slot<'m>>;
 
 /// Frames a clip session advances per network call: rows enough for the products to run at
-/// matrix-product speed, few enough that a call takes a few milliseconds (about 5 ms for the
-/// default model on one core of the reference machine), and no more than the few-row kernel
-/// takes, so that every row is computed exactly as a live session's frame is (the clip's
-/// frames equal the websocket's bit for bit).
-fn clip_frames() -> usize {
+/// matrix-product speed, few enough that a call takes a few milliseconds, and no more than
+/// the few-row kernel takes, so that every row is computed exactly as a live session's frame
+/// is (the clip's frames equal the websocket's bit for bit). With live sessions on the worker
+/// a call is 16 frames (about 3.6 ms for the default model on one core of the reference
+/// machine, the most a live round waits for it); alone, 32 (5.4 ms, and 25 % less time per
+/// frame).
+fn clip_frames(live: bool) -> usize {
+    let most = if live { 16 } else { 32 };
     match mambatalk_model::nn::few_row_kernel_rows() {
-        0 => 32,
-        rows => rows.min(32),
+        0 => most,
+        rows => rows.min(most),
     }
 }
-
-/// Longest a worker spends on clip sessions per round before it serves its live sessions
-/// again (a call that starts inside the slice finishes, so a round can overrun it by one call).
-const CLIP_SLICE: Duration = Duration::from_millis(8);
 
 /// The body of one worker thread.
 pub(super) fn worker_loop(
@@ -71,7 +70,7 @@ pub(super) fn worker_loop(
         }
         last_round = Instant::now();
         slots.retain(|_, s| !s.shared.closed.load(std::sync::atomic::Ordering::Acquire));
-        round(model, &mut slots, &mut dirty);
+        round(model, &mut slots, &mut dirty, last_round + batch_window);
     }
     debug!(worker = index, "inference worker stopped");
 }
@@ -110,9 +109,15 @@ fn gather<'m>(
     }
 }
 
-/// One round: feed, one batched step of the live sessions, a time slice for the clips, then
-/// the final frames of the sessions that ended.
-fn round<'m>(model: &'m StreamModel, slots: &mut Slots<'m>, dirty: &mut HashSet<u64>) {
+/// One round: feed, one batched step of the live sessions, the clips until `clips_until` (the
+/// earliest the next round may start) but at least one call, then the final frames of the
+/// sessions that ended.
+fn round<'m>(
+    model: &'m StreamModel,
+    slots: &mut Slots<'m>,
+    dirty: &mut HashSet<u64>,
+    clips_until: Instant,
+) {
     // Feed each live session as much audio as its output budget allows, at most a few frames'
     // worth per round: frames leave after every round, so a client that sends a whole
     // utterance at once gets its first frames after one round, not after all of them.
@@ -139,13 +144,15 @@ fn round<'m>(model: &'m StreamModel, slots: &mut Slots<'m>, dirty: &mut HashSet<
         dirty.remove(&id);
     }
     advance(model, slots, dirty);
-    clips(slots);
+    clips(slots, clips_until);
     finish_ended(slots);
 }
 
-/// Advances the clip sessions for up to [`CLIP_SLICE`], [`clip_frames`] frames of one session
-/// per call, taking the sessions in turn; each is fed just ahead of what it computes.
-fn clips(slots: &mut Slots<'_>) {
+/// Advances the clip sessions, [`clip_frames`] frames of one session per call, taking the
+/// sessions in turn (each fed just ahead of what it computes), until `until` — but at least
+/// one call per round, so clips progress under any live load while a round grows by one
+/// call at most. Live sessions come first: clips fill the time until the next live round.
+fn clips(slots: &mut Slots<'_>, until: Instant) {
     let mut ids: Vec<u64> = slots
         .iter()
         .filter(|(_, s)| s.pace == Pace::Clip)
@@ -155,12 +162,12 @@ fn clips(slots: &mut Slots<'_>) {
         return;
     }
     ids.sort_unstable();
-    let per_call = clip_frames();
-    let started = Instant::now();
+    let per_call = clip_frames(ids.len() < slots.len());
+    let mut calls = 0usize;
     loop {
         let mut progressed = false;
         for id in &ids {
-            if started.elapsed() >= CLIP_SLICE {
+            if calls > 0 && Instant::now() >= until {
                 return;
             }
             let Some(slot) = slots.get_mut(id) else {
@@ -188,6 +195,7 @@ fn clips(slots: &mut Slots<'_>) {
                 }
                 Ok((fed, out))
             });
+            calls += 1;
             let keep = match step {
                 Ok((fed, out)) => {
                     progressed |= fed || !out.is_empty();
