@@ -242,7 +242,7 @@ fn tall_weight_products_run_in_blocks_row_for_row() {
                 accumulate: false,
             }
         }
-        matmul_weight(product(&lhs, &w, &mut all, (m, n, k)), &half).unwrap();
+        matmul_weight(product(&lhs, &w, &mut all, (m, n, k)), &half).expect("blocked product");
         let mut reference = vec![0f32; m * n];
         naive(m, n, k, &lhs, k, &w, n, &mut reference, n, false, 1.0);
         for r in 0..m {
@@ -251,7 +251,7 @@ fn tall_weight_products_run_in_blocks_row_for_row() {
                 product(&lhs[r * k..(r + 1) * k], &w, &mut one, (1, n, k)),
                 &half,
             )
-            .unwrap();
+            .expect("one row");
             if max > 0 {
                 assert_eq!(&all[r * n..(r + 1) * n], &one[..], "row {r} of {m}");
             }
