@@ -39,7 +39,9 @@
 //! Shapes are written `[dim, dim, ...]`, row-major, with these names:
 //!
 //! * `batch`: windows (or clips) processed together by a whole-sequence pass.
-//! * `n`: sessions stepped together by a streaming step, one row each.
+//! * `n`: sessions stepped together by a streaming step, one row each; a step of several
+//!   frames per session (`[n, frames, ..]`, or `[n * frames, ..]` as rows) is session-major:
+//!   the frames of session 0 in order, then those of session 1, and so on.
 //! * `frames`: 30 fps motion frames (`t` in kernel comments); `samples`: 16 kHz audio samples.
 //! * `hidden`, `audio_f`, `motion_f`: the generator's widths ([`generator::GeneratorConfig`]).
 //! * `codebook` (or `codes`): the part VQ-VAEs' code count, also the latent width.

@@ -137,8 +137,8 @@ impl MultiheadAttention {
         self.attend(&q, &k, &v, span.bias(tq, tk, x.device())?.as_ref())
     }
 
-    /// Streaming steps of causal self-attention for `n` sessions: `x [n * t, d]` (`t` frames
-    /// each, session-major) -> `[n * t, d]`; each frame's key and value are appended to its
+    /// Streaming steps of causal self-attention for `n` sessions: `x [n * frames, d]` (`frames` frames
+    /// each, session-major) -> `[n * frames, d]`; each frame's key and value are appended to its
     /// session's cache before the frame attends.
     pub fn step_self(&self, x: &Tensor, caches: &mut [&mut KvCache]) -> Result<Tensor> {
         let qkv = self.qkv.forward(x)?;
@@ -157,9 +157,9 @@ impl MultiheadAttention {
             .forward(&Tensor::from_vec(o, (rows, d), x.device())?)
     }
 
-    /// Streaming steps of causal cross-attention: queries `x [n * t, d]`, their frames'
-    /// memory `memory [n * t, d]` (each appended to its session's cache before the frame
-    /// attends) -> `[n * t, d]`.
+    /// Streaming steps of causal cross-attention: queries `x [n * frames, d]`, their frames'
+    /// memory `memory [n * frames, d]` (each appended to its session's cache before the frame
+    /// attends) -> `[n * frames, d]`.
     pub fn step_cross(
         &self,
         x: &Tensor,
@@ -337,8 +337,8 @@ impl TransformerEncoderLayer {
         self.norm2.forward(&(&x + self.ff.forward(&x)?)?)
     }
 
-    /// Causal streaming steps: `x [n * t, d]` (`t` frames of each of `n` sessions,
-    /// session-major) -> `[n * t, d]`.
+    /// Causal streaming steps: `x [n * frames, d]` (`frames` frames of each of `n` sessions,
+    /// session-major) -> `[n * frames, d]`.
     pub fn step(&self, x: &Tensor, caches: &mut [&mut KvCache]) -> Result<Tensor> {
         let x = self
             .norm1
@@ -388,7 +388,7 @@ impl TransformerDecoderLayer {
         self.norm3.forward(&(&x + self.ff.forward(&x)?)?)
     }
 
-    /// Causal streaming steps: `x, memory [n * t, d]` (session-major) -> `[n * t, d]`.
+    /// Causal streaming steps: `x, memory [n * frames, d]` (session-major) -> `[n * frames, d]`.
     pub fn step(
         &self,
         x: &Tensor,

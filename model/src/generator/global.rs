@@ -167,11 +167,11 @@ impl GlobalScan {
         })
     }
 
-    /// Streaming steps of [`Self::forward`] for `n` sessions, `t` frames each (`n` = the
-    /// states): `motion [n * t]` is each frame's seed row `[337]` (None: the learnable
-    /// query), `speaker_body [n, t, hidden]`, `fusion_face [n, t, audio_f]`, `positions
-    /// [n * t]` each frame's index (session-major throughout). Returns `(global_motion,
-    /// global_features)`, both `[n, t, hidden]`.
+    /// Streaming steps of [`Self::forward`] for `n` sessions, `frames` frames each (`n` = the
+    /// states): `motion [n * frames]` is each frame's seed row `[337]` (None: the learnable
+    /// query), `speaker_body [n, frames, hidden]`, `fusion_face [n, frames, audio_f]`, `positions
+    /// [n * frames]` each frame's index (session-major throughout). Returns `(global_motion,
+    /// global_features)`, both `[n, frames, hidden]`.
     pub(super) fn step(
         &self,
         motion: &[Option<&[f32]>],

@@ -195,9 +195,9 @@ impl LocalScan {
         }
     }
 
-    /// Streaming steps of [`Self::forward`] for `n` sessions, `t` frames each: `global_motion,
-    /// global_features, speaker_face, speaker_body [n, t, hidden]`, `fusion_body [n, t,
-    /// audio_f]`, `positions [n * t]` the frame index of every row (session-major).
+    /// Streaming steps of [`Self::forward`] for `n` sessions, `frames` frames each: `global_motion,
+    /// global_features, speaker_face, speaker_body [n, frames, hidden]`, `fusion_body [n, frames,
+    /// audio_f]`, `positions [n * frames]` the frame index of every row (session-major).
     #[allow(clippy::too_many_arguments)]
     pub(super) fn step(
         &self,
@@ -278,7 +278,7 @@ impl LocalScan {
         self.heads(&face, [(mu, upper), (mh, hands), (ml, lower)])
     }
 
-    /// The cross-attention decoder's step: `q, memory [n * t, hidden]` (session-major), every
+    /// The cross-attention decoder's step: `q, memory [n * frames, hidden]` (session-major), every
     /// layer's self and memory windows in `states`.
     fn step_cross_attention(
         &self,

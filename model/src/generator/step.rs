@@ -107,12 +107,12 @@ impl Generator {
         Ok((face, body, idx))
     }
 
-    /// Advances `n` sessions (`n` = the states) by `t` frames each, `inputs [n * t]`
-    /// session-major (the `t` frames of session 0 in order, then session 1, ...). Batched:
-    /// every projection is one GEMM over all `n * t` rows; the conv buffers, attention
+    /// Advances `n` sessions (`n` = the states) by `frames` frames each, `inputs [n * frames]`
+    /// session-major (the frames of session 0 in order, then session 1, ...). Batched:
+    /// every projection is one GEMM over all `n * frames` rows; the conv buffers, attention
     /// windows and scans advance each session frame by frame. One frame of many live
-    /// sessions (`t = 1`) and many frames of one known clip (`n = 1`) are the same call.
-    /// Returns the per-part outputs as `[n, t, codebook]` tensors.
+    /// sessions (`frames = 1`) and many frames of one known clip (`n = 1`) are the same call.
+    /// Returns the per-part outputs as `[n, frames, codebook]` tensors.
     pub fn step(
         &self,
         inputs: &[StepInput],
@@ -162,8 +162,8 @@ impl Generator {
         Ok(out)
     }
 
-    /// The gated audio/text fusion of `inputs [n * t]`: `(fusion_face, fusion_body)`, both
-    /// `[n, t, audio_f]` (frame by frame, no state).
+    /// The gated audio/text fusion of `inputs [n * frames]`: `(fusion_face, fusion_body)`, both
+    /// `[n, frames, audio_f]` (frame by frame, no state).
     fn step_fusion(&self, inputs: &[StepInput], n: usize, t: usize) -> Result<(Tensor, Tensor)> {
         let af = self.cfg.audio_f;
         let dev = self.global_scan.device().clone();

@@ -258,7 +258,7 @@ impl MambaModel {
         zero_states(&self.layers, 1)
     }
 
-    /// Causal streaming steps of `n` sessions, `t` frames each: `x [n, t, d]` -> `[n, t, d]`.
+    /// Causal streaming steps of `n` sessions, `frames` frames each: `x [n, frames, d]` -> `[n, frames, d]`.
     pub fn step_multi(
         &self,
         x: &Tensor,

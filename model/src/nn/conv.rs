@@ -283,11 +283,11 @@ impl Conv1d {
         self.pad_right
     }
 
-    /// Streaming steps for `n` streams, `t` frames each: `x [n, t, in]` (stream-major: the
-    /// `t` new input frames of stream 0, then of stream 1, ...; `t = x.len() / (n * in)`)
-    /// -> `[n, t, out]`, each output the frame `lookahead()` back. `ready[i * t + j]` is false
+    /// Streaming steps for `n` streams, `frames` frames each: `x [n, frames, in]` (stream-major: the
+    /// new input frames of stream 0, then of stream 1, ...; `frames = x.len() / (n * in)`)
+    /// -> `[n, frames, out]`, each output the frame `lookahead()` back. `ready[i * frames + j]` is false
     /// while stream `i` is still warming up at its frame `j` (that row is then meaningless and
-    /// must be dropped). All `n * t` rows go through one matrix product.
+    /// must be dropped). All `n * frames` rows go through one matrix product.
     pub fn step_multi(
         &self,
         x: &[f32],
