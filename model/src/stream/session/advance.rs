@@ -132,13 +132,7 @@ pub(super) fn core_step(
         for r in k * t..(k + 1) * t {
             let index = s.next_frame;
             s.next_frame += 1;
-            let parts = Decoded {
-                upper: &up[r * 78..(r + 1) * 78],
-                hands: &hd[r * 180..(r + 1) * 180],
-                lower: &lo[r * 61..(r + 1) * 61],
-                face: &face[r * 106..(r + 1) * 106],
-                global: &g_out[r * 61..(r + 1) * 61],
-            };
+            let parts = Decoded::row([&face, &up, &hd, &lo, &g_out], r);
             let intensity = s.cfg.intensity;
             frames.push(s.motion.frame(index, &parts, intensity));
         }
@@ -172,7 +166,7 @@ fn decode_step(
 
     // Global motion: re-orthonormalised leg 6D, zero translation, decoded contacts.
     let mut g_in = Vec::with_capacity(lo.len());
-    for row in lo.chunks_exact(61) {
+    for row in lo.chunks_exact(crate::skeleton::Part::Lower.vq_dims()) {
         global_input_row(row, &mut g_in);
     }
     let mut ge = select(sessions, idx, |s| &mut s.global_encoder);

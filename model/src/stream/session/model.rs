@@ -386,26 +386,24 @@ impl StreamModel {
         let up = dec(&self.nets.upper, up_z)?;
         let hd = dec(&self.nets.hands, hd_z)?;
         let lo = dec(&self.nets.lower, lo_z)?;
-        let mut g_in = Vec::with_capacity(t * 61);
-        for k in 0..t {
-            global_input_row(&lo[k * 61..(k + 1) * 61], &mut g_in);
+        let mut g_in = Vec::with_capacity(lo.len());
+        for row in lo.chunks_exact(crate::skeleton::Part::Lower.vq_dims()) {
+            global_input_row(row, &mut g_in);
         }
         let g = self
             .nets
             .global
-            .forward(&Tensor::from_vec(g_in, (1, t, 61), dev)?)?
+            .forward(&Tensor::from_vec(
+                g_in,
+                (1, t, crate::skeleton::Part::Lower.vq_dims()),
+                dev,
+            )?)?
             .flatten_all()?
             .to_vec1::<f32>()?;
         let mut state = session.motion.clone();
         Ok((0..t)
             .map(|k| {
-                let parts = Decoded {
-                    upper: &up[k * 78..(k + 1) * 78],
-                    hands: &hd[k * 180..(k + 1) * 180],
-                    lower: &lo[k * 61..(k + 1) * 61],
-                    face: &face[k * 106..(k + 1) * 106],
-                    global: &g[k * 61..(k + 1) * 61],
-                };
+                let parts = Decoded::row([&face, &up, &hd, &lo, &g], k);
                 state.frame(k as u64, &parts, cfg.intensity)
             })
             .collect())

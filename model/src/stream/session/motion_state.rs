@@ -13,6 +13,26 @@ pub(super) struct Decoded<'a> {
     pub(super) global: &'a [f32],
 }
 
+impl<'a> Decoded<'a> {
+    /// Row `r` of the decoded vectors of many frames, each `[rows * width]` with the part's
+    /// VQ width ([`crate::skeleton::Part::vq_dims`]; the global motion has the lower body's).
+    pub(super) fn row(all: [&'a [f32]; 5], r: usize) -> Self {
+        use crate::skeleton::Part;
+        let [face, upper, hands, lower, global] = all;
+        let at = |v: &'a [f32], part: Part| {
+            let w = part.vq_dims();
+            &v[r * w..(r + 1) * w]
+        };
+        Decoded {
+            upper: at(upper, Part::Upper),
+            hands: at(hands, Part::Hands),
+            lower: at(lower, Part::Lower),
+            face: at(face, Part::Face),
+            global: at(global, Part::Lower),
+        }
+    }
+}
+
 /// Turns decoded parts into output frames: axis-angle assembly, translation integration,
 /// intensity and interrupt blending. Shared by the session and the offline reference.
 #[derive(Clone, Debug)]
