@@ -307,17 +307,23 @@ impl Conv1d {
         let kin = k * in_c;
         let hist = (k - 1) * in_c;
         let mut cols = Vec::with_capacity(n * t * kin);
-        let mut padded = Vec::with_capacity(hist + t * in_c);
         for (i, s) in states.iter_mut().enumerate() {
-            // The stream's last k-1 inputs, then its t new ones: output j reads the k
-            // consecutive input frames starting at j.
-            padded.clear();
-            padded.extend_from_slice(&s.buf);
-            padded.extend_from_slice(&x[i * t * in_c..(i + 1) * t * in_c]);
+            // Over the stream's last k-1 inputs followed by its t new ones, output j reads
+            // the k consecutive input frames starting at j.
+            let new = &x[i * t * in_c..(i + 1) * t * in_c];
             for j in 0..t {
-                cols.extend_from_slice(&padded[j * in_c..j * in_c + kin]);
+                let from_buf = hist.saturating_sub(j * in_c);
+                cols.extend_from_slice(&s.buf[hist - from_buf..]);
+                let start = (j * in_c).saturating_sub(hist);
+                cols.extend_from_slice(&new[start..(j + 1) * in_c]);
             }
-            s.buf.copy_from_slice(&padded[padded.len() - hist..]);
+            // Keep the last k-1 inputs.
+            if t * in_c >= hist {
+                s.buf.copy_from_slice(&new[t * in_c - hist..]);
+            } else {
+                s.buf.copy_within(t * in_c.., 0);
+                s.buf[hist - t * in_c..].copy_from_slice(new);
+            }
         }
         let mut out = Vec::with_capacity(n * t * out_c);
         for _ in 0..n * t {
