@@ -1190,3 +1190,51 @@ async fn busy_gets_a_429_json_and_a_slot_frees_when_the_client_leaves() {
     assert!(count("ok") >= 1.0, "{metrics}");
     server.shutdown().await.unwrap();
 }
+
+/// A job and live sessions on the same single worker at once (PROTOCOL §14.6: the job runs
+/// between the live rounds): each gets exactly the frames it gets alone.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_and_live_sessions_share_one_worker_exactly() {
+    let server = TestServer::start(test_config()).await;
+    let (audio, wav) = short_wav(12.0);
+    let n = audio.len() as u64;
+    let live_audio = beat2_16k(4.0);
+    let mut s = start(16_000, 1, AudioEncoding::PcmS16le);
+    s.output.format = OutputFormat::Binary;
+    let live_bytes = s.audio.encode(&live_audio);
+    let url = server.url();
+    // Two live sessions in small messages, and the job, all started together.
+    let live: Vec<_> = (0..2)
+        .map(|_| {
+            let (url, s, bytes) = (url.clone(), s.clone(), live_bytes.clone());
+            tokio::spawn(async move { stream_session(&url, &s, &bytes, 640).await })
+        })
+        .collect();
+    let job = post_raw(&server, "?format=json", "audio/wav", wav).await;
+    let (_, batch) = json_result(job).await;
+    let alone = expected_frames(
+        &mambatalk_protocol::decode_pcm(
+            &mambatalk_protocol::encode_pcm(&audio, AudioEncoding::PcmS16le),
+            AudioEncoding::PcmS16le,
+            1,
+        )
+        .unwrap(),
+        16_000,
+        SessionConfig::default(),
+    );
+    assert_eq!(batch.count() as u64, frame_count(n, 16_000));
+    let job_diff = max_diff(&batch_frames(&batch), &alone);
+    let live_alone = expected_frames(
+        &decoded_mono(&s.audio, &live_bytes),
+        16_000,
+        SessionConfig::default(),
+    );
+    for t in live {
+        let t = t.await.unwrap();
+        check_completed(&t, live_audio.len() as u64, 16_000);
+        let d = max_diff(&t.frames(), &live_alone);
+        assert!(d <= 1e-5, "live session differs by {d}");
+    }
+    assert!(job_diff <= 1e-5, "the job differs by {job_diff}");
+    server.shutdown().await.unwrap();
+}
