@@ -14,7 +14,7 @@ pub const SESSIONS_PARKED: &str = "mambatalk_sessions_parked_total";
 pub const SESSIONS_RESUMED: &str = "mambatalk_sessions_resumed_total";
 /// Counter: frames sent to clients.
 pub const FRAMES_EMITTED: &str = "mambatalk_frames_emitted_total";
-/// Histogram: wall time of one batched `advance_sessions` call, seconds.
+/// Histogram: wall time of one batched `advance_sessions` call (live sessions), seconds.
 pub const STEP_SECONDS: &str = "mambatalk_step_seconds";
 /// Histogram: sessions advanced per batched call.
 pub const STEP_BATCH: &str = "mambatalk_step_batch_sessions";

@@ -183,16 +183,13 @@ fn clips(slots: &mut Slots<'_>, until: Instant) {
             } else {
                 Ok(false)
             };
+            // (The step histograms describe the live batches; a job's time is in
+            // `mambatalk_generate_seconds`.)
             let step = fed.and_then(|fed| {
-                let call = Instant::now();
                 let out = slot
                     .session
                     .advance_frames(frames)
                     .map_err(|e| e.to_string())?;
-                if !out.is_empty() {
-                    metrics::histogram!(m::STEP_SECONDS).record(call.elapsed().as_secs_f64());
-                    metrics::histogram!(m::STEP_BATCH).record(1.0);
-                }
                 Ok((fed, out))
             });
             calls += 1;
