@@ -66,6 +66,17 @@ fn generator_window(c: &mut Criterion) {
                 &input,
                 |b, input| p.install(|| b.iter(|| black_box(g.forward(input).expect("forward")))),
             );
+            // The opt-in reduced-precision mode (bfloat16 weight products), where the CPU has it.
+            if mambatalk_model::nn::set_reduced_precision(true) {
+                group.bench_with_input(
+                    BenchmarkId::new(format!("batch{batch}"), format!("{threads}threads_bf16")),
+                    &input,
+                    |b, input| {
+                        p.install(|| b.iter(|| black_box(g.forward(input).expect("forward"))))
+                    },
+                );
+                mambatalk_model::nn::set_reduced_precision(false);
+            }
         }
     }
     group.finish();
@@ -157,6 +168,12 @@ fn official_pipeline(c: &mut Criterion) {
     group.bench_function("2threads", |b| {
         p.install(|| b.iter(|| black_box(model.infer(&input).expect("infer"))))
     });
+    if mambatalk_model::nn::set_reduced_precision(true) {
+        group.bench_function("2threads_bf16", |b| {
+            p.install(|| b.iter(|| black_box(model.infer(&input).expect("infer"))))
+        });
+        mambatalk_model::nn::set_reduced_precision(false);
+    }
     group.finish();
 }
 

@@ -7,7 +7,8 @@
 //!
 //! The fixture is `weights.*` / `input.*` / `output.*` tensors with a JSON sidecar holding
 //! the module's `config` (any seed, any dimensions). Prints the max abs difference of every
-//! output tensor and exits non-zero when one exceeds its tolerance.
+//! output tensor and exits non-zero when one exceeds its tolerance. `--bf16` runs the module
+//! in the reduced-precision mode (`nn::set_reduced_precision`) to measure its error.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -24,10 +25,17 @@ struct Args {
     /// The fixture's .safetensors file (its .json sidecar must sit beside it).
     #[arg(long)]
     fixture: PathBuf,
+    /// Run in the opt-in reduced-precision mode (bfloat16 weight products; lossy, so the
+    /// f32 tolerances are expected to fail: this measures by how much).
+    #[arg(long)]
+    bf16: bool,
 }
 
 fn main() -> anyhow::Result<ExitCode> {
     let args = Args::parse();
+    if args.bf16 && !mambatalk_model::nn::set_reduced_precision(true) {
+        anyhow::bail!("this CPU has no AVX-512 BF16: the reduced-precision mode is unavailable");
+    }
     let module: FixtureModule = args.module.parse()?;
     let fixture = Fixture::load(&args.fixture)?;
     let results = check(module, &fixture)?;

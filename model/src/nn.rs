@@ -6,7 +6,7 @@
 
 use candle_core::{CpuStorage, D, DType, Module, Result, Storage, Tensor};
 
-use crate::kernels::{HalfWeight, MatMul, matmul, matmul_weight};
+use crate::kernels::{MatMul, WeightCopies, matmul_layer, matmul_weight};
 use candle_nn::{Init, VarBuilder};
 
 mod conv;
@@ -24,7 +24,7 @@ pub struct Linear {
     bias: Option<Tensor>,
     transposed: bool,
     /// The `[in, out]` weight as f16 when that is exact (built on first use).
-    half: std::sync::Arc<std::sync::OnceLock<Option<HalfWeight>>>,
+    half: std::sync::Arc<WeightCopies>,
 }
 
 impl Linear {
@@ -127,7 +127,7 @@ impl Linear {
     }
 }
 
-pub use crate::kernels::few_row_kernel_rows;
+pub use crate::kernels::{few_row_kernel_rows, reduced_precision, set_reduced_precision};
 
 impl Module for Linear {
     /// `x [..., in]` -> `[..., out]`.

@@ -14,10 +14,95 @@ use std::sync::OnceLock;
 
 use candle_core::Result;
 
+mod bf16;
 pub(crate) mod scan;
 mod small;
 
 pub(crate) use small::HalfWeight;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// Whether products with a layer's weight run in bfloat16 ([`set_reduced_precision`]).
+static REDUCED: AtomicBool = AtomicBool::new(false);
+
+/// Turns the opt-in reduced-precision mode on or off for this process: while it is on, every
+/// product with a layer's own weight (linear layers, and the whole-sequence convolutions)
+/// rounds both operands to bfloat16 and sums in f32 on AVX-512 BF16 (about 3.5x the f32 rate
+/// per core on the reference machine). It is lossy (docs/BENCHMARKS.md measures it against
+/// the official fixtures) and off by default; the server never turns it on. Returns whether
+/// the mode is now as asked: turning it on fails (false, nothing changes) on a CPU without
+/// AVX-512 BF16.
+pub fn set_reduced_precision(on: bool) -> bool {
+    if on && !bf16::available() {
+        return false;
+    }
+    REDUCED.store(on, Ordering::Release);
+    true
+}
+
+/// Whether the reduced-precision mode is on ([`set_reduced_precision`]).
+pub fn reduced_precision() -> bool {
+    REDUCED.load(Ordering::Acquire)
+}
+
+/// Shortest sum a product needs to go through the bfloat16 kernel.
+const BF16_MIN_K: usize = 128;
+
+/// A layer's copies of its weight for the kernels, each built on first use: the f16 copy of
+/// the few-row kernel (when exact) and the packed bfloat16 copy of the reduced-precision mode.
+#[derive(Default)]
+pub(crate) struct WeightCopies {
+    half: OnceLock<Option<HalfWeight>>,
+    bf16: OnceLock<bf16::Bf16Weight>,
+}
+
+impl std::fmt::Debug for WeightCopies {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("WeightCopies")
+            .field("half", &self.half.get().map(Option::is_some))
+            .field("bf16", &self.bf16.get().is_some())
+            .finish()
+    }
+}
+
+/// Runs `g` (whose rhs is a layer's weight) in bfloat16 if the reduced-precision mode is on;
+/// false (nothing done) otherwise.
+///
+/// # Safety
+/// As [`sgemm_scaled`].
+unsafe fn try_bf16(g: &Gemm, rhs: &[f32], copies: &WeightCopies, scale: f32) -> bool {
+    // Thin products (short sums or few columns) are bound by memory, not by multiplies:
+    // rounding their activations would cost more than it saves.
+    if !reduced_precision() || g.m == 0 || g.n < 32 || g.k < BF16_MIN_K {
+        return false;
+    }
+    let (rs, cs) = (g.rhs_rs as usize, g.rhs_cs as usize);
+    let w = copies
+        .bf16
+        .get_or_init(|| bf16::Bf16Weight::pack(rhs, g.k, g.n, rs, cs));
+    if !w.fits(g.k, g.n) {
+        return false;
+    }
+    let threads = rayon::current_num_threads().max(1);
+    if threads == 1 || g.m * g.n * g.k < PARALLEL_MACS || g.m < 12 {
+        // SAFETY: forwarded; `w` is this product's rhs packed; the mode is only on when the
+        // CPU has the kernel's features.
+        unsafe { bf16::run(g, w, scale, 0..g.m) };
+        return true;
+    }
+    // Row blocks (multiples of the microkernel's 6 rows), one per thread.
+    let block = g.m.div_ceil(threads).div_ceil(6) * 6;
+    rayon::scope(|s| {
+        for start in (0..g.m).step_by(block) {
+            let end = (start + block).min(g.m);
+            s.spawn(move |_| {
+                // SAFETY: as above; the blocks' dst rows are disjoint.
+                unsafe { bf16::run(g, w, scale, start..end) }
+            });
+        }
+    });
+    true
+}
 
 #[cfg(test)]
 mod tests;
@@ -100,6 +185,19 @@ impl MatMul<'_> {
     }
 }
 
+/// [`matmul`] of a layer's own weight (any strides) in a whole-sequence pass: in bfloat16
+/// when the reduced-precision mode is on ([`set_reduced_precision`]), else exactly
+/// [`matmul`]. `copies` must belong to this weight.
+pub(crate) fn matmul_layer(mut p: MatMul<'_>, copies: &WeightCopies) -> Result<()> {
+    let g = p.checked()?;
+    // SAFETY: as in `matmul`; `p.rhs` is this layer's weight, whose copies `copies` holds.
+    if unsafe { try_bf16(&g, p.rhs, copies, 1.0) } {
+        return Ok(());
+    }
+    // SAFETY: as in `matmul`.
+    unsafe { sgemm_scaled(&g, 1.0) }
+}
+
 /// Runs the product `p` with `dst (+)= scale * lhs * rhs`; an error (before anything is
 /// written) when an operand is shorter than its extents.
 pub(crate) fn matmul(mut p: MatMul<'_>, scale: f32) -> Result<()> {
@@ -114,8 +212,13 @@ pub(crate) fn matmul(mut p: MatMul<'_>, scale: f32) -> Result<()> {
 /// copy in `half` when the product is small enough for the few-row kernel and the weight is
 /// exactly representable in f16 (the copy is built on the first such call), else as
 /// [`matmul`]. `half` must belong to this weight.
-pub(crate) fn matmul_weight(mut p: MatMul<'_>, half: &OnceLock<Option<HalfWeight>>) -> Result<()> {
+pub(crate) fn matmul_weight(mut p: MatMul<'_>, copies: &WeightCopies) -> Result<()> {
     let g = p.checked()?;
+    // SAFETY: as in `matmul`; `p.rhs` is this layer's weight, whose copies `copies` holds.
+    if unsafe { try_bf16(&g, p.rhs, copies, 1.0) } {
+        return Ok(());
+    }
+    let half = &copies.half;
     let max = small::max_rows();
     if max > 0 && g.m <= BLOCKED_ROWS * max && p.rhs_cs == 1 && p.rhs_rs == p.n {
         let w = &p.rhs[..p.k * p.n];

@@ -220,7 +220,7 @@ fn tall_weight_products_run_in_blocks_row_for_row() {
     let max = small::max_rows();
     for m in [max + 1, 2 * max + 7, 4 * max] {
         let lhs = values(m * k, 8);
-        let half = std::sync::OnceLock::new();
+        let half = super::WeightCopies::default();
         let mut all = vec![0f32; m * n];
         fn product<'a>(
             lhs: &'a [f32],
@@ -260,6 +260,78 @@ fn tall_weight_products_run_in_blocks_row_for_row() {
                 .zip(&reference[r * n..(r + 1) * n])
             {
                 assert!((a - b).abs() < 1e-4, "row {r} of {m}: {a} vs {b}");
+            }
+        }
+    }
+}
+
+/// The bfloat16 kernel of the reduced-precision mode against the f64 reference, within
+/// bfloat16 rounding of both operands, for shapes with every remainder (rows past a
+/// multiple of 6, columns past a multiple of 32, an odd `k`), strided and transposed
+/// weights, `accumulate` and `scale`. (The mode itself is process-wide and is not switched
+/// on here, so the other tests of this binary are unaffected.)
+#[test]
+fn bf16_products_match_the_reference_within_rounding() {
+    if !super::bf16::available() {
+        return;
+    }
+    for &(m, n, k) in &[(1, 32, 128), (7, 45, 129), (13, 64, 256), (64, 100, 300)] {
+        let lhs = values(m * k, 2);
+        let init = values(m * n, 6);
+        for transposed in [false, true] {
+            // rhs element (kk, j) at rhs[kk * rs + j * cs].
+            let (rs, cs) = if transposed { (1, k) } else { (n, 1) };
+            let rhs = values(k * n, 7);
+            let w = super::bf16::Bf16Weight::pack(&rhs, k, n, rs, cs);
+            for accumulate in [false, true] {
+                let mut dst = init.clone();
+                let g = Gemm {
+                    m,
+                    n,
+                    k,
+                    dst: dst.as_mut_ptr(),
+                    dst_rs: n,
+                    lhs: lhs.as_ptr(),
+                    lhs_rs: k,
+                    rhs: rhs.as_ptr(),
+                    rhs_rs: rs as isize,
+                    rhs_cs: cs as isize,
+                    accumulate,
+                };
+                // SAFETY: lhs is m x k, dst m x n, rhs k x n with the strides given; the CPU
+                // has the kernel (checked above); `w` is rhs packed.
+                unsafe { super::bf16::run(&g, &w, 0.5, 0..m) };
+                let mut reference = init.clone();
+                let dense: Vec<f32> = (0..k * n)
+                    .map(|i| rhs[(i / n) * rs + (i % n) * cs])
+                    .collect();
+                naive(
+                    m,
+                    n,
+                    k,
+                    &lhs,
+                    k,
+                    &dense,
+                    n,
+                    &mut reference,
+                    n,
+                    accumulate,
+                    0.5,
+                );
+                for (i, (a, b)) in dst.iter().zip(&reference).enumerate() {
+                    // Each operand loses at most 2^-9 relatively: |error| <= 2^-8 * sum |x w|.
+                    let (r, c) = (i / n, i % n);
+                    let bound: f64 = (0..k)
+                        .map(|kk| (lhs[r * k + kk] as f64 * dense[kk * n + c] as f64).abs())
+                        .sum::<f64>()
+                        * 0.5
+                        / 256.0
+                        + 1e-5;
+                    assert!(
+                        ((a - b) as f64).abs() <= bound,
+                        "{m}x{n}x{k} t={transposed} acc={accumulate} [{r},{c}]: {a} vs {b}"
+                    );
+                }
             }
         }
     }

@@ -22,7 +22,7 @@ pub struct Conv1d {
     /// `[k * in, out]`: row `j * in + i`, column `o` holds `weight[o, i, j]` (built on first use).
     packed: std::sync::Arc<std::sync::OnceLock<(Vec<f32>, Vec<f32>)>>,
     /// The packed weight as f16 when that is exact (built on the first streaming step).
-    half: std::sync::Arc<std::sync::OnceLock<Option<HalfWeight>>>,
+    half: std::sync::Arc<WeightCopies>,
 }
 
 impl Conv1d {
@@ -244,7 +244,7 @@ impl Conv1d {
         if t_out > 0 {
             // The lhs view reads rows r*s*in_c .. r*s*in_c + k*in_c of `src` (overlapping
             // windows of the padded input, an im2col without the copy).
-            matmul(
+            matmul_layer(
                 MatMul {
                     m: t_out,
                     n: out_c,
@@ -258,7 +258,7 @@ impl Conv1d {
                     rhs_cs: 1,
                     accumulate: true,
                 },
-                1.0,
+                &self.half,
             )?;
         }
         Ok((dst, t_out))
