@@ -55,6 +55,15 @@ impl Command {
     }
 }
 
+impl Args {
+    /// The data-parallel shards per step: `--workers`, else the cores available; at least
+    /// one, at most the batch size.
+    pub fn workers(&self) -> usize {
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        self.workers.unwrap_or(cores).clamp(1, self.batch.max(1))
+    }
+}
+
 /// Which stages to run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum StageArg {
@@ -180,6 +189,13 @@ pub struct Args {
     /// Worker threads (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Data-parallel training: each step's batch is split into this many shards of windows,
+    /// each computed on its own thread, and their gradients summed (the full batch's
+    /// gradient up to float summation order). Default: the cores available, at most the
+    /// batch size. With more than one worker the binary runs candle single-threaded in each
+    /// (`CANDLE_NUM_THREADS=1`, `RAYON_NUM_THREADS=1`, unless set).
+    #[arg(long)]
+    pub workers: Option<usize>,
     /// No progress bars.
     #[arg(long)]
     pub quiet: bool,

@@ -10,6 +10,9 @@ use mambatalk_train::{Cli, Command};
 fn main() -> anyhow::Result<()> {
     let command = Cli::parse().command;
     if let Some(args) = command.training() {
+        if args.workers() > 1 {
+            single_threaded_candle();
+        }
         println!("{}", mambatalk_train::run(&args)?);
         return Ok(());
     }
@@ -31,4 +34,17 @@ fn main() -> anyhow::Result<()> {
         Command::Stage1(_) | Command::Stage2(_) | Command::All(_) => {}
     }
     Ok(())
+}
+
+/// Data-parallel workers each run candle on one thread: unless the environment says
+/// otherwise, `CANDLE_NUM_THREADS` and `RAYON_NUM_THREADS` (candle's element-wise pool and
+/// its matrix products read them) are set to 1 before candle starts a pool.
+fn single_threaded_candle() {
+    for key in ["CANDLE_NUM_THREADS", "RAYON_NUM_THREADS"] {
+        if std::env::var_os(key).is_none() {
+            // SAFETY: called at the start of `main`, before this process starts any thread,
+            // so nothing reads or writes the environment concurrently.
+            unsafe { std::env::set_var(key, "1") };
+        }
+    }
 }

@@ -58,6 +58,7 @@ pub fn run(args: &Args) -> Result<Summary> {
         stride,
         pad: feature_pad(&varmap)?,
         lookahead,
+        workers: args.workers(),
         log: &log,
     };
     let stages: &[u8] = match args.stage {

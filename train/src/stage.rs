@@ -13,8 +13,10 @@ use mambatalk_model::skeleton::Part;
 use mambatalk_model::train::batch::{Batch, Rng, WindowRef, mask_ratio};
 use mambatalk_model::train::losses::{CodebookUsage, LossTerms};
 use mambatalk_model::train::optim::{Adam, AdamConfig, clip_grad_norm};
+use mambatalk_model::train::parallel::sharded_step;
 use mambatalk_model::train::{
     Stage1Options, Stage2Options, part_targets, revive_codes, stage1_loss, stage2_loss,
+    stage2_loss_masked, stage2_mask,
 };
 
 use crate::args::Args;
@@ -35,6 +37,8 @@ pub(crate) struct Ctx<'a> {
     pub(crate) stride: usize,
     pub(crate) pad: Vec<f32>,
     pub(crate) lookahead: usize,
+    /// Data-parallel shards per training step (`--workers`).
+    pub(crate) workers: usize,
     pub(crate) log: &'a dyn Fn(String),
 }
 
@@ -327,13 +331,36 @@ fn train_step(
         batch.audio = augment_audio(&batch.audio, args, ctx.cfg, step)?;
     }
     let mut rng = Rng::derive(args.seed, &[stage as u64, RNG_MASK, step as u64]);
-    let terms = step_loss(ctx, nets, stage, &batch, epoch, &mut rng, None)?;
-    let loss = terms.total()?;
-    let loss_value = loss.to_scalar::<f32>()?;
+    let opts2 = stage2_options(ctx, epoch);
+    // The masked pass's mask is drawn for the whole batch (as unsharded), then cut per shard.
+    let mask = if stage == 2 {
+        stage2_mask(batch.len(), batch.frames(), &opts2, &mut rng, ctx.dev)?
+    } else {
+        None
+    };
+    let out = sharded_step(&batch, ctx.workers, vars, |shard, range| {
+        if stage == 1 {
+            return Ok(stage1_loss(&nets.vq, shard, &Stage1Options::default())?.terms);
+        }
+        let targets = part_targets(&nets.vq, shard)?;
+        let mask = match &mask {
+            Some(m) if range.len() == m.dim(0)? => Some(m.clone()),
+            Some(m) => Some(m.narrow(0, range.start, range.len())?.contiguous()?),
+            None => None,
+        };
+        stage2_loss_masked(
+            nets.model.generator(),
+            &targets,
+            shard,
+            &opts2,
+            mask.as_ref(),
+        )
+    })?;
+    let loss_value = out.loss;
     if !loss_value.is_finite() {
         bail!("stage {stage} step {step}: the loss is {loss_value}");
     }
-    let mut grads = loss.backward()?;
+    let mut grads = out.grads;
     let clip = if stage == 2 { args.clip } else { 0.0 };
     let grad_norm = clip_grad_norm(
         &mut grads,
@@ -341,8 +368,8 @@ fn train_step(
         if clip > 0.0 { clip } else { f64::INFINITY },
     )?;
     adam.step(&grads)?;
-    let terms_json = terms
-        .values()?
+    let terms_json = out
+        .terms
         .into_iter()
         .map(|(k, v)| (k, serde_json::json!(v)))
         .collect();

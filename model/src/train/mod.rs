@@ -9,6 +9,7 @@
 //!   stage-2 latent MSE + code NLL, the geodesic rotation distance, codebook usage.
 //! * [`optim`]: Adam with saveable moments and global gradient-norm clipping.
 //! * [`init`]: the reference's initialisation, drawn from a seed.
+//! * [`parallel`]: data-parallel steps (batch shards on threads, gradients summed).
 //!
 //! Stage 1 trains the five networks `face.`, `upper.`, `hands.`, `lower.`, `global.`
 //! ([`stage1_loss`]); stage 2 trains `generator.` against codes and latents of the frozen
@@ -21,6 +22,7 @@ pub mod batch;
 pub mod init;
 pub mod losses;
 pub mod optim;
+pub mod parallel;
 
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
@@ -206,6 +208,41 @@ pub fn stage2_loss(
     opts: &Stage2Options,
     rng: &mut Rng,
 ) -> Result<LossTerms> {
+    let mask = stage2_mask(
+        batch.len(),
+        batch.frames(),
+        opts,
+        rng,
+        batch.motion.device(),
+    )?;
+    stage2_loss_masked(generator, targets, batch, opts, mask.as_ref())
+}
+
+/// The masked pass's mask of a `[b, t]` batch drawn from `rng` as [`stage2_loss`] draws it
+/// (`None`, drawing nothing, when the options have no masked pass).
+pub fn stage2_mask(
+    b: usize,
+    t: usize,
+    opts: &Stage2Options,
+    rng: &mut Rng,
+    dev: &candle_core::Device,
+) -> Result<Option<Tensor>> {
+    if opts.masked_passes > 0.0 {
+        Ok(Some(batch::random_mask(b, t, opts.mask_ratio, rng, dev)?))
+    } else {
+        Ok(None)
+    }
+}
+
+/// [`stage2_loss`] with the masked pass's mask given (`[b, t, 337]`, e.g. a shard's rows of
+/// [`stage2_mask`] of the whole batch; required when `opts.masked_passes > 0`).
+pub fn stage2_loss_masked(
+    generator: &Generator,
+    targets: &[PartTargets; 4],
+    batch: &Batch,
+    opts: &Stage2Options,
+    mask: Option<&Tensor>,
+) -> Result<LossTerms> {
     let (b, t) = (batch.len(), batch.frames());
     let dev = batch.motion.device();
     let pre = generator.config().pre_frames;
@@ -223,8 +260,10 @@ pub fn stage2_loss(
         losses::generator_pass(&seeded, targets, opts.latent_weight, opts.seeded_cls)?,
     );
     if opts.masked_passes > 0.0 {
-        let mask = batch::random_mask(b, t, opts.mask_ratio, rng, dev)?;
-        let masked = generator.forward_speech(&speech, &batch.speakers, &batch.motion, &mask)?;
+        let Some(mask) = mask else {
+            candle_core::bail!("a stage-2 masked pass without its mask");
+        };
+        let masked = generator.forward_speech(&speech, &batch.speakers, &batch.motion, mask)?;
         terms.extend_scaled(
             "masked",
             opts.masked_passes,

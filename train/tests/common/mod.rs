@@ -21,6 +21,11 @@ pub(crate) fn temp_dir(name: &str) -> PathBuf {
 }
 
 fn link(from: &Path, to: &Path) {
+    // A second dataset under the same root: `to` may already be a link to `from`, and
+    // copying over it would truncate the sample itself.
+    if std::fs::symlink_metadata(to).is_ok() {
+        return;
+    }
     #[cfg(unix)]
     if std::os::unix::fs::symlink(from, to).is_ok() {
         return;
