@@ -186,7 +186,7 @@ pub struct Args {
     /// for choosing a checkpoint on the validation span.
     #[arg(long)]
     pub save_every: Option<usize>,
-    /// Worker threads (default: all cores).
+    /// Threads of rayon's pool (default: --workers when more than one).
     #[arg(long)]
     pub threads: Option<usize>,
     /// Data-parallel training: each step's batch is split into this many shards of windows,

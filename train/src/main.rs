@@ -13,6 +13,7 @@ fn main() -> anyhow::Result<()> {
         if args.workers() > 1 {
             single_threaded_candle();
         }
+        keep_freed_memory();
         println!("{}", mambatalk_train::run(&args)?);
         return Ok(());
     }
@@ -46,5 +47,20 @@ fn single_threaded_candle() {
             // so nothing reads or writes the environment concurrently.
             unsafe { std::env::set_var(key, "1") };
         }
+    }
+}
+
+/// A training step allocates and frees the same few hundred megabytes of tensors every time.
+/// glibc hands blocks over 128 kB back to the kernel on every free (mmap / munmap, then a page
+/// fault per 4 kB on the next use, ~15 % of a step); these settings keep freed memory in the
+/// process for reuse instead.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: `mallopt` only changes allocator parameters; it is called before any other
+    // thread exists, and the values are in the documented ranges (mmap threshold at most
+    // 32 MiB on 64-bit, trim threshold any size).
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
     }
 }

@@ -17,7 +17,10 @@ use crate::summary::Summary;
 
 /// Runs the stages `args` asks for. Logs go to stderr; the summary is returned.
 pub fn run(args: &Args) -> Result<Summary> {
-    if let Some(n) = args.threads {
+    if let Some(n) = args
+        .threads
+        .or((args.workers() > 1).then(|| args.workers()))
+    {
         // Fails when a pool exists already (several runs in one process): keep that one.
         let _ = rayon::ThreadPoolBuilder::new()
             .num_threads(n.max(1))

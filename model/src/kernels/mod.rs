@@ -8,13 +8,15 @@
 //!
 //! Below it: gemm's kernels, split into one single-threaded block per rayon thread, and
 //! [`small`], the few-row kernels of the batched streaming steps. [`scan`] holds the Mamba
-//! mixer's depthwise conv and selective scan.
+//! mixer's depthwise conv and selective scan, [`scan_diff`] the scan of its training formulation
+//! as one differentiable op.
 
 use std::sync::OnceLock;
 
 use candle_core::Result;
 
 pub(crate) mod scan;
+pub(crate) mod scan_diff;
 mod small;
 
 pub(crate) use small::HalfWeight;

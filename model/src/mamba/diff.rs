@@ -33,17 +33,25 @@ impl MambaMixer {
             .flat_map(|s| tiled_to_standard(s, di, n))
             .collect();
         let mut s = Tensor::from_vec(s0, (b, di, n), dev)?.to_dtype(x.dtype())?;
-        let mut ys = Vec::with_capacity(t);
-        for ti in 0..t {
-            let dl = delta.narrow(1, ti, 1)?.reshape((b, di, 1))?;
-            let ut = u.narrow(1, ti, 1)?.reshape((b, di, 1))?;
-            let bt = bm.narrow(1, ti, 1)?.reshape((b, 1, n))?;
-            let ct = cm.narrow(1, ti, 1)?.reshape((b, 1, n))?;
-            let da = dl.broadcast_mul(&a.unsqueeze(0)?)?.exp()?;
-            s = ((da * &s)? + (dl * ut)?.broadcast_mul(&bt)?)?;
-            ys.push(s.broadcast_mul(&ct)?.sum(2)?); // [b, di]
-        }
-        let y = Tensor::stack(&ys, 1)?; // [b, t, di]
+        let y = if x.dtype() == candle_core::DType::F32 {
+            // The same scan as one op with its own backward (kernels::scan_diff).
+            let (y, s_end) =
+                crate::kernels::scan_diff::selective_scan(&delta, &u, &bm, &cm, &a, &s)?;
+            s = s_end;
+            y
+        } else {
+            let mut ys = Vec::with_capacity(t);
+            for ti in 0..t {
+                let dl = delta.narrow(1, ti, 1)?.reshape((b, di, 1))?;
+                let ut = u.narrow(1, ti, 1)?.reshape((b, di, 1))?;
+                let bt = bm.narrow(1, ti, 1)?.reshape((b, 1, n))?;
+                let ct = cm.narrow(1, ti, 1)?.reshape((b, 1, n))?;
+                let da = dl.broadcast_mul(&a.unsqueeze(0)?)?.exp()?;
+                s = ((da * &s)? + (dl * ut)?.broadcast_mul(&bt)?)?;
+                ys.push(s.broadcast_mul(&ct)?.sum(2)?); // [b, di]
+            }
+            Tensor::stack(&ys, 1)? // [b, t, di]
+        };
         let y = (y + u.broadcast_mul(&d_skip.reshape((1, 1, di))?)?)?;
         let y = (y * candle_nn::ops::silu(&z)?)?;
         // Carry the states on (as values).

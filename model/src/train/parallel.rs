@@ -15,6 +15,7 @@ use std::ops::Range;
 
 use candle_core::backprop::GradStore;
 use candle_core::{Result, Tensor, Var};
+use rayon::prelude::*;
 
 use super::batch::Batch;
 use super::losses::LossTerms;
@@ -124,26 +125,13 @@ where
 {
     let total = batch.len();
     let ranges = shard_ranges(total, workers);
-    let outs: Vec<Result<ShardOut>> = if ranges.len() == 1 {
-        vec![run_shard(batch, 0..total, total, &loss_fn)]
-    } else {
-        std::thread::scope(|s| {
-            let handles: Vec<_> = ranges[1..]
-                .iter()
-                .map(|r| {
-                    let (r, f) = (r.clone(), &loss_fn);
-                    s.spawn(move || run_shard(batch, r, total, f))
-                })
-                .collect();
-            let mut outs = vec![run_shard(batch, ranges[0].clone(), total, &loss_fn)];
-            for h in handles {
-                outs.push(h.join().unwrap_or_else(|_| {
-                    Err(candle_core::Error::Msg("a training worker panicked".into()))
-                }));
-            }
-            outs
-        })
-    };
+    // The shards are tasks of rayon's global pool (the binary sizes it to the workers): a
+    // worker's own `rayon::join`s (the generator's independent branches) then run on it or are
+    // stolen by an idle worker, never queued behind the other worker's.
+    let outs: Vec<Result<ShardOut>> = ranges
+        .into_par_iter()
+        .map(|r| run_shard(batch, r, total, &loss_fn))
+        .collect();
     let outs = outs.into_iter().collect::<Result<Vec<_>>>()?;
     combine(outs, vars, workers)
 }
@@ -178,32 +166,19 @@ fn combine(mut outs: Vec<ShardOut>, vars: &[Var], workers: usize) -> Result<Shar
         Ok(acc)
     };
     let chunk = vars.len().div_ceil(workers.max(1)).max(1);
-    let sums: Vec<Result<Vec<(usize, Tensor)>>> = std::thread::scope(|s| {
-        let handles: Vec<_> = vars
-            .chunks(chunk)
-            .enumerate()
-            .map(|(c, vs)| {
-                let sum_one = &sum_one;
-                s.spawn(move || {
-                    let mut out = Vec::with_capacity(vs.len());
-                    for (i, v) in vs.iter().enumerate() {
-                        if let Some(g) = sum_one(v)? {
-                            out.push((c * chunk + i, g));
-                        }
-                    }
-                    Ok(out)
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| {
-                h.join().unwrap_or_else(|_| {
-                    Err(candle_core::Error::Msg("a gradient worker panicked".into()))
-                })
-            })
-            .collect()
-    });
+    let sums: Vec<Result<Vec<(usize, Tensor)>>> = vars
+        .par_chunks(chunk)
+        .enumerate()
+        .map(|(c, vs)| {
+            let mut out = Vec::with_capacity(vs.len());
+            for (i, v) in vs.iter().enumerate() {
+                if let Some(g) = sum_one(v)? {
+                    out.push((c * chunk + i, g));
+                }
+            }
+            Ok(out)
+        })
+        .collect();
     let mut grads = GradStore::default();
     for part in sums {
         for (i, g) in part? {
