@@ -149,7 +149,7 @@ impl Module for Linear {
             };
             let y = x2.matmul(&w_t)?;
             match &self.bias {
-                Some(b) => y.broadcast_add(b)?,
+                Some(b) => crate::kernels::diff_ops::add_bias(&y, b)?,
                 None => y,
             }
         } else {
@@ -185,7 +185,7 @@ impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let x = x.contiguous()?;
         if x.track_op() || self.weight.track_op() {
-            candle_nn::ops::layer_norm_slow(&x, &self.weight, &self.bias, self.eps as f32)
+            crate::kernels::diff_ops::layer_norm_diff(&x, &self.weight, &self.bias, self.eps as f32)
         } else {
             candle_nn::ops::layer_norm(&x, &self.weight, &self.bias, self.eps as f32)
         }

@@ -19,6 +19,8 @@ use std::sync::{Arc, Mutex};
 
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 
+use super::scan::fast_exp;
+
 /// Sizes of one scan.
 #[derive(Clone, Copy, Debug)]
 struct Dims {
@@ -50,6 +52,7 @@ fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]>
 
 /// Runs the scan of window `bi` from its entry state; `visit(ti, s_prev, s)` sees the states
 /// before and after frame `ti` (`s_prev` is `s` of the previous frame).
+#[inline(always)]
 fn scan_window(
     d: Dims,
     bi: usize,
@@ -70,42 +73,69 @@ fn scan_window(
             let s = &mut state[c * n..(c + 1) * n];
             let ac = &a[c * n..(c + 1) * n];
             for ((s, &av), &bv) in s.iter_mut().zip(ac).zip(bm) {
-                *s = (delta * av).exp() * *s + du_c * bv;
+                *s = fast_exp(delta * av) * *s + du_c * bv;
             }
         }
         visit(ti, state);
     }
 }
 
-impl CustomOp3 for SelectiveScan {
-    fn name(&self) -> &'static str {
-        "selective-scan"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let d = self.dims;
-        let Dims { b, t, di, n } = d;
-        let (du, bc, a) = (
-            f32_slice(s1, l1, "δ|u")?,
-            f32_slice(s2, l2, "B|C")?,
-            f32_slice(s3, l3, "A")?,
-        );
-        if du.len() != b * t * 2 * di || bc.len() != b * t * 2 * n || a.len() != di * n {
-            candle_core::bail!("selective scan: operand sizes do not match {d:?}");
+/// Runs `f(args)` compiled for AVX-512 or AVX2 + FMA when the CPU has them (the loops over
+/// the `d_state` lanes vectorise), else as plain code.
+macro_rules! dispatch {
+    ($f:ident($($arg:expr),*)) => {{
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU supports the features the function was compiled for.
+                unsafe { $f::avx512($($arg),*) }
+            } else if std::arch::is_x86_feature_detected!("avx2")
+                && std::arch::is_x86_feature_detected!("fma")
+            {
+                // SAFETY: as above.
+                unsafe { $f::avx2($($arg),*) }
+            } else {
+                $f::plain($($arg),*)
+            }
         }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            $f::plain($($arg),*)
+        }
+    }};
+}
+
+/// One function body compiled three ways (see [`dispatch`]).
+macro_rules! multiversion {
+    ($name:ident($($p:ident: $t:ty),*) -> $ret:ty $body:block) => {
+        mod $name {
+            use super::*;
+            #[inline(always)]
+            fn body($($p: $t),*) -> $ret $body
+            pub(super) fn plain($($p: $t),*) -> $ret {
+                body($($p),*)
+            }
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx512f")]
+            pub(super) fn avx512($($p: $t),*) -> $ret {
+                body($($p),*)
+            }
+            #[cfg(target_arch = "x86_64")]
+            #[target_feature(enable = "avx2,fma")]
+            pub(super) fn avx2($($p: $t),*) -> $ret {
+                body($($p),*)
+            }
+        }
+    };
+}
+
+multiversion!(forward(d: Dims, s0: &[f32], du: &[f32], bc: &[f32], a: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    let Dims { b, t, di, n } = d;
         let mut y = vec![0f32; b * t * di];
         let mut s_end = vec![0f32; b * di * n];
         for bi in 0..b {
             let state = &mut s_end[bi * di * n..(bi + 1) * di * n];
-            state.copy_from_slice(&self.s0[bi * di * n..(bi + 1) * di * n]);
+            state.copy_from_slice(&s0[bi * di * n..(bi + 1) * di * n]);
             let y_b = &mut y[bi * t * di..(bi + 1) * t * di];
             scan_window(d, bi, du, bc, a, state, |ti, s| {
                 let cm = &bc[(bi * t + ti) * 2 * n + n..(bi * t + ti + 1) * 2 * n];
@@ -118,26 +148,14 @@ impl CustomOp3 for SelectiveScan {
                 }
             });
         }
-        if let Ok(mut slot) = self.s_end.lock() {
-            *slot = s_end;
-        }
-        Ok((CpuStorage::F32(y), Shape::from((b, t, di))))
-    }
+    (y, s_end)
+});
 
-    fn bwd(
-        &self,
-        du: &Tensor,
-        bc: &Tensor,
-        a: &Tensor,
-        _res: &Tensor,
-        grad_res: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let d = self.dims;
-        let Dims { b, t, di, n } = d;
-        let flat = |x: &Tensor| -> Result<Vec<f32>> {
-            x.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
-        };
-        let (du_v, bc_v, a_v, gy) = (flat(du)?, flat(bc)?, flat(a)?, flat(grad_res)?);
+/// `(∂δ|u, ∂B|C, ∂A)` from `gy [b, t, di]`.
+type Grads = (Vec<f32>, Vec<f32>, Vec<f32>);
+
+multiversion!(backward(d: Dims, s0: &[f32], du_v: &[f32], bc_v: &[f32], a_v: &[f32], gy: &[f32]) -> Grads {
+    let Dims { b, t, di, n } = d;
         let mut g_du = vec![0f32; b * t * 2 * di];
         let mut g_bc = vec![0f32; b * t * 2 * n];
         let mut g_a = vec![0f32; di * n];
@@ -146,9 +164,9 @@ impl CustomOp3 for SelectiveScan {
         let mut gs = vec![0f32; di * n];
         let (mut gb_acc, mut gc_acc) = (vec![0f32; n], vec![0f32; n]);
         for bi in 0..b {
-            states[..di * n].copy_from_slice(&self.s0[bi * di * n..(bi + 1) * di * n]);
+            states[..di * n].copy_from_slice(&s0[bi * di * n..(bi + 1) * di * n]);
             let mut state = states[..di * n].to_vec();
-            scan_window(d, bi, &du_v, &bc_v, &a_v, &mut state, |ti, s| {
+            scan_window(d, bi, du_v, bc_v, a_v, &mut state, |ti, s| {
                 states[(ti + 1) * di * n..(ti + 2) * di * n].copy_from_slice(s);
             });
             gs.fill(0.0);
@@ -174,7 +192,7 @@ impl CustomOp3 for SelectiveScan {
                     for k in 0..n {
                         let g = gs_c[k] + gyv * cm[k];
                         gc_acc[k] += gyv * sn[k];
-                        let da = (delta * ac[k]).exp();
+                        let da = fast_exp(delta * ac[k]);
                         let g_da = g * sp[k] * da;
                         g_delta += g_da * ac[k] + g * uu * bm[k];
                         ga_c[k] += g_da * delta;
@@ -190,6 +208,55 @@ impl CustomOp3 for SelectiveScan {
                 gbc_row[n..].copy_from_slice(&gc_acc);
             }
         }
+    (g_du, g_bc, g_a)
+});
+
+impl CustomOp3 for SelectiveScan {
+    fn name(&self) -> &'static str {
+        "selective-scan"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let d = self.dims;
+        let Dims { b, t, di, n } = d;
+        let (du, bc, a) = (
+            f32_slice(s1, l1, "δ|u")?,
+            f32_slice(s2, l2, "B|C")?,
+            f32_slice(s3, l3, "A")?,
+        );
+        if du.len() != b * t * 2 * di || bc.len() != b * t * 2 * n || a.len() != di * n {
+            candle_core::bail!("selective scan: operand sizes do not match {d:?}");
+        }
+        let (y, s_end) = dispatch!(forward(d, &self.s0, du, bc, a));
+        if let Ok(mut slot) = self.s_end.lock() {
+            *slot = s_end;
+        }
+        Ok((CpuStorage::F32(y), Shape::from((b, t, di))))
+    }
+
+    fn bwd(
+        &self,
+        du: &Tensor,
+        bc: &Tensor,
+        a: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = self.dims;
+        let Dims { b, t, di, n } = d;
+        let flat = |x: &Tensor| -> Result<Vec<f32>> {
+            x.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
+        };
+        let (du_v, bc_v, a_v, gy) = (flat(du)?, flat(bc)?, flat(a)?, flat(grad_res)?);
+        let (g_du, g_bc, g_a) = dispatch!(backward(d, &self.s0, &du_v, &bc_v, &a_v, &gy));
         let dev = du.device();
         Ok((
             Some(Tensor::from_vec(g_du, (b, t, 2 * di), dev)?.to_dtype(du.dtype())?),

@@ -1,0 +1,256 @@
+//! Differentiable ops of the training formulations whose candle-op versions are slow to
+//! differentiate: the bias of a linear layer and LayerNorm.
+//!
+//! Both broadcast a `[dim]` parameter over every row; candle's backward of a broadcast sums the
+//! gradient over the leading dimensions with its generic reduction, which walks the tensor
+//! element by element with a division per element (its fast path only covers reductions over
+//! the last dimensions). Here the parameter gradients are row sums accumulated row by row, and
+//! LayerNorm's whole forward and backward are one pass each.
+
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
+
+fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(v) = s else {
+        candle_core::bail!("{op}: f32 only");
+    };
+    let Some((a, b)) = l.contiguous_offsets() else {
+        candle_core::bail!("{op}: contiguous operands only");
+    };
+    Ok(&v[a..b])
+}
+
+fn values(x: &Tensor) -> Result<Vec<f32>> {
+    x.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
+}
+
+/// `Σ_rows x[row, :]` of a `[rows, n]` buffer.
+fn column_sums(x: &[f32], n: usize) -> Vec<f32> {
+    let mut acc = vec![0f32; n];
+    for row in x.chunks_exact(n) {
+        for (a, v) in acc.iter_mut().zip(row) {
+            *a += v;
+        }
+    }
+    acc
+}
+
+/// `y [rows, n] + bias [n]`.
+struct AddBias;
+
+impl CustomOp2 for AddBias {
+    fn name(&self) -> &'static str {
+        "add-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (y, b) = (
+            f32_slice(s1, l1, "add-bias")?,
+            f32_slice(s2, l2, "add-bias")?,
+        );
+        let n = b.len();
+        if n == 0 || y.len() % n != 0 {
+            candle_core::bail!("add-bias: {} values for a bias of {n}", y.len());
+        }
+        let mut out = y.to_vec();
+        for row in out.chunks_exact_mut(n) {
+            for (o, v) in row.iter_mut().zip(b) {
+                *o += v;
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _y: &Tensor,
+        bias: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let n = bias.elem_count();
+        let gb = column_sums(&values(grad)?, n);
+        Ok((
+            Some(grad.clone()),
+            Some(Tensor::from_vec(gb, bias.shape(), bias.device())?.to_dtype(bias.dtype())?),
+        ))
+    }
+}
+
+/// `y [rows, n] + bias [n]` (bias broadcast over the rows), differentiable in both, with the
+/// bias gradient summed row by row. Other devices and dtypes use candle's `broadcast_add`.
+pub(crate) fn add_bias(y: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    if !y.device().is_cpu() || y.dtype() != DType::F32 || bias.dtype() != DType::F32 {
+        return y.broadcast_add(bias);
+    }
+    y.contiguous()?.apply_op2(&bias.contiguous()?, AddBias)
+}
+
+/// LayerNorm over the last dimension: `(x - mean) / sqrt(var + eps) * w + b` per row.
+struct LayerNormOp {
+    eps: f32,
+}
+
+/// Per row: `(mean, 1 / sqrt(var + eps))`, the statistics in f32 as candle's
+/// `layer_norm_slow` computes them (mean of the row, then mean of the centred squares).
+fn row_stats(row: &[f32], eps: f32) -> (f32, f32) {
+    let n = row.len() as f32;
+    let mean = row.iter().sum::<f32>() / n;
+    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+impl CustomOp3 for LayerNormOp {
+    fn name(&self) -> &'static str {
+        "layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, "layer-norm")?;
+        let w = f32_slice(s2, l2, "layer-norm")?;
+        let b = f32_slice(s3, l3, "layer-norm")?;
+        let n = w.len();
+        if n == 0 || b.len() != n || x.len() % n != 0 {
+            candle_core::bail!("layer-norm: {} values for rows of {n}", x.len());
+        }
+        let mut out = vec![0f32; x.len()];
+        for (row, o) in x.chunks_exact(n).zip(out.chunks_exact_mut(n)) {
+            let (mean, rstd) = row_stats(row, self.eps);
+            for (((o, &v), &wv), &bv) in o.iter_mut().zip(row).zip(w).zip(b) {
+                *o = (v - mean) * rstd * wv + bv;
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (xv, wv, gy) = (values(x)?, values(w)?, values(grad)?);
+        let n = wv.len();
+        let mut gx = vec![0f32; xv.len()];
+        let (mut gw, mut gb) = (vec![0f32; n], vec![0f32; n]);
+        let mut xhat = vec![0f32; n];
+        for ((row, g), gxr) in xv
+            .chunks_exact(n)
+            .zip(gy.chunks_exact(n))
+            .zip(gx.chunks_exact_mut(n))
+        {
+            let (mean, rstd) = row_stats(row, self.eps);
+            let (mut sum_g, mut sum_gx) = (0f32, 0f32);
+            for k in 0..n {
+                let xh = (row[k] - mean) * rstd;
+                xhat[k] = xh;
+                gw[k] += g[k] * xh;
+                gb[k] += g[k];
+                let gh = g[k] * wv[k];
+                sum_g += gh;
+                sum_gx += gh * xh;
+            }
+            let (mg, mgx) = (sum_g / n as f32, sum_gx / n as f32);
+            for k in 0..n {
+                gxr[k] = rstd * (g[k] * wv[k] - mg - xhat[k] * mgx);
+            }
+        }
+        let dev = x.device();
+        Ok((
+            Some(Tensor::from_vec(gx, x.shape(), dev)?.to_dtype(x.dtype())?),
+            Some(Tensor::from_vec(gw, w.shape(), dev)?.to_dtype(w.dtype())?),
+            Some(Tensor::from_vec(gb, b.shape(), dev)?.to_dtype(b.dtype())?),
+        ))
+    }
+}
+
+/// Differentiable LayerNorm over the last dimension (`candle_nn::ops::layer_norm_slow`'s
+/// maths, one pass forward and backward). Other devices and dtypes use `layer_norm_slow`.
+pub(crate) fn layer_norm_diff(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> Result<Tensor> {
+    let f32s = [x, w, b].iter().all(|t| t.dtype() == DType::F32);
+    if !x.device().is_cpu() || !f32s {
+        return candle_nn::ops::layer_norm_slow(x, w, b, eps);
+    }
+    x.contiguous()?
+        .apply_op3(&w.contiguous()?, &b.contiguous()?, LayerNormOp { eps })
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use candle_core::{Device, Var};
+
+    use super::*;
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    }
+
+    fn var(shape: &[usize]) -> Var {
+        Var::from_tensor(&Tensor::randn(0f32, 1.0, shape, &Device::Cpu).unwrap()).unwrap()
+    }
+
+    /// Values and gradients equal candle's `broadcast_add` and `layer_norm_slow`.
+    #[test]
+    fn fused_ops_equal_the_candle_ops() {
+        let (x, w, b) = (var(&[7, 5, 12]), var(&[12]), var(&[12]));
+        let weight = Tensor::randn(0f32, 1.0, (7, 5, 12), &Device::Cpu).unwrap();
+        let check = |ours: Tensor, theirs: Tensor, vars: &[&Var], what: &str| {
+            assert!(max_diff(&ours, &theirs) < 1e-5, "{what} forward");
+            let g1 = (ours * &weight)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let g2 = (theirs * &weight)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            for (i, v) in vars.iter().enumerate() {
+                let d = max_diff(
+                    g1.get(v.as_tensor()).unwrap(),
+                    g2.get(v.as_tensor()).unwrap(),
+                );
+                assert!(d < 1e-4, "{what} gradient {i}: {d}");
+            }
+        };
+        let x2 = x.as_tensor().reshape((35, 12)).unwrap();
+        check(
+            add_bias(&x2, &b).unwrap().reshape((7, 5, 12)).unwrap(),
+            x2.broadcast_add(&b).unwrap().reshape((7, 5, 12)).unwrap(),
+            &[&x, &b],
+            "add_bias",
+        );
+        check(
+            layer_norm_diff(&x, &w, &b, 1e-5).unwrap(),
+            candle_nn::ops::layer_norm_slow(&x, &w, &b, 1e-5).unwrap(),
+            &[&x, &w, &b],
+            "layer_norm",
+        );
+    }
+}
