@@ -9,12 +9,14 @@
 //! Below it: gemm's kernels, split into one single-threaded block per rayon thread, and
 //! [`small`], the few-row kernels of the batched streaming steps. [`scan`] holds the Mamba
 //! mixer's depthwise conv and selective scan, [`scan_diff`] the scan of its training formulation
-//! as one differentiable op, [`diff_ops`] the training formulations' bias add and LayerNorm.
+//! as one differentiable op, [`diff_ops`] the training formulations' bias add and LayerNorm, [`conv_diff`] their
+//! `Conv1d`.
 
 use std::sync::OnceLock;
 
 use candle_core::Result;
 
+pub(crate) mod conv_diff;
 pub(crate) mod diff_ops;
 pub(crate) mod scan;
 pub(crate) mod scan_diff;

@@ -180,6 +180,17 @@ impl Conv1d {
         if t_out == 0 {
             return Tensor::zeros((b, 0, out_c), x.dtype(), x.device());
         }
+        // The same im2col product as one op with its own backward (kernels::conv_diff).
+        let pads = (self.pad_left, self.pad_right);
+        if let Some(y) = crate::kernels::conv_diff::conv1d_time_major(
+            x,
+            &self.weight,
+            &self.bias,
+            self.stride,
+            pads,
+        )? {
+            return Ok(y);
+        }
         let padded = x.pad_with_zeros(1, self.pad_left, self.pad_right)?;
         let span = (t_out - 1) * self.stride + 1;
         let every = if self.stride > 1 {
