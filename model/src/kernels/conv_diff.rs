@@ -9,7 +9,7 @@
 //! through candle's slow reduction over leading dimensions. This op keeps the same maths (an
 //! im2col product) with one im2col copy forward, and backward the two products of a matmul's
 //! gradient, a col2im scatter-add and a row sum:
-//! `∂W = colsᵀ ∂y`, `∂cols = ∂y Wᵀ` (scattered back onto the padded input), `∂b = Σ_rows ∂y`.
+//! `∂W = ∂yᵀ cols`, `∂cols = ∂y W` (scattered back onto the padded input), `∂b = Σ_rows ∂y`.
 
 use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Result, Shape, Tensor};
 
@@ -36,17 +36,23 @@ impl Geom {
             .filter(|&f| f < self.t)
     }
 
-    /// The im2col matrix `[b * t_out, k * in]` of `x [b, t, in]`.
+    /// The im2col matrix `[b * t_out, in * k]` of `x [b, t, in]`, channel-major within a
+    /// row (column `c * k + j` is channel `c` at tap `j`), so that the weight `[out, in, k]`
+    /// is its `[out, in * k]` matrix as stored.
     fn im2col(&self, x: &[f32]) -> Vec<f32> {
-        let (ki, ci) = (self.k * self.c_in, self.c_in);
+        let (ci, k) = (self.c_in, self.k);
+        let ki = ci * k;
         let mut cols = vec![0f32; self.b * self.t_out * ki];
         for bi in 0..self.b {
             let xb = &x[bi * self.t * ci..(bi + 1) * self.t * ci];
             for r in 0..self.t_out {
                 let row = &mut cols[(bi * self.t_out + r) * ki..(bi * self.t_out + r + 1) * ki];
-                for j in 0..self.k {
+                for j in 0..k {
                     if let Some(f) = self.source(r, j) {
-                        row[j * ci..(j + 1) * ci].copy_from_slice(&xb[f * ci..(f + 1) * ci]);
+                        let src = &xb[f * ci..(f + 1) * ci];
+                        for (c, &v) in src.iter().enumerate() {
+                            row[c * k + j] = v;
+                        }
                     }
                 }
             }
@@ -57,53 +63,23 @@ impl Geom {
     /// The gradient of `x` from the gradient of its im2col matrix (the transpose of
     /// [`Self::im2col`]: every copied value adds its gradient back to its source).
     fn col2im(&self, gcols: &[f32]) -> Vec<f32> {
-        let (ki, ci) = (self.k * self.c_in, self.c_in);
+        let (ci, k) = (self.c_in, self.k);
+        let ki = ci * k;
         let mut gx = vec![0f32; self.b * self.t * ci];
         for bi in 0..self.b {
             let gxb = &mut gx[bi * self.t * ci..(bi + 1) * self.t * ci];
             for r in 0..self.t_out {
                 let row = &gcols[(bi * self.t_out + r) * ki..(bi * self.t_out + r + 1) * ki];
-                for j in 0..self.k {
+                for j in 0..k {
                     if let Some(f) = self.source(r, j) {
-                        for (g, v) in gxb[f * ci..(f + 1) * ci]
-                            .iter_mut()
-                            .zip(&row[j * ci..(j + 1) * ci])
-                        {
-                            *g += v;
+                        for (c, g) in gxb[f * ci..(f + 1) * ci].iter_mut().enumerate() {
+                            *g += row[c * k + j];
                         }
                     }
                 }
             }
         }
         gx
-    }
-
-    /// `[out, in, k]` -> `[k * in, out]` (row `j * in + c`, column `o` = `w[o, c, j]`).
-    fn pack(&self, w: &[f32]) -> Vec<f32> {
-        let (ci, co, k) = (self.c_in, self.c_out, self.k);
-        let mut p = vec![0f32; k * ci * co];
-        for o in 0..co {
-            for c in 0..ci {
-                for j in 0..k {
-                    p[(j * ci + c) * co + o] = w[(o * ci + c) * k + j];
-                }
-            }
-        }
-        p
-    }
-
-    /// The inverse of [`Self::pack`].
-    fn unpack(&self, p: &[f32]) -> Vec<f32> {
-        let (ci, co, k) = (self.c_in, self.c_out, self.k);
-        let mut w = vec![0f32; k * ci * co];
-        for o in 0..co {
-            for c in 0..ci {
-                for j in 0..k {
-                    w[(o * ci + c) * k + j] = p[(j * ci + c) * co + o];
-                }
-            }
-        }
-        w
     }
 }
 
@@ -143,8 +119,8 @@ impl CustomOp3 for ConvOp {
         let (rows, ki) = (g.b * g.t_out, g.k * g.c_in);
         let dev = Device::Cpu;
         let cols = Tensor::from_vec(g.im2col(x), (rows, ki), &dev)?;
-        let wp = Tensor::from_vec(g.pack(w), (ki, g.c_out), &dev)?;
-        let mut y = cols.matmul(&wp)?.flatten_all()?.to_vec1::<f32>()?;
+        let wm = Tensor::from_slice(w, (g.c_out, ki), &dev)?;
+        let mut y = cols.matmul(&wm.t()?)?.flatten_all()?.to_vec1::<f32>()?;
         for row in y.chunks_exact_mut(g.c_out) {
             for (v, b) in row.iter_mut().zip(bias) {
                 *v += b;
@@ -173,13 +149,13 @@ impl CustomOp3 for ConvOp {
         }
         let gy = Tensor::from_vec(gy_v, (rows, g.c_out), &dev)?;
         let cols = Tensor::from_vec(g.im2col(&values(x)?), (rows, ki), &dev)?;
-        let wp = Tensor::from_vec(g.pack(&values(w)?), (ki, g.c_out), &dev)?;
-        let gwp = cols.t()?.matmul(&gy)?.flatten_all()?.to_vec1::<f32>()?;
-        let gcols = gy.matmul(&wp.t()?)?.flatten_all()?.to_vec1::<f32>()?;
+        let wm = Tensor::from_vec(values(w)?, (g.c_out, ki), &dev)?;
+        let gw = gy.t()?.matmul(&cols)?.flatten_all()?.to_vec1::<f32>()?;
+        let gcols = gy.matmul(&wm)?.flatten_all()?.to_vec1::<f32>()?;
         let out_dev = x.device();
         Ok((
             Some(Tensor::from_vec(g.col2im(&gcols), x.shape(), out_dev)?.to_dtype(x.dtype())?),
-            Some(Tensor::from_vec(g.unpack(&gwp), w.shape(), out_dev)?.to_dtype(w.dtype())?),
+            Some(Tensor::from_vec(gw, w.shape(), out_dev)?.to_dtype(w.dtype())?),
             Some(Tensor::from_vec(gb, bias.shape(), out_dev)?.to_dtype(bias.dtype())?),
         ))
     }
