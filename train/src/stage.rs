@@ -11,13 +11,14 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use mambatalk_model::config::ModelConfig;
 use mambatalk_model::skeleton::Part;
 use mambatalk_model::train::batch::{Batch, Rng, WindowRef, mask_ratio};
-use mambatalk_model::train::losses::{CodebookUsage, LossTerms};
+use mambatalk_model::train::losses::CodebookUsage;
 use mambatalk_model::train::optim::{Adam, AdamConfig, clip_grad_norm};
-use mambatalk_model::train::parallel::sharded_step;
+use mambatalk_model::train::parallel::{sharded_map, sharded_step};
 use mambatalk_model::train::{
-    Stage1Options, Stage2Options, part_targets, revive_codes, stage1_loss, stage2_loss,
-    stage2_loss_masked, stage2_mask,
+    Stage1Options, Stage2Options, part_targets, revive_codes, stage1_loss, stage2_loss_masked,
+    stage2_mask,
 };
+use rayon::prelude::*;
 
 use crate::args::Args;
 use crate::checkpoint::{
@@ -102,39 +103,10 @@ pub(crate) fn stage2_options(ctx: &Ctx, epoch: usize) -> Stage2Options {
     }
 }
 
-/// One step's loss terms.
-pub(crate) fn step_loss(
-    ctx: &Ctx,
-    nets: &Nets,
-    stage: u8,
-    batch: &Batch,
-    epoch: usize,
-    mask_rng: &mut Rng,
-    usage: Option<&mut [CodebookUsage; 4]>,
-) -> Result<LossTerms> {
-    if stage == 1 {
-        let out = stage1_loss(&nets.vq, batch, &Stage1Options::default())?;
-        if let Some(usage) = usage {
-            for (u, c) in usage.iter_mut().zip(&out.codes) {
-                u.add(c)?;
-            }
-        }
-        Ok(out.terms)
-    } else {
-        let targets = part_targets(&nets.vq, batch)?;
-        Ok(stage2_loss(
-            nets.model.generator(),
-            &targets,
-            batch,
-            &stage2_options(ctx, epoch),
-            mask_rng,
-        )?)
-    }
-}
-
 /// Stage 1, epoch end: codes no frame of a seeded sample of training windows chose are reset
 /// to encoder outputs of that sample ([`revive_codes`]). Depends only on the weights, the
 /// seed and the epoch, so resumed runs revive identically. Returns the codes reset per part.
+/// The four parts are encoded in parallel; the draws stay in part order.
 pub(crate) fn revive(ctx: &Ctx, nets: &Nets, varmap: &VarMap, epoch: usize) -> Result<[usize; 4]> {
     let mut rng = Rng::derive(ctx.args.seed, &[1, RNG_REVIVE, epoch as u64]);
     let mut order: Vec<usize> = (0..ctx.data.train.len()).collect();
@@ -145,13 +117,21 @@ pub(crate) fn revive(ctx: &Ctx, nets: &Nets, varmap: &VarMap, epoch: usize) -> R
         .map(|&i| ctx.data.train[i])
         .collect();
     let batch = ctx.batch(&windows, ctx.window)?;
+    let encoded: Vec<candle_core::Result<(candle_core::Tensor, CodebookUsage)>> = Part::ALL
+        .par_iter()
+        .map(|part| {
+            let vq = nets.vq.part(*part);
+            let z = vq.encode(batch.part(*part))?.detach();
+            let mut usage = CodebookUsage::new(vq.quantizer().codebook().dim(0)?);
+            usage.add(&vq.quantizer().map2index(&z)?)?;
+            Ok((z, usage))
+        })
+        .collect();
     let mut counts = [0usize; 4];
-    for (k, part) in Part::ALL.iter().enumerate() {
+    for (k, (part, enc)) in Part::ALL.iter().zip(encoded).enumerate() {
+        let (z, usage) = enc?;
         let vq = nets.vq.part(*part);
-        let z = vq.encode(batch.part(*part))?.detach();
         let (b, t, w) = z.dims3()?;
-        let mut usage = CodebookUsage::new(vq.quantizer().codebook().dim(0)?);
-        usage.add(&vq.quantizer().map2index(&z)?)?;
         let (codebook, n) = revive_codes(
             vq.quantizer().codebook(),
             &usage,
@@ -189,8 +169,40 @@ pub(crate) fn validate(
     for (i, chunk) in ctx.data.val.chunks(ctx.args.batch.max(1)).enumerate() {
         let batch = ctx.batch(chunk, ctx.data.val_len)?;
         let mut rng = Rng::derive(ctx.args.seed, &[stage as u64, RNG_VAL_MASK, i as u64]);
-        let terms = step_loss(ctx, nets, stage, &batch, epoch, &mut rng, Some(&mut usage))?;
-        sum += terms.total()?.to_scalar::<f32>()? as f64 * chunk.len() as f64;
+        // The chunk's mask is drawn whole (as unsharded), then cut per shard.
+        let opts2 = stage2_options(ctx, epoch);
+        let mask = if stage == 2 {
+            stage2_mask(batch.len(), batch.frames(), &opts2, &mut rng, ctx.dev)?
+        } else {
+            None
+        };
+        let shards = sharded_map(&batch, ctx.workers, |shard, range| {
+            let mut codes = None;
+            let terms = if stage == 1 {
+                let out = stage1_loss(&nets.vq, shard, &Stage1Options::default())?;
+                codes = Some(out.codes);
+                out.terms
+            } else {
+                let targets = part_targets(&nets.vq, shard)?;
+                let mask = cut_mask(mask.as_ref(), &range)?;
+                stage2_loss_masked(
+                    nets.model.generator(),
+                    &targets,
+                    shard,
+                    &opts2,
+                    mask.as_ref(),
+                )?
+            };
+            Ok((terms.total()?.to_scalar::<f32>()?, range.len(), codes))
+        })?;
+        for (loss, len, codes) in shards {
+            sum += loss as f64 * len as f64;
+            if let Some(codes) = codes {
+                for (u, c) in usage.iter_mut().zip(&codes) {
+                    u.add(c)?;
+                }
+            }
+        }
         n += chunk.len();
     }
     let usage = if stage == 1 {
@@ -307,6 +319,18 @@ fn progress_bar(quiet: bool, stage: u8, steps: usize) -> Result<ProgressBar> {
     Ok(pb)
 }
 
+/// Rows `range` of a mask drawn for a whole batch (itself when the range is the batch).
+fn cut_mask(
+    mask: Option<&candle_core::Tensor>,
+    range: &std::ops::Range<usize>,
+) -> candle_core::Result<Option<candle_core::Tensor>> {
+    match mask {
+        Some(m) if range.len() == m.dim(0)? => Ok(Some(m.clone())),
+        Some(m) => Ok(Some(m.narrow(0, range.start, range.len())?.contiguous()?)),
+        None => Ok(None),
+    }
+}
+
 /// One optimiser step: the step's batch (with word dropout and augmentation in stage 2), its
 /// loss, gradients clipped in stage 2, Adam. Returns the loss, the gradient norm before
 /// clipping and the loss terms.
@@ -343,11 +367,7 @@ fn train_step(
             return Ok(stage1_loss(&nets.vq, shard, &Stage1Options::default())?.terms);
         }
         let targets = part_targets(&nets.vq, shard)?;
-        let mask = match &mask {
-            Some(m) if range.len() == m.dim(0)? => Some(m.clone()),
-            Some(m) => Some(m.narrow(0, range.start, range.len())?.contiguous()?),
-            None => None,
-        };
+        let mask = cut_mask(mask.as_ref(), &range)?;
         stage2_loss_masked(
             nets.model.generator(),
             &targets,

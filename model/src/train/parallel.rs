@@ -57,6 +57,26 @@ impl Batch {
     }
 }
 
+/// `f(shard, range)` for every shard of [`shard_ranges`]`(batch.len(), workers)`, run as
+/// tasks of rayon's global pool, in shard order (e.g. validation losses without gradients).
+/// With one shard `f` sees `batch` itself.
+pub fn sharded_map<T, F>(batch: &Batch, workers: usize, f: F) -> Result<Vec<T>>
+where
+    T: Send,
+    F: Fn(&Batch, Range<usize>) -> Result<T> + Sync,
+{
+    let total = batch.len();
+    let ranges = shard_ranges(total, workers);
+    if ranges.len() == 1 {
+        return Ok(vec![f(batch, 0..total)?]);
+    }
+    let outs: Vec<Result<T>> = ranges
+        .into_par_iter()
+        .map(|r| f(&batch.shard(r.clone())?, r))
+        .collect();
+    outs.into_iter().collect()
+}
+
 /// What one data-parallel step computed.
 #[derive(Debug)]
 pub struct ShardedStep {
