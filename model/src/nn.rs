@@ -203,7 +203,7 @@ pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
 
 /// LeakyReLU with the given negative slope.
 pub fn leaky_relu(x: &Tensor, slope: f64) -> Result<Tensor> {
-    candle_nn::ops::leaky_relu(x, slope)
+    crate::kernels::diff_ops::leaky_relu(x, slope)
 }
 
 /// A `nn.Embedding(num, dim)`: `weight [num, dim]`.

@@ -1,13 +1,16 @@
 //! Differentiable ops of the training formulations whose candle-op versions are slow to
-//! differentiate: the bias of a linear layer and LayerNorm.
+//! differentiate: the bias of a linear layer, LayerNorm and LeakyReLU.
 //!
 //! Both broadcast a `[dim]` parameter over every row; candle's backward of a broadcast sums the
 //! gradient over the leading dimensions with its generic reduction, which walks the tensor
 //! element by element with a division per element (its fast path only covers reductions over
 //! the last dimensions). Here the parameter gradients are row sums accumulated row by row, and
-//! LayerNorm's whole forward and backward are one pass each.
+//! LayerNorm's whole forward and backward are one pass each. LeakyReLU in candle ops is
+//! `max(x, 0) + slope min(x, 0)`: four ops forward and two comparisons backward, here one each.
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{
+    CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
+};
 
 fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else {
@@ -190,6 +193,46 @@ pub(crate) fn layer_norm_diff(x: &Tensor, w: &Tensor, b: &Tensor, eps: f32) -> R
         .apply_op3(&w.contiguous()?, &b.contiguous()?, LayerNormOp { eps })
 }
 
+/// `x` where positive, `slope x` elsewhere.
+struct LeakyRelu(f32);
+
+impl CustomOp1 for LeakyRelu {
+    fn name(&self) -> &'static str {
+        "leaky-relu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s, l, "leaky-relu")?;
+        let y = x
+            .iter()
+            .map(|&v| if v > 0.0 { v } else { v * self.0 })
+            .collect();
+        Ok((CpuStorage::F32(y), l.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let (xv, gv) = (values(x)?, values(grad)?);
+        let g: Vec<f32> = xv
+            .iter()
+            .zip(&gv)
+            .map(|(&v, &g)| if v > 0.0 { g } else { g * self.0 })
+            .collect();
+        Ok(Some(
+            Tensor::from_vec(g, x.shape(), x.device())?.to_dtype(x.dtype())?,
+        ))
+    }
+}
+
+/// LeakyReLU with negative slope `slope` (`candle_nn::ops::leaky_relu`'s values; its gradient
+/// except at exactly 0, where this op takes the negative side's). Other devices and dtypes
+/// use candle's.
+pub(crate) fn leaky_relu(x: &Tensor, slope: f64) -> Result<Tensor> {
+    if !x.device().is_cpu() || x.dtype() != DType::F32 {
+        return candle_nn::ops::leaky_relu(x, slope);
+    }
+    x.contiguous()?.apply_op1(LeakyRelu(slope as f32))
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
@@ -245,6 +288,12 @@ mod tests {
             x2.broadcast_add(&b).unwrap().reshape((7, 5, 12)).unwrap(),
             &[&x, &b],
             "add_bias",
+        );
+        check(
+            leaky_relu(&x, 0.2).unwrap(),
+            candle_nn::ops::leaky_relu(&x, 0.2).unwrap(),
+            &[&x],
+            "leaky_relu",
         );
         check(
             layer_norm_diff(&x, &w, &b, 1e-5).unwrap(),
