@@ -14,6 +14,7 @@ use std::path::Path;
 use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Result, Tensor, Var};
 use candle_nn::VarMap;
+use rayon::prelude::*;
 
 /// Adam hyper-parameters.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -40,8 +41,9 @@ impl Default for AdamConfig {
 #[derive(Debug)]
 pub struct Adam {
     cfg: AdamConfig,
-    /// `(name, variable, first moment, second moment)`, sorted by name.
-    slots: Vec<(String, Var, Tensor, Tensor)>,
+    /// `(name, variable, first moment, second moment)`, sorted by name; the moments are the
+    /// variable's elements in order, f32.
+    slots: Vec<(String, Var, Vec<f32>, Vec<f32>)>,
     step: u64,
 }
 
@@ -54,7 +56,7 @@ impl Adam {
         let mut slots = vars
             .into_iter()
             .map(|(n, v)| {
-                let z = Tensor::zeros(v.shape(), DType::F32, v.device())?;
+                let z = vec![0f32; v.elem_count()];
                 Ok((n, v, z.clone(), z))
             })
             .collect::<Result<Vec<_>>>()?;
@@ -105,7 +107,8 @@ impl Adam {
         self.slots.iter().map(|(n, v, _, _)| (n.as_str(), v))
     }
 
-    /// One update from `grads`.
+    /// One update from `grads`: one pass over each variable's elements (the variables in
+    /// parallel on rayon's pool), in f32.
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
         self.step += 1;
         let AdamConfig {
@@ -115,29 +118,47 @@ impl Adam {
             eps,
         } = self.cfg;
         let t = self.step as i32;
-        let step_size = lr / (1.0 - b1.powi(t));
-        let bc2_sqrt = (1.0 - b2.powi(t)).sqrt();
-        for (_, var, m, v) in self.slots.iter_mut() {
-            let Some(g) = grads.get(var.as_tensor()) else {
-                continue;
-            };
-            let g = g.to_dtype(DType::F32)?;
-            *m = ((&*m * b1)? + (&g * (1.0 - b1))?)?;
-            *v = ((&*v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
-            let denom = ((v.sqrt()? / bc2_sqrt)? + eps)?;
-            let update = ((&*m / denom)? * step_size)?;
-            var.set(&(var.as_tensor() - update.to_dtype(var.dtype())?)?.detach())?;
-        }
-        Ok(())
+        let step_size = (lr / (1.0 - b1.powi(t))) as f32;
+        let bc2_sqrt = (1.0 - b2.powi(t)).sqrt() as f32;
+        let (b1f, b2f, epsf) = (b1 as f32, b2 as f32, eps as f32);
+        let (c1, c2) = ((1.0 - b1) as f32, (1.0 - b2) as f32);
+        let results: Vec<Result<()>> = self
+            .slots
+            .par_iter_mut()
+            .map(|(_, var, m, v)| {
+                let Some(g) = grads.get(var.as_tensor()) else {
+                    return Ok(());
+                };
+                let g = g.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+                let mut p = var
+                    .as_tensor()
+                    .to_dtype(DType::F32)?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?;
+                if g.len() != p.len() || m.len() != p.len() {
+                    candle_core::bail!("adam: a gradient of {} values for {}", g.len(), p.len());
+                }
+                for (((p, m), v), g) in p.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(&g) {
+                    *m = *m * b1f + g * c1;
+                    *v = *v * b2f + g * g * c2;
+                    let denom = v.sqrt() / bc2_sqrt + epsf;
+                    *p -= *m / denom * step_size;
+                }
+                let new = Tensor::from_vec(p, var.shape(), var.device())?.to_dtype(var.dtype())?;
+                var.set(&new)
+            })
+            .collect();
+        results.into_iter().collect()
     }
 
     /// Saves the moments (`adam.m.<name>`, `adam.v.<name>`) and the step count
     /// ([`STEP_KEY`], an i64 scalar tensor of shape `[1]`) as safetensors.
     pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
         let mut map: HashMap<String, Tensor> = HashMap::new();
-        for (name, _, m, v) in &self.slots {
-            map.insert(format!("adam.m.{name}"), m.clone());
-            map.insert(format!("adam.v.{name}"), v.clone());
+        for (name, var, m, v) in &self.slots {
+            let t = |x: &Vec<f32>| Tensor::from_slice(x, var.shape(), var.device());
+            map.insert(format!("adam.m.{name}"), t(m)?);
+            map.insert(format!("adam.v.{name}"), t(v)?);
         }
         let dev = self
             .slots
@@ -188,7 +209,7 @@ impl Adam {
                         var.shape()
                     );
                 }
-                *slot = t.to_dtype(DType::F32)?;
+                *slot = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
             }
         }
         self.step = step.max(0) as u64;
@@ -204,15 +225,22 @@ pub fn clip_grad_norm<'a>(
     vars: impl IntoIterator<Item = &'a Var> + Clone,
     max_norm: f64,
 ) -> Result<f64> {
+    // Each gradient's sum of squares in f64 (in parallel), summed in variable order.
+    let present: Vec<&Tensor> = vars
+        .clone()
+        .into_iter()
+        .filter_map(|v| grads.get(v.as_tensor()))
+        .collect();
+    let sums: Vec<Result<f64>> = present
+        .par_iter()
+        .map(|g| {
+            let g = g.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+            Ok(g.iter().map(|&x| x as f64 * x as f64).sum::<f64>())
+        })
+        .collect();
     let mut sq = 0f64;
-    for v in vars.clone() {
-        if let Some(g) = grads.get(v.as_tensor()) {
-            sq += g
-                .to_dtype(DType::F64)?
-                .sqr()?
-                .sum_all()?
-                .to_scalar::<f64>()?;
-        }
+    for s in sums {
+        sq += s?;
     }
     let norm = sq.sqrt();
     let coef = max_norm / (norm + 1e-6);
