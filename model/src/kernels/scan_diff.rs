@@ -163,6 +163,7 @@ multiversion!(backward(d: Dims, s0: &[f32], du_v: &[f32], bc_v: &[f32], a_v: &[f
         let mut states = vec![0f32; (t + 1) * di * n];
         let mut gs = vec![0f32; di * n];
         let (mut gb_acc, mut gc_acc) = (vec![0f32; n], vec![0f32; n]);
+        let (mut gd_k, mut gu_k) = (vec![0f32; n], vec![0f32; n]);
         for bi in 0..b {
             states[..di * n].copy_from_slice(&s0[bi * di * n..(bi + 1) * di * n]);
             let mut state = states[..di * n].to_vec();
@@ -181,27 +182,30 @@ multiversion!(backward(d: Dims, s0: &[f32], du_v: &[f32], bc_v: &[f32], a_v: &[f
                 gb_acc.fill(0.0);
                 gc_acc.fill(0.0);
                 let g_row = &mut g_du[base * 2 * di..(base + 1) * 2 * di];
+                let (bm, cm) = (&bm[..n], &cm[..n]);
+                let (gb_acc, gc_acc) = (&mut gb_acc[..n], &mut gc_acc[..n]);
+                let (gd_k, gu_k) = (&mut gd_k[..n], &mut gu_k[..n]);
                 for c in 0..di {
                     let (delta, uu, gyv) = (row[c], row[di + c], gy_t[c]);
                     let du_c = delta * uu;
-                    let (mut g_delta, mut g_u) = (0f32, 0f32);
                     let r = c * n..(c + 1) * n;
                     let (gs_c, ac, ga_c) =
                         (&mut gs[r.clone()], &a_v[r.clone()], &mut g_a[r.clone()]);
                     let (sp, sn) = (&s_prev[r.clone()], &s_now[r]);
+                    // Element-wise over the states (vectorised); the two sums over k after.
                     for k in 0..n {
                         let g = gs_c[k] + gyv * cm[k];
                         gc_acc[k] += gyv * sn[k];
                         let da = fast_exp(delta * ac[k]);
                         let g_da = g * sp[k] * da;
-                        g_delta += g_da * ac[k] + g * uu * bm[k];
+                        gd_k[k] = g_da * ac[k] + g * uu * bm[k];
                         ga_c[k] += g_da * delta;
-                        g_u += g * delta * bm[k];
+                        gu_k[k] = g * delta * bm[k];
                         gb_acc[k] += g * du_c;
                         gs_c[k] = g * da;
                     }
-                    g_row[c] = g_delta;
-                    g_row[di + c] = g_u;
+                    g_row[c] = gd_k.iter().sum();
+                    g_row[di + c] = gu_k.iter().sum();
                 }
                 let gbc_row = &mut g_bc[base * 2 * n..(base + 1) * 2 * n];
                 gbc_row[..n].copy_from_slice(&gb_acc);
