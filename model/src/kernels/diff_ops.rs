@@ -94,6 +94,79 @@ pub(crate) fn add_bias(y: &Tensor, bias: &Tensor) -> Result<Tensor> {
     y.contiguous()?.apply_op2(&bias.contiguous()?, AddBias)
 }
 
+/// `x [rows, n] * w [n]` (w broadcast over the rows).
+struct MulRow;
+
+impl CustomOp2 for MulRow {
+    fn name(&self) -> &'static str {
+        "mul-row"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, w) = (f32_slice(s1, l1, "mul-row")?, f32_slice(s2, l2, "mul-row")?);
+        let n = w.len();
+        if n == 0 || x.len() % n != 0 {
+            candle_core::bail!("mul-row: {} values for rows of {n}", x.len());
+        }
+        let mut out = x.to_vec();
+        for row in out.chunks_exact_mut(n) {
+            for (o, v) in row.iter_mut().zip(w) {
+                *o *= v;
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (xv, wv, gv) = (values(x)?, values(w)?, values(grad)?);
+        let n = wv.len();
+        let mut gx = gv.clone();
+        let mut gw = vec![0f32; n];
+        for ((gxr, xr), gr) in gx
+            .chunks_exact_mut(n)
+            .zip(xv.chunks_exact(n))
+            .zip(gv.chunks_exact(n))
+        {
+            for k in 0..n {
+                gxr[k] *= wv[k];
+                gw[k] += gr[k] * xr[k];
+            }
+        }
+        Ok((
+            Some(Tensor::from_vec(gx, x.shape(), x.device())?.to_dtype(x.dtype())?),
+            Some(Tensor::from_vec(gw, w.shape(), w.device())?.to_dtype(w.dtype())?),
+        ))
+    }
+}
+
+/// `x [..., n] * w [n]` (w broadcast over every leading index), differentiable in both, with
+/// the gradient of `w` summed row by row. `w` may have any shape of `n` elements. Other
+/// devices and dtypes use candle's `broadcast_mul`.
+pub(crate) fn mul_row(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let n = w.elem_count();
+    if !x.device().is_cpu() || x.dtype() != DType::F32 || w.dtype() != DType::F32 {
+        let mut shape = vec![1; x.rank().max(1)];
+        if let Some(last) = shape.last_mut() {
+            *last = n;
+        }
+        return x.broadcast_mul(&w.reshape(shape)?);
+    }
+    x.contiguous()?
+        .apply_op2(&w.flatten_all()?.contiguous()?, MulRow)
+}
+
 /// LayerNorm over the last dimension: `(x - mean) / sqrt(var + eps) * w + b` per row.
 struct LayerNormOp {
     eps: f32,
@@ -288,6 +361,12 @@ mod tests {
             x2.broadcast_add(&b).unwrap().reshape((7, 5, 12)).unwrap(),
             &[&x, &b],
             "add_bias",
+        );
+        check(
+            mul_row(&x, &w).unwrap(),
+            x.broadcast_mul(&w).unwrap(),
+            &[&x, &w],
+            "mul_row",
         );
         check(
             leaky_relu(&x, 0.2).unwrap(),

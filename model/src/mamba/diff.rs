@@ -52,7 +52,7 @@ impl MambaMixer {
             }
             Tensor::stack(&ys, 1)? // [b, t, di]
         };
-        let y = (y + u.broadcast_mul(&d_skip.reshape((1, 1, di))?)?)?;
+        let y = (y + crate::kernels::diff_ops::mul_row(&u, d_skip)?)?;
         let y = (y * candle_nn::ops::silu(&z)?)?;
         // Carry the states on (as values).
         let s_end = s
@@ -98,15 +98,12 @@ impl MambaMixer {
         let prev = Tensor::from_vec(prev, (b, k - 1, di), xs.device())?.to_dtype(xs.dtype())?;
         let padded = Tensor::cat(&[&prev, xs], 1)?;
         let w = conv_w.reshape((di, k))?;
-        let mut xc = conv_b
-            .reshape((1, 1, di))?
-            .broadcast_as((b, t, di))?
-            .contiguous()?;
+        // Row-vector ops with row-sum backward passes (kernels::diff_ops), in the same order.
+        let zeros = Tensor::zeros((b, t, di), xs.dtype(), xs.device())?;
+        let mut xc = crate::kernels::diff_ops::add_bias(&zeros, conv_b)?;
         for j in 0..k {
-            xc = (xc
-                + padded
-                    .narrow(1, j, t)?
-                    .broadcast_mul(&w.narrow(1, j, 1)?.reshape((1, 1, di))?)?)?;
+            let tap = w.narrow(1, j, 1)?.contiguous()?;
+            xc = (xc + crate::kernels::diff_ops::mul_row(&padded.narrow(1, j, t)?, &tap)?)?;
         }
         Ok((padded, xc))
     }
