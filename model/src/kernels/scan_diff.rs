@@ -208,8 +208,8 @@ multiversion!(backward(d: Dims, s0: &[f32], du_v: &[f32], bc_v: &[f32], a_v: &[f
                     g_row[di + c] = gu_k.iter().sum();
                 }
                 let gbc_row = &mut g_bc[base * 2 * n..(base + 1) * 2 * n];
-                gbc_row[..n].copy_from_slice(&gb_acc);
-                gbc_row[n..].copy_from_slice(&gc_acc);
+                gbc_row[..n].copy_from_slice(gb_acc);
+                gbc_row[n..].copy_from_slice(gc_acc);
             }
         }
     (g_du, g_bc, g_a)
