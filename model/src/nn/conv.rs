@@ -169,7 +169,8 @@ impl Conv1d {
     /// explicit im2col (the `k` shifted views of the padded input side by side) times the
     /// `[k * in, out]` weight. Built from pad, narrow, cat and matmul only, whose gradients
     /// are exact; candle 0.11's own `conv1d` backward is not (its kernel and padded-input
-    /// gradients disagree with finite differences, `tests/training_paths.rs`).
+    /// gradients disagree with finite differences, `tests/training_paths.rs`). On the CPU in
+    /// f32 the same product runs as one op with its own backward (`kernels::conv_diff`).
     pub fn forward_diff_time_major(&self, x: &Tensor) -> Result<Tensor> {
         let (b, t, in_c) = x.dims3()?;
         let (out_c, w_in, k) = self.weight.dims3()?;
