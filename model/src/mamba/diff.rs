@@ -33,18 +33,26 @@ impl MambaMixer {
             .flat_map(|s| tiled_to_standard(s, di, n))
             .collect();
         let mut s = Tensor::from_vec(s0, (b, di, n), dev)?.to_dtype(x.dtype())?;
-        let mut ys = Vec::with_capacity(t);
-        for ti in 0..t {
-            let dl = delta.narrow(1, ti, 1)?.reshape((b, di, 1))?;
-            let ut = u.narrow(1, ti, 1)?.reshape((b, di, 1))?;
-            let bt = bm.narrow(1, ti, 1)?.reshape((b, 1, n))?;
-            let ct = cm.narrow(1, ti, 1)?.reshape((b, 1, n))?;
-            let da = dl.broadcast_mul(&a.unsqueeze(0)?)?.exp()?;
-            s = ((da * &s)? + (dl * ut)?.broadcast_mul(&bt)?)?;
-            ys.push(s.broadcast_mul(&ct)?.sum(2)?); // [b, di]
-        }
-        let y = Tensor::stack(&ys, 1)?; // [b, t, di]
-        let y = (y + u.broadcast_mul(&d_skip.reshape((1, 1, di))?)?)?;
+        let y = if x.dtype() == candle_core::DType::F32 {
+            // The same scan as one op with its own backward (kernels::scan_diff).
+            let (y, s_end) =
+                crate::kernels::scan_diff::selective_scan(&delta, &u, &bm, &cm, &a, &s)?;
+            s = s_end;
+            y
+        } else {
+            let mut ys = Vec::with_capacity(t);
+            for ti in 0..t {
+                let dl = delta.narrow(1, ti, 1)?.reshape((b, di, 1))?;
+                let ut = u.narrow(1, ti, 1)?.reshape((b, di, 1))?;
+                let bt = bm.narrow(1, ti, 1)?.reshape((b, 1, n))?;
+                let ct = cm.narrow(1, ti, 1)?.reshape((b, 1, n))?;
+                let da = dl.broadcast_mul(&a.unsqueeze(0)?)?.exp()?;
+                s = ((da * &s)? + (dl * ut)?.broadcast_mul(&bt)?)?;
+                ys.push(s.broadcast_mul(&ct)?.sum(2)?); // [b, di]
+            }
+            Tensor::stack(&ys, 1)? // [b, t, di]
+        };
+        let y = (y + crate::kernels::diff_ops::mul_row(&u, d_skip)?)?;
         let y = (y * candle_nn::ops::silu(&z)?)?;
         // Carry the states on (as values).
         let s_end = s
@@ -90,15 +98,12 @@ impl MambaMixer {
         let prev = Tensor::from_vec(prev, (b, k - 1, di), xs.device())?.to_dtype(xs.dtype())?;
         let padded = Tensor::cat(&[&prev, xs], 1)?;
         let w = conv_w.reshape((di, k))?;
-        let mut xc = conv_b
-            .reshape((1, 1, di))?
-            .broadcast_as((b, t, di))?
-            .contiguous()?;
+        // Row-vector ops with row-sum backward passes (kernels::diff_ops), in the same order.
+        let zeros = Tensor::zeros((b, t, di), xs.dtype(), xs.device())?;
+        let mut xc = crate::kernels::diff_ops::add_bias(&zeros, conv_b)?;
         for j in 0..k {
-            xc = (xc
-                + padded
-                    .narrow(1, j, t)?
-                    .broadcast_mul(&w.narrow(1, j, 1)?.reshape((1, 1, di))?)?)?;
+            let tap = w.narrow(1, j, 1)?.contiguous()?;
+            xc = (xc + crate::kernels::diff_ops::mul_row(&padded.narrow(1, j, t)?, &tap)?)?;
         }
         Ok((padded, xc))
     }
