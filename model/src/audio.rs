@@ -435,9 +435,15 @@ impl FrameEncoder {
         let c = self.conv0.out_channels();
         let rows: Vec<usize> = (0..n * frames).filter(|&r| ready[r]).collect();
         let idx: Vec<usize> = rows.iter().map(|&r| r / frames).collect();
-        let per_stream = |i: usize| idx.iter().filter(|&&s| s == i).count();
-        let live: Vec<usize> = (0..n).filter(|&i| per_stream(i) > 0).collect();
-        if live.iter().any(|&i| per_stream(i) != per_stream(live[0])) {
+        // Ready rows per stream: all streams that output anything must output alike.
+        let mut per_stream = vec![0usize; n];
+        for &i in &idx {
+            per_stream[i] += 1;
+        }
+        let mut counts = per_stream.iter().filter(|&&c| c > 0);
+        if let Some(first) = counts.next()
+            && counts.any(|c| c != first)
+        {
             candle_core::bail!("audio encoder streams stepped together must be equally warm");
         }
         let mut h: Vec<f32> = rows
@@ -450,12 +456,12 @@ impl FrameEncoder {
             .collect();
         if !rows.is_empty() {
             for (j, conv) in self.convs.iter().enumerate() {
-                let mut cs: Vec<&mut crate::nn::ConvState> = Vec::with_capacity(live.len());
-                for (i, s) in states.iter_mut().enumerate() {
-                    if live.contains(&i) {
-                        cs.push(&mut s.convs[j + 1]);
-                    }
-                }
+                let mut cs: Vec<&mut crate::nn::ConvState> = states
+                    .iter_mut()
+                    .zip(&per_stream)
+                    .filter(|(_, c)| **c > 0)
+                    .map(|(s, _)| &mut s.convs[j + 1])
+                    .collect();
                 let (mut y, _) = conv.step_multi(&h, &mut cs)?;
                 for (a, b) in y.iter_mut().zip(&h) {
                     *a = if *a < 0.0 { *a * FRAME_SLOPE } else { *a } + b;

@@ -167,6 +167,17 @@ fn max_abs_diff(a: &[Vec<f32>], b: &[Vec<f32>]) -> f32 {
         .fold(0.0, f32::max)
 }
 
+/// The frames a direct session gives for `audio` as [`short_wav`] stores it (PCM16).
+fn short_wav_frames(audio: &[f32]) -> Vec<mambatalk_model::stream::session::Frame> {
+    let pcm = mambatalk_protocol::decode_pcm(
+        &mambatalk_protocol::encode_pcm(audio, AudioEncoding::PcmS16le),
+        AudioEncoding::PcmS16le,
+        1,
+    )
+    .unwrap();
+    expected_frames(&pcm, 16_000, SessionConfig::default())
+}
+
 /// A small WAV (16 kHz mono PCM16) of the first `seconds` of the BEAT2 sample.
 fn short_wav(seconds: f64) -> (Vec<f32>, Vec<u8>) {
     let audio = beat2_16k(seconds);
@@ -239,16 +250,7 @@ async fn json_npz_and_bvh_round_trip() {
     let (audio, wav) = short_wav(3.0);
     let n = audio.len() as u64;
     let total = frame_count(n, 16_000);
-    let expected = expected_frames(
-        &mambatalk_protocol::decode_pcm(
-            &mambatalk_protocol::encode_pcm(&audio, AudioEncoding::PcmS16le),
-            AudioEncoding::PcmS16le,
-            1,
-        )
-        .unwrap(),
-        16_000,
-        SessionConfig::default(),
-    );
+    let expected = short_wav_frames(&audio);
 
     // json (default format), default layout: body, hands, face, trans in axis-angle.
     let (v, batch) =
@@ -1212,16 +1214,7 @@ async fn a_job_and_live_sessions_share_one_worker_exactly() {
         .collect();
     let job = post_raw(&server, "?format=json", "audio/wav", wav).await;
     let (_, batch) = json_result(job).await;
-    let alone = expected_frames(
-        &mambatalk_protocol::decode_pcm(
-            &mambatalk_protocol::encode_pcm(&audio, AudioEncoding::PcmS16le),
-            AudioEncoding::PcmS16le,
-            1,
-        )
-        .unwrap(),
-        16_000,
-        SessionConfig::default(),
-    );
+    let alone = short_wav_frames(&audio);
     assert_eq!(batch.count() as u64, frame_count(n, 16_000));
     let job_diff = max_diff(&batch_frames(&batch), &alone);
     let live_alone = expected_frames(

@@ -177,22 +177,7 @@ pub(crate) fn validate(
             None
         };
         let shards = sharded_map(&batch, ctx.workers, |shard, range| {
-            let mut codes = None;
-            let terms = if stage == 1 {
-                let out = stage1_loss(&nets.vq, shard, &Stage1Options::default())?;
-                codes = Some(out.codes);
-                out.terms
-            } else {
-                let targets = part_targets(&nets.vq, shard)?;
-                let mask = cut_mask(mask.as_ref(), &range)?;
-                stage2_loss_masked(
-                    nets.model.generator(),
-                    &targets,
-                    shard,
-                    &opts2,
-                    mask.as_ref(),
-                )?
-            };
+            let (terms, codes) = shard_loss(nets, stage, shard, &range, mask.as_ref(), &opts2)?;
             Ok((terms.total()?.to_scalar::<f32>()?, range.len(), codes))
         })?;
         for (loss, len, codes) in shards {
@@ -319,6 +304,36 @@ fn progress_bar(quiet: bool, stage: u8, steps: usize) -> Result<ProgressBar> {
     Ok(pb)
 }
 
+/// The loss terms of the shard `shard` (rows `range` of its batch) of a training step or a
+/// validation chunk, with stage 1's chosen codes (`[B * T]` per part); `mask` is the stage-2
+/// mask drawn for the whole batch.
+fn shard_loss(
+    nets: &Nets,
+    stage: u8,
+    shard: &Batch,
+    range: &std::ops::Range<usize>,
+    mask: Option<&candle_core::Tensor>,
+    opts2: &Stage2Options,
+) -> candle_core::Result<(
+    mambatalk_model::train::losses::LossTerms,
+    Option<[candle_core::Tensor; 4]>,
+)> {
+    if stage == 1 {
+        let out = stage1_loss(&nets.vq, shard, &Stage1Options::default())?;
+        return Ok((out.terms, Some(out.codes)));
+    }
+    let targets = part_targets(&nets.vq, shard)?;
+    let mask = cut_mask(mask, range)?;
+    let terms = stage2_loss_masked(
+        nets.model.generator(),
+        &targets,
+        shard,
+        opts2,
+        mask.as_ref(),
+    )?;
+    Ok((terms, None))
+}
+
 /// Rows `range` of a mask drawn for a whole batch (itself when the range is the batch).
 fn cut_mask(
     mask: Option<&candle_core::Tensor>,
@@ -363,18 +378,7 @@ fn train_step(
         None
     };
     let out = sharded_step(&batch, ctx.workers, vars, |shard, range| {
-        if stage == 1 {
-            return Ok(stage1_loss(&nets.vq, shard, &Stage1Options::default())?.terms);
-        }
-        let targets = part_targets(&nets.vq, shard)?;
-        let mask = cut_mask(mask.as_ref(), &range)?;
-        stage2_loss_masked(
-            nets.model.generator(),
-            &targets,
-            shard,
-            &opts2,
-            mask.as_ref(),
-        )
+        Ok(shard_loss(nets, stage, shard, &range, mask.as_ref(), &opts2)?.0)
     })?;
     let loss_value = out.loss;
     if !loss_value.is_finite() {

@@ -9,16 +9,13 @@
 
 mod common;
 
+use candle_core::Device;
 use candle_core::backprop::GradStore;
-use candle_core::{DType, Device};
-use candle_nn::{VarBuilder, VarMap};
+use candle_nn::VarMap;
 use common::*;
-use mambatalk_model::data::beat2::{Beat2, LoadOptions};
-use mambatalk_model::stream::frontend::FrontEnd;
-use mambatalk_model::stream::session::StreamModel;
-use mambatalk_model::train::batch::{Batch, Clip, Rng, WindowRef};
+use mambatalk_model::train::batch::{Batch, Rng, WindowRef};
 use mambatalk_model::train::{
-    Stage1Options, Stage2Options, VqNets, init, part_targets, stage1_loss, stage2_loss,
+    Stage1Options, Stage2Options, part_targets, stage1_loss, stage2_loss,
 };
 
 fn unused(name: &str) -> bool {
@@ -54,23 +51,9 @@ fn without_gradient(varmap: &VarMap, grads: &GradStore, prefixes: &[&str]) -> Ve
 fn every_used_parameter_gets_a_gradient() {
     let dir = temp_dir("gradients");
     let root = dataset(&dir);
-    let cfg = small_config();
     let dev = Device::Cpu;
-    let varmap = VarMap::new();
-    StreamModel::from_var_builder(
-        cfg.clone(),
-        VarBuilder::from_varmap(&varmap, DType::F32, &dev),
-    )
-    .unwrap();
-    init::init_var_map(&varmap, 3, |_| true).unwrap();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
-    let model = StreamModel::from_var_builder(cfg.clone(), vb.clone()).unwrap();
-    let nets = VqNets::new(&cfg, vb).unwrap();
-    let seq = Beat2::new(&root)
-        .load_sequence(ID, &LoadOptions::default())
-        .unwrap();
-    let front = FrontEnd::new(Default::default()).unwrap();
-    let clip = Clip::new(seq, &front, Some(300));
+    let (varmap, model, nets) = seeded_nets(3);
+    let clip = sample_clip(&root, 300);
     let windows = [
         WindowRef { clip: 0, start: 30 },
         WindowRef {

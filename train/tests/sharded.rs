@@ -10,17 +10,15 @@ use std::ops::Range;
 use std::path::Path;
 
 use candle_core::backprop::GradStore;
-use candle_core::{DType, Device, Tensor, Var};
-use candle_nn::{VarBuilder, VarMap};
+use candle_core::{Device, Tensor, Var};
+use candle_nn::VarMap;
 use common::*;
-use mambatalk_model::data::beat2::{Beat2, LoadOptions};
-use mambatalk_model::stream::frontend::FrontEnd;
 use mambatalk_model::stream::session::StreamModel;
-use mambatalk_model::train::batch::{Batch, Clip, Rng, WindowRef};
+use mambatalk_model::train::batch::{Batch, Rng, WindowRef};
 use mambatalk_model::train::losses::LossTerms;
 use mambatalk_model::train::parallel::{shard_ranges, sharded_step};
 use mambatalk_model::train::{
-    Stage1Options, Stage2Options, VqNets, init, part_targets, stage1_loss, stage2_loss_masked,
+    Stage1Options, Stage2Options, VqNets, part_targets, stage1_loss, stage2_loss_masked,
     stage2_mask,
 };
 
@@ -55,23 +53,9 @@ fn worst_relative(vars: &[(String, Var)], a: &GradStore, b: &GradStore) -> (f32,
 /// Five windows of the sample take (uneven shards for two and three workers).
 fn setup(dir: &Path) -> (VarMap, StreamModel, VqNets, Batch) {
     let root = dataset(dir);
-    let cfg = small_config();
     let dev = Device::Cpu;
-    let varmap = VarMap::new();
-    StreamModel::from_var_builder(
-        cfg.clone(),
-        VarBuilder::from_varmap(&varmap, DType::F32, &dev),
-    )
-    .unwrap();
-    init::init_var_map(&varmap, 11, |_| true).unwrap();
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
-    let model = StreamModel::from_var_builder(cfg.clone(), vb.clone()).unwrap();
-    let nets = VqNets::new(&cfg, vb).unwrap();
-    let seq = Beat2::new(&root)
-        .load_sequence(ID, &LoadOptions::default())
-        .unwrap();
-    let front = FrontEnd::new(Default::default()).unwrap();
-    let clip = Clip::new(seq, &front, Some(400));
+    let (varmap, model, nets) = seeded_nets(11);
+    let clip = sample_clip(&root, 400);
     let windows: Vec<WindowRef> = [10, 60, 130, 200, 310]
         .into_iter()
         .map(|start| WindowRef { clip: 0, start })

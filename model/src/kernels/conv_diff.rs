@@ -13,6 +13,8 @@
 
 use candle_core::{CpuStorage, CustomOp3, DType, Device, Layout, Result, Shape, Tensor};
 
+use super::diff_ops::{f32_slice, values};
+
 /// Geometry of one conv call.
 #[derive(Clone, Copy, Debug)]
 struct Geom {
@@ -83,20 +85,6 @@ impl Geom {
     }
 }
 
-fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else {
-        candle_core::bail!("conv: f32 only");
-    };
-    let Some((a, b)) = l.contiguous_offsets() else {
-        candle_core::bail!("conv: contiguous operands only");
-    };
-    Ok(&v[a..b])
-}
-
-fn values(x: &Tensor) -> Result<Vec<f32>> {
-    x.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
-}
-
 /// The op: `x [b, t, in]`, `weight [out, in, k]`, `bias [out]` -> `[b, t_out, out]`.
 struct ConvOp(Geom);
 
@@ -115,7 +103,11 @@ impl CustomOp3 for ConvOp {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let g = self.0;
-        let (x, w, bias) = (f32_slice(s1, l1)?, f32_slice(s2, l2)?, f32_slice(s3, l3)?);
+        let (x, w, bias) = (
+            f32_slice(s1, l1, "conv")?,
+            f32_slice(s2, l2, "conv")?,
+            f32_slice(s3, l3, "conv")?,
+        );
         let (rows, ki) = (g.b * g.t_out, g.k * g.c_in);
         let dev = Device::Cpu;
         let cols = Tensor::from_vec(g.im2col(x), (rows, ki), &dev)?;
@@ -207,6 +199,7 @@ mod tests {
     use candle_core::Var;
 
     use super::*;
+    use crate::kernels::tests::max_diff;
 
     /// The former formulation: pad, `k` narrows (every `stride`-th row), cat, matmul, bias.
     fn reference(
@@ -245,17 +238,6 @@ mod tests {
             .broadcast_add(b)
             .unwrap()
             .reshape((bs, t_out, c_out))
-            .unwrap()
-    }
-
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
             .unwrap()
     }
 

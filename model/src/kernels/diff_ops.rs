@@ -12,7 +12,9 @@ use candle_core::{
     CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
 };
 
-fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
+/// The f32 values of a contiguous CPU operand of the custom op `op` (an error otherwise).
+/// Shared by the kernels' custom ops ([`super::conv_diff`], [`super::scan_diff`]).
+pub(super) fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
     let CpuStorage::F32(v) = s else {
         candle_core::bail!("{op}: f32 only");
     };
@@ -22,8 +24,25 @@ fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
     Ok(&v[a..b])
 }
 
-fn values(x: &Tensor) -> Result<Vec<f32>> {
+/// A tensor's values as a flat f32 vector.
+pub(super) fn values(x: &Tensor) -> Result<Vec<f32>> {
     x.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
+}
+
+/// `x [rows, n]` with `f(x[row, j], r[j])` applied to every element (`r [n]` broadcast over
+/// the rows), for the op `op`.
+fn each_row(op: &str, x: &[f32], r: &[f32], f: impl Fn(&mut f32, f32)) -> Result<Vec<f32>> {
+    let n = r.len();
+    if n == 0 || !x.len().is_multiple_of(n) {
+        candle_core::bail!("{op}: {} values for rows of {n}", x.len());
+    }
+    let mut out = x.to_vec();
+    for row in out.chunks_exact_mut(n) {
+        for (o, &v) in row.iter_mut().zip(r) {
+            f(o, v);
+        }
+    }
+    Ok(out)
 }
 
 /// `Σ_rows x[row, :]` of a `[rows, n]` buffer.
@@ -56,16 +75,7 @@ impl CustomOp2 for AddBias {
             f32_slice(s1, l1, "add-bias")?,
             f32_slice(s2, l2, "add-bias")?,
         );
-        let n = b.len();
-        if n == 0 || y.len() % n != 0 {
-            candle_core::bail!("add-bias: {} values for a bias of {n}", y.len());
-        }
-        let mut out = y.to_vec();
-        for row in out.chunks_exact_mut(n) {
-            for (o, v) in row.iter_mut().zip(b) {
-                *o += v;
-            }
-        }
+        let out = each_row("add-bias", y, b, |o, v| *o += v)?;
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -110,16 +120,7 @@ impl CustomOp2 for MulRow {
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let (x, w) = (f32_slice(s1, l1, "mul-row")?, f32_slice(s2, l2, "mul-row")?);
-        let n = w.len();
-        if n == 0 || x.len() % n != 0 {
-            candle_core::bail!("mul-row: {} values for rows of {n}", x.len());
-        }
-        let mut out = x.to_vec();
-        for row in out.chunks_exact_mut(n) {
-            for (o, v) in row.iter_mut().zip(w) {
-                *o *= v;
-            }
-        }
+        let out = each_row("mul-row", x, w, |o, v| *o *= v)?;
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
 
@@ -312,17 +313,7 @@ mod tests {
     use candle_core::{Device, Var};
 
     use super::*;
-
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    }
+    use crate::kernels::tests::max_diff;
 
     fn var(shape: &[usize]) -> Var {
         Var::from_tensor(&Tensor::randn(0f32, 1.0, shape, &Device::Cpu).unwrap()).unwrap()

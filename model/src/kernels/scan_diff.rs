@@ -19,6 +19,7 @@ use std::sync::{Arc, Mutex};
 
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
 
+use super::diff_ops::f32_slice;
 use super::scan::fast_exp;
 
 /// Sizes of one scan.
@@ -38,16 +39,6 @@ struct SelectiveScan {
     s0: Vec<f32>,
     /// The states after the last frame, `[b, di, n]`, written by the forward pass.
     s_end: Arc<Mutex<Vec<f32>>>,
-}
-
-fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(v) = s else {
-        candle_core::bail!("selective scan: {what} must be f32");
-    };
-    let Some((a, b)) = l.contiguous_offsets() else {
-        candle_core::bail!("selective scan: {what} must be contiguous");
-    };
-    Ok(&v[a..b])
 }
 
 /// Runs the scan of window `bi` from its entry state; `visit(ti, s_prev, s)` sees the states
@@ -310,6 +301,7 @@ mod tests {
     use candle_core::{Device, Var};
 
     use super::*;
+    use crate::kernels::tests::max_diff;
 
     /// The loop the op replaces (the mixer's former training formulation).
     fn reference(
@@ -338,17 +330,6 @@ mod tests {
             ys.push(s.broadcast_mul(&ct).unwrap().sum(2).unwrap());
         }
         (Tensor::stack(&ys, 1).unwrap(), s)
-    }
-
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
     }
 
     /// Values, final states and every input's gradient equal the candle-ops loop.

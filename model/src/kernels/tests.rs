@@ -98,6 +98,19 @@ fn f16_weights_give_the_f32_results_bit_for_bit() {
     assert!(small::HalfWeight::exact(&w, 4, 4).is_none());
 }
 
+/// The largest absolute difference of two tensors of one shape (the custom ops' tests).
+#[allow(clippy::unwrap_used)]
+pub(super) fn max_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
 fn small_kernel_available() -> bool {
     Isa::best().is_some()
 }

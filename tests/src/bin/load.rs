@@ -29,7 +29,7 @@ use futures_util::{SinkExt, StreamExt};
 use mambatalk_protocol::{
     AudioEncoding, ClientMessage, FrameBatch, ServerMessage, encode_pcm, frame_count,
 };
-use mambatalk_tests::start;
+use mambatalk_tests::{start, wav_16k};
 use tokio_tungstenite::tungstenite::Message;
 
 #[derive(Parser, Debug)]
@@ -110,23 +110,6 @@ async fn http_jobs(
         times.push(t.elapsed().as_secs_f64());
     }
     Ok(times)
-}
-
-/// A 16 kHz mono PCM16 WAV file of `pcm`.
-fn wav_bytes(pcm: &[f32]) -> anyhow::Result<Vec<u8>> {
-    let spec = hound::WavSpec {
-        channels: 1,
-        sample_rate: 16_000,
-        bits_per_sample: 16,
-        sample_format: hound::SampleFormat::Int,
-    };
-    let mut out = std::io::Cursor::new(Vec::new());
-    let mut w = hound::WavWriter::new(&mut out, spec)?;
-    for v in pcm {
-        w.write_sample((v.clamp(-1.0, 1.0) * 32767.0).round() as i16)?;
-    }
-    w.finalize()?;
-    Ok(out.into_inner())
 }
 
 #[derive(Default)]
@@ -492,7 +475,7 @@ async fn main() -> anyhow::Result<()> {
     let http = if args.http_jobs > 0 {
         let audio = read_wav(&wav, args.http_seconds)?;
         http_audio_s = audio.len() as f64 / 16_000.0;
-        let body = std::sync::Arc::new(wav_bytes(&audio)?);
+        let body = std::sync::Arc::new(wav_16k(&audio, false));
         let base = url
             .replacen("ws://", "http://", 1)
             .replace("/v1/stream", "/v1/generate");

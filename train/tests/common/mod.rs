@@ -4,9 +4,15 @@
 
 use std::path::{Path, PathBuf};
 
+use candle_core::{DType, Device};
+use candle_nn::{VarBuilder, VarMap};
 use clap::Parser;
 use mambatalk_model::config::ModelConfig;
-use mambatalk_model::train::small_stream_config;
+use mambatalk_model::data::beat2::{Beat2, LoadOptions};
+use mambatalk_model::stream::frontend::FrontEnd;
+use mambatalk_model::stream::session::StreamModel;
+use mambatalk_model::train::batch::Clip;
+use mambatalk_model::train::{VqNets, small_stream_config};
 use mambatalk_train::Args;
 
 pub(crate) const ID: &str = "2_scott_0_1_1";
@@ -85,4 +91,31 @@ pub(crate) fn args(line: &[&str]) -> Args {
         Some(args) => args,
         None => panic!("not a training command: {:?}", cli.command),
     }
+}
+
+/// The small config's networks on one var map, initialised with `seed`: the stream model and
+/// the part VQ-VAEs (both read the same variables).
+pub(crate) fn seeded_nets(seed: u64) -> (VarMap, StreamModel, VqNets) {
+    let cfg = small_config();
+    let dev = Device::Cpu;
+    let varmap = VarMap::new();
+    StreamModel::from_var_builder(
+        cfg.clone(),
+        VarBuilder::from_varmap(&varmap, DType::F32, &dev),
+    )
+    .unwrap();
+    mambatalk_model::train::init::init_var_map(&varmap, seed, |_| true).unwrap();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+    let model = StreamModel::from_var_builder(cfg.clone(), vb.clone()).unwrap();
+    let nets = VqNets::new(&cfg, vb).unwrap();
+    (varmap, model, nets)
+}
+
+/// The sample take under `root` as a training clip of its first `frames` frames.
+pub(crate) fn sample_clip(root: &Path, frames: usize) -> Clip {
+    let seq = Beat2::new(root)
+        .load_sequence(ID, &LoadOptions::default())
+        .unwrap();
+    let front = FrontEnd::new(Default::default()).unwrap();
+    Clip::new(seq, &front, Some(frames))
 }
