@@ -44,9 +44,12 @@ pub struct GeneratorInput<'a> {
     pub mask: &'a Tensor,
 }
 
-/// Per-part outputs, each `[batch, frames, vae_codebook_size]`.
+/// Per-part outputs, each `[batch, frames, vae_codebook_size]`, and the jaw head's.
 #[derive(Clone, Debug)]
 pub struct GeneratorOutput {
+    /// `[batch, frames, 6]` the jaw's 6D rotation from the jaw head
+    /// ([`StreamOptions::jaw_head`]); `None` without one.
+    pub jaw: Option<Tensor>,
     pub rec_face: Tensor,
     pub rec_upper: Tensor,
     pub rec_lower: Tensor,
@@ -181,6 +184,12 @@ impl Generator {
             speaker_encoder_body: Embedding::new(NUM_SPEAKERS, h, vb.pp("speaker_encoder_body"))?,
             cfg,
         })
+    }
+
+    /// The jaw head's bias `[6]` (its output for a zero input; the centre of
+    /// [`StreamOptions::jaw_gain`]); `None` without a jaw head.
+    pub fn jaw_bias(&self) -> Option<&Tensor> {
+        self.local_scan.jaw_bias()
     }
 
     /// The configuration.

@@ -622,6 +622,73 @@ mod session {
         }
     }
 
+    /// A model with a jaw head ([`StreamOptions::jaw_head`]) at jaw gain `gain`, on the
+    /// seeded weights of [`model`] (the head's weights are new names, so every other weight is
+    /// the same).
+    fn jaw_model(gain: f32) -> StreamModel {
+        let mut cfg = ModelConfig::default_stream();
+        let opts = cfg.generator.stream.as_mut().expect("stream options");
+        opts.jaw_head = true;
+        opts.jaw_gain = gain;
+        StreamModel::from_var_builder(cfg, seeded_var_builder(31, DType::F32, &Device::Cpu))
+            .expect("model")
+    }
+
+    /// The jaw head replaces the jaw alone: the expressions and the body are those of the
+    /// same weights without the head, the jaw differs, the gain moves it, and chunked and
+    /// batched sessions equal the offline run.
+    #[test]
+    fn a_jaw_head_replaces_the_jaw_alone_and_keeps_the_equalities() {
+        let pcm = speech();
+        let pcm = &pcm[..16000 * 5];
+        let cfg = SessionConfig {
+            speaker: 1,
+            ..Default::default()
+        };
+        let plain = model().offline(pcm, &cfg).expect("offline");
+        let jaw = jaw_model(1.0);
+        let whole = jaw.offline(pcm, &cfg).expect("offline");
+        let wider = jaw_model(2.0).offline(pcm, &cfg).expect("offline");
+        assert_eq!(plain.len(), whole.len());
+        let jaw_of = |f: &Frame| f.poses[66..69].to_vec();
+        let (mut jaw_moved, mut gain_moved) = (0f32, 0f32);
+        for ((p, j), w) in plain.iter().zip(&whole).zip(&wider) {
+            assert_eq!(p.expressions, j.expressions);
+            assert_eq!(p.poses[..66], j.poses[..66]);
+            assert_eq!(p.poses[69..], j.poses[69..]);
+            for ((a, b), c) in jaw_of(p).iter().zip(jaw_of(j)).zip(jaw_of(w)) {
+                jaw_moved = jaw_moved.max((a - b).abs());
+                gain_moved = gain_moved.max((b - c).abs());
+            }
+        }
+        assert!(jaw_moved > 1e-3, "the head did not change the jaw");
+        assert!(gain_moved > 1e-3, "the gain did not move the jaw");
+        for chunk in [1usize, 333, 1600] {
+            let frames = run(&jaw, pcm, &mut std::iter::repeat(chunk));
+            let d = frame_diff(&frames, &whole);
+            assert!(d < 1e-4, "chunks of {chunk}: max diff {d}");
+        }
+        let mut a = StreamSession::new(&jaw, cfg.clone()).expect("session");
+        let mut b = StreamSession::new(&jaw, cfg.clone()).expect("session");
+        let (mut fa, mut fb) = (vec![], vec![]);
+        for (i, c) in pcm.chunks(1600).enumerate() {
+            a.feed_pcm(c).expect("feed");
+            // The second session runs 100 ms behind, so batches mix frame indices.
+            if i > 0 {
+                b.feed_pcm(&pcm[(i - 1) * 1600..i * 1600]).expect("feed");
+            }
+            let mut out = advance_sessions(&jaw, &mut [&mut a, &mut b]).expect("advance");
+            fb.extend(out.pop().unwrap_or_default());
+            fa.extend(out.pop().unwrap_or_default());
+        }
+        let done = pcm.len().div_ceil(1600) - 1;
+        b.feed_pcm(&pcm[done * 1600..]).expect("feed");
+        fa.extend(a.finish().expect("finish"));
+        fb.extend(b.finish().expect("finish"));
+        assert!(frame_diff(&fa, &whole) < 1e-4);
+        assert!(frame_diff(&fb, &whole) < 1e-4);
+    }
+
     /// Sampling the face draws its own noise: the expressions change with the seed, and the
     /// body's sample (the upper-body joints) is the one the body-only sampler gives.
     #[test]

@@ -164,6 +164,21 @@ pub struct Args {
     /// (`mambatalk_model::train::augment`; 0 = off).
     #[arg(long, default_value_t = 0.0)]
     pub augment: f64,
+    /// With `--augment`: the probability that an augmented window is also band-limited (a
+    /// telephone or laptop channel), and the probability that it is also reverberant (a room).
+    #[arg(long, default_value_t = 0.0)]
+    pub augment_rooms: f64,
+    /// Weight of the stage-2 jaw head's term (0 = off; the reference has no jaw head): its 6D
+    /// jaw against the ground truth's (`mambatalk_model::train::losses::jaw_loss`, about
+    /// 1 - R²). Needs a config with `jaw_head: true`.
+    #[arg(long, default_value_t = 0.0)]
+    pub jaw_weight: f64,
+    /// Speed perturbation (both stages): for each factor (e.g. `0.9,1.1`), every training span is
+    /// added again played that many times faster, audio and motion together
+    /// (`mambatalk_model::train::speed`): other pitches and rates of the same speech. The
+    /// validation and test spans are never sped.
+    #[arg(long, value_delimiter = ',')]
+    pub speeds: Vec<f64>,
     /// Seconds held out at the very end of each take from training and validation alike
     /// (a test span for figures nothing was selected on); the validation span precedes it.
     #[arg(long, default_value_t = 0.0)]

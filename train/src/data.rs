@@ -161,7 +161,17 @@ pub(crate) fn load_data(
     } else {
         Vec::new()
     };
-    let train = windows_of(&train_ranges, window, stride);
+    let mut train = windows_of(&train_ranges, window, stride);
+    let sped = speed_clips(args, front_end, &mut clips, &train_ranges)?;
+    if !sped.is_empty() {
+        let frames: usize = sped.iter().map(|(_, r)| r.len()).sum();
+        log(format!(
+            "speeds {:?}: {} sped training spans, {frames} frames",
+            args.speeds,
+            sped.len()
+        ));
+        train.extend(windows_of(&sped, window, stride));
+    }
     if train.is_empty() {
         bail!("no training window of {window} frames fits the training takes");
     }
@@ -185,6 +195,30 @@ pub(crate) fn load_data(
         train_ranges,
         vocab,
     })
+}
+
+/// `--speeds`: every training span again at each factor (audio and motion together), as new
+/// clips after the takes; returns their training ranges (whole clips). Their words are the
+/// source frames' ids, so this runs after [`word_ids`]. The feature statistics stay those of
+/// the takes as recorded.
+fn speed_clips(
+    args: &Args,
+    front_end: &FrontEnd,
+    clips: &mut Vec<Clip>,
+    train_ranges: &[(usize, Range<usize>)],
+) -> Result<Ranges> {
+    use mambatalk_model::train::speed::speed_sequence;
+    let mut ranges = Vec::new();
+    for &factor in &args.speeds {
+        for (c, r) in train_ranges {
+            let seq = speed_sequence(&clips[*c].seq, r.clone(), factor)
+                .with_context(|| format!("--speeds {factor} on {}", clips[*c].seq.id))?;
+            let clip = Clip::new(seq, front_end, None);
+            ranges.push((clips.len(), 0..clip.frames));
+            clips.push(clip);
+        }
+    }
+    Ok(ranges)
 }
 
 /// `--words`: builds the vocabulary from the words of the training spans (in order of first
@@ -297,7 +331,7 @@ pub(crate) fn augment_audio(
     let front = cfg.front_end();
     let (b, t, d) = audio.dims3()?;
     let mut v = audio.flatten_all()?.to_vec1::<f32>()?;
-    mambatalk_model::train::augment::Augment::with_prob(args.augment).batch(
+    mambatalk_model::train::augment::Augment::with_rooms(args.augment, args.augment_rooms).batch(
         &mut v,
         b,
         &front,

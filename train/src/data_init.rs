@@ -1,7 +1,7 @@
-//! Data-dependent initial values: the audio encoders' fixed feature statistics and the
-//! stage-1 decoders' output biases.
+//! Data-dependent initial values: the audio encoders' fixed feature statistics, the
+//! stage-1 decoders' output biases and the jaw head's.
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use mambatalk_model::config::ModelConfig;
@@ -85,4 +85,52 @@ pub(crate) fn set_decoder_biases(
         }
     }
     Ok(())
+}
+
+/// A fresh generator's jaw head (if it has one) starts at the training spans' mean jaw (6D):
+/// that bias and zero weights.
+pub(crate) fn set_jaw_bias(varmap: &mut VarMap, data: &Data, dev: &Device) -> Result<()> {
+    let name = "generator.local_scan.face_jaw.bias";
+    if !has_var(varmap, name)? {
+        return Ok(());
+    }
+    let dims = Part::Face.vq_dims();
+    let (mut sum, mut n) = ([0f64; 6], 0usize);
+    for (c, r) in &data.train_ranges {
+        for row in data.clips[*c]
+            .seq
+            .part(Part::Face, r.clone())
+            .chunks_exact(dims)
+        {
+            for (s, x) in sum.iter_mut().zip(row) {
+                *s += *x as f64;
+            }
+            n += 1;
+        }
+    }
+    let mean: Vec<f32> = sum.iter().map(|s| (s / n.max(1) as f64) as f32).collect();
+    varmap.set_one(name, Tensor::from_vec(mean, 6, dev)?)?;
+    // Zero weights: the head starts at the mean exactly, and the face scan gets no jaw
+    // gradient until the head has learnt a direction.
+    let weight = "generator.local_scan.face_jaw.weight";
+    let shape = {
+        let data = varmap
+            .data()
+            .lock()
+            .map_err(|_| anyhow::anyhow!("poisoned var map"))?;
+        data.get(weight)
+            .map(|v| v.as_tensor().dims().to_vec())
+            .context("a jaw head bias without its weight")?
+    };
+    varmap.set_one(weight, Tensor::zeros(shape, candle_core::DType::F32, dev)?)?;
+    Ok(())
+}
+
+/// Whether `varmap` holds a variable `name`.
+fn has_var(varmap: &VarMap, name: &str) -> Result<bool> {
+    let data = varmap
+        .data()
+        .lock()
+        .map_err(|_| anyhow::anyhow!("poisoned var map"))?;
+    Ok(data.contains_key(name))
 }

@@ -54,6 +54,9 @@ pub struct FiguresArgs {
     /// Override the output smoothing.
     #[arg(long)]
     pub smoothing: Option<f32>,
+    /// Override the jaw head's gain.
+    #[arg(long)]
+    pub jaw_gain: Option<f32>,
     /// Write each clip's generated motion as DIR/<stem>[_words].npz-like JSON (poses,
     /// expressions) for plots.
     #[arg(long)]
@@ -101,6 +104,9 @@ fn configure(cfg: &mut ModelConfig, args: &FiguresArgs) -> Result<()> {
     }
     if let Some(v) = args.smoothing {
         s.smoothing = v;
+    }
+    if let Some(v) = args.jaw_gain {
+        s.jaw_gain = v;
     }
     Ok(())
 }

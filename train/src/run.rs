@@ -11,7 +11,7 @@ use mambatalk_model::train::init;
 use crate::args::{Args, StageArg};
 use crate::checkpoint::{MODEL_FILE, STATE_FILE, State, build, copy_stage1, read_state};
 use crate::data::{Data, load_data};
-use crate::data_init::{set_decoder_biases, set_feature_stats};
+use crate::data_init::{set_decoder_biases, set_feature_stats, set_jaw_bias};
 use crate::stage::{Ctx, run_stage};
 use crate::summary::Summary;
 
@@ -83,6 +83,7 @@ pub fn run(args: &Args) -> Result<Summary> {
             // A fresh generator (the same values an `all` run started with) on the data's statistics.
             init::init_var_map(&varmap, args.seed, |n| n.starts_with("generator."))?;
             set_feature_stats(&mut varmap, &data, &dev)?;
+            set_jaw_bias(&mut varmap, &data, &dev)?;
             nets = build(&cfg, &varmap, &dev)?;
         }
         summaries.push(run_stage(&ctx, stage, &varmap, &nets, resume)?);

@@ -99,6 +99,7 @@ pub(crate) fn stage2_options(ctx: &Ctx, epoch: usize) -> Stage2Options {
         mask_ratio: mask_ratio(epoch, ctx.args.mask_epochs),
         masked_passes: ctx.args.masked_weight,
         seeded_cls,
+        jaw_weight: ctx.args.jaw_weight,
         ..defaults
     }
 }

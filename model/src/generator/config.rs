@@ -78,6 +78,18 @@ pub struct StreamOptions {
     /// then words drive the body only and the face follows the audio alone.
     #[serde(default = "yes")]
     pub face_words: bool,
+    /// A jaw head (not in the reference): a linear map of the face scan's output to the jaw's
+    /// 6D rotation, trained on the jaw alone (`mambatalk-train stage2 --jaw-weight`), which
+    /// replaces the jaw the face decoder gives. The face code carries the jaw together with
+    /// 100 expression coefficients; a head of its own lets the jaw follow the syllables of
+    /// any voice while the codes carry the expressions.
+    #[serde(default)]
+    pub jaw_head: bool,
+    /// Gain of the jaw head's output about its bias `b`: the jaw becomes `b + gain (j - b)`
+    /// (1 = as regressed). Like [`Self::face_spread`], it undoes the shrinking an MSE-trained
+    /// regression has towards the mean; a fixed decoding setting (no audio read, no noise).
+    #[serde(default = "one")]
+    pub jaw_gain: f32,
 }
 
 fn yes() -> bool {
@@ -173,6 +185,8 @@ impl GeneratorConfig {
                 noise_frames: 8,
                 face_spread: 1.0,
                 face_words: true,
+                jaw_head: false,
+                jaw_gain: 1.0,
             }),
         }
     }

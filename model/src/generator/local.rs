@@ -56,6 +56,8 @@ pub struct LocalScan {
     upper: PartHead,
     hands: PartHead,
     lower: PartHead,
+    /// [`crate::generator::StreamOptions::jaw_head`]: face scan output -> jaw 6D.
+    face_jaw: Option<Linear>,
     span: AttentionSpan,
     period: usize,
 }
@@ -98,6 +100,11 @@ impl LocalScan {
             upper: PartHead::new(cfg, &vb, "upper")?,
             hands: PartHead::new(cfg, &vb, "hands")?,
             lower: PartHead::new(cfg, &vb, "lower")?,
+            face_jaw: if cfg.stream.as_ref().is_some_and(|s| s.jaw_head) {
+                Some(Linear::new(h, 6, true, vb.pp("face_jaw"))?)
+            } else {
+                None
+            },
             span: cfg.span(),
             period: cfg.pose_length,
         })
@@ -278,6 +285,11 @@ impl LocalScan {
         self.heads(&face, [(mu, upper), (mh, hands), (ml, lower)])
     }
 
+    /// The jaw head's bias, if there is a jaw head.
+    pub(super) fn jaw_bias(&self) -> Option<&Tensor> {
+        self.face_jaw.as_ref().and_then(Linear::bias)
+    }
+
     /// The cross-attention decoder's step: `q, memory [n * frames, hidden]` (session-major), every
     /// layer's self and memory windows in `states`.
     fn step_cross_attention(
@@ -306,10 +318,16 @@ impl LocalScan {
     fn heads(&self, face: &Tensor, body: [(Tensor, Tensor); 3]) -> Result<GeneratorOutput> {
         let [(mu, upper), (mh, hands), (ml, lower)] = body;
         let (rec_face, cls_face) = self.face.forward(face)?;
+        let jaw = self
+            .face_jaw
+            .as_ref()
+            .map(|l| l.forward(face))
+            .transpose()?;
         let (rec_upper, cls_upper) = self.upper.forward(&(mu + upper)?)?;
         let (rec_hands, cls_hands) = self.hands.forward(&(mh + hands)?)?;
         let (rec_lower, cls_lower) = self.lower.forward(&(ml + lower)?)?;
         Ok(GeneratorOutput {
+            jaw,
             rec_face,
             rec_upper,
             rec_lower,

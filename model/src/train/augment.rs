@@ -11,7 +11,13 @@
 //! 3. half of the time, a stationary noise floor at a random signal-to-noise ratio, added in
 //!    the power domain to every band and to the energy;
 //! 4. a gain residual the loudness normaliser would leave (log channels shift, the peak by the
-//!    square root of the power ratio).
+//!    square root of the power ratio);
+//! 5. with probability [`Augment::band_limit`], a band-limited channel (a telephone, a
+//!    laptop): the bands below a random low cut and above a random high cut fall off at
+//!    24 dB per octave, and the energy follows each frame's change of mean band power;
+//! 6. with probability [`Augment::room`], a room: every band's power gets an exponentially
+//!    decaying tail of itself (a random reverberation time and wet level), causal as a real
+//!    room is.
 //!
 //! All draws come from one [`Rng`] per window, so a training step is a function of its seed.
 
@@ -34,6 +40,10 @@ pub struct Augment {
     pub snr_db: (f64, f64),
     /// Largest gain residual (dB).
     pub gain_db: f64,
+    /// Probability (within an augmented window) of a band-limited channel.
+    pub band_limit: f64,
+    /// Probability (within an augmented window) of a room's reverberation.
+    pub room: f64,
 }
 
 impl Augment {
@@ -46,6 +56,19 @@ impl Augment {
             ripple_db: 3.0,
             snr_db: (5.0, 30.0),
             gain_db: 6.0,
+            band_limit: 0.0,
+            room: 0.0,
+        }
+    }
+
+    /// [`Self::with_prob`] plus channels and rooms (`--augment-rooms rooms`): each augmented
+    /// window is band-limited with probability `rooms` and reverberant with probability
+    /// `rooms`.
+    pub fn with_rooms(prob: f64, rooms: f64) -> Self {
+        Self {
+            band_limit: rooms,
+            room: rooms,
+            ..Self::with_prob(prob)
         }
     }
 
@@ -110,6 +133,18 @@ impl Augment {
             }
             row[m + 1] = (row[m + 1] as f64 * peak) as f32;
         }
+        // 5, 6. Channel and room; their draws come after the others', so windows without
+        // them draw exactly as before.
+        if self.band_limit > 0.0 && rng.uniform_f64() < self.band_limit {
+            let low = rng.range(80f64.ln(), 400f64.ln()).exp();
+            let high = rng.range(3000f64.ln(), 7000f64.ln()).exp();
+            band_limit(rows, cfg, low, high);
+        }
+        if self.room > 0.0 && rng.uniform_f64() < self.room {
+            let rt60 = rng.range(0.2, 0.9);
+            let wet_db = rng.range(-9.0, 0.0);
+            reverberate(rows, dims, m, rt60, wet_db * ln_db);
+        }
     }
 
     /// Augments every window of a batch's features `[B, T, cfg.dims()]` (flattened), each
@@ -169,6 +204,57 @@ fn add_noise_floor(rows: &mut [f32], dims: usize, m: usize, snr: f64, noise_tilt
     }
 }
 
+/// Attenuates the bands outside `low..high` Hz by 24 dB per octave beyond the cut; the energy
+/// channel moves by each frame's change of mean band power. `rows` is `[T, cfg.dims()]`.
+fn band_limit(rows: &mut [f32], cfg: &FrontEndConfig, low: f64, high: f64) {
+    let (dims, m) = (cfg.dims(), cfg.n_mels);
+    let ln_db = std::f64::consts::LN_10 / 10.0;
+    let atten: Vec<f64> = cfg
+        .band_centres()
+        .iter()
+        .map(|&f| {
+            let f = f as f64;
+            let octaves = if f < low {
+                (low / f).log2()
+            } else if f > high {
+                (f / high).log2()
+            } else {
+                0.0
+            };
+            -24.0 * octaves * ln_db
+        })
+        .collect();
+    for row in rows.chunks_exact_mut(dims) {
+        let before: f64 = row[..m].iter().map(|&v| (v as f64).exp()).sum();
+        let mut after = 0f64;
+        for (v, a) in row[..m].iter_mut().zip(&atten) {
+            *v = (*v as f64 + a) as f32;
+            after += (*v as f64).exp();
+        }
+        if before > 0.0 && after > 0.0 {
+            row[m] = (row[m] as f64 + (after / before).ln()) as f32;
+        }
+    }
+}
+
+/// Adds to every log channel `0..=m` an exponentially decaying tail of its own power: reverberation
+/// time `rt60` s (60 dB of decay) at 30 frames per second, the tail's level `wet` (natural-log
+/// power ratio) relative to the direct sound. `rows` is `[T, dims]`.
+fn reverberate(rows: &mut [f32], dims: usize, m: usize, rt60: f64, wet: f64) {
+    let frames = rows.len() / dims;
+    let decay = (-6.0 * std::f64::consts::LN_10 / (rt60 * crate::motion::FPS as f64)).exp();
+    for j in 0..=m {
+        let mut tail = 0f64;
+        for t in 0..frames {
+            let v = &mut rows[t * dims + j];
+            let direct = (*v as f64).exp();
+            let out = direct + wet.exp() * tail;
+            tail = decay * tail + (1.0 - decay) * direct;
+            *v = out.ln() as f32;
+        }
+    }
+}
+
 /// `ln(e^a + e^b)`.
 fn log_add(a: f64, b: f64) -> f64 {
     let (hi, lo) = if a > b { (a, b) } else { (b, a) };
@@ -223,6 +309,8 @@ mod tests {
             ripple_db: 0.0,
             snr_db: (1000.0, 1000.0),
             gain_db: 0.0,
+            band_limit: 0.0,
+            room: 0.0,
         };
         let mut a = orig.clone();
         flat.window(&mut a, &cfg, &mut Rng::new(3));
@@ -244,6 +332,55 @@ mod tests {
             }
         }
         assert!(lifted);
+    }
+
+    #[test]
+    fn channels_cut_the_outer_bands_and_rooms_only_add_a_tail() {
+        let cfg = FrontEndConfig::default();
+        let (dims, m) = (cfg.dims(), cfg.n_mels);
+        let orig = rows(&cfg, 30);
+        let mut cut = orig.clone();
+        band_limit(&mut cut, &cfg, 300.0, 3400.0);
+        let centres = cfg.band_centres();
+        for t in 0..30 {
+            for j in 0..m {
+                let d = cut[t * dims + j] - orig[t * dims + j];
+                let f = centres[j] as f64;
+                if (300.0..=3400.0).contains(&f) {
+                    assert!(d.abs() < 1e-5);
+                } else {
+                    // 24 dB per octave beyond the cut, in natural-log power.
+                    let octaves = if f < 300.0 {
+                        (300.0 / f).log2()
+                    } else {
+                        (f / 3400.0).log2()
+                    };
+                    let want = -24.0 * octaves * std::f64::consts::LN_10 / 10.0;
+                    assert!(
+                        (d as f64 - want).abs() < 1e-4,
+                        "band {j} ({f} Hz): {d} vs {want}"
+                    );
+                }
+            }
+            assert!(cut[t * dims + m] < orig[t * dims + m]);
+        }
+        let mut wet = orig.clone();
+        reverberate(&mut wet, dims, m, 0.6, 0.0);
+        for (i, (x, y)) in wet.iter().zip(&orig).enumerate() {
+            if i % dims <= m {
+                assert!(*x >= *y - 1e-5);
+            } else {
+                assert_eq!(x, y);
+            }
+        }
+        // The first frame has no tail yet; later frames do.
+        assert!((wet[0] - orig[0]).abs() < 1e-5);
+        assert!(wet[10 * dims] > orig[10 * dims] + 0.01);
+        // Off by default: `with_prob` draws and changes exactly what it did before.
+        let (mut a, mut b) = (orig.clone(), orig.clone());
+        Augment::with_prob(1.0).window(&mut a, &cfg, &mut Rng::new(9));
+        Augment::with_rooms(1.0, 0.0).window(&mut b, &cfg, &mut Rng::new(9));
+        assert_eq!(a, b);
     }
 
     #[test]

@@ -334,6 +334,23 @@ pub fn generator_pass(
     Ok(terms)
 }
 
+/// The jaw term: `MSE(jaw, jaw(truth)) / var(jaw(truth))` for a predicted jaw `[B, T, 6]`
+/// (6D rotation of joint 22), the truth's jaw being the first six values of its face vectors
+/// `[B, T, 106]`, the
+/// variance of each component about its mean over the batch's frames, averaged (the truth
+/// detached). About
+/// `1 - R²` of the decoded jaw.
+pub fn jaw_loss(jaw: &Tensor, truth: &Tensor) -> Result<Tensor> {
+    let want = truth.narrow(D::Minus1, 0, 6)?.detach();
+    let (b, t, _) = want.dims3()?;
+    let var = want
+        .broadcast_sub(&want.reshape((b * t, 6))?.mean_keepdim(0)?.unsqueeze(0)?)?
+        .sqr()?
+        .mean_all()?
+        .affine(1.0, 1e-8)?;
+    mse(jaw, &want)?.broadcast_div(&var)
+}
+
 /// Code usage of one quantizer over many batches.
 #[derive(Clone, Debug, PartialEq)]
 pub struct CodebookUsage {

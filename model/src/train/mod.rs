@@ -10,6 +10,7 @@
 //! * [`optim`]: Adam with saveable moments and global gradient-norm clipping.
 //! * [`init`]: the reference's initialisation, drawn from a seed.
 //! * [`parallel`]: data-parallel steps (batch shards on threads, gradients summed).
+//! * [`speed`]: speed perturbation of a training span, audio and motion together.
 //!
 //! Stage 1 trains the five networks `face.`, `upper.`, `hands.`, `lower.`, `global.`
 //! ([`stage1_loss`]); stage 2 trains `generator.` against codes and latents of the frozen
@@ -23,6 +24,7 @@ pub mod init;
 pub mod losses;
 pub mod optim;
 pub mod parallel;
+pub mod speed;
 
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
@@ -183,6 +185,10 @@ pub struct Stage2Options {
     /// Probability that one element of the motion input is replaced by the learnable query
     /// in the masked pass ([`batch::mask_ratio`]).
     pub mask_ratio: f64,
+    /// Weight of the jaw head's term in the seeded pass (not in the reference; 0 = off):
+    /// [`losses::jaw_loss`] of the head's 6D jaw against the ground truth's. Needs a
+    /// generator with a jaw head ([`crate::generator::StreamOptions::jaw_head`]).
+    pub jaw_weight: f64,
 }
 
 impl Default for Stage2Options {
@@ -193,6 +199,7 @@ impl Default for Stage2Options {
             masked_cls: [1.0; 4],
             masked_passes: 2.0,
             mask_ratio: 0.05,
+            jaw_weight: 0.0,
         }
     }
 }
@@ -259,6 +266,16 @@ pub fn stage2_loss_masked(
         1.0,
         losses::generator_pass(&seeded, targets, opts.latent_weight, opts.seeded_cls)?,
     );
+    if opts.jaw_weight > 0.0 {
+        let Some(jaw) = &seeded.jaw else {
+            candle_core::bail!("a jaw term for a generator without a jaw head");
+        };
+        terms.push(
+            "seeded.jaw",
+            opts.jaw_weight,
+            losses::jaw_loss(jaw, batch.part(Part::Face))?,
+        );
+    }
     if opts.masked_passes > 0.0 {
         let Some(mask) = mask else {
             candle_core::bail!("a stage-2 masked pass without its mask");

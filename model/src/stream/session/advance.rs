@@ -124,7 +124,8 @@ pub(super) fn core_step(
         }
     }
     let latents = model.part_latents(&out, &noise)?;
-    let [face, up, hd, lo, g_out] = decode_step(model, sessions, idx, &latents)?;
+    let [mut face, up, hd, lo, g_out] = decode_step(model, sessions, idx, &latents)?;
+    model.overwrite_jaw(&out, &mut face)?;
 
     let mut frames = Vec::with_capacity(inputs.len());
     for (k, &i) in idx.iter().enumerate() {

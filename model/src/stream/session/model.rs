@@ -16,6 +16,9 @@ pub struct StreamModel {
     /// The mean of the face codebook's rows `[width]`, f32 on the model's device (the centre of
     /// [`crate::generator::StreamOptions::face_spread`]).
     face_centre: Tensor,
+    /// The jaw head's bias `[6]` (the centre of
+    /// [`crate::generator::StreamOptions::jaw_gain`]); empty without a jaw head.
+    jaw_centre: Vec<f32>,
 }
 
 impl StreamModel {
@@ -47,7 +50,12 @@ impl StreamModel {
                 *c += v / rows as f32;
             }
         }
+        let jaw_centre = match nets.generator.jaw_bias() {
+            Some(b) => b.to_dtype(DType::F32)?.to_vec1::<f32>()?,
+            None => Vec::new(),
+        };
         Ok(Self {
+            jaw_centre,
             books: [
                 book(&nets.upper)?,
                 book(&nets.hands)?,
@@ -192,6 +200,36 @@ impl StreamModel {
             body(1, &self.nets.hands, &out.cls_hands, &out.rec_hands)?,
             body(2, &self.nets.lower, &out.cls_lower, &out.rec_lower)?,
         ])
+    }
+
+    /// Writes the jaw head's 6D rotations (`out.jaw`, one row of 6 per frame, widened by
+    /// [`crate::generator::StreamOptions::jaw_gain`]) over the first six values (the jaw) of
+    /// each decoded face row of `face` (`[rows * 106]`, the rows of `out` in order); leaves
+    /// `face` as decoded for a model without a jaw head.
+    pub(super) fn overwrite_jaw(
+        &self,
+        out: &crate::generator::GeneratorOutput,
+        face: &mut [f32],
+    ) -> Result<()> {
+        let Some(jaw) = &out.jaw else {
+            return Ok(());
+        };
+        let jaw = jaw.flatten_all()?.to_vec1::<f32>()?;
+        let width = crate::skeleton::Part::Face.vq_dims();
+        if jaw.len() / 6 != face.len() / width {
+            return Err(ModelError::Input(format!(
+                "jaw head rows {} differ from face rows {}",
+                jaw.len() / 6,
+                face.len() / width
+            )));
+        }
+        let gain = self.stream_options().jaw_gain;
+        for (row, j) in face.chunks_exact_mut(width).zip(jaw.chunks_exact(6)) {
+            for ((r, &v), &c) in row[..6].iter_mut().zip(j).zip(&self.jaw_centre) {
+                *r = c + gain * (v - c);
+            }
+        }
+        Ok(())
     }
 
     /// `rec [.., width]` widened about the face codebook's centre by `spread`
@@ -382,7 +420,8 @@ impl StreamModel {
                 .flatten_all()?
                 .to_vec1::<f32>()?)
         };
-        let face = dec(&self.nets.face, face_z)?;
+        let mut face = dec(&self.nets.face, face_z)?;
+        self.overwrite_jaw(&out, &mut face)?;
         let up = dec(&self.nets.upper, up_z)?;
         let hd = dec(&self.nets.hands, hd_z)?;
         let lo = dec(&self.nets.lower, lo_z)?;
