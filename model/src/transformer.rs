@@ -4,6 +4,8 @@
 //!
 //! Shapes are batch first: `[batch, frames, d_model]`.
 
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
@@ -17,6 +19,35 @@ use attention::*;
 
 /// LayerNorm epsilon of PyTorch's transformer layers.
 pub const TRANSFORMER_EPS: f64 = 1e-5;
+
+/// Whether whole-sequence causal attention keeps keys and values in f32 ([`set_exact_kv_reference`]).
+static EXACT_KV: AtomicBool = AtomicBool::new(false);
+
+/// Turns on or off, for this process, the f32 reference of the streaming attention: while it
+/// is on, whole-sequence causal attention ([`AttentionSpan::Causal`], e.g.
+/// `StreamModel::offline`) keeps its keys and values in f32 instead of rounding them to f16
+/// as the streaming model defines them. For measuring what the f16 caches cost against
+/// f32 (tests and tools); the live caches ([`KvCache`]) are f16 either way, and nothing in
+/// the server turns it on.
+pub fn set_exact_kv_reference(on: bool) {
+    EXACT_KV.store(on, Ordering::Release);
+}
+
+/// Whether [`set_exact_kv_reference`] is on.
+pub fn exact_kv_reference() -> bool {
+    EXACT_KV.load(Ordering::Acquire)
+}
+
+/// `x` rounded to f16 and back, as the streaming caches hold keys and values: causal spans
+/// of inference (not of training, whose tracked tensors stay f32 so that gradients are
+/// those of the f32 function), unless [`set_exact_kv_reference`] is on.
+fn kv_storage(x: Tensor, span: AttentionSpan) -> Result<Tensor> {
+    if matches!(span, AttentionSpan::Causal { .. }) && !x.track_op() && !exact_kv_reference() {
+        x.to_dtype(candle_core::DType::F16)?.to_dtype(x.dtype())
+    } else {
+        Ok(x)
+    }
+}
 
 /// `nn.MultiheadAttention(d, h, batch_first=True)` without masks: `in_proj_weight [3d, d]`
 /// (rows Wq, Wk, Wv), `in_proj_bias [3d]`, `out_proj [d, d]`.
@@ -88,8 +119,8 @@ impl MultiheadAttention {
                 .forward(&Tensor::from_vec(o, (b, t, d), x.device())?);
         }
         let q = qkv.narrow(2, 0, d)?;
-        let k = qkv.narrow(2, d, d)?;
-        let v = qkv.narrow(2, 2 * d, d)?;
+        let k = kv_storage(qkv.narrow(2, d, d)?, span)?;
+        let v = kv_storage(qkv.narrow(2, 2 * d, d)?, span)?;
         let t = x.dim(1)?;
         self.attend(&q, &k, &v, span.bias(t, t, x.device())?.as_ref())
     }
@@ -131,8 +162,8 @@ impl MultiheadAttention {
                 .out_proj
                 .forward(&Tensor::from_vec(o, (b, tq, d), x.device())?);
         }
-        let k = kv.narrow(2, 0, self.d)?;
-        let v = kv.narrow(2, self.d, self.d)?;
+        let k = kv_storage(kv.narrow(2, 0, self.d)?, span)?;
+        let v = kv_storage(kv.narrow(2, self.d, self.d)?, span)?;
         let (tq, tk) = (x.dim(1)?, memory.dim(1)?);
         self.attend(&q, &k, &v, span.bias(tq, tk, x.device())?.as_ref())
     }
@@ -205,14 +236,7 @@ impl MultiheadAttention {
             for r in i * t..(i + 1) * t {
                 let (q, k, v) = row(r);
                 cache.push(k, v)?;
-                attend_one(
-                    q,
-                    cache.keys(),
-                    cache.values(),
-                    self.n_head,
-                    &mut scratch,
-                    &mut out[r * d..(r + 1) * d],
-                );
+                cache.attend(q, self.n_head, &mut scratch, &mut out[r * d..(r + 1) * d]);
             }
         }
         Ok(out)
@@ -251,7 +275,10 @@ pub enum AttentionSpan {
     /// Every key (the official, bidirectional layers).
     #[default]
     Full,
-    /// Query frame `i` sees key frames `i - window < j <= i` (causal, sliding window).
+    /// Query frame `i` sees key frames `i - window < j <= i` (causal, sliding window): the
+    /// streaming model's layers, whose keys and values are held in f16 ([`KvCache`]). Its
+    /// whole-sequence inference rounds them to f16 the same way (so that a stream equals
+    /// the whole sequence); training keeps them in f32.
     Causal { window: usize },
 }
 

@@ -466,10 +466,26 @@ mod session {
                 Box::new(std::iter::from_fn(move || random.next())),
             ),
         ];
+        let mut first: Option<Vec<Frame>> = None;
         for (name, mut chunks) in chunkings {
             let frames = run(&model, &pcm, &mut *chunks);
+            // Every chunking gives the same frames, bit for bit.
+            match &first {
+                None => first = Some(frames.clone()),
+                Some(f) => assert!(
+                    f == &frames,
+                    "{name}: frames differ from the first chunking's"
+                ),
+            }
+            // Against the whole-sequence run: the streaming attention holds keys and values in
+            // f16 and the offline run rounds its own the same way, but the two compute them
+            // with different kernels (f32 differences near 1e-7), and a value that close to a
+            // rounding boundary of f16 rounds the other way, an f16 step (2^-11 relative).
+            // With these random weights that moves the output by up to 1.2e-3 (f32 caches:
+            // 1e-4, the previous bound; f16 against f32 caches here: 4.5e-3). The shipped
+            // model keeps 1e-4 (the_shipped_f16_model_keeps_both_equalities).
             let d = frame_diff(&frames, &whole);
-            assert!(d < 1e-4, "{name}: max diff {d}");
+            assert!(d < 3e-3, "{name}: max diff {d}");
             assert!(
                 frames.iter().all(|f| f
                     .poses

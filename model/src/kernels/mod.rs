@@ -10,7 +10,8 @@
 //! [`small`], the few-row kernels of the batched streaming steps. [`scan`] holds the Mamba
 //! mixer's depthwise conv and selective scan, [`scan_diff`] the scan of its training
 //! formulation as one differentiable op, [`diff_ops`] the training formulations' bias add and
-//! LayerNorm, [`conv_diff`] their `Conv1d`. [`bf16`] is the opt-in reduced-precision product
+//! LayerNorm, [`conv_diff`] their `Conv1d`. [`kv`] is the streaming layers' single-query
+//! attention over their f16 key/value caches. [`bf16`] is the opt-in reduced-precision product
 //! ([`set_reduced_precision`]).
 
 use std::sync::OnceLock;
@@ -20,6 +21,7 @@ use candle_core::Result;
 mod bf16;
 pub(crate) mod conv_diff;
 pub(crate) mod diff_ops;
+pub(crate) mod kv;
 pub(crate) mod scan;
 pub(crate) mod scan_diff;
 mod small;

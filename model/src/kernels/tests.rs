@@ -1,7 +1,7 @@
 //! The kernels against an f64 reference, and the few-row kernels against each other.
 
 use super::small::{self, Isa};
-use super::{Gemm, MatMul, matmul_weight, sgemm_scaled};
+use super::{Gemm, MatMul, kv, matmul_weight, sgemm_scaled};
 
 /// `dst (+)= scale * lhs * rhs` in f64, as the reference.
 #[allow(clippy::too_many_arguments)]
@@ -346,6 +346,154 @@ fn bf16_products_match_the_reference_within_rounding() {
                     );
                 }
             }
+        }
+    }
+}
+
+/// Random f16 bits of values in [-1, 1), and the f32 values they stand for.
+fn half_values(len: usize, seed: u32) -> (Vec<u16>, Vec<f32>) {
+    let bits: Vec<u16> = values(len, seed)
+        .iter()
+        .map(|&v| half::f16::from_f32(v * 3.0).to_bits())
+        .collect();
+    let f = bits
+        .iter()
+        .map(|&b| half::f16::from_bits(b).to_f32())
+        .collect();
+    (bits, f)
+}
+
+/// Shapes of single-query attention over an f16 cache: the stream model's two (4 and 8 heads
+/// of 128), a window that is not a multiple of 16, heads that are not whole vectors, head
+/// counts that are not a multiple of 4, and every fill of the window.
+fn kv_shapes() -> Vec<kv::KvShape> {
+    let mut out = vec![];
+    for (d, h, window) in [
+        (128, 4, 32),
+        (128, 8, 32),
+        (48, 3, 20),
+        (40, 5, 7),
+        (96, 6, 48),
+    ] {
+        let cols = usize::div_ceil(window, 16) * 16;
+        for len in 0..=window {
+            out.push(kv::KvShape { d, h, cols, len });
+        }
+    }
+    out
+}
+
+/// The AVX-512 single-query attention gives the bits of the portable version, for every
+/// shape (the stream model's results do not depend on which one the CPU runs), and both
+/// match an f64 reference on the same f16 keys and values.
+#[test]
+fn f16_cache_attention_kernel_equals_the_portable_version_bit_for_bit() {
+    for (n, shape) in kv_shapes().into_iter().enumerate() {
+        let kv::KvShape { d, h, cols, len } = shape;
+        let (kt, ktf) = half_values(d * cols, 3 + n as u32);
+        let (v, vf) = half_values(cols * d, 7 + n as u32);
+        let q: Vec<f32> = values(d, 11 + n as u32).iter().map(|x| x * 2.0).collect();
+        let mut scratch = vec![];
+        let mut out = vec![f32::NAN; d];
+        kv::attend(&q, &kt, &v, shape, &mut scratch, &mut out);
+        // The f64 reference.
+        let dh = d / h;
+        let mut want = vec![0f64; d];
+        for hh in 0..h {
+            let s: Vec<f64> = (0..len)
+                .map(|t| {
+                    (hh * dh..(hh + 1) * dh)
+                        .map(|i| q[i] as f64 * ktf[i * cols + t] as f64)
+                        .sum::<f64>()
+                        / (dh as f64).sqrt()
+                })
+                .collect();
+            let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let e: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
+            let z: f64 = e.iter().sum();
+            for i in hh * dh..(hh + 1) * dh {
+                want[i] = (0..len).map(|t| e[t] / z * vf[t * d + i] as f64).sum();
+            }
+        }
+        for (i, (&o, &w)) in out.iter().zip(&want).enumerate() {
+            assert!(
+                (o as f64 - w).abs() < 1e-5,
+                "{shape:?} element {i}: {o} vs {w}"
+            );
+        }
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            let scale = 1.0 / (dh as f32).sqrt();
+            let mut a = vec![0f32; h * cols];
+            let mut b = vec![0f32; h * cols];
+            kv::portable::scores(&q, &kt, shape, scale, &mut a);
+            // SAFETY: the CPU has AVX-512F; the extents are the shape's.
+            unsafe { kv::x86::scores(&q, &kt, shape, scale, &mut b) };
+            for hh in 0..h {
+                for t in 0..len {
+                    let (x, y) = (a[hh * cols + t], b[hh * cols + t]);
+                    assert_eq!(x.to_bits(), y.to_bits(), "{shape:?} score {hh}, {t}");
+                }
+            }
+            if dh.is_multiple_of(16) {
+                let w: Vec<f32> = values(h * cols, 13).iter().map(|x| x.abs()).collect();
+                let mut a = vec![0f32; d];
+                let mut b = vec![0f32; d];
+                kv::portable::mix(&w, &v, shape, &mut a);
+                // SAFETY: as above; heads are whole vectors.
+                unsafe { kv::x86::mix(&w, &v, shape, &mut b) };
+                for (i, (x, y)) in a.iter().zip(&b).enumerate() {
+                    assert_eq!(x.to_bits(), y.to_bits(), "{shape:?} output {i}");
+                }
+            }
+        }
+    }
+}
+
+/// f32 -> f16 rounding (to nearest, ties to even) is the same in the kernel and the
+/// portable version, for ordinary values, ties, subnormals, overflow and infinities, in rows
+/// and in columns of a transposed matrix.
+#[test]
+fn f16_cache_rounding_is_the_same_in_the_kernel_and_the_portable_version() {
+    let mut src: Vec<f32> = values(1000, 5).iter().map(|x| x * 70000.0).collect();
+    src.extend(values(300, 6).iter().map(|x| x * 1e-6));
+    src.extend([
+        0.0,
+        -0.0,
+        1.0 + 1.0 / 2048.0,
+        1.0 + 3.0 / 2048.0,
+        65504.0,
+        65520.0,
+        -1e9,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        5.96e-8,
+        2.98e-8,
+        f32::MIN_POSITIVE,
+    ]);
+    let want: Vec<u16> = src
+        .iter()
+        .map(|&x| half::f16::from_f32(x).to_bits())
+        .collect();
+    for n in [src.len(), 17, 16, 15, 1] {
+        let mut a = vec![0u16; n];
+        kv::to_half(&src[..n], &mut a);
+        assert_eq!(a, want[..n]);
+        let (stride, offset) = (5, 3);
+        let mut b = vec![0u16; n * stride];
+        kv::to_half_strided(&src[..n], &mut b, stride, offset);
+        let col: Vec<u16> = (0..n).map(|i| b[i * stride + offset]).collect();
+        assert_eq!(col, want[..n]);
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            let mut c = vec![0u16; n];
+            // SAFETY: the CPU has AVX-512F.
+            unsafe { kv::x86::to_half(&src[..n], &mut c) };
+            assert_eq!(c, want[..n]);
+            let mut c = vec![0u16; n * stride];
+            // SAFETY: as above.
+            unsafe { kv::x86::to_half_strided(&src[..n], &mut c, stride, offset) };
+            assert_eq!(c, b);
         }
     }
 }

@@ -3,60 +3,86 @@
 //! whole-sequence inference path.
 
 use super::*;
+use crate::kernels::kv;
 
 /// The keys and values of the last `window` frames of one attention layer of one stream
-/// (`[len, d]` each). Rows are kept in a ring: once the window is full, a new frame
-/// overwrites the oldest, so a push copies one row instead of moving the window. Attention
-/// does not depend on the order of its keys (positions are added before the projections),
-/// so [`Self::keys`] and [`Self::values`] hand out the rows in storage order.
+/// (`[len, d]` each), held in f16: the streaming model's attention is defined on keys and
+/// values rounded to f16 (to nearest, ties to even), and its whole-sequence form rounds them
+/// the same way ([`AttentionSpan::Causal`]). Rows are kept in a ring: once the window is
+/// full, a new frame overwrites the oldest, so a push writes one row instead of moving the
+/// window. Attention does not depend on the order of its keys (positions are added before
+/// the projections), so [`Self::keys`] and [`Self::values`] hand out the rows in storage
+/// order. Keys are stored transposed (`[d, cols]`, `cols` the window rounded up to 16) for
+/// the attention kernel ([`crate::kernels::kv`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct KvCache {
     window: usize,
     d: usize,
-    k: Vec<f32>,
-    v: Vec<f32>,
-    /// Row the next push writes once the window is full (the oldest row).
+    /// Slots per transposed key row: `window` rounded up to a multiple of 16.
+    cols: usize,
+    /// Keys as f16 bits, transposed: element `i` of slot `t` at `kt[i * cols + t]`.
+    kt: Vec<u16>,
+    /// Values as f16 bits, `[window, d]`.
+    v: Vec<u16>,
+    /// Slots filled.
+    len: usize,
+    /// Slot the next push writes once the window is full (the oldest row).
     next: usize,
 }
 
 impl KvCache {
     /// An empty cache of `window` frames of width `d`.
     pub fn new(window: usize, d: usize) -> Self {
+        let window = window.max(1);
+        let cols = window.div_ceil(16) * 16;
         Self {
-            window: window.max(1),
+            window,
             d,
-            k: Vec::with_capacity(window * d),
-            v: Vec::with_capacity(window * d),
+            cols,
+            kt: vec![0; d * cols],
+            v: vec![0; window * d],
+            len: 0,
             next: 0,
         }
     }
 
     /// Frames held.
     pub fn len(&self) -> usize {
-        self.k.len() / self.d.max(1)
+        self.len
     }
 
     /// True before the first frame.
     pub fn is_empty(&self) -> bool {
-        self.k.is_empty()
+        self.len == 0
     }
 
-    /// Bytes held (bounded by the window).
+    /// Bytes held (fixed: the whole window is allocated up front).
     pub fn size_bytes(&self) -> usize {
-        (self.k.capacity() + self.v.capacity()) * std::mem::size_of::<f32>()
+        (self.kt.capacity() + self.v.capacity()) * std::mem::size_of::<u16>()
     }
 
-    /// The keys held, `[len, d]`, in storage (not time) order.
-    pub fn keys(&self) -> &[f32] {
-        &self.k
+    /// The keys held, `[len, d]`, in storage (not time) order, as f32 (each exactly an f16
+    /// number).
+    pub fn keys(&self) -> Vec<f32> {
+        let mut out = Vec::with_capacity(self.len * self.d);
+        for t in 0..self.len {
+            out.extend(
+                (0..self.d).map(|i| half::f16::from_bits(self.kt[i * self.cols + t]).to_f32()),
+            );
+        }
+        out
     }
 
-    /// The values held, `[len, d]`, in the order of [`Self::keys`].
-    pub fn values(&self) -> &[f32] {
-        &self.v
+    /// The values held, `[len, d]`, in the order of [`Self::keys`], as f32.
+    pub fn values(&self) -> Vec<f32> {
+        self.v[..self.len * self.d]
+            .iter()
+            .map(|&b| half::f16::from_bits(b).to_f32())
+            .collect()
     }
 
-    /// Appends one frame's key and value, replacing the oldest beyond the window.
+    /// Appends one frame's key and value (rounded to f16), replacing the oldest beyond the
+    /// window.
     pub fn push(&mut self, k: &[f32], v: &[f32]) -> Result<()> {
         if k.len() != self.d || v.len() != self.d {
             candle_core::bail!(
@@ -66,76 +92,46 @@ impl KvCache {
                 v.len()
             );
         }
-        if self.len() < self.window {
-            self.k.extend_from_slice(k);
-            self.v.extend_from_slice(v);
+        let slot = if self.len < self.window {
+            self.len += 1;
+            self.len - 1
         } else {
-            let row = self.next * self.d..(self.next + 1) * self.d;
-            self.k[row.clone()].copy_from_slice(k);
-            self.v[row].copy_from_slice(v);
+            let s = self.next;
             self.next = (self.next + 1) % self.window;
-        }
+            s
+        };
+        kv::to_half_strided(k, &mut self.kt, self.cols, slot);
+        kv::to_half(v, &mut self.v[slot * self.d..(slot + 1) * self.d]);
         Ok(())
+    }
+
+    /// Attention of one query row `q [d]` over the rows held, all `h` heads, into `out [d]`
+    /// (`scratch` is reused across calls).
+    pub(super) fn attend(&self, q: &[f32], h: usize, scratch: &mut Vec<f32>, out: &mut [f32]) {
+        kv::attend(
+            q,
+            &self.kt,
+            &self.v,
+            kv::KvShape {
+                d: self.d,
+                h,
+                cols: self.cols,
+                len: self.len,
+            },
+            scratch,
+            out,
+        );
     }
 }
 
-/// Attention of one query row over `len` cached rows, all heads: `q [d]`, `k, v [len, d]`
-/// (`d = h * dh`), written into `out [d]`. `scratch` holds the scores and the per-element
-/// buffers, reused across calls. The loops run along `d` (every head at once), so they
-/// vectorise whatever the head width.
-pub(super) fn attend_one(
-    q: &[f32],
-    k: &[f32],
-    v: &[f32],
-    h: usize,
-    scratch: &mut Vec<f32>,
-    out: &mut [f32],
-) {
-    let d = q.len();
-    let len = k.len() / d.max(1);
-    let dh = d / h.max(1);
-    let scale = 1.0 / (dh as f32).sqrt();
-    scratch.clear();
-    scratch.resize(len * h + 2 * d + 2 * h, 0.0);
-    let (scores, rest) = scratch.split_at_mut(len * h);
-    let (prod, rest) = rest.split_at_mut(d);
-    let (w, rest) = rest.split_at_mut(d);
-    let (max, sum) = rest.split_at_mut(h);
-    // scores[t * h + hh] = q_hh . k_t,hh
-    for (t, kt) in k.chunks_exact(d).enumerate() {
-        for ((p, &a), &b) in prod.iter_mut().zip(q).zip(kt) {
-            *p = a * b;
-        }
-        for (hh, seg) in prod.chunks_exact(dh).enumerate() {
-            scores[t * h + hh] = seg.iter().sum::<f32>() * scale;
-        }
+/// Keys and values `[rows, d]` read from `src` (row stride `rs`) and rounded to f16, as the
+/// streaming caches hold them (row stride `d`).
+fn rounded_rows(src: &[f32], rows: usize, d: usize, rs: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(rows * d);
+    for r in 0..rows {
+        out.extend(src[r * rs..r * rs + d].iter().map(|&x| kv::round_half(x)));
     }
-    // Softmax over t for each head.
-    max.fill(f32::NEG_INFINITY);
-    for row in scores.chunks_exact(h) {
-        for (m, &x) in max.iter_mut().zip(row) {
-            *m = m.max(x);
-        }
-    }
-    for row in scores.chunks_exact_mut(h) {
-        for ((x, &m), s) in row.iter_mut().zip(&*max).zip(sum.iter_mut()) {
-            *x = (*x - m).exp();
-            *s += *x;
-        }
-    }
-    for s in sum.iter_mut() {
-        *s = 1.0 / *s;
-    }
-    // out_hh = sum_t p_t,hh v_t,hh; the weight of each element is its head's.
-    out.fill(0.0);
-    for (row, vt) in scores.chunks_exact(h).zip(v.chunks_exact(d)) {
-        for (hh, seg) in w.chunks_exact_mut(dh).enumerate() {
-            seg.fill(row[hh] * sum[hh]);
-        }
-        for ((o, &wv), &x) in out.iter_mut().zip(&*w).zip(vt) {
-            *o += wv * x;
-        }
-    }
+    out
 }
 
 /// [`attention_raw`] restricted to `span`. For a causal window, queries go in blocks of
@@ -146,6 +142,21 @@ pub(crate) fn attention_span_raw(a: &Heads, span: AttentionSpan) -> Result<Vec<f
     };
     let d = a.h * a.dh;
     let window = window.max(1);
+    // The streaming caches hold keys and values in f16; so does this reference of theirs
+    // (unless [`set_exact_kv_reference`] is on).
+    let (k, v);
+    let a = &if exact_kv_reference() {
+        *a
+    } else {
+        k = rounded_rows(a.k, a.b * a.tk, d, a.kv_rs);
+        v = rounded_rows(a.v, a.b * a.tk, d, a.kv_rs);
+        Heads {
+            k: &k,
+            v: &v,
+            kv_rs: d,
+            ..*a
+        }
+    };
     let mut o = vec![0f32; a.b * a.tq * d];
     for bi in 0..a.b {
         let mut i0 = 0;
