@@ -1,4 +1,5 @@
-//! Dimensions, parameter count and multiply-adds per frame of the default `stream` model.
+//! Dimensions, parameter count, multiply-adds per frame and state per session of the default
+//! `stream` model.
 //! `cargo run --release -p mambatalk-model --example stream_stats`
 use candle_core::{DType, Device};
 use candle_nn::{VarBuilder, VarMap};
@@ -68,5 +69,13 @@ fn main() -> anyhow::Result<()> {
         2.0 * per_frame_macs as f64 / 1e6
     );
     println!("declared latency: {:.1} ms", model.latency_ms());
+    drop(data);
+    let mut session =
+        mambatalk_model::stream::session::StreamSession::new(&model, Default::default())?;
+    session.push_pcm(&vec![0f32; 16000])?;
+    println!(
+        "state per session: {} bytes (StreamSession::state_bytes, after 1 s)",
+        session.state_bytes()
+    );
     Ok(())
 }
