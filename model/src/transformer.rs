@@ -232,7 +232,11 @@ impl MultiheadAttention {
         let t = rows / n;
         let mut out = vec![0f32; rows * d];
         let mut scratch = Vec::new();
-        for (i, cache) in caches.iter_mut().enumerate() {
+        for i in 0..n {
+            if let Some(next) = caches.get(i + 1) {
+                next.prefetch();
+            }
+            let cache = &mut caches[i];
             for r in i * t..(i + 1) * t {
                 let (q, k, v) = row(r);
                 cache.push(k, v)?;

@@ -95,9 +95,29 @@ pub(crate) fn to_half_strided(src: &[f32], dst: &mut [u16], stride: usize, offse
     portable::to_half_strided(src, dst, stride, offset);
 }
 
+/// Asks for the cache lines of `kt` and `v` to be brought into the core's L2 cache (a hint,
+/// no effect on any result): a batched step calls it for the next session's cache while
+/// it works on the current one, so that the DRAM reads overlap the work.
+pub(crate) fn prefetch(kt: &[u16], v: &[u16]) {
+    #[cfg(target_arch = "x86_64")]
+    for s in [kt, v] {
+        for line in s.chunks(32) {
+            // SAFETY: a prefetch never faults, and the address is inside the slice anyway.
+            unsafe {
+                std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T1 }>(
+                    line.as_ptr() as *const i8
+                )
+            };
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (kt, v);
+}
+
 /// Softmax-weighted sum of the cached values for one query, all heads: `out[i] = sum_t
 /// p[head(i), t] v[t, i]` with `p` the softmax over the `len` slots of `scale * q_hh .
-/// k_t,hh`. `scratch` holds the `h * cols` scores (its contents on entry do not matter).
+/// k_t,hh`. `scratch` holds the `h * cols` scores and the softmax's per-head maxima and sums
+/// (its contents on entry do not matter).
 pub(crate) fn attend(
     q: &[f32],
     kt: &[u16],
@@ -107,30 +127,41 @@ pub(crate) fn attend(
     out: &mut [f32],
 ) {
     let KvShape { d, h, cols, len } = shape;
-    scratch.resize(h * cols, 0.0);
-    shape.check(q.len(), kt.len(), v.len(), scratch.len(), out.len());
+    scratch.resize(h * cols + 2 * h, 0.0);
+    let (w, stats) = scratch.split_at_mut(h * cols);
+    shape.check(q.len(), kt.len(), v.len(), w.len(), out.len());
     if len == 0 {
         out.fill(0.0);
         return;
     }
     let dh = d / h;
     let scale = 1.0 / (dh as f32).sqrt();
-    scores(q, kt, shape, scale, scratch);
-    // Softmax over the slots of each head; the weights replace the scores.
-    for row in scratch.chunks_exact_mut(cols) {
-        let row = &mut row[..len];
-        let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
-        let mut sum = 0f32;
-        for x in row.iter_mut() {
-            *x = (*x - max).exp();
-            sum += *x;
+    scores(q, kt, shape, scale, w);
+    // Softmax over the slots of each head (the weights replace the scores): the heads are
+    // interleaved, slot by slot, so that their maxima and sums (each in slot order) do not
+    // wait on one another.
+    let (max, sum) = stats.split_at_mut(h);
+    max.fill(f32::NEG_INFINITY);
+    sum.fill(0.0);
+    for t in 0..len {
+        for (hh, m) in max.iter_mut().enumerate() {
+            *m = m.max(w[hh * cols + t]);
         }
-        let inv = 1.0 / sum;
-        for x in row.iter_mut() {
+    }
+    for t in 0..len {
+        for (hh, (m, s)) in max.iter().zip(sum.iter_mut()).enumerate() {
+            let x = &mut w[hh * cols + t];
+            *x = (*x - m).exp();
+            *s += *x;
+        }
+    }
+    for (row, s) in w.chunks_exact_mut(cols).zip(&*sum) {
+        let inv = 1.0 / s;
+        for x in &mut row[..len] {
             *x *= inv;
         }
     }
-    mix(scratch, v, shape, out);
+    mix(w, v, shape, out);
 }
 
 /// `scores[hh * cols + t] = scale * (q_hh . k_t,hh)` for `t < len` (the sum in element

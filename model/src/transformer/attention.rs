@@ -105,6 +105,11 @@ impl KvCache {
         Ok(())
     }
 
+    /// Hints the CPU to bring the cache's rows in from memory (see [`kv::prefetch`]).
+    pub(super) fn prefetch(&self) {
+        kv::prefetch(&self.kt, &self.v[..self.len * self.d]);
+    }
+
     /// Attention of one query row `q [d]` over the rows held, all `h` heads, into `out [d]`
     /// (`scratch` is reused across calls).
     pub(super) fn attend(&self, q: &[f32], h: usize, scratch: &mut Vec<f32>, out: &mut [f32]) {
