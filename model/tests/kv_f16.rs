@@ -41,8 +41,8 @@ fn frame_diff(a: &[Frame], b: &[Frame]) -> f32 {
 }
 
 /// The shipped model on the whole BEAT2 sample (64 s), offline, f16 against f32 keys and
-/// values: measured 8.4e-5 (rotation matrices; axis-angle 7.1e-5, expressions 0, translation
-/// 1.8e-5, contacts 6.8e-5). The bound leaves a margin of about 6x; the difference must not be
+/// values: measured 1.2e-4 (rotation matrices; axis-angle 1.2e-4, expressions 0, translation
+/// 2.3e-5, contacts 1.4e-4). The bound leaves a margin of about 4x; the difference must not be
 /// zero either (the rounding is on).
 #[test]
 fn f16_caches_stay_close_to_f32_caches_on_the_shipped_model() {
