@@ -8,7 +8,7 @@
 //! `cargo run --release -p mambatalk-model --example kv_f16_error -- server/weights/default.safetensors tests/data/beat2/2_scott_0_1_1.wav [speaker]`
 
 use candle_core::Device;
-use mambatalk_model::rotation::axis_angle_to_matrix;
+use mambatalk_model::rotation::axis_angles_to_matrices;
 use mambatalk_model::stream::session::{Frame, SessionConfig, StreamModel, StreamSession};
 use mambatalk_model::transformer::set_exact_kv_reference;
 
@@ -24,16 +24,11 @@ fn diffs(a: &[Frame], b: &[Frame]) -> [f32; 5] {
     };
     for (x, y) in a.iter().zip(b) {
         up(0, &x.poses, &y.poses);
-        let m = |p: &[f32]| -> Vec<f32> {
-            p.chunks_exact(3)
-                .flat_map(|r| {
-                    axis_angle_to_matrix([r[0], r[1], r[2]])
-                        .into_iter()
-                        .flatten()
-                })
-                .collect()
-        };
-        up(1, &m(&x.poses), &m(&y.poses));
+        up(
+            1,
+            &axis_angles_to_matrices(&x.poses),
+            &axis_angles_to_matrices(&y.poses),
+        );
         up(2, &x.expressions, &y.expressions);
         up(3, &x.trans, &y.trans);
         up(4, &x.contacts, &y.contacts);

@@ -58,6 +58,19 @@ pub fn axis_angle_to_matrix(aa: [f32; 3]) -> Mat3 {
     quaternion_to_matrix(axis_angle_to_quaternion(aa))
 }
 
+/// Joints' axis-angles `[joints * 3]` -> their rotation matrices, row-major, `[joints * 9]`:
+/// how poses are compared (axis-angle near π is ill-conditioned, the matrix is not).
+pub fn axis_angles_to_matrices(poses: &[f32]) -> Vec<f32> {
+    poses
+        .chunks_exact(3)
+        .flat_map(|a| {
+            axis_angle_to_matrix([a[0], a[1], a[2]])
+                .into_iter()
+                .flatten()
+        })
+        .collect()
+}
+
 fn sqrt_positive_part(x: f32) -> f32 {
     if x > 0.0 { x.sqrt() } else { 0.0 }
 }

@@ -3,7 +3,7 @@
 //! binary: `set_exact_kv_reference` is process-wide.)
 
 use candle_core::Device;
-use mambatalk_model::rotation::axis_angle_to_matrix;
+use mambatalk_model::rotation::axis_angles_to_matrices;
 use mambatalk_model::stream::session::{Frame, SessionConfig, StreamModel};
 use mambatalk_model::transformer::{KvCache, set_exact_kv_reference};
 
@@ -11,15 +11,7 @@ use mambatalk_model::transformer::{KvCache, set_exact_kv_reference};
 /// near pi is ill-conditioned), expressions, translation, contacts.
 fn frame_diff(a: &[Frame], b: &[Frame]) -> f32 {
     assert_eq!(a.len(), b.len());
-    let m = |p: &[f32]| -> Vec<f32> {
-        p.chunks_exact(3)
-            .flat_map(|r| {
-                axis_angle_to_matrix([r[0], r[1], r[2]])
-                    .into_iter()
-                    .flatten()
-            })
-            .collect()
-    };
+    let m = axis_angles_to_matrices;
     let mut d = 0f32;
     for (x, y) in a.iter().zip(b) {
         let (mx, my) = (m(&x.poses), m(&y.poses));

@@ -201,15 +201,7 @@ fn official_session_streams_the_windowed_inference() {
     out.extend(live.finish().expect("finish"));
     assert!(before_finish > 0 && before_finish < out.len());
     assert_eq!(out.len(), offline.frames);
-    let m = |aa: &[f32]| -> Vec<f32> {
-        aa.chunks_exact(3)
-            .flat_map(|a| {
-                mambatalk_model::rotation::axis_angle_to_matrix([a[0], a[1], a[2]])
-                    .into_iter()
-                    .flatten()
-            })
-            .collect()
-    };
+    let m = mambatalk_model::rotation::axis_angles_to_matrices;
     let mut worst = 0f32;
     for (t, f) in out.iter().enumerate() {
         assert_eq!(f.index as usize, t);

@@ -392,16 +392,7 @@ mod session {
 
     /// Rotation matrices of a frame's joints: axis-angle near pi is ill-conditioned (a 1e-7
     /// change of the decoded 6D can move it by 1e-3), so poses are compared as rotations.
-    fn matrices(poses: &[f32]) -> Vec<f32> {
-        poses
-            .chunks_exact(3)
-            .flat_map(|a| {
-                mambatalk_model::rotation::axis_angle_to_matrix([a[0], a[1], a[2]])
-                    .into_iter()
-                    .flatten()
-            })
-            .collect()
-    }
+    use mambatalk_model::rotation::axis_angles_to_matrices as matrices;
 
     /// Max difference of two frame sequences (same indices and time codes required).
     fn frame_diff(a: &[Frame], b: &[Frame]) -> f32 {
