@@ -18,12 +18,24 @@ COPY . .
 RUN cargo build --release -p mambatalk-server \
  && strip target/release/mambatalk-server
 
+# The web client without the parts of node_modules/ the page never loads (three.js and
+# three-vrm ship 30 MB of sources, examples and type files; the page needs the 3.3 MB
+# web_client/vendor.txt lists). Without web_client/node_modules/ the page runs without the
+# avatar view, as outside the image.
+FROM debian:bookworm-slim AS web
+COPY web_client /tmp/web
+RUN set -e; mkdir -p /app/web_client; cd /tmp/web; \
+    for f in * .[!.]*; do if [ -e "$f" ] && [ "$f" != node_modules ]; then cp -r "$f" /app/web_client/; fi; done; \
+    if [ -d node_modules ]; then \
+      grep -v '^#' vendor.txt | while read -r f; do [ -z "$f" ] || cp --parents "$f" /app/web_client/; done; \
+    fi
+
 FROM debian:bookworm-slim AS runtime-base
 RUN apt-get update \
  && apt-get install -y --no-install-recommends curl ca-certificates \
  && rm -rf /var/lib/apt/lists/* \
  && useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin mambatalk
-COPY web_client /app/web_client
+COPY --from=web /app/web_client /app/web_client
 ENV MAMBATALK_BIND=0.0.0.0:8080
 ENV MAMBATALK_WEB_ROOT=/app/web_client
 ENV MAMBATALK_MAX_SESSIONS=64

@@ -233,6 +233,21 @@ check_healthcheck() {
     else fail "HEALTHCHECK $hc (port $port, in the container)"; fi
 }
 
+# The web client in the image: the page and every file of web_client/vendor.txt (the only
+# part of node_modules/ the image carries) are served.
+check_web() {
+    local f n=0 missing=()
+    [[ $(http_code "http://127.0.0.1:$port/") == 200 ]] || missing+=("/")
+    while read -r f; do
+        [[ -z $f || $f == \#* ]] && continue
+        n=$((n + 1))
+        [[ $(http_code "http://127.0.0.1:$port/$f") == 200 ]] || missing+=("$f")
+    done <"$root/web_client/vendor.txt"
+    if ((${#missing[@]} == 0)); then
+        pass "web client: the page and the $n node_modules files it loads are served"
+    else fail "web client: not served: ${missing[*]}"; fi
+}
+
 check_user() {
     local uid_exec host_uid user comm
     uid_exec=$(podman exec "$ctr" id -u)
@@ -333,6 +348,7 @@ check_size
 start_container
 check_ready
 check_healthcheck
+check_web
 check_user
 check_websocket
 check_generate
