@@ -561,3 +561,14 @@ pub fn wav_16k(samples: &[f32], float: bool) -> Vec<u8> {
     w.finalize().unwrap();
     out.into_inner()
 }
+
+/// A test that needs tools CI installs (chromium, node, the web client's `node_modules`)
+/// and cannot run here, because `why`: panics when `MAMBATALK_REQUIRE_BROWSER=1` (CI), else
+/// prints that `test` was skipped. The caller returns after it.
+pub fn skip_unless_required(test: &str, why: &str) {
+    assert!(
+        std::env::var("MAMBATALK_REQUIRE_BROWSER").as_deref() != Ok("1"),
+        "{test} is required (MAMBATALK_REQUIRE_BROWSER=1) but {why}"
+    );
+    eprintln!("SKIPPED {test}: {why}");
+}

@@ -394,11 +394,7 @@ async fn validate(files: &[(&str, &[u8])]) {
         None
     };
     if let Some(why) = missing {
-        assert!(
-            std::env::var("MAMBATALK_REQUIRE_BROWSER").as_deref() != Ok("1"),
-            "glTF validator required (MAMBATALK_REQUIRE_BROWSER=1) but {why}"
-        );
-        eprintln!("SKIPPED the glTF validator: {why}");
+        mambatalk_tests::skip_unless_required("the glTF validator", why);
         return;
     }
     let dir = std::env::temp_dir().join(format!("mambatalk-gltf-{}", std::process::id()));

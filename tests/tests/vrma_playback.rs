@@ -92,11 +92,7 @@ fn expectations(batch: &FrameBatch, frames: &[usize]) -> Value {
 async fn a_server_vrma_plays_on_both_avatars_with_the_fk_pose() {
     let root = repo_root();
     if let Some(why) = missing_prerequisite(&root) {
-        assert!(
-            std::env::var("MAMBATALK_REQUIRE_BROWSER").as_deref() != Ok("1"),
-            "the VRMA playback test is required (MAMBATALK_REQUIRE_BROWSER=1) but {why}"
-        );
-        eprintln!("SKIPPED the VRMA playback test: {why}");
+        mambatalk_tests::skip_unless_required("the VRMA playback test", &why);
         return;
     }
     let server = TestServer::start(test_config()).await;

@@ -68,12 +68,10 @@ fn resolve(spec: &str, from: &str, map: &BTreeMap<String, String>) -> String {
 fn the_vendor_list_is_what_the_page_loads() {
     let root = web_root();
     if !root.join("node_modules/three/package.json").exists() {
-        let why = "web_client/node_modules is missing (npm ci --prefix web_client)";
-        assert!(
-            std::env::var("MAMBATALK_REQUIRE_BROWSER").as_deref() != Ok("1"),
-            "{why}"
+        mambatalk_tests::skip_unless_required(
+            "the vendor-list check",
+            "web_client/node_modules is missing (npm ci --prefix web_client)",
         );
-        eprintln!("skipped: {why}");
         return;
     }
     let html = std::fs::read_to_string(root.join("index.html")).unwrap();

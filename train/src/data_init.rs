@@ -1,7 +1,7 @@
 //! Data-dependent initial values: the audio encoders' fixed feature statistics, the
 //! stage-1 decoders' output biases and the jaw head's.
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use mambatalk_model::config::ModelConfig;
@@ -38,32 +38,7 @@ pub(crate) fn set_decoder_biases(
     dev: &Device,
 ) -> Result<()> {
     for part in Part::ALL {
-        let dims = part.vq_dims();
-        let mut sum = vec![0f64; dims + 1];
-        let mut n = 0usize;
-        for (c, r) in &data.train_ranges {
-            let v = data.clips[*c].seq.part(part, r.clone());
-            for row in v.chunks_exact(dims) {
-                for (s, x) in sum.iter_mut().zip(row) {
-                    *s += *x as f64;
-                }
-                n += 1;
-            }
-            if part == Part::Lower {
-                sum[dims] += data.clips[*c]
-                    .seq
-                    .trans
-                    .chunks_exact(3)
-                    .skip(r.start)
-                    .take(r.len())
-                    .map(|t| t[1] as f64)
-                    .sum::<f64>();
-            }
-        }
-        let mean: Vec<f32> = sum[..dims]
-            .iter()
-            .map(|s| (s / n.max(1) as f64) as f32)
-            .collect();
+        let (mean, n) = part_mean(data, part);
         let vq = match part {
             Part::Face => &cfg.face,
             Part::Upper => &cfg.upper,
@@ -72,11 +47,25 @@ pub(crate) fn set_decoder_biases(
         };
         varmap.set_one(
             format!("{}.decoder.main.{}.bias", part.name(), 2 + 2 * vq.layers),
-            Tensor::from_vec(mean.clone(), dims, dev)?,
+            Tensor::from_vec(mean.clone(), part.vq_dims(), dev)?,
         )?;
         if part == Part::Lower {
+            let height: f64 = data
+                .train_ranges
+                .iter()
+                .map(|(c, r)| {
+                    data.clips[*c]
+                        .seq
+                        .trans
+                        .chunks_exact(3)
+                        .skip(r.start)
+                        .take(r.len())
+                        .map(|t| t[1] as f64)
+                        .sum::<f64>()
+                })
+                .sum();
             let mut g = vec![0f32; 61];
-            g[55] = (sum[dims] / n.max(1) as f64) as f32;
+            g[55] = (height / n.max(1) as f64) as f32;
             g[57..61].copy_from_slice(&mean[57..61]);
             varmap.set_one(
                 format!("global.decoder.main.{}.bias", 2 + 2 * cfg.global.layers),
@@ -87,50 +76,44 @@ pub(crate) fn set_decoder_biases(
     Ok(())
 }
 
-/// A fresh generator's jaw head (if it has one) starts at the training spans' mean jaw (6D):
-/// that bias and zero weights.
-pub(crate) fn set_jaw_bias(varmap: &mut VarMap, data: &Data, dev: &Device) -> Result<()> {
-    let name = "generator.local_scan.face_jaw.bias";
-    if !has_var(varmap, name)? {
-        return Ok(());
-    }
-    let dims = Part::Face.vq_dims();
-    let (mut sum, mut n) = ([0f64; 6], 0usize);
+/// The mean of `part`'s vectors over the training spans, and the frames averaged.
+fn part_mean(data: &Data, part: Part) -> (Vec<f32>, usize) {
+    let dims = part.vq_dims();
+    let mut sum = vec![0f64; dims];
+    let mut n = 0usize;
     for (c, r) in &data.train_ranges {
-        for row in data.clips[*c]
-            .seq
-            .part(Part::Face, r.clone())
-            .chunks_exact(dims)
-        {
+        for row in data.clips[*c].seq.part(part, r.clone()).chunks_exact(dims) {
             for (s, x) in sum.iter_mut().zip(row) {
                 *s += *x as f64;
             }
             n += 1;
         }
     }
-    let mean: Vec<f32> = sum.iter().map(|s| (s / n.max(1) as f64) as f32).collect();
-    varmap.set_one(name, Tensor::from_vec(mean, 6, dev)?)?;
-    // Zero weights: the head starts at the mean exactly, and the face scan gets no jaw
-    // gradient until the head has learnt a direction.
+    let mean = sum.iter().map(|s| (s / n.max(1) as f64) as f32).collect();
+    (mean, n)
+}
+
+/// A fresh generator's jaw head (if it has one) starts at the training spans' mean jaw (the
+/// first six values of the face vectors, its 6D rotation): that bias and zero weights, so
+/// the head starts at the mean exactly and the face scan gets no jaw gradient until the head
+/// has learnt a direction.
+pub(crate) fn set_jaw_bias(varmap: &mut VarMap, data: &Data, dev: &Device) -> Result<()> {
     let weight = "generator.local_scan.face_jaw.weight";
     let shape = {
-        let data = varmap
+        let vars = varmap
             .data()
             .lock()
             .map_err(|_| anyhow::anyhow!("poisoned var map"))?;
-        data.get(weight)
-            .map(|v| v.as_tensor().dims().to_vec())
-            .context("a jaw head bias without its weight")?
+        match vars.get(weight) {
+            Some(v) => v.as_tensor().dims().to_vec(),
+            None => return Ok(()),
+        }
     };
+    let (face, _) = part_mean(data, Part::Face);
+    varmap.set_one(
+        "generator.local_scan.face_jaw.bias",
+        Tensor::from_vec(face[..6].to_vec(), 6, dev)?,
+    )?;
     varmap.set_one(weight, Tensor::zeros(shape, candle_core::DType::F32, dev)?)?;
     Ok(())
-}
-
-/// Whether `varmap` holds a variable `name`.
-fn has_var(varmap: &VarMap, name: &str) -> Result<bool> {
-    let data = varmap
-        .data()
-        .lock()
-        .map_err(|_| anyhow::anyhow!("poisoned var map"))?;
-    Ok(data.contains_key(name))
 }

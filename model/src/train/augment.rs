@@ -244,13 +244,13 @@ fn reverberate(rows: &mut [f32], dims: usize, m: usize, rt60: f64, wet: f64) {
     let frames = rows.len() / dims;
     let decay = (-6.0 * std::f64::consts::LN_10 / (rt60 * crate::motion::FPS as f64)).exp();
     for j in 0..=m {
-        let mut tail = 0f64;
+        // The tail's power as a natural log (-inf before the first frame).
+        let mut tail = f64::NEG_INFINITY;
         for t in 0..frames {
             let v = &mut rows[t * dims + j];
-            let direct = (*v as f64).exp();
-            let out = direct + wet.exp() * tail;
-            tail = decay * tail + (1.0 - decay) * direct;
-            *v = out.ln() as f32;
+            let direct = *v as f64;
+            *v = log_add(direct, wet + tail) as f32;
+            tail = log_add(decay.ln() + tail, (1.0 - decay).ln() + direct);
         }
     }
 }

@@ -336,10 +336,8 @@ pub fn generator_pass(
 
 /// The jaw term: `MSE(jaw, jaw(truth)) / var(jaw(truth))` for a predicted jaw `[B, T, 6]`
 /// (6D rotation of joint 22), the truth's jaw being the first six values of its face vectors
-/// `[B, T, 106]`, the
-/// variance of each component about its mean over the batch's frames, averaged (the truth
-/// detached). About
-/// `1 - R²` of the decoded jaw.
+/// `[B, T, 106]` and its variance that of each component about its mean over the batch's
+/// frames, averaged (the truth detached): about `1 - R²` of the predicted jaw.
 pub fn jaw_loss(jaw: &Tensor, truth: &Tensor) -> Result<Tensor> {
     let want = truth.narrow(D::Minus1, 0, 6)?.detach();
     let (b, t, _) = want.dims3()?;
