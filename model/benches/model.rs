@@ -192,6 +192,33 @@ fn matmul_reference(c: &mut Criterion) {
     group.finish();
 }
 
+/// A layer's product (`nn::Linear`, the window's shapes: 64 frames through a 768 -> 1536 and
+/// a 1536 -> 768 layer, and 512 rows of 768 -> 768) on one thread, exact f32 and, where the
+/// CPU has it, the opt-in bfloat16 kernel.
+fn linear_product(c: &mut Criterion) {
+    use candle_core::Module;
+    let dev = Device::Cpu;
+    let mut group = c.benchmark_group("linear_product");
+    let p = pool(1);
+    for (m, k, n) in [(64usize, 768usize, 1536usize), (64, 1536, 768), (512, 768, 768)] {
+        let w = Tensor::randn(0f32, 0.05, (n, k), &dev).expect("weight");
+        let layer = mambatalk_model::nn::Linear::from_tensors(w, None).expect("linear");
+        let x = Tensor::randn(0f32, 1.0, (m, k), &dev).expect("x");
+        group.throughput(Throughput::Elements(2 * (m * k * n) as u64));
+        let name = format!("{m}x{k}x{n}");
+        group.bench_function(format!("{name}/f32"), |b| {
+            p.install(|| b.iter(|| black_box(layer.forward(&x).expect("forward"))))
+        });
+        if mambatalk_model::nn::set_reduced_precision(true) {
+            group.bench_function(format!("{name}/bf16"), |b| {
+                p.install(|| b.iter(|| black_box(layer.forward(&x).expect("forward"))))
+            });
+            mambatalk_model::nn::set_reduced_precision(false);
+        }
+    }
+    group.finish();
+}
+
 /// Streaming: N sessions of the default `stream` model advanced together, 3 frames each per
 /// iteration (1600 samples of speech-like audio each). Elements = session-frames.
 fn stream_sessions(c: &mut Criterion) {
@@ -292,6 +319,7 @@ fn step_sessions(
 criterion_group!(
     benches,
     matmul_reference,
+    linear_product,
     generator_window,
     mamba_step,
     vq_decode,

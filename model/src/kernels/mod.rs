@@ -92,21 +92,35 @@ unsafe fn try_bf16(g: &Gemm, rhs: &[f32], copies: &WeightCopies, scale: f32) -> 
         return false;
     }
     let threads = rayon::current_num_threads().max(1);
-    if threads == 1 || g.m * g.n * g.k < PARALLEL_MACS || g.m < 12 {
+    let panels = bf16::panels(g.n);
+    if threads == 1 || g.m * g.n * g.k < PARALLEL_MACS || (panels < 2 && g.m < 24) {
         // SAFETY: forwarded; `w` is this product's rhs packed; the mode is only on when the
         // CPU has the kernel's features.
-        unsafe { bf16::run(g, w, scale, 0..g.m) };
+        unsafe { bf16::run(g, w, scale, 0..g.m, 0..panels) };
         return true;
     }
-    // Row blocks (multiples of the microkernel's 6 rows), one per thread.
-    let block = g.m.div_ceil(threads).div_ceil(6) * 6;
     rayon::scope(|s| {
-        for start in (0..g.m).step_by(block) {
-            let end = (start + block).min(g.m);
-            s.spawn(move |_| {
-                // SAFETY: as above; the blocks' dst rows are disjoint.
-                unsafe { bf16::run(g, w, scale, start..end) }
-            });
+        if panels >= 2 * threads || g.m < 24 {
+            // Column panels, one share per thread: each thread reads only its share of the
+            // weight.
+            let share = panels.div_ceil(threads);
+            for start in (0..panels).step_by(share) {
+                let end = (start + share).min(panels);
+                s.spawn(move |_| {
+                    // SAFETY: as above; the shares' dst columns are disjoint.
+                    unsafe { bf16::run(g, w, scale, 0..g.m, start..end) }
+                });
+            }
+        } else {
+            // Row blocks, one per thread.
+            let block = g.m.div_ceil(threads);
+            for start in (0..g.m).step_by(block) {
+                let end = (start + block).min(g.m);
+                s.spawn(move |_| {
+                    // SAFETY: as above; the blocks' dst rows are disjoint.
+                    unsafe { bf16::run(g, w, scale, start..end, 0..panels) }
+                });
+            }
         }
     });
     true

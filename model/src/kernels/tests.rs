@@ -280,15 +280,24 @@ fn tall_weight_products_run_in_blocks_row_for_row() {
 
 /// The bfloat16 kernel of the reduced-precision mode against the f64 reference, within
 /// bfloat16 rounding of both operands, for shapes with every remainder (rows past a
-/// multiple of 6, columns past a multiple of 32, an odd `k`), strided and transposed
-/// weights, `accumulate` and `scale`. (The mode itself is process-wide and is not switched
+/// multiple of 12, columns past a multiple of 32, an odd `k`, a `k` past a multiple of 32),
+/// several chunks of rows (long sums make short chunks), strided and transposed weights,
+/// `accumulate` and `scale`; and the same bits when the product is split by rows or by
+/// column panels (as between threads). (The mode itself is process-wide and is not switched
 /// on here, so the other tests of this binary are unaffected.)
 #[test]
 fn bf16_products_match_the_reference_within_rounding() {
     if !super::bf16::available() {
         return;
     }
-    for &(m, n, k) in &[(1, 32, 128), (7, 45, 129), (13, 64, 256), (64, 100, 300)] {
+    for &(m, n, k) in &[
+        (1, 32, 128),
+        (7, 45, 129),
+        (13, 64, 256),
+        (64, 100, 300),
+        (200, 70, 301),
+        (50, 96, 3001),
+    ] {
         let lhs = values(m * k, 2);
         let init = values(m * n, 6);
         for transposed in [false, true] {
@@ -313,7 +322,32 @@ fn bf16_products_match_the_reference_within_rounding() {
                 };
                 // SAFETY: lhs is m x k, dst m x n, rhs k x n with the strides given; the CPU
                 // has the kernel (checked above); `w` is rhs packed.
-                unsafe { super::bf16::run(&g, &w, 0.5, 0..m) };
+                unsafe { super::bf16::run(&g, &w, 0.5, 0..m, 0..super::bf16::panels(n)) };
+                let panels = super::bf16::panels(n);
+                for split in ["rows", "panels"] {
+                    let mut parts = init.clone();
+                    let g = Gemm {
+                        dst: parts.as_mut_ptr(),
+                        ..g
+                    };
+                    // SAFETY: as above; the two calls write disjoint rows or columns.
+                    unsafe {
+                        if split == "rows" {
+                            super::bf16::run(&g, &w, 0.5, 0..m / 3, 0..panels);
+                            super::bf16::run(&g, &w, 0.5, m / 3..m, 0..panels);
+                        } else {
+                            super::bf16::run(&g, &w, 0.5, 0..m, 0..panels / 2);
+                            super::bf16::run(&g, &w, 0.5, 0..m, panels / 2..panels);
+                        }
+                    }
+                    assert!(
+                        parts
+                            .iter()
+                            .zip(&dst)
+                            .all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "{m}x{n}x{k}: split by {split} differs"
+                    );
+                }
                 let mut reference = init.clone();
                 let dense: Vec<f32> = (0..k * n)
                     .map(|i| rhs[(i / n) * rs + (i % n) * cs])

@@ -1,0 +1,59 @@
+//! Runs the official 64-frame generator window (random weights, batch 1) repeatedly, for
+//! profiling: `cargo run --release -p mambatalk-model --example window_profile -- [windows]
+//! [threads] [bf16]`. Prints the median time per window.
+
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use mambatalk_model::generator::{Generator, GeneratorConfig, GeneratorInput};
+use mambatalk_model::weights::seeded_var_builder;
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let windows: usize = args.first().map_or(Ok(20), |a| a.parse())?;
+    let threads: usize = args.get(1).map_or(Ok(2), |a| a.parse())?;
+    let bf16 = args.get(2).is_some_and(|a| a == "bf16");
+    if bf16 && !mambatalk_model::nn::set_reduced_precision(true) {
+        anyhow::bail!("this CPU has no AVX-512 BF16");
+    }
+    let dev = Device::Cpu;
+    let g = Generator::new(
+        GeneratorConfig::official(),
+        seeded_var_builder(1, DType::F32, &dev),
+    )?;
+    let audio = Tensor::randn(0f32, 1.0, (1, 34112, 3), &dev)?;
+    let words = Tensor::zeros((1, 64), DType::U32, &dev)?;
+    let speakers = Tensor::ones((1, 64), DType::U32, &dev)?;
+    let motion = Tensor::randn(0f32, 1.0, (1, 64, 337), &dev)?;
+    let mut m = vec![1f32; 64 * 337];
+    m[..4 * 337].fill(0.0);
+    let mask = Tensor::from_vec(m, (1, 64, 337), &dev)?;
+    let input = GeneratorInput {
+        audio: &audio,
+        words: &words,
+        speakers: &speakers,
+        motion: &motion,
+        mask: &mask,
+    };
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()?;
+    let mut times = pool.install(|| -> anyhow::Result<Vec<f64>> {
+        g.forward(&input)?;
+        (0..windows)
+            .map(|_| {
+                let t = Instant::now();
+                g.forward(&input)?;
+                Ok(t.elapsed().as_secs_f64() * 1e3)
+            })
+            .collect()
+    })?;
+    times.sort_by(f64::total_cmp);
+    println!(
+        "{windows} windows, {threads} threads, {}: median {:.1} ms, min {:.1} ms",
+        if bf16 { "bf16" } else { "f32" },
+        times[times.len() / 2],
+        times[0]
+    );
+    Ok(())
+}
