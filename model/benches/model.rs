@@ -200,7 +200,11 @@ fn linear_product(c: &mut Criterion) {
     let dev = Device::Cpu;
     let mut group = c.benchmark_group("linear_product");
     let p = pool(1);
-    for (m, k, n) in [(64usize, 768usize, 1536usize), (64, 1536, 768), (512, 768, 768)] {
+    for (m, k, n) in [
+        (64usize, 768usize, 1536usize),
+        (64, 1536, 768),
+        (512, 768, 768),
+    ] {
         let w = Tensor::randn(0f32, 0.05, (n, k), &dev).expect("weight");
         let layer = mambatalk_model::nn::Linear::from_tensors(w, None).expect("linear");
         let x = Tensor::randn(0f32, 1.0, (m, k), &dev).expect("x");

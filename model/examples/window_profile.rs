@@ -48,9 +48,25 @@ fn main() -> anyhow::Result<()> {
             })
             .collect()
     })?;
+    // The same windows in two parts: the speech encoding and the rest.
+    let mut parts = pool.install(|| -> anyhow::Result<Vec<(f64, f64)>> {
+        (0..windows)
+            .map(|_| {
+                let t = Instant::now();
+                let speech = g.encode_speech(&audio, &words)?;
+                let e = t.elapsed().as_secs_f64() * 1e3;
+                let t = Instant::now();
+                g.forward_speech(&speech, &speakers, &motion, &mask)?;
+                Ok((e, t.elapsed().as_secs_f64() * 1e3))
+            })
+            .collect()
+    })?;
     times.sort_by(f64::total_cmp);
+    parts.sort_by(|a, b| (a.0 + a.1).total_cmp(&(b.0 + b.1)));
+    let (enc, rest) = parts[parts.len() / 2];
     println!(
-        "{windows} windows, {threads} threads, {}: median {:.1} ms, min {:.1} ms",
+        "{windows} windows, {threads} threads, {}: median {:.1} ms, min {:.1} ms \
+         (split: speech encoding {enc:.1} ms + the rest {rest:.1} ms)",
         if bf16 { "bf16" } else { "f32" },
         times[times.len() / 2],
         times[0]

@@ -22,6 +22,8 @@ const PANEL: usize = 32;
 const ROWS: usize = 12;
 /// Words of paired activations a chunk of rows may take (256 KB).
 const CHUNK_WORDS: usize = 1 << 16;
+/// Rows of the panel prefetched ahead of the one in use.
+const PREFETCH: usize = 8;
 /// Pairs per slice of the sum (a panel's slice is `KC * 128` bytes).
 const KC: usize = 128;
 
@@ -152,6 +154,11 @@ unsafe fn tile<const R: usize>(
         }
     }
     for q in 0..len {
+        // The panel's rows PREFETCH ahead (a prefetch past the buffer is harmless: it
+        // cannot fault, and the address is only formed, never read, by Rust).
+        let ahead = panel.wrapping_add((q + PREFETCH) * PANEL);
+        _mm_prefetch::<_MM_HINT_T0>(ahead as *const i8);
+        _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(16) as *const i8);
         // SAFETY: q < len, so the panel's row q (32 words, two unaligned 64-byte loads) and
         // word q of each of the R activation rows are inside the buffers.
         unsafe {
