@@ -26,18 +26,11 @@ fn pool(threads: usize) -> rayon::ThreadPool {
         .expect("rayon pool")
 }
 
+#[path = "../examples/common/window.rs"]
+mod window;
+
 fn window_inputs(batch: usize, dev: &Device) -> [Tensor; 5] {
-    let audio = Tensor::randn(0f32, 1.0, (batch, 34112, 3), dev).expect("audio");
-    let words = Tensor::zeros((batch, 64), DType::U32, dev).expect("words");
-    let speakers = Tensor::ones((batch, 64), DType::U32, dev).expect("speakers");
-    let motion = Tensor::randn(0f32, 1.0, (batch, 64, 337), dev).expect("motion");
-    let mut m = vec![1f32; 64 * 337];
-    m[..4 * 337].fill(0.0);
-    let mask = Tensor::from_vec(m, (1, 64, 337), dev)
-        .expect("mask")
-        .repeat((batch, 1, 1))
-        .expect("repeat");
-    [audio, words, speakers, motion, mask]
+    window::window_inputs(batch, dev).expect("window inputs")
 }
 
 fn generator_window(c: &mut Criterion) {

@@ -4,9 +4,12 @@
 
 use std::time::Instant;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device};
 use mambatalk_model::generator::{Generator, GeneratorConfig, GeneratorInput};
 use mambatalk_model::weights::seeded_var_builder;
+
+#[path = "common/window.rs"]
+mod window;
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
@@ -21,13 +24,7 @@ fn main() -> anyhow::Result<()> {
         GeneratorConfig::official(),
         seeded_var_builder(1, DType::F32, &dev),
     )?;
-    let audio = Tensor::randn(0f32, 1.0, (1, 34112, 3), &dev)?;
-    let words = Tensor::zeros((1, 64), DType::U32, &dev)?;
-    let speakers = Tensor::ones((1, 64), DType::U32, &dev)?;
-    let motion = Tensor::randn(0f32, 1.0, (1, 64, 337), &dev)?;
-    let mut m = vec![1f32; 64 * 337];
-    m[..4 * 337].fill(0.0);
-    let mask = Tensor::from_vec(m, (1, 64, 337), &dev)?;
+    let [audio, words, speakers, motion, mask] = window::window_inputs(1, &dev)?;
     let input = GeneratorInput {
         audio: &audio,
         words: &words,

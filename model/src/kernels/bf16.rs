@@ -250,7 +250,10 @@ unsafe fn run_avx512(
                 );
             }
         }
+        // Blocks of equal size (within one row): a short last block would leave the
+        // microkernel too few independent accumulators.
         let blocks = rows_here.div_ceil(ROWS);
+        let (base, extra) = (rows_here / blocks, rows_here % blocks);
         for p in panels.clone() {
             let panel = &w.data[p * kp * PANEL..(p + 1) * kp * PANEL];
             // The sum in slices of KC pairs: a slice of the panel (16 KB) stays in the
@@ -258,15 +261,15 @@ unsafe fn run_avx512(
             for q0 in (0..kp).step_by(KC) {
                 let len = KC.min(kp - q0);
                 for b in 0..blocks {
-                    let m = (rows_here - b * ROWS).min(ROWS);
-                    let rows_a = a[b * ROWS * kp + q0..].as_ptr();
-                    let acc_b = acc[b * ROWS * PANEL..][..m * PANEL].as_mut_ptr();
+                    let (r0, m) = (b * base + b.min(extra), base + usize::from(b < extra));
+                    let rows_a = a[r0 * kp + q0..].as_ptr();
+                    let acc_b = acc[r0 * PANEL..][..m * PANEL].as_mut_ptr();
                     let panel_q = panel[q0 * PANEL..].as_ptr();
                     macro_rules! tile_rows {
                         ($($r:literal)*) => {
                             match m {
                                 // SAFETY: the block's m rows hold kp words each from
-                                // b * ROWS * kp (stride kp), so len words from q0; the
+                                // r0 * kp (stride kp), so len words from q0; the
                                 // panel holds kp - q0 >= len rows from q0; `acc_b` holds
                                 // m rows of 32; the CPU has the features (this function's).
                                 $($r => unsafe {
