@@ -35,8 +35,10 @@ fn main() -> anyhow::Result<()> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()?;
+    let first = Instant::now();
+    pool.install(|| g.forward(&input))?;
+    let first = first.elapsed().as_secs_f64() * 1e3;
     let mut times = pool.install(|| -> anyhow::Result<Vec<f64>> {
-        g.forward(&input)?;
         (0..windows)
             .map(|_| {
                 let t = Instant::now();
@@ -63,7 +65,8 @@ fn main() -> anyhow::Result<()> {
     let (enc, rest) = parts[parts.len() / 2];
     println!(
         "{windows} windows, {threads} threads, {}: median {:.1} ms, min {:.1} ms \
-         (split: speech encoding {enc:.1} ms + the rest {rest:.1} ms)",
+         (split: speech encoding {enc:.1} ms + the rest {rest:.1} ms; the first window \
+         {first:.0} ms)",
         if bf16 { "bf16" } else { "f32" },
         times[times.len() / 2],
         times[0]
