@@ -23,6 +23,27 @@ pub(crate) fn causal_conv_silu(
         let xs = &xz[bi * t * row..(bi + 1) * t * row];
         let state: &mut [f32] = conv_states[bi];
         let out = &mut u[bi * t * di..(bi + 1) * t * di];
+        if t == 1 && k >= 1 {
+            // One frame (a live session's step): per channel, the same sum in the same order
+            // as below (bias, then the state's last k - 1 inputs, then x), reading the
+            // channel's k state values together and shifting them in place, with no new
+            // state buffer.
+            let x = &xs[..di];
+            for (c, (o, ch)) in out.iter_mut().zip(state.chunks_exact_mut(k)).enumerate() {
+                let mut v = bias[c];
+                for j in 0..k - 1 {
+                    v += w[j * di + c] * ch[j + 1];
+                }
+                v += w[(k - 1) * di + c] * x[c];
+                *o = v;
+                ch.copy_within(1.., 0);
+                ch[k - 1] = x[c];
+            }
+            for v in out.iter_mut() {
+                *v = silu(*v);
+            }
+            continue;
+        }
         // x at time tau (tau may be negative: then it comes from the state, state[k + tau]).
         for ti in 0..t {
             let o = &mut out[ti * di..(ti + 1) * di];
