@@ -26,62 +26,63 @@ pub(crate) fn causal_conv_silu(
         if t == 1 && k >= 1 {
             // One frame (a live session's step): per channel, the same sum in the same order
             // as below (bias, then the state's last k - 1 inputs, then x), reading the
-            // channel's k state values together and shifting them in place, with no new
-            // state buffer.
+            // channel's k state values together.
             let x = &xs[..di];
-            for (c, (o, ch)) in out.iter_mut().zip(state.chunks_exact_mut(k)).enumerate() {
+            for (c, (o, ch)) in out.iter_mut().zip(state.chunks_exact(k)).enumerate() {
                 let mut v = bias[c];
                 for j in 0..k - 1 {
                     v += w[j * di + c] * ch[j + 1];
                 }
-                v += w[(k - 1) * di + c] * x[c];
-                *o = v;
-                ch.copy_within(1.., 0);
-                ch[k - 1] = x[c];
+                *o = v + w[(k - 1) * di + c] * x[c];
             }
             for v in out.iter_mut() {
                 *v = silu(*v);
             }
-            continue;
-        }
-        // x at time tau (tau may be negative: then it comes from the state, state[k + tau]).
-        for ti in 0..t {
-            let o = &mut out[ti * di..(ti + 1) * di];
-            o.copy_from_slice(bias);
-            for j in 0..k {
-                let tau = ti as isize - (k as isize - 1) + j as isize;
-                let wj = &w[j * di..(j + 1) * di];
-                if tau >= 0 {
-                    let xrow = &xs[tau as usize * row..tau as usize * row + di];
-                    for ((o, &wv), &xv) in o.iter_mut().zip(wj).zip(xrow) {
-                        *o += wv * xv;
-                    }
-                } else {
-                    let si = (k as isize + tau) as usize;
-                    for c in 0..di {
-                        o[c] += wj[c] * state[c * k + si];
+        } else {
+            // x at time tau (tau may be negative: then it comes from the state,
+            // state[k + tau]).
+            for ti in 0..t {
+                let o = &mut out[ti * di..(ti + 1) * di];
+                o.copy_from_slice(bias);
+                for j in 0..k {
+                    let tau = ti as isize - (k as isize - 1) + j as isize;
+                    let wj = &w[j * di..(j + 1) * di];
+                    if tau >= 0 {
+                        let xrow = &xs[tau as usize * row..tau as usize * row + di];
+                        for ((o, &wv), &xv) in o.iter_mut().zip(wj).zip(xrow) {
+                            *o += wv * xv;
+                        }
+                    } else {
+                        let si = (k as isize + tau) as usize;
+                        for c in 0..di {
+                            o[c] += wj[c] * state[c * k + si];
+                        }
                     }
                 }
-            }
-            for v in o.iter_mut() {
-                *v = silu(*v);
-            }
-        }
-        // New state: the last k inputs of [old state, x].
-        let mut new_state = vec![0f32; di * k];
-        for j in 0..k {
-            let pos = t as isize - k as isize + j as isize; // index into x, negative -> old state
-            for c in 0..di {
-                new_state[c * k + j] = if pos >= 0 {
-                    xs[pos as usize * row + c]
-                } else {
-                    state[c * k + (k as isize + pos) as usize]
-                };
+                for v in o.iter_mut() {
+                    *v = silu(*v);
+                }
             }
         }
-        state.copy_from_slice(&new_state);
+        shift_in(state, xs, row, t, k);
     }
     u
+}
+
+/// Leaves in a conv state `[di, k]` the last `k` inputs of [old state, the `t` new frames of
+/// `xs` (row stride `row`, channel `c` at offset `c`)], in place, channel by channel.
+fn shift_in(state: &mut [f32], xs: &[f32], row: usize, t: usize, k: usize) {
+    if k == 0 {
+        return;
+    }
+    for (c, ch) in state.chunks_exact_mut(k).enumerate() {
+        // Slot j holds input t - k + j: from the old state while that is negative.
+        let kept = k.saturating_sub(t);
+        ch.copy_within(k - kept.., 0);
+        for (j, slot) in ch.iter_mut().enumerate().skip(kept) {
+            *slot = xs[(t + j - k) * row + c];
+        }
+    }
 }
 
 pub(crate) struct ScanIo<'a> {

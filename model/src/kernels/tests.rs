@@ -320,10 +320,10 @@ fn bf16_products_match_the_reference_within_rounding() {
                     rhs_cs: cs as isize,
                     accumulate,
                 };
+                let panels = super::bf16::panels(n);
                 // SAFETY: lhs is m x k, dst m x n, rhs k x n with the strides given; the CPU
                 // has the kernel (checked above); `w` is rhs packed.
-                unsafe { super::bf16::run(&g, &w, 0.5, 0..m, 0..super::bf16::panels(n)) };
-                let panels = super::bf16::panels(n);
+                unsafe { super::bf16::run(&g, &w, 0.5, 0..m, 0..panels) };
                 for split in ["rows", "panels"] {
                     let mut parts = init.clone();
                     let g = Gemm {
